@@ -1,0 +1,231 @@
+"""Perception events sigma_1..sigma_5 and the per-manoeuvre references, Section III-B-2.
+
+Everything here is in the road frame (s along the ego's driving direction, d to the left)
+and is a pure function of the perceived scene; the FSM itself is ``overtake.fsm``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
+from overtake.fsm import Event, Maneuver
+from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
+from overtake.snapshot import Direction, Road
+
+_PASS_ACCEL_MPS2 = 2.0  # [m/s^2] relative acceleration assumed when predicting a pass
+_LANE_TOLERANCE_M = 0.1  # [m] footprint may touch the centre line by this and count as in lane
+
+
+@dataclass(frozen=True)
+class EgoRoadState:
+    s_m: float
+    d_m: float
+    psi_rad: float  # relative to the road
+    v_mps: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The perceived scene in the road frame, with the lead vehicle identified."""
+
+    ego: EgoRoadState
+    road: Road
+    vehicles: tuple[RoadVehicle, ...]
+    lead: RoadVehicle | None  # the vehicle being followed / overtaken
+    lead_shape: ObstacleShape | None
+    request_overtake: bool = False
+    request_abort: bool = False
+
+
+@dataclass(frozen=True)
+class Reference:
+    s_m: float  # [m] p_ref
+    d_m: float  # [m]
+    psi_rad: float  # [rad] relative to the road
+    v_mps: float  # [m/s]
+    in_lane_only: bool  # the manoeuvre keeps the ego in its own lane
+
+
+def in_ego_lane(veh: RoadVehicle, road: Road) -> bool:
+    return road.right_edge_d <= veh.d_m <= road.centre_line_d
+
+
+def nearest_ahead_in_lane(ego: EgoRoadState, vehicles: tuple[RoadVehicle, ...], road: Road
+                          ) -> RoadVehicle | None:
+    ahead = [v for v in vehicles if v.direction is Direction.SAME and v.s_m > ego.s_m
+             and in_ego_lane(v, road)]
+    return min(ahead, key=lambda v: v.s_m, default=None)
+
+
+def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
+                vehicles: tuple[RoadVehicle, ...], road: Road) -> RoadVehicle | None:
+    """During O and A the overtaken vehicle stays the lead, even once the ego is beside it."""
+    if state in (Maneuver.OVERTAKE, Maneuver.ABORT) and latched_id is not None:
+        for v in vehicles:
+            if v.vehicle_id == latched_id:
+                return v
+    return nearest_ahead_in_lane(ego, vehicles, road)
+
+
+def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road: Road,
+                vehicles: tuple[RoadVehicle, ...], veh_p: VehicleParams, risk_p: RiskMapParams,
+                request_overtake: bool = False, request_abort: bool = False) -> Scene:
+    lead = select_lead(state, latched_id, ego, vehicles, road)
+    shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
+    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort)
+
+
+def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
+    """O's v_ref: the set speed, but always above the lead's (paper: v_ref > v_LV)."""
+    return max(b.desired_speed_mps, lead.vs_mps + b.overtake_speed_gain_mps)
+
+
+def time_to_gain(distance_m: float, dv0_mps: float, dv_max_mps: float,
+                 accel_mps2: float = _PASS_ACCEL_MPS2) -> float:
+    """Time to gain ``distance_m`` on the lead starting at relative speed dv0, accelerating
+    the relative speed at ``accel_mps2`` up to dv_max."""
+    if distance_m <= 0.0:
+        return 0.0
+    dv0 = min(dv0_mps, dv_max_mps)
+    t_ramp = max(dv_max_mps - dv0, 0.0) / accel_mps2
+    d_ramp = dv0 * t_ramp + 0.5 * accel_mps2 * t_ramp**2
+    if d_ramp >= distance_m:  # done while still speeding up: solve the quadratic
+        disc = dv0 * dv0 + 2.0 * accel_mps2 * distance_m
+        return (-dv0 + math.sqrt(disc)) / accel_mps2
+    if dv_max_mps <= 0.0:
+        return math.inf
+    return t_ramp + (distance_m - d_ramp) / dv_max_mps
+
+
+def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """Predicted time until the ego's centre passes the lead's configuration-space front
+    vertex (sigma_3) plus the merge back into the lane."""
+    assert scene.lead is not None and scene.lead_shape is not None
+    lead = scene.lead
+    dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
+    t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
+                     pass_speed_mps(lead, b) - lead.vs_mps)
+    return t + b.merge_time_s
+
+
+def oncoming_not_passed(scene: Scene, veh_p: VehicleParams) -> list[RoadVehicle]:
+    """Visible oncoming vehicles whose tail is still ahead of the ego's rear."""
+    ego_rear = scene.ego.s_m - 0.5 * veh_p.length_m
+    return [v for v in scene.vehicles
+            if v.direction is Direction.ONCOMING and v.s_m + 0.5 * v.length_m > ego_rear]
+
+
+def oncoming_conflicts(scene: Scene, horizon_s: float, veh_p: VehicleParams) -> list[float]:
+    """For each visible oncoming vehicle ahead, the gap [m] left between it and the ego's
+    front when the pass is predicted to complete ``horizon_s`` from now (negative: they
+    would meet before)."""
+    assert scene.lead is not None and scene.lead_shape is not None
+    ego_front_at_end = (scene.lead_shape.front_vertex[0] + scene.lead.vs_mps * horizon_s
+                        + 0.5 * veh_p.length_m)
+    gaps = []
+    for v in oncoming_not_passed(scene, veh_p):
+        # an oncoming vehicle drives towards -s; its leading end is its rear_s in our frame
+        leading_end = v.s_m - 0.5 * v.length_m - abs(v.vs_mps) * horizon_s
+        gaps.append(leading_end - ego_front_at_end)
+    return gaps
+
+
+def meeting_time_s(scene: Scene, veh_p: VehicleParams) -> float:
+    """Earliest time to meet a visible oncoming vehicle ahead: gap / closing speed."""
+    t_min = math.inf
+    ego_front = scene.ego.s_m + 0.5 * veh_p.length_m
+    for v in oncoming_not_passed(scene, veh_p):
+        gap = v.s_m - 0.5 * v.length_m - ego_front
+        closing = scene.ego.v_mps + abs(v.vs_mps)
+        if closing > 1e-6:
+            t_min = min(t_min, max(gap, 0.0) / closing)
+    return t_min
+
+
+def ego_in_own_lane(ego: EgoRoadState, veh_p: VehicleParams, road: Road) -> bool:
+    """The whole footprint (approximated by its half width and heading) is right of the line."""
+    half_extent = 0.5 * veh_p.width_m * math.cos(ego.psi_rad) + 0.5 * veh_p.length_m * abs(
+        math.sin(ego.psi_rad))
+    return ego.d_m + half_extent <= road.centre_line_d + _LANE_TOLERANCE_M
+
+
+def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[Event]:
+    """Which of sigma_1..sigma_5 hold now. The FSM decides which of them matter."""
+    ego, lead, shape = scene.ego, scene.lead, scene.lead_shape
+    out: set[Event] = set()
+    ahead = nearest_ahead_in_lane(ego, scene.vehicles, scene.road)
+    if ahead is not None:
+        gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
+        closing = max(ego.v_mps - ahead.vs_mps, 0.0)
+        if gap <= b.follow_trigger_gap_m + b.follow_trigger_headway_s * closing:
+            out.add(Event.VEHICLE_AHEAD)
+
+    if scene.request_overtake or (lead is not None and _overtake_favourable(scene, veh_p, b)):
+        out.add(Event.OVERTAKE_FAVOURABLE)
+
+    if lead is None or ego.s_m >= shape.front_vertex[0]:  # type: ignore[union-attr]
+        # nothing left to pass, or the ego's centre is past the C-space front vertex, i.e.
+        # its rear is past the lead's (inflated) front triangle vertex
+        out.add(Event.PASSED_LEAD)
+
+    if b.abort and (scene.request_abort or (lead is not None and _collision_predicted(
+            scene, veh_p, b))):
+        out.add(Event.COLLISION_PREDICTED)
+
+    if lead is not None and ego_in_own_lane(ego, veh_p, scene.road) and (
+            ego.s_m + 0.5 * veh_p.length_m < lead.rear_s_m):
+        out.add(Event.MERGED_BEHIND)
+    return frozenset(out)
+
+
+def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    lead = scene.lead
+    assert lead is not None
+    if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
+        return False
+    if pass_speed_mps(lead, b) > b.max_pass_speed_mps:
+        return False
+    # room to merge back in front of the lead
+    merge_end = scene.lead_shape.front_vertex[0] + b.d_safe_overtake_zone_m + b.merge_clear_gap_m
+    for v in scene.vehicles:
+        if (v.vehicle_id != lead.vehicle_id and v.direction is Direction.SAME
+                and in_ego_lane(v, scene.road) and lead.s_m < v.s_m < merge_end):
+            return False
+    horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
+    return all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p))
+
+
+def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    t_meet = meeting_time_s(scene, veh_p)
+    if math.isinf(t_meet):
+        return False
+    return t_meet < remaining_pass_time_s(scene, veh_p, b) + b.abort_margin_s
+
+
+def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0
+              ) -> Reference:
+    """p_ref, psi_ref, v_ref of each manoeuvre (paper's list), in the road frame."""
+    ego, road, lead, shape = scene.ego, scene.road, scene.lead, scene.lead_shape
+    lane_d = road.ego_lane_center_d
+    lane_keep = Reference(ego.s_m + b.d_lanekeep_m, lane_d, 0.0, b.desired_speed_mps, True)
+    if state is Maneuver.LANE_KEEP or lead is None or shape is None:
+        return lane_keep
+    # The paper's target is the rear vertex itself. The vertex is a corner of the unsafe
+    # region, so the safe points nearest to it lie beside it, off the lane centre; moving the
+    # target back by the risk clearance puts it on the safe boundary behind the vertex.
+    behind_s = shape.rear_vertex[0] - clearance_m
+    if state is Maneuver.FOLLOW:
+        # The paper sets v_ref = v_LV. Its Q has no weight on x, so nothing would hold the
+        # gap; the speed is nudged towards the rear-vertex target to close/open it.
+        target_s = behind_s
+        v = lead.vs_mps + b.follow_gap_gain_per_s * (target_s - ego.s_m)
+        v = min(max(v, 0.0), b.desired_speed_mps)
+        return Reference(target_s, lane_d, 0.0, v, True)
+    if state is Maneuver.OVERTAKE:
+        return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, lane_d, 0.0,
+                         pass_speed_mps(lead, b), False)
+    # ABORT: fall back behind the lead, slower than it
+    return Reference(behind_s, lane_d, 0.0,
+                     max(lead.vs_mps - b.abort_speed_drop_mps, 0.0), False)

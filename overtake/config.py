@@ -1,0 +1,164 @@
+"""Planner parameters. Every physical value has a unit and, where it has one, a source.
+
+"authors" = the paper authors' public MATLAB/Simulink code as summarised in
+shared/reference/FACTS.md section 1; "paper" = Palatti et al., Section III/IV.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Kinematic bicycle of the ego, eqs. (7)-(11)."""
+
+    wheelbase_m: float = 3.705  # [m] l_f + l_r, authors
+    l_f_m: float = 1.2525  # [m] CoM to front axle, authors
+    length_m: float = 4.8  # [m] footprint length (assumed; not given by the authors)
+    width_m: float = 1.9  # [m] footprint width (assumed; not given by the authors)
+    a_min_mps2: float = -10.0  # [m/s^2] authors
+    a_max_mps2: float = 5.0  # [m/s^2] authors
+    delta_max_rad: float = 3.0 * math.pi / 18.0  # [rad] +-30 deg, authors
+    v_min_mps: float = 0.0  # [m/s] no reversing
+    v_max_mps: float = 30.0  # [m/s] (assumed)
+
+    @property
+    def l_r_m(self) -> float:
+        return self.wheelbase_m - self.l_f_m
+
+    def validate(self) -> None:
+        _positive(self, "wheelbase_m", "length_m", "width_m", "delta_max_rad", "v_max_mps")
+        if not 0.0 < self.l_f_m < self.wheelbase_m:
+            raise ValueError("l_f_m must lie strictly between 0 and wheelbase_m")
+        if not self.a_min_mps2 < 0.0 < self.a_max_mps2:
+            raise ValueError("a_min_mps2 must be < 0 < a_max_mps2")
+        if not 0.0 <= self.v_min_mps < self.v_max_mps:
+            raise ValueError("v_min_mps must be >= 0 and < v_max_mps")
+
+
+@dataclass(frozen=True)
+class RiskMapParams:
+    """Potential-field risk map and safe set, Section III-B-1."""
+
+    sensing_radius_m: float = 20.0  # [m] disc G around the ego, paper Remark 1 / authors
+    grid_resolution_m: float = 0.1  # [m] authors
+    risk_max: float = 100.0  # [-] clip of U, authors (RiskMaxValue)
+    risk_threshold: float = 15.0  # [-] U_threshold, authors (RiskValueThreshold)
+    road_eta_per_m: float = 5.0  # [1/m] road-edge potential steepness, authors
+    yukawa_amplitude: float = 10.0  # [-] A in A*exp(-alpha*d)/d, authors' prototype
+    yukawa_alpha_per_m: float = 0.5  # [1/m] alpha, authors' prototype
+    polygon_inflation: float = 1.21  # [-] obstacle polygon inflation, authors
+    triangle_tf_s: float = 3.0  # [s] Tf in the triangle length, authors
+    triangle_d0_m: float = 9.0  # [m] d0, authors (makes Tf*v/d0 dimensionless... as they wrote it)
+    triangle_gamma_s_per_m: float = 0.1  # [s/m] gamma, authors
+    triangle_max_m: float = 50.0  # [m] cap on the triangle length, authors
+    triangle_min_m: float = 1.0  # [m] floor so a stopped ego still keeps a margin (assumed)
+
+    def validate(self) -> None:
+        _positive(
+            self, "sensing_radius_m", "grid_resolution_m", "risk_max", "risk_threshold",
+            "road_eta_per_m", "yukawa_amplitude", "yukawa_alpha_per_m", "polygon_inflation",
+            "triangle_d0_m", "triangle_max_m",
+        )
+        if self.risk_threshold >= self.risk_max:
+            raise ValueError("risk_threshold must be below risk_max")
+
+
+@dataclass(frozen=True)
+class BehaviourParams:
+    """FSM events and the per-state references, Section III-B-2."""
+
+    desired_speed_mps: float = 10.0  # [m/s] v_des, paper scenario
+    d_lanekeep_m: float = 30.0  # [m] L reference distance ahead (assumed)
+    follow_trigger_gap_m: float = 20.0  # [m] sigma_1 gap to a vehicle ahead (paper: sensing radius)
+    follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
+    follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
+    d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
+    overtake_speed_gain_mps: float = 3.0  # [m/s] O: v_ref >= v_LV + this (paper: v_ref > v_LV)
+    abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
+    overtake_margin_s: float = 2.0  # [s] sigma_2 margin on the predicted pass time (assumed)
+    abort_margin_s: float = 1.0  # [s] sigma_4 margin on the remaining pass time (assumed)
+    merge_time_s: float = 2.0  # [s] allowance to merge back after sigma_3 (assumed)
+    max_pass_speed_mps: float = 25.0  # [m/s] sigma_2 never plans a pass faster than this
+    merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
+    follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
+    abort: bool = True  # False: sigma_4 never fires (ablation)
+
+    def validate(self) -> None:
+        _positive(self, "d_lanekeep_m", "follow_trigger_gap_m", "overtake_speed_gain_mps",
+                  "max_pass_speed_mps")
+        _non_negative(
+            self, "desired_speed_mps", "follow_trigger_headway_s", "follow_gap_gain_per_s",
+            "merge_time_s", "d_safe_overtake_zone_m", "abort_speed_drop_mps",
+            "overtake_margin_s", "abort_margin_s", "merge_clear_gap_m",
+        )
+
+
+@dataclass(frozen=True)
+class NmpcParams:
+    """Trajectory planner, eqs. (6)-(15), Section IV parameters."""
+
+    horizon_steps: int = 10  # [-] N, paper
+    step_s: float = 0.1  # [s] Ts, paper (T_h = N * Ts = 1 s)
+    # Per-stage weights on (x, y, psi, v), stages 0..N-1; stage N reuses the last. Paper.
+    q_diag: tuple[tuple[float, float, float, float], ...] = (
+        (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10),
+        (0, 10, 20, 10), (0, 10, 20, 10),
+        (0, 10, 50, 10), (0, 10, 50, 10),
+        (0, 50, 50, 30),
+    )
+    r_diag: tuple[float, float] = (5.0, 50.0)  # on (a, delta), every stage, paper
+    ellipse_order: int = 6  # [-] super-ellipse n, authors
+    ellipse_inflation: float = 1.2  # [-] alpha, authors
+    max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
+    obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
+    backend: str = "ipopt"
+    max_iter: int = 100  # [-] solver iteration cap
+
+    @property
+    def horizon_s(self) -> float:
+        return self.horizon_steps * self.step_s
+
+    def validate(self) -> None:
+        if self.horizon_steps < 1:
+            raise ValueError("horizon_steps must be >= 1")
+        _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m")
+        if self.ellipse_order < 2 or self.ellipse_order % 2:
+            raise ValueError("ellipse_order must be an even integer >= 2")
+        if self.max_obstacles < 1:
+            raise ValueError("max_obstacles must be >= 1")
+        if self.backend not in ("ipopt",):
+            raise ValueError(f"backend must be one of ['ipopt'], got {self.backend!r}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    risk: RiskMapParams = field(default_factory=RiskMapParams)
+    behaviour: BehaviourParams = field(default_factory=BehaviourParams)
+    nmpc: NmpcParams = field(default_factory=NmpcParams)
+    intermediate_reference: bool = True  # False: NMPC tracks p_ref directly (ablation)
+
+    def validate(self) -> None:
+        self.vehicle.validate()
+        self.risk.validate()
+        self.behaviour.validate()
+        self.nmpc.validate()
+
+
+def _positive(obj: object, *names: str) -> None:
+    for name in names:
+        if not getattr(obj, name) > 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(obj, name)!r}")
+
+
+def _non_negative(obj: object, *names: str) -> None:
+    for name in names:
+        if not getattr(obj, name) >= 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(obj, name)!r}")
+
+
+def field_names(cls: type) -> list[str]:
+    return [f.name for f in fields(cls)]

@@ -1,0 +1,127 @@
+"""Footprints and obstacle polygons in the planner's road frame (s along the road, d left).
+
+Obstacle polygons are built in configuration space for the ego's centre: each vehicle's
+inflated rectangle is grown by the ego's half length and half width, and the velocity
+triangles are appended to its front and rear edges. The result is a convex hexagon, so the
+distance from many grid points to it is a few vectorised numpy operations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from overtake.config import RiskMapParams, VehicleParams
+from overtake.snapshot import Direction, PerceivedVehicle, Road
+
+
+@dataclass(frozen=True)
+class RoadVehicle:
+    """A perceived vehicle expressed in the road frame."""
+
+    vehicle_id: str
+    s_m: float  # [m] centre, along the road
+    d_m: float  # [m] centre, lateral (left positive)
+    psi_rad: float  # [rad] heading relative to the road direction
+    v_mps: float  # [m/s]
+    length_m: float  # [m]
+    width_m: float  # [m]
+    direction: Direction
+
+    @property
+    def vs_mps(self) -> float:
+        """Velocity component along the road (negative for oncoming traffic)."""
+        return self.v_mps * math.cos(self.psi_rad)
+
+    @property
+    def vd_mps(self) -> float:
+        return self.v_mps * math.sin(self.psi_rad)
+
+    @property
+    def front_s_m(self) -> float:
+        """Station of the end that points along the road (+s)."""
+        return self.s_m + 0.5 * self.length_m
+
+    @property
+    def rear_s_m(self) -> float:
+        return self.s_m - 0.5 * self.length_m
+
+
+def to_road_vehicle(v: PerceivedVehicle, road: Road) -> RoadVehicle:
+    s, d = road.to_road(v.x_m, v.y_m)
+    return RoadVehicle(
+        v.vehicle_id, float(s), float(d), wrap_angle(v.psi_rad - road.heading_rad), v.v_mps,
+        v.length_m, v.width_m, v.direction,
+    )
+
+
+def wrap_angle(a_rad: float) -> float:
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def rectangle(s_m: float, d_m: float, psi_rad: float, length_m: float, width_m: float) -> np.ndarray:
+    """Corners (4, 2) of a rotated rectangle, counter-clockwise."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    hl, hw = 0.5 * length_m, 0.5 * width_m
+    local = np.array([[hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
+    rot = np.array([[c, -s], [s, c]])
+    return local @ rot.T + np.array([s_m, d_m])
+
+
+def footprint(s_m: float, d_m: float, psi_rad: float, length_m: float, width_m: float
+              ) -> shapely.Polygon:
+    return shapely.Polygon(rectangle(s_m, d_m, psi_rad, length_m, width_m))
+
+
+def triangle_length_m(v_ego_mps: float, v_obstacle_mps: float, p: RiskMapParams) -> float:
+    """Velocity-triangle nose length, authors: min(Tf * v_ev / d0 * exp(gamma |v_lv|), 50)."""
+    raw = p.triangle_tf_s * v_ego_mps / p.triangle_d0_m * math.exp(
+        p.triangle_gamma_s_per_m * abs(v_obstacle_mps)
+    )
+    return float(min(max(raw, p.triangle_min_m), p.triangle_max_m))
+
+
+@dataclass(frozen=True)
+class ObstacleShape:
+    """A vehicle's configuration-space hexagon for the ego's centre (road frame)."""
+
+    vehicle: RoadVehicle
+    vertices: np.ndarray  # (6, 2) convex, counter-clockwise
+    front_vertex: tuple[float, float]  # [m] nose of the front triangle
+    rear_vertex: tuple[float, float]  # [m] nose of the rear triangle
+    triangle_front_m: float  # [m]
+    triangle_rear_m: float  # [m]
+
+
+def obstacle_shape(
+    veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams
+) -> ObstacleShape:
+    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
+    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
+    tri = triangle_length_m(ego_v_mps, veh.v_mps, p)
+    local = np.array(
+        [[hl + tri, 0.0], [hl, hw], [-hl, hw], [-hl - tri, 0.0], [-hl, -hw], [hl, -hw]]
+    )
+    c, s = math.cos(veh.psi_rad), math.sin(veh.psi_rad)
+    rot = np.array([[c, -s], [s, c]])
+    verts = local @ rot.T + np.array([veh.s_m, veh.d_m])
+    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri)
+
+
+def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Euclidean distance from points to a convex CCW polygon; 0 inside."""
+    v0 = vertices
+    v1 = np.roll(vertices, -1, axis=0)
+    e = v1 - v0  # (K, 2)
+    rx = px[None, :] - v0[:, 0:1]
+    ry = py[None, :] - v0[:, 1:2]
+    ee = (e * e).sum(axis=1)[:, None]
+    t = np.clip((rx * e[:, 0:1] + ry * e[:, 1:2]) / ee, 0.0, 1.0)
+    dx = rx - t * e[:, 0:1]
+    dy = ry - t * e[:, 1:2]
+    dist = np.sqrt(dx * dx + dy * dy).min(axis=0)
+    inside = ((e[:, 0:1] * ry - e[:, 1:2] * rx) >= 0.0).all(axis=0)
+    return np.where(inside, 0.0, dist)

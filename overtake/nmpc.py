@@ -1,0 +1,232 @@
+"""Trajectory planner: the NMPC of eqs. (6)-(15) with CasADi.
+
+min  sum_k (x_ref - x_k)' Q_k (x_ref - x_k) + u_k' R_k u_k  +  terminal term with Q_N
+s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
+     g_i(x_k) >= 0                   (super-ellipse around each obstacle, k = 1..N)
+     state and input bounds, x_0 = measured state
+
+Obstacles move at constant velocity over the horizon. The super-ellipse is used in its
+root form ((dx/a)^n + (dy/b)^n)^(1/n) - 1 >= 0: the same boundary as the paper's
+polynomial, but it grows linearly with distance instead of like distance^n (FACTS.md s.3).
+Decision variables are ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from overtake.config import NmpcParams, VehicleParams
+from overtake.dynamics import N_INPUTS, N_STATES, InputIndex, StateIndex, casadi_discrete
+from overtake.geometry import RoadVehicle
+from overtake.plan import NmpcResult, SolveStatus
+
+log = logging.getLogger(__name__)
+
+_OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
+_FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
+_ACCEPTED = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+_FEASIBILITY_TOL = 1e-5
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One super-ellipse obstacle for the NMPC (road frame)."""
+
+    s_m: float
+    d_m: float
+    psi_rad: float
+    v_mps: float
+    a_m: float  # [m] semi-axis along the obstacle's heading, padded and inflated
+    b_m: float  # [m] semi-axis across it
+
+
+def ellipse_for(veh: RoadVehicle, ego: VehicleParams, p: NmpcParams) -> Obstacle:
+    """Authors: a = (2^(1/n) L_obs/2 + L_ego/2) * alpha, b likewise with the widths.
+
+    2^(1/n) scales the rectangle's half sides so its corners lie on the super-ellipse.
+    """
+    k = 2.0 ** (1.0 / p.ellipse_order)
+    a = (k * 0.5 * veh.length_m + 0.5 * ego.length_m) * p.ellipse_inflation
+    b = (k * 0.5 * veh.width_m + 0.5 * ego.width_m) * p.ellipse_inflation
+    return Obstacle(veh.s_m, veh.d_m, veh.psi_rad, veh.v_mps, a, b)
+
+
+def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n: int) -> float:
+    """Root-form constraint value at stage k (>= 0 is outside), numpy, for checks."""
+    cs, sn = math.cos(obs.psi_rad), math.sin(obs.psi_rad)
+    es = obs.s_m + obs.v_mps * cs * k * dt_s
+    ed = obs.d_m + obs.v_mps * sn * k * dt_s
+    dx = (s_m - es) * cs + (d_m - ed) * sn
+    dy = -(s_m - es) * sn + (d_m - ed) * cs
+    return float(((dx / obs.a_m) ** n + (dy / obs.b_m) ** n) ** (1.0 / n) - 1.0)
+
+
+class Nmpc:
+    def __init__(self, vehicle: VehicleParams, params: NmpcParams) -> None:
+        self.vehicle = vehicle
+        self.params = params
+        self.n = params.horizon_steps
+        self.m = params.max_obstacles
+        self._build()
+        self._warm: dict[str, np.ndarray] | None = None
+
+    # -- problem -------------------------------------------------------------------------
+    def _build(self) -> None:
+        p, veh, n, m = self.params, self.vehicle, self.n, self.m
+        f = casadi_discrete(veh, p.step_s)
+        xs = [ca.SX.sym(f"x{k}", N_STATES) for k in range(n + 1)]
+        us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
+        x_ref = ca.SX.sym("x_ref", N_STATES)
+        obs = ca.SX.sym("obs", _OBSTACLE_FIELDS, m)
+        q = [np.diag(p.q_diag[min(k, len(p.q_diag) - 1)]) for k in range(n + 1)]
+        r = np.diag(p.r_diag)
+
+        cost = 0
+        g_dyn, g_obs = [], []
+        for k in range(n):
+            e = x_ref - xs[k]
+            cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
+            g_dyn.append(xs[k + 1] - f(xs[k], us[k]))
+        e = x_ref - xs[n]
+        cost += ca.mtimes([e.T, q[n], e])
+
+        order = p.ellipse_order
+        for k in range(1, n + 1):
+            t = k * p.step_s
+            for j in range(m):
+                s0, d0, psi, v, a, b = (obs[i, j] for i in range(_OBSTACLE_FIELDS))
+                cs, sn = ca.cos(psi), ca.sin(psi)
+                es, ed = s0 + v * cs * t, d0 + v * sn * t
+                dx = (xs[k][StateIndex.X] - es) * cs + (xs[k][StateIndex.Y] - ed) * sn
+                dy = -(xs[k][StateIndex.X] - es) * sn + (xs[k][StateIndex.Y] - ed) * cs
+                g_obs.append(((dx / a) ** order + (dy / b) ** order) ** (1.0 / order) - 1.0)
+
+        w = []
+        for k in range(n):
+            w += [xs[k], us[k]]
+        w.append(xs[n])
+        self._n_dyn = N_STATES * n
+        self._n_obs = len(g_obs)
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
+               "f": cost, "g": ca.vertcat(*g_dyn, *g_obs)}
+        opts = {
+            "expand": True,
+            "print_time": False,
+            "record_time": True,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": p.max_iter,
+            "ipopt.tol": 1e-6,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_strategy": "adaptive",
+        }
+        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self._lbg = np.concatenate([np.zeros(self._n_dyn), np.zeros(self._n_obs)])
+        self._ubg = np.concatenate([np.zeros(self._n_dyn), np.full(self._n_obs, np.inf)])
+        self._stride = N_STATES + N_INPUTS
+
+    def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:
+        veh = self.vehicle
+        lo_x = np.array([-np.inf, d_bounds[0], -np.inf, veh.v_min_mps])
+        hi_x = np.array([np.inf, d_bounds[1], np.inf, veh.v_max_mps])
+        lo_u = np.array([veh.a_min_mps2, -veh.delta_max_rad])
+        hi_u = np.array([veh.a_max_mps2, veh.delta_max_rad])
+        lbx = np.concatenate([np.concatenate([lo_x, lo_u])] * self.n + [lo_x])
+        ubx = np.concatenate([np.concatenate([hi_x, hi_u])] * self.n + [hi_x])
+        lbx[:N_STATES] = x0
+        ubx[:N_STATES] = x0
+        return lbx, ubx
+
+    def _params(self, x_ref: np.ndarray, obstacles: list[Obstacle]) -> np.ndarray:
+        table = np.tile(np.array([[_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0]]).T, (1, self.m))
+        for j, o in enumerate(obstacles[: self.m]):
+            table[:, j] = [o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m]
+        return np.concatenate([x_ref, table.ravel(order="F")])
+
+    def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        from overtake.dynamics import step
+
+        w = []
+        x = x0.copy()
+        for _ in range(self.n):
+            w += [x, np.zeros(N_INPUTS)]
+            x = step(x, np.zeros(N_INPUTS), self.vehicle, self.params.step_s)
+        w.append(x)
+        return np.concatenate(w)
+
+    def reset(self) -> None:
+        self._warm = None
+
+    # -- solve -------------------------------------------------------------------------
+    def solve(self, x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
+              d_bounds: tuple[float, float]) -> NmpcResult:
+        """Plan from the measured state x0 (road frame) towards x_ref."""
+        x0 = np.asarray(x0, dtype=float)
+        lbx, ubx = self._bounds(x0, d_bounds)
+        par = self._params(np.asarray(x_ref, dtype=float), obstacles)
+        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+        if self._warm is not None:
+            args.update(self._warm)
+            args["x0"][:N_STATES] = x0
+        else:
+            args["x0"] = self._initial_guess(x0)
+        t0 = time.perf_counter()
+        try:
+            sol = self._solver(**args)
+            failure = None
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
+            sol, failure = None, str(exc).splitlines()[0]
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+        stats = self._solver.stats()
+        message = failure or str(stats.get("return_status", "unknown"))
+        iters = int(stats.get("iter_count", -1))
+        if sol is None:
+            self._warm = None
+            return self._failed(message, elapsed_ms, iters)
+        w = np.asarray(sol["x"]).ravel()
+        g = np.asarray(sol["g"]).ravel()
+        feasible = (np.abs(g[: self._n_dyn]).max() < _FEASIBILITY_TOL
+                    and (self._n_obs == 0 or g[self._n_dyn:].min() > -_FEASIBILITY_TOL))
+        if message not in _ACCEPTED or not feasible:
+            log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
+            self._warm = None
+            return self._failed(message if not feasible else message, elapsed_ms, iters)
+        states, inputs = self._unpack(w)
+        self._warm = {"x0": self._shift(w), "lam_x0": np.asarray(sol["lam_x"]).ravel(),
+                      "lam_g0": np.asarray(sol["lam_g"]).ravel()}
+        return NmpcResult(SolveStatus.OK, message, states, inputs, float(sol["f"]),
+                          elapsed_ms, iters)
+
+    def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
+        return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),
+                          np.empty((0, N_INPUTS)), math.nan, elapsed_ms, iters)
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        body = w[: self.n * self._stride].reshape(self.n, self._stride)
+        states = np.vstack([body[:, :N_STATES], w[-N_STATES:]])
+        inputs = body[:, N_STATES:].copy()
+        return states, inputs
+
+    def _shift(self, w: np.ndarray) -> np.ndarray:
+        """Previous solution moved one stage earlier, last stage repeated."""
+        shifted = np.concatenate([w[self._stride:], w[-self._stride:]])
+        return shifted[: w.size]
+
+
+def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams
+                  ) -> tuple[float, float]:
+    """Last-resort control: full braking, steering back to the lane centre."""
+    err_d = state[StateIndex.Y] - lane_d_m
+    err_psi = state[StateIndex.PSI]
+    steer = float(np.clip(-0.3 * err_d - 1.0 * err_psi, -vehicle.delta_max_rad,
+                          vehicle.delta_max_rad))
+    return vehicle.a_min_mps2, steer
+
+
+__all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex"]

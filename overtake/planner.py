@@ -1,0 +1,191 @@
+"""Algorithm 1 of the paper: behaviour planning then trajectory planning, once per step.
+
+``Planner.step(snapshot) -> Plan``. Internally everything runs in the road frame (an
+inertial frame: the world frame rotated and shifted onto the road), and the plan is handed
+back in the world frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import shapely
+import shapely.affinity
+
+from overtake import behaviour, fsm
+from overtake.behaviour import EgoRoadState, Reference
+from overtake.config import PlannerConfig
+from overtake.dynamics import StateIndex
+from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
+from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
+from overtake.plan import ControlSource, NmpcResult, Plan
+from overtake.reachability import reachable_set
+from overtake.riskmap import SafeSet, obstacle_clearance_m, safe_set
+from overtake.snapshot import Road, Snapshot
+
+log = logging.getLogger(__name__)
+
+
+def intermediate_point(safe: SafeSet, ref: Reference) -> tuple[float, float] | None:
+    """Eq. (13): the point of S_SR closest to p_ref, or None if S_SR is empty."""
+    if safe.empty:
+        return None
+    i = int(np.argmin((safe.s_m - ref.s_m) ** 2 + (safe.d_m - ref.d_m) ** 2))
+    return float(safe.s_m[i]), float(safe.d_m[i])
+
+
+def restrict_to_lane(safe: SafeSet, road: Road, half_width_m: float) -> SafeSet:
+    """Points whose footprint stays right of the centre line (L and F keep the lane)."""
+    keep = safe.d_m + half_width_m <= road.centre_line_d
+    return SafeSet(safe.s_m[keep], safe.d_m[keep], safe.evaluated)
+
+
+class Planner:
+    def __init__(self, config: PlannerConfig | None = None) -> None:
+        self.config = config or PlannerConfig()
+        self.config.validate()
+        self.nmpc = Nmpc(self.config.vehicle, self.config.nmpc)
+        self._clearance_m = obstacle_clearance_m(self.config.risk)
+        self.state = fsm.INITIAL_STATE
+        self._lead_id: str | None = None
+        self._last: NmpcResult | None = None  # last successful solve
+        self._steps_since_solve = 0
+
+    def reset(self) -> None:
+        self.state = fsm.INITIAL_STATE
+        self._lead_id = None
+        self._last = None
+        self._steps_since_solve = 0
+        self.nmpc.reset()
+
+    def step(self, snap: Snapshot) -> Plan:
+        cfg = self.config
+        veh, b = cfg.vehicle, cfg.behaviour
+        road = snap.road
+        timings: dict[str, float] = {}
+        t_start = time.perf_counter()
+
+        # -- perception in the road frame ---------------------------------------------
+        s, d = road.to_road(snap.ego.x_m, snap.ego.y_m)
+        ego = EgoRoadState(float(s), float(d), wrap_angle(snap.ego.psi_rad - road.heading_rad),
+                           snap.ego.v_mps)
+        vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
+
+        # -- behaviour: events, FSM, reference ----------------------------------------
+        t = time.perf_counter()
+        scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
+                                      cfg.risk, snap.request_overtake, snap.request_abort)
+        holding = behaviour.events(scene, veh, b)
+        new_state = fsm.transition(self.state, holding)
+        if new_state is not self.state:
+            log.info("t=%.1f s: %s -> %s (%s)", snap.time_s, self.state.value, new_state.value,
+                     ",".join(sorted(e.value for e in holding)))
+        if new_state is fsm.Maneuver.FOLLOW or new_state is fsm.Maneuver.LANE_KEEP:
+            self._lead_id = scene.lead.vehicle_id if scene.lead is not None else None
+        self.state = new_state
+        ref = behaviour.reference(new_state, scene, b, self._clearance_m)
+        timings["fsm"] = _ms(t)
+
+        # -- safe and reachable set ---------------------------------------------------
+        t = time.perf_counter()
+        reach = reachable_set(ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps, veh,
+                              cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
+        timings["reachable"] = _ms(t)
+        t = time.perf_counter()
+        shapes = [obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles]
+        sr = safe_set(reach, ego.s_m, ego.d_m, road, shapes, veh, cfg.risk)
+        if ref.in_lane_only:
+            sr = restrict_to_lane(sr, road, 0.5 * veh.width_m)
+        timings["safe_set"] = _ms(t)
+
+        # -- intermediate reference, eq. (13) -----------------------------------------
+        t = time.perf_counter()
+        fallback = False
+        v_ref = ref.v_mps
+        if not cfg.intermediate_reference:
+            interim = (ref.s_m, ref.d_m)
+        else:
+            found = intermediate_point(sr, ref)
+            if found is None:  # nothing safe and reachable: stay in lane and brake
+                fallback = True
+                interim, v_ref = (ego.s_m, road.ego_lane_center_d), 0.0
+            else:
+                interim = found
+        x_ref = np.array([interim[0], interim[1], ref.psi_rad, v_ref])
+        timings["interim"] = _ms(t)
+
+        # -- trajectory planning --------------------------------------------------------
+        t = time.perf_counter()
+        x0 = np.array([ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps])
+        near = sorted(
+            (v for v in vehicles if math.hypot(v.s_m - ego.s_m, v.d_m - ego.d_m)
+             <= cfg.nmpc.obstacle_range_m),
+            key=lambda v: math.hypot(v.s_m - ego.s_m, v.d_m - ego.d_m),
+        )
+        obstacles = [ellipse_for(v, veh, cfg.nmpc) for v in near]
+        half_w = 0.5 * veh.width_m
+        result = self.nmpc.solve(x0, x_ref, obstacles,
+                                 (road.right_edge_d + half_w, road.left_edge_d - half_w))
+        timings["nmpc"] = _ms(t)
+
+        if result.ok:
+            self._last, self._steps_since_solve = result, 0
+            source = ControlSource.NMPC
+            states, inputs = result.states, result.inputs
+        else:
+            self._steps_since_solve += 1
+            k = self._steps_since_solve
+            if self._last is not None and k < self._last.inputs.shape[0]:
+                source = ControlSource.SHIFTED
+                states, inputs = self._last.states[k:], self._last.inputs[k:]
+            else:
+                source = ControlSource.BRAKE
+                u = brake_in_lane(x0, road.ego_lane_center_d, veh)
+                states, inputs = x0[None, :], np.array([u])
+            log.warning("t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,
+                        result.solver_message, source.value)
+        timings["total"] = _ms(t_start)
+
+        px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])
+        ref_xy = road.to_world(ref.s_m, ref.d_m)
+        int_xy = road.to_world(interim[0], interim[1])
+        sr_world = _to_world_points(sr, road)
+        reach_world = _to_world_geom(reach, road)
+        return Plan(
+            time_s=snap.time_s,
+            maneuver=new_state,
+            events=frozenset(e.value for e in holding),
+            accel_mps2=float(inputs[0, 0]),
+            steer_rad=float(inputs[0, 1]),
+            control_source=source,
+            predicted_xy=np.column_stack([px, py]),
+            predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_rad,
+            predicted_v_mps=states[:, StateIndex.V].copy(),
+            p_ref_xy=(float(ref_xy[0]), float(ref_xy[1])),
+            p_interim_xy=(float(int_xy[0]), float(int_xy[1])),
+            v_ref_mps=float(v_ref),
+            psi_ref_rad=float(ref.psi_rad + road.heading_rad),
+            lead_vehicle_id=scene.lead.vehicle_id if scene.lead is not None else None,
+            safe_reachable=sr_world,
+            reachable_set=reach_world,
+            interim_fallback=fallback,
+            nmpc=result,
+            timings_ms=timings,
+        )
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _to_world_points(safe: SafeSet, road: Road) -> shapely.MultiPoint:
+    x, y = road.to_world(safe.s_m, safe.d_m)
+    return shapely.MultiPoint(np.column_stack([x, y])) if safe.s_m.size else shapely.MultiPoint()
+
+
+def _to_world_geom(geom: shapely.Geometry, road: Road) -> shapely.Geometry:
+    g = shapely.affinity.rotate(geom, math.degrees(road.heading_rad), origin=(0.0, 0.0))
+    return shapely.affinity.translate(g, road.origin_x_m, road.origin_y_m)

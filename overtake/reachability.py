@@ -1,0 +1,68 @@
+"""Reachable set R of the ego's centre at the end of the horizon T_h, eq. (12).
+
+The authors integrate the bicycle model at the steering extremes. Constant extreme inputs
+alone do not bound what piecewise-constant inputs reach (a turn followed by straight driving
+ends outside the constant-steering arc), so R here is the convex hull of the end points of a
+family of extreme input sequences: every constant steering on a grid with full throttle or
+full braking, and every single switch between steering {-max, 0, +max} and acceleration
+{min, max} at each step. The authors also subtract the region reached while braking; with
+steering that may change every step the ego can zig-zag into that region, so it is kept.
+
+R depends on the ego's pose only through a rigid motion, so it is computed in the ego frame
+for the current speed and then placed at the ego's pose.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import shapely
+import shapely.affinity
+
+from overtake import dynamics
+from overtake.config import VehicleParams
+from overtake.dynamics import StateIndex
+
+
+@lru_cache(maxsize=8)
+def _input_family(p: VehicleParams, steps: int, n_const_steer: int = 9) -> tuple:
+    dm, a_lo, a_hi = p.delta_max_rad, p.a_min_mps2, p.a_max_mps2
+    acc: list[list[float]] = []
+    steer: list[list[float]] = []
+    for d in np.linspace(-dm, dm, n_const_steer):
+        for a in (a_lo, a_hi):
+            acc.append([a] * steps)
+            steer.append([float(d)] * steps)
+    for k in range(1, steps):
+        for d1 in (-dm, 0.0, dm):
+            for d2 in (-dm, 0.0, dm):
+                for a1 in (a_lo, a_hi):
+                    for a2 in (a_lo, a_hi):
+                        acc.append([a1] * k + [a2] * (steps - k))
+                        steer.append([d1] * k + [d2] * (steps - k))
+    return np.array(acc).T.copy(), np.array(steer).T.copy()  # (steps, M) each
+
+
+def end_points(v0_mps: float, p: VehicleParams, steps: int, dt_s: float) -> np.ndarray:
+    """(2, M) ego-frame end points of the extreme input family from speed v0."""
+    acc, steer = _input_family(p, steps)
+    x = np.zeros((4, acc.shape[1]))
+    x[StateIndex.V] = v0_mps
+    for k in range(steps):
+        x = dynamics.step(x, np.stack([acc[k], steer[k]]), p, dt_s)
+    return x[:2]
+
+
+def reachable_set(
+    x_m: float, y_m: float, psi_rad: float, v_mps: float, p: VehicleParams, steps: int,
+    dt_s: float,
+) -> shapely.Polygon:
+    """R as a polygon, in the same frame as (x, y, psi)."""
+    pts = end_points(v_mps, p, steps, dt_s)
+    hull = shapely.MultiPoint(np.column_stack([pts[0], pts[1], ])).convex_hull
+    if not isinstance(hull, shapely.Polygon):  # standing still with no room: a sliver
+        hull = hull.buffer(1e-3)
+    hull = shapely.affinity.rotate(hull, math.degrees(psi_rad), origin=(0.0, 0.0))
+    return shapely.affinity.translate(hull, x_m, y_m)

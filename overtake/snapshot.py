@@ -1,0 +1,105 @@
+"""What the planner sees each step: a frozen snapshot of the ego, the road and the traffic.
+
+The simulator side (``cosim``) builds these; the planner never holds a simulator handle.
+All poses are in the world frame (W): x, y in metres, headings ``psi`` in radians,
+counter-clockwise from the world x axis. Positions are vehicle centres (the ego: its
+centre of mass, which the planner also uses as its footprint centre).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+
+class Direction(str, Enum):
+    """Travel direction of a perceived vehicle relative to the ego's lane."""
+
+    SAME = "same"
+    ONCOMING = "oncoming"
+
+
+@dataclass(frozen=True)
+class EgoState:
+    x_m: float  # [m] world x of the centre of mass
+    y_m: float  # [m] world y of the centre of mass
+    psi_rad: float  # [rad] heading, CCW from world x
+    v_mps: float  # [m/s] speed
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.x_m, self.y_m, self.psi_rad, self.v_mps], dtype=float)
+
+
+@dataclass(frozen=True)
+class PerceivedVehicle:
+    vehicle_id: str
+    x_m: float  # [m] world x of the footprint centre
+    y_m: float  # [m] world y of the footprint centre
+    psi_rad: float  # [rad] heading, CCW from world x
+    v_mps: float  # [m/s] speed along its heading
+    length_m: float  # [m]
+    width_m: float  # [m]
+    direction: Direction
+
+
+@dataclass(frozen=True)
+class Road:
+    """A straight two-lane bidirectional road (one lane each way, right-hand traffic).
+
+    The road frame (R) has its origin at ``origin`` on the centre line, s along the ego's
+    driving direction and d to the left. The ego lane is d in [-lane_width, 0], the
+    opposite lane d in [0, lane_width]. The planner works in this frame internally.
+    """
+
+    origin_x_m: float  # [m] world x of a point on the centre line
+    origin_y_m: float  # [m] world y of that point
+    heading_rad: float  # [rad] ego's driving direction, CCW from world x
+    lane_width_m: float = 3.5  # [m]
+    length_m: float = 3000.0  # [m] road length from the origin along s
+
+    # Lateral offsets in the road frame (d, metres, positive to the left).
+    @property
+    def ego_lane_center_d(self) -> float:
+        return -0.5 * self.lane_width_m
+
+    @property
+    def opposite_lane_center_d(self) -> float:
+        return 0.5 * self.lane_width_m
+
+    @property
+    def centre_line_d(self) -> float:
+        return 0.0
+
+    @property
+    def right_edge_d(self) -> float:
+        return -self.lane_width_m
+
+    @property
+    def left_edge_d(self) -> float:
+        return self.lane_width_m
+
+    def to_road(self, x_m: np.ndarray | float, y_m: np.ndarray | float) -> tuple:
+        """World (x, y) -> road (s, d)."""
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        dx = np.asarray(x_m) - self.origin_x_m
+        dy = np.asarray(y_m) - self.origin_y_m
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def to_world(self, s_m: np.ndarray | float, d_m: np.ndarray | float) -> tuple:
+        """Road (s, d) -> world (x, y)."""
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        s_arr, d_arr = np.asarray(s_m), np.asarray(d_m)
+        return self.origin_x_m + c * s_arr - s * d_arr, self.origin_y_m + s * s_arr + c * d_arr
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    time_s: float  # [s] simulation time
+    ego: EgoState
+    road: Road
+    vehicles: tuple[PerceivedVehicle, ...]  # what the ego perceives this step
+    request_overtake: bool = False  # manual sigma_2
+    request_abort: bool = False  # manual sigma_4
