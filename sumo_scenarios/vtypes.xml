@@ -1,0 +1,20 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Vehicle types for the co-simulation (loaded as an additional file).
+
+     lcOpposite="0" switches off SUMO's own opposite-direction overtaking (LC2013). It must
+     be this XML attribute: setting it through TraCI vehicletype.setParameter has no effect
+     (shared/reference/FACTS.md section 2). sigma="0": no random dawdling, so scripted
+     vehicles keep exactly the speeds the scenario gives them.
+
+     The ego's length and width are overwritten at run time from the planner's
+     VehicleParams; SUMO never drives it (speedMode 0, laneChangeMode 0, moveToXY). -->
+<additional>
+    <vType id="ego" vClass="passenger" length="4.8" width="1.9" minGap="2.0" sigma="0"
+           lcOpposite="0" color="0,0.6,1"/>
+    <vType id="lead" vClass="passenger" length="4.8" width="1.9" minGap="2.5" sigma="0"
+           lcOpposite="0" color="1,0.8,0"/>
+    <vType id="background" vClass="passenger" length="4.5" width="1.8" minGap="2.5" sigma="0"
+           lcOpposite="0" color="0.7,0.7,0.7"/>
+    <vType id="oncoming" vClass="passenger" length="4.5" width="1.8" minGap="2.5" sigma="0"
+           lcOpposite="0" color="1,0.2,0.2"/>
+</additional>
