@@ -62,7 +62,9 @@ def wrap_angle(a_rad: float) -> float:
     return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def rectangle(s_m: float, d_m: float, psi_rad: float, length_m: float, width_m: float) -> np.ndarray:
+def rectangle(
+    s_m: float, d_m: float, psi_rad: float, length_m: float, width_m: float
+) -> np.ndarray:
     """Corners (4, 2) of a rotated rectangle, counter-clockwise."""
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     hl, hw = 0.5 * length_m, 0.5 * width_m

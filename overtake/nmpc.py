@@ -32,6 +32,7 @@ _OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
 _FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
 _ACCEPTED = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _FEASIBILITY_TOL = 1e-5
+_ROOT_EPS = 1e-12
 
 
 @dataclass(frozen=True)
@@ -105,7 +106,10 @@ class Nmpc:
                 es, ed = s0 + v * cs * t, d0 + v * sn * t
                 dx = (xs[k][StateIndex.X] - es) * cs + (xs[k][StateIndex.Y] - ed) * sn
                 dy = -(xs[k][StateIndex.X] - es) * sn + (xs[k][StateIndex.Y] - ed) * cs
-                g_obs.append(((dx / a) ** order + (dy / b) ** order) ** (1.0 / order) - 1.0)
+                # + eps keeps the root differentiable at the obstacle centre (a guess there
+                # would otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
+                inner = (dx / a) ** order + (dy / b) ** order + _ROOT_EPS
+                g_obs.append(inner ** (1.0 / order) - 1.0)
 
         w = []
         for k in range(n):

@@ -8,6 +8,9 @@ full braking, and every single switch between steering {-max, 0, +max} and accel
 {min, max} at each step. The authors also subtract the region reached while braking; with
 steering that may change every step the ego can zig-zag into that region, so it is kept.
 
+The hull is grown by ``_MARGIN_M``: at the speed bound, where the throttle family saturates,
+random piecewise-constant inputs were seen to end up to 0.05 m outside the bare hull.
+
 R depends on the ego's pose only through a rigid motion, so it is computed in the ego frame
 for the current speed and then placed at the ego's pose.
 """
@@ -24,6 +27,8 @@ import shapely.affinity
 from overtake import dynamics
 from overtake.config import VehicleParams
 from overtake.dynamics import StateIndex
+
+_MARGIN_M = 0.1  # [m] outward growth of the hull (see the module docstring)
 
 
 @lru_cache(maxsize=8)
@@ -61,8 +66,7 @@ def reachable_set(
 ) -> shapely.Polygon:
     """R as a polygon, in the same frame as (x, y, psi)."""
     pts = end_points(v_mps, p, steps, dt_s)
-    hull = shapely.MultiPoint(np.column_stack([pts[0], pts[1], ])).convex_hull
-    if not isinstance(hull, shapely.Polygon):  # standing still with no room: a sliver
-        hull = hull.buffer(1e-3)
+    hull = shapely.MultiPoint(np.column_stack([pts[0], pts[1]])).convex_hull
+    hull = hull.buffer(_MARGIN_M, quad_segs=4)
     hull = shapely.affinity.rotate(hull, math.degrees(psi_rad), origin=(0.0, 0.0))
     return shapely.affinity.translate(hull, x_m, y_m)

@@ -1,0 +1,110 @@
+"""The NMPC: bounds, obstacle constraints, lane return, and failures that are never used."""
+
+import math
+
+import numpy as np
+import pytest
+
+from overtake.config import NmpcParams, PlannerConfig, VehicleParams
+from overtake.dynamics import StateIndex, step
+from overtake.geometry import RoadVehicle
+from overtake.nmpc import Nmpc, ellipse_for, ellipse_value
+from overtake.plan import ControlSource, SolveStatus
+from overtake.planner import Planner
+from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
+
+VEH = VehicleParams()
+PAR = NmpcParams()
+D_BOUNDS = (-3.5 + VEH.width_m / 2, 3.5 - VEH.width_m / 2)
+
+
+@pytest.fixture(scope="module")
+def nmpc() -> Nmpc:
+    return Nmpc(VEH, PAR)
+
+
+def test_the_plan_respects_input_state_and_road_bounds(nmpc):
+    nmpc.reset()
+    res = nmpc.solve(np.array([0.0, -1.75, 0.0, 2.0]), np.array([20.0, 3.0, 0.0, 30.0]), [],
+                     D_BOUNDS)
+    assert res.ok, res.solver_message
+    tol = 1e-6
+    assert (res.inputs[:, 0] >= VEH.a_min_mps2 - tol).all()
+    assert (res.inputs[:, 0] <= VEH.a_max_mps2 + tol).all()
+    assert (np.abs(res.inputs[:, 1]) <= VEH.delta_max_rad + tol).all()
+    assert (res.states[:, StateIndex.V] >= VEH.v_min_mps - tol).all()
+    assert (res.states[:, StateIndex.Y] <= D_BOUNDS[1] + tol).all()
+    assert res.states.shape == (PAR.horizon_steps + 1, 4)
+    np.testing.assert_allclose(res.states[0], [0.0, -1.75, 0.0, 2.0])
+
+
+def test_the_plan_follows_the_shared_bicycle_model(nmpc):
+    nmpc.reset()
+    res = nmpc.solve(np.array([0.0, -1.75, 0.05, 8.0]), np.array([10.0, 0.0, 0.0, 10.0]), [],
+                     D_BOUNDS)
+    for k in range(PAR.horizon_steps):
+        np.testing.assert_allclose(step(res.states[k], res.inputs[k], VEH, PAR.step_s),
+                                   res.states[k + 1], atol=1e-6)
+
+
+@pytest.mark.parametrize("lead_s,lead_v", [(12.0, 5.0), (20.0, 0.0), (15.0, 2.0)])
+def test_the_predicted_trajectory_stays_outside_every_obstacle(nmpc, lead_s, lead_v):
+    nmpc.reset()
+    lead = RoadVehicle("lead", lead_s, -1.75, 0.0, lead_v, 4.5, 1.8, Direction.SAME)
+    onc = RoadVehicle("onc", 45.0, 1.75, math.pi, 12.0, 4.5, 1.8, Direction.ONCOMING)
+    obstacles = [ellipse_for(lead, VEH, PAR), ellipse_for(onc, VEH, PAR)]
+    res = nmpc.solve(np.array([0.0, -1.75, 0.0, 10.0]), np.array([30.0, -1.75, 0.0, 10.0]),
+                     obstacles, D_BOUNDS)
+    assert res.ok, res.solver_message
+    for k in range(1, PAR.horizon_steps + 1):
+        s, d = res.states[k, StateIndex.X], res.states[k, StateIndex.Y]
+        for o in obstacles:
+            assert ellipse_value(o, k, PAR.step_s, s, d, PAR.ellipse_order) >= -1e-6
+
+
+def test_it_brings_the_ego_back_to_the_lane_centre_from_a_lateral_offset(nmpc):
+    nmpc.reset()
+    x = np.array([0.0, -0.6, 0.0, 10.0])
+    for _ in range(60):
+        ref = np.array([x[0] + 10.0, -1.75, 0.0, 10.0])
+        res = nmpc.solve(x, ref, [], D_BOUNDS)
+        assert res.ok
+        x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
+    assert abs(x[StateIndex.Y] + 1.75) < 0.05
+    assert abs(x[StateIndex.PSI]) < 0.01
+
+
+def test_a_failed_solve_is_reported_and_never_applied():
+    starved = PlannerConfig(nmpc=NmpcParams(max_iter=1))
+    planner = Planner(starved)
+    road = Road(0.0, 0.0, 0.0)
+    lead = PerceivedVehicle("lead", 14.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
+    sources = []
+    for k in range(12):
+        snap = Snapshot(k * 0.1, EgoState(k * 1.0, -1.4, 0.1, 10.0), road, (lead,))
+        plan = planner.step(snap)
+        assert plan.nmpc is not None and plan.nmpc.status is SolveStatus.FAILED
+        sources.append(plan.control_source)
+    # no successful solve ever: the fallback is braking in lane, not a stale or failed plan
+    assert set(sources) == {ControlSource.BRAKE}
+    assert plan.accel_mps2 == VEH.a_min_mps2
+
+
+def test_after_a_failure_the_shifted_previous_plan_is_applied_then_braking():
+    planner = Planner()
+    road = Road(0.0, 0.0, 0.0)
+    snap = Snapshot(0.0, EgoState(0.0, -1.75, 0.0, 10.0), road, ())
+    good = planner.step(snap)
+    assert good.control_source is ControlSource.NMPC
+    # an ego already inside an obstacle makes every solve infeasible
+    blocker = PerceivedVehicle("b", 1.0, -1.75, 0.0, 10.0, 4.5, 1.8, Direction.SAME)
+    bad = Snapshot(0.1, EgoState(1.0, -1.75, 0.0, 10.0), road, (blocker,))
+    sources, accels = [], []
+    for _ in range(PAR.horizon_steps + 1):
+        plan = planner.step(bad)
+        assert not plan.nmpc.ok
+        sources.append(plan.control_source)
+        accels.append(plan.accel_mps2)
+    assert sources[0] is ControlSource.SHIFTED
+    assert accels[0] == pytest.approx(good.nmpc.inputs[1, 0])
+    assert sources[-1] is ControlSource.BRAKE
