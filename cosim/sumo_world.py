@@ -1,0 +1,333 @@
+"""The traffic world: SUMO through libsumo. The only module that drives the simulator.
+
+What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosim_sumo.py):
+
+- Positions are FRONT-BUMPER middles and angles compass degrees; this module converts to
+  footprint centres and psi (``cosim.geometry``) in both directions.
+- The ego is a SUMO vehicle that SUMO never drives (speedMode 0, laneChangeMode 0): each
+  step it is placed with ``moveToXY(..., keepRoute=2)``, which keeps the exact x, y, angle
+  and maps the ego onto the nearest lane. Once its front bumper is across the centre line
+  that is the opposite edge (its route becomes that one edge); when it comes back, SUMO maps
+  it back onto its own edge. ``step`` checks both the pushed position and that mapping.
+- On the opposite edge SUMO's oncoming cars treat the ego as a leader driving their way, so
+  SUMO's collision list and gaps are unreliable there: ``cosim.safety`` computes its own.
+- libsumo runs one simulation per process; a second ``SumoWorld`` while one is open raises.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from types import TracebackType
+
+import libsumo
+import sumolib
+from libsumo import constants as tc
+
+from cosim.geometry import centre_from_front, front_from_centre
+from cosim.netinfo import NetInfo
+from cosim.scenario import Scenario, flow_vtype, lead_start_s_m
+from cosim.traffic import FlowVehicle, flow_rngs, poisson_arrivals
+from cosim.world import EGO_ID, SumoCollision, WorldState, perceive
+from overtake.config import VehicleParams
+from overtake.snapshot import Direction, PerceivedVehicle
+
+__all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID"]
+
+logger = logging.getLogger(__name__)
+
+LEAD_ID = "lead"
+_EGO_ROUTE = "route_ego_edge"
+_OPP_ROUTE = "route_opposite_edge"
+_SUBSCRIBED = (
+    tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_LENGTH, tc.VAR_WIDTH,
+    tc.VAR_LANE_ID, tc.VAR_ROAD_ID,
+)
+_MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was pushed
+# speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
+_SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
+_INSERT_LATE_S = 1.0  # [s] warn when SUMO delays an insertion longer (blocked departPos)
+
+_active = False  # libsumo: one simulation per process
+
+
+@dataclass(frozen=True)
+class _Planned:
+    """A non-ego vehicle this world will insert."""
+
+    vehicle_id: str
+    depart_s: float  # [s] scenario time
+    speed_mps: float  # [m/s] initial target speed
+    direction: Direction
+
+
+class SumoWorld:
+    """Context manager around one SUMO run: ``with SumoWorld(sc, params) as world: ...``."""
+
+    def __init__(
+        self, scenario: Scenario, vehicle_params: VehicleParams, seed: int | None = None
+    ) -> None:
+        self.scenario = scenario
+        self.vehicle_params = vehicle_params
+        self.seed = scenario.scenario.seed if seed is None else seed
+        self.net: NetInfo = scenario.net_info()
+        self.step_s = scenario.scenario.step_s
+        self._t0_s = 0.0  # SUMO time that is scenario time 0
+        self._started = False
+        self._targets: dict[str, float] = {}  # vehicle id -> commanded speed [m/s]
+        self._pending: dict[str, _Planned] = {}  # planned, not yet inserted
+        self._late_warned: set[str] = set()
+        self._speed_changes: list[tuple[float, str, float]] = []  # (t_s, id, speed)
+        self._speed_mode: dict[str, int] = {}  # vehicles not on SUMO's default speed mode
+        self._pushed_front: tuple[float, float] | None = None
+        self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
+        self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
+        self.flows: dict[Direction, tuple[FlowVehicle, ...]] = {}
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def __enter__(self) -> SumoWorld:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def sumo_command(self) -> list[str]:
+        s = self.scenario.scenario
+        return [
+            sumolib.checkBinary("sumo"),  # the eclipse-sumo pip package's binary
+            "--net-file", str(s.net_file),
+            "--additional-files", str(s.vtypes_file),
+            "--step-length", f"{self.step_s:.6g}",
+            "--begin", "0",
+            "--seed", str(self.seed),
+            # Keep colliding vehicles in place (teleporting would hide the ego's collisions),
+            # count only physical overlap, also on junctions.
+            "--collision.action", "warn",
+            "--collision.mingap-factor", "0",
+            "--collision.check-junctions", "true",
+            # Never teleport jammed vehicles (the ego above all).
+            "--time-to-teleport", "-1",
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--duration-log.disable", "true",
+        ]
+
+    def start(self) -> None:
+        global _active
+        if self._started:
+            return
+        if _active:
+            raise RuntimeError("libsumo runs one simulation per process; close the other first")
+        libsumo.start(self.sumo_command())
+        _active = True
+        self._started = True
+        try:
+            self._setup()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        global _active
+        if self._started:
+            self._started = False
+            _active = False
+            libsumo.close()
+
+    # --- setup -------------------------------------------------------------------------------
+
+    def _setup(self) -> None:
+        sc = self.scenario
+        libsumo.route.add(_EGO_ROUTE, [self.net.ego_edge_id])
+        libsumo.route.add(_OPP_ROUTE, [self.net.opposite_edge_id])
+        libsumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
+
+        # The ego has the planner's footprint.
+        libsumo.vehicletype.setLength("ego", self.vehicle_params.length_m)
+        libsumo.vehicletype.setWidth("ego", self.vehicle_params.width_m)
+        self._add(EGO_ID, "ego", Direction.SAME, 0.0, sc.ego.start_s_m, sc.ego.start_speed_mps,
+                  self.vehicle_params.length_m)
+
+        if sc.lead.enabled:
+            lead_type = "lead@run"  # a copy, so the scenario's lead size leaves the type alone
+            libsumo.vehicletype.copy(sc.lead.type, lead_type)
+            libsumo.vehicletype.setLength(lead_type, sc.lead.length_m)
+            libsumo.vehicletype.setWidth(lead_type, sc.lead.width_m)
+            self._add(LEAD_ID, lead_type, Direction.SAME, 0.0, lead_start_s_m(sc),
+                      sc.lead.speed_mps, sc.lead.length_m)
+            self._schedule(LEAD_ID, sc.lead.speed_changes)
+
+        for spec in sc.vehicles:
+            length = libsumo.vehicletype.getLength(spec.vtype)
+            self._add(spec.id, spec.vtype, spec.direction, spec.depart_s, spec.start_s_m,
+                      spec.speed_mps, length)
+            self._schedule(spec.id, spec.speed_changes)
+            if spec.ignores_traffic:
+                self._speed_mode[spec.id] = _SPEED_MODE_IGNORE_TRAFFIC
+
+        rng_same, rng_onc = flow_rngs(self.seed)
+        for direction, flow, rng, prefix in (
+            (Direction.SAME, sc.same_direction, rng_same, "flow_same"),
+            (Direction.ONCOMING, sc.oncoming, rng_onc, "flow_oncoming"),
+        ):
+            arrivals = poisson_arrivals(flow.flow_veh_per_hour, flow.speed_mean_mps,
+                                        flow.speed_std_mps, sc.scenario.duration_s, rng)
+            self.flows[direction] = arrivals
+            vtype = flow_vtype(flow, direction)
+            for i, arrival in enumerate(arrivals):
+                self._add(f"{prefix}.{i}", vtype, direction, arrival.depart_s, None,
+                          arrival.speed_mps, 0.0)
+        self._speed_changes.sort()
+
+        # A vehicle added with depart d is inserted during the SUMO step starting at d and
+        # shows up (at its departPos, not yet moved) after it. One step here inserts the ego
+        # and everything departing at 0; that moment is scenario time 0.
+        libsumo.simulationStep()
+        self._t0_s = libsumo.simulation.getTime()
+        self._after_step()
+        if EGO_ID not in libsumo.vehicle.getIDList():
+            raise RuntimeError("SUMO did not insert the ego at its start position")
+
+    def _add(
+        self, vehicle_id: str, vtype: str, direction: Direction, depart_s: float,
+        start_s_m: float | None, speed_mps: float, length_m: float,
+    ) -> None:
+        """Queue a vehicle; ``start_s_m`` is its centre's station, None = start of its edge."""
+        if direction is Direction.SAME:
+            route = _EGO_ROUTE
+            lane_pos = self.net.ego_lane_pos_m
+        else:
+            route = _OPP_ROUTE
+            lane_pos = self.net.opposite_lane_pos_m
+        # departPos is the front bumper's lane position; "base" puts the rear at the lane start.
+        depart_pos = "base" if start_s_m is None else f"{lane_pos(start_s_m) + 0.5 * length_m:.4f}"
+        # SUMO depart = scenario depart: inserted during the SUMO step starting then, visible
+        # after it, i.e. at scenario time depart_s (scenario time = SUMO time - one step).
+        libsumo.vehicle.add(
+            vehicle_id, route, typeID=vtype, depart=f"{depart_s:.4f}",
+            departLane="0", departPos=depart_pos, departSpeed=f"{speed_mps:.4f}",
+        )
+        self._targets[vehicle_id] = speed_mps
+        self._pending[vehicle_id] = _Planned(vehicle_id, depart_s, speed_mps, direction)
+
+    def _schedule(self, vehicle_id: str, changes: tuple) -> None:
+        for change in changes:
+            self._speed_changes.append((change.t_s, vehicle_id, change.speed_mps))
+
+    # --- stepping ----------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        """Scenario time of the current state (0 when the ego appears)."""
+        return round(libsumo.simulation.getTime() - self._t0_s, 9)
+
+    def move_ego(self, x_m: float, y_m: float, psi_rad: float, v_mps: float) -> None:
+        """Place the ego (centre pose) for the next step; followers see speed ``v_mps``."""
+        fx, fy, angle = front_from_centre(x_m, y_m, psi_rad, self.vehicle_params.length_m)
+        libsumo.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=2)
+        # moveToXY alone reports the speed implied by the displacement; set the true one.
+        libsumo.vehicle.setSpeed(EGO_ID, v_mps)
+        libsumo.vehicle.setPreviousSpeed(EGO_ID, v_mps)
+        self._pushed_front = (fx, fy)
+
+    def step(self) -> None:
+        """Advance SUMO by one step (scripted speed changes due now are applied first)."""
+        now = self.time_s
+        while self._speed_changes and self._speed_changes[0][0] <= now + 1e-9:
+            _, vehicle_id, speed = self._speed_changes.pop(0)
+            self._targets[vehicle_id] = speed
+            if vehicle_id not in self._pending:
+                try:
+                    libsumo.vehicle.setSpeed(vehicle_id, speed)
+                except libsumo.TraCIException:
+                    logger.debug("speed change for %s skipped: it has left", vehicle_id)
+        libsumo.simulationStep()
+        self._after_step()
+
+    def _after_step(self) -> None:
+        departed = libsumo.simulation.getSubscriptionResults().get(
+            tc.VAR_DEPARTED_VEHICLES_IDS, ()
+        )
+        for vehicle_id in departed:
+            libsumo.vehicle.subscribe(vehicle_id, _SUBSCRIBED)
+            planned = self._pending.pop(vehicle_id, None)
+            if vehicle_id == EGO_ID:
+                libsumo.vehicle.setSpeedMode(EGO_ID, 0)  # no SUMO safety checks, no limits
+                libsumo.vehicle.setLaneChangeMode(EGO_ID, 0)
+                continue
+            # setSpeed with the default speed mode: the car holds this speed, never speeds up
+            # beyond it, still brakes for its leader and respects its accel/decel limits.
+            if vehicle_id in self._speed_mode:
+                libsumo.vehicle.setSpeedMode(vehicle_id, self._speed_mode[vehicle_id])
+            libsumo.vehicle.setSpeed(vehicle_id, self._targets[vehicle_id])
+            if planned is not None and self.time_s - planned.depart_s > _INSERT_LATE_S:
+                logger.info("%s inserted %.1f s late", vehicle_id, self.time_s - planned.depart_s)
+        if self._pushed_front is not None:
+            r = libsumo.vehicle.getSubscriptionResults(EGO_ID)
+            self._check_ego(*r[tc.VAR_POSITION], r[tc.VAR_ROAD_ID])
+            self._pushed_front = None
+        now = self.time_s
+        for planned in self._pending.values():
+            if now - planned.depart_s > _INSERT_LATE_S and planned.vehicle_id not in \
+                    self._late_warned:
+                self._late_warned.add(planned.vehicle_id)
+                logger.warning("SUMO has not inserted %s yet (due at %.1f s): its start is "
+                               "blocked or unsafe", planned.vehicle_id, planned.depart_s)
+
+    # --- reading -----------------------------------------------------------------------------
+
+    def read(self) -> WorldState:
+        """All vehicles (centre poses), SUMO's collisions of the last step, the road."""
+        results = libsumo.vehicle.getAllSubscriptionResults()
+        road = self.net.road
+        vehicles = []
+        ego_sumo = None
+        ego_edge = ""
+        for vehicle_id in sorted(results):
+            r = results[vehicle_id]
+            length = r[tc.VAR_LENGTH]
+            fx, fy = r[tc.VAR_POSITION]
+            cx, cy, psi = centre_from_front(fx, fy, r[tc.VAR_ANGLE], length)
+            direction = (
+                Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0 else Direction.ONCOMING
+            )
+            vehicle = PerceivedVehicle(
+                vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
+                length_m=length, width_m=r[tc.VAR_WIDTH], direction=direction,
+            )
+            if vehicle_id == EGO_ID:
+                ego_sumo = vehicle
+                ego_edge = r[tc.VAR_ROAD_ID]
+            else:
+                vehicles.append(vehicle)
+        collisions = tuple(
+            SumoCollision(c.collider, c.victim, c.type, c.lane, c.pos)
+            for c in libsumo.simulation.getCollisions()
+        )
+        return WorldState(
+            time_s=self.time_s, road=road, vehicles=tuple(vehicles), ego_sumo=ego_sumo,
+            ego_edge_id=ego_edge, collisions=collisions,
+        )
+
+    def _check_ego(self, front_x_m: float, front_y_m: float, edge_id: str) -> None:
+        assert self._pushed_front is not None
+        px, py = self._pushed_front
+        error = math.hypot(front_x_m - px, front_y_m - py)
+        if error > _MOVE_TOL_M:
+            self.move_mismatches += 1
+            logger.warning("SUMO put the ego %.3f m from where it was pushed", error)
+        # Expected mapping: the edge whose lane the front bumper is on.
+        _, d = self.net.road.to_road(px, py)
+        if abs(float(d)) > 0.05:  # right on the centre line either edge is fine
+            expected = self.net.opposite_edge_id if d > 0 else self.net.ego_edge_id
+            if edge_id != expected:
+                self.edge_mismatches += 1
+                logger.warning("ego mapped to edge %r, expected %r", edge_id, expected)
