@@ -157,7 +157,12 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
     out: set[Event] = set()
     ahead = nearest_ahead_in_lane(ego, scene.vehicles, scene.road)
     if ahead is not None:
-        gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
+        # Distance to the lead's velocity-dependent rear vertex, so that a faster approach
+        # (longer triangle) triggers following earlier; bumper gap for any other vehicle.
+        if lead is not None and shape is not None and ahead.vehicle_id == lead.vehicle_id:
+            gap = shape.rear_vertex[0] - ego.s_m
+        else:
+            gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
         closing = max(ego.v_mps - ahead.vs_mps, 0.0)
         if gap <= b.follow_trigger_gap_m + b.follow_trigger_headway_s * closing:
             out.add(Event.VEHICLE_AHEAD)

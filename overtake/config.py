@@ -72,7 +72,7 @@ class BehaviourParams:
 
     desired_speed_mps: float = 10.0  # [m/s] v_des, paper scenario
     d_lanekeep_m: float = 30.0  # [m] L reference distance ahead (assumed)
-    follow_trigger_gap_m: float = 20.0  # [m] sigma_1 gap to a vehicle ahead (paper: sensing radius)
+    follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to the LV's rear vertex (paper: a fixed distance)
     follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)

@@ -12,7 +12,7 @@ from overtake.snapshot import Direction
 
 
 def _lead() -> MovingVehicle:
-    return MovingVehicle("lead", 40.0, -1.75, 5.0, Direction.SAME)
+    return MovingVehicle("lead", 60.0, -1.75, 5.0, Direction.SAME)
 
 
 def _inputs_within_bounds(rec, planner) -> bool:
@@ -32,7 +32,7 @@ def plain_pass():
 @pytest.fixture(scope="module")
 def interrupted_pass():
     planner = Planner()
-    oncoming = MovingVehicle("onc", 300.0, 1.75, 15.0, Direction.ONCOMING, visible_from_s=8.0)
+    oncoming = MovingVehicle("onc", 400.0, 1.75, 15.0, Direction.ONCOMING, visible_from_s=12.0)
     return planner, run_closed_loop(planner, [_lead(), oncoming], duration_s=30.0)
 
 
@@ -44,7 +44,7 @@ def test_behind_a_slower_lead_the_ego_follows_overtakes_and_keeps_its_lane(plain
     assert all(p.nmpc.ok for p in rec.plans)
     # the pass ends ahead of the lead, back on the lane centre at the set speed
     final = rec.states[-1]
-    assert final[0] > 40.0 + 5.0 * 25.0 + 10.0
+    assert final[0] > 60.0 + 5.0 * 25.0 + 10.0
     assert abs(final[1] + 1.75) < 0.1 and abs(final[3] - 10.0) < 0.2
 
 
@@ -61,7 +61,7 @@ def test_an_oncoming_car_appearing_mid_pass_makes_the_ego_abort_and_merge_back(i
     assert rec.overlaps == 0 and rec.min_gap_m > 0.1
     assert _inputs_within_bounds(rec, planner)
     # the abort is triggered by perception: only once the oncoming car is visible
-    assert rec.first_time("A") >= 8.0
+    assert rec.first_time("A") >= 12.0
     abort = next(p for p in rec.plans if p.maneuver.value == "A")
     assert "sigma_4" in abort.events
 
@@ -75,6 +75,6 @@ def test_without_abort_the_ego_never_enters_the_abort_state():
     cfg = PlannerConfig()
     cfg = replace(cfg, behaviour=replace(cfg.behaviour, abort=False))
     planner = Planner(cfg)
-    oncoming = MovingVehicle("onc", 300.0, 1.75, 15.0, Direction.ONCOMING, visible_from_s=8.0)
-    rec = run_closed_loop(planner, [_lead(), oncoming], duration_s=14.0)
+    oncoming = MovingVehicle("onc", 400.0, 1.75, 15.0, Direction.ONCOMING, visible_from_s=12.0)
+    rec = run_closed_loop(planner, [_lead(), oncoming], duration_s=18.0)
     assert "A" not in rec.maneuvers
