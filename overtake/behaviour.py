@@ -231,6 +231,9 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
     if state is Maneuver.OVERTAKE:
         return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, lane_d, 0.0,
                          pass_speed_mps(lead, b), False)
-    # ABORT: fall back behind the lead, slower than it
-    return Reference(behind_s, lane_d, 0.0,
-                     max(lead.vs_mps - b.abort_speed_drop_mps, 0.0), False)
+    # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
+    # ahead of the rear target the ego still is, the slower: a fixed small drop left the
+    # ego beside the lead, in the opposite lane, for several seconds.
+    v = lead.vs_mps + b.follow_gap_gain_per_s * (behind_s - ego.s_m)
+    v = min(max(v, 0.0), max(lead.vs_mps - b.abort_speed_drop_mps, 0.0))
+    return Reference(behind_s, lane_d, 0.0, v, False)

@@ -72,7 +72,7 @@ class BehaviourParams:
 
     desired_speed_mps: float = 10.0  # [m/s] v_des, paper scenario
     d_lanekeep_m: float = 30.0  # [m] L reference distance ahead (assumed)
-    follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to the LV's rear vertex (paper: a fixed distance)
+    follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to LV rear vertex (paper: fixed)
     follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
@@ -84,6 +84,7 @@ class BehaviourParams:
     max_pass_speed_mps: float = 25.0  # [m/s] sigma_2 never plans a pass faster than this
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
     follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
+    lane_band_m: float = 0.3  # [m] L and F pick p_interim within this of the lane centre
     abort: bool = True  # False: sigma_4 never fires (ablation)
 
     def validate(self) -> None:
@@ -91,7 +92,7 @@ class BehaviourParams:
                   "max_pass_speed_mps")
         _non_negative(
             self, "desired_speed_mps", "follow_trigger_headway_s", "follow_gap_gain_per_s",
-            "merge_time_s", "d_safe_overtake_zone_m", "abort_speed_drop_mps",
+            "merge_time_s", "lane_band_m", "d_safe_overtake_zone_m", "abort_speed_drop_mps",
             "overtake_margin_s", "abort_margin_s", "merge_clear_gap_m",
         )
 

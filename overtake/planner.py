@@ -37,9 +37,11 @@ def intermediate_point(safe: SafeSet, ref: Reference) -> tuple[float, float] | N
     return float(safe.s_m[i]), float(safe.d_m[i])
 
 
-def restrict_to_lane(safe: SafeSet, road: Road, half_width_m: float) -> SafeSet:
-    """Points whose footprint stays right of the centre line (L and F keep the lane)."""
-    keep = safe.d_m + half_width_m <= road.centre_line_d
+def restrict_to_lane(safe: SafeSet, road: Road, band_m: float) -> SafeSet:
+    """Points within ``band_m`` of the ego-lane centre: L and F keep the lane. Without it,
+    an ego too close behind the lead finds the nearest safe points beside the lead's rear
+    vertex (R holds nothing behind the ego) and drifts towards the centre line."""
+    keep = np.abs(safe.d_m - road.ego_lane_center_d) <= band_m + 1e-9
     return SafeSet(safe.s_m[keep], safe.d_m[keep], safe.evaluated)
 
 
@@ -98,7 +100,7 @@ class Planner:
         shapes = [obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles]
         sr = safe_set(reach, ego.s_m, ego.d_m, road, shapes, veh, cfg.risk)
         if ref.in_lane_only:
-            sr = restrict_to_lane(sr, road, 0.5 * veh.width_m)
+            sr = restrict_to_lane(sr, road, b.lane_band_m)
         timings["safe_set"] = _ms(t)
 
         # -- intermediate reference, eq. (13) -----------------------------------------
@@ -109,9 +111,13 @@ class Planner:
             interim = (ref.s_m, ref.d_m)
         else:
             found = intermediate_point(sr, ref)
-            if found is None:  # nothing safe and reachable: stay in lane and brake
+            if found is None:
+                # Nothing safe and reachable: stay in lane; in F keep the gap law's speed
+                # (it is already below v_LV when too close), otherwise brake to a stop.
                 fallback = True
-                interim, v_ref = (ego.s_m, road.ego_lane_center_d), 0.0
+                interim = (ego.s_m, road.ego_lane_center_d)
+                if new_state is not fsm.Maneuver.FOLLOW:
+                    v_ref = 0.0
             else:
                 interim = found
         x_ref = np.array([interim[0], interim[1], ref.psi_rad, v_ref])
