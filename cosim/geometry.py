@@ -17,8 +17,8 @@ def compass_deg_from_psi(psi_rad: float) -> float:
 
 def psi_from_compass_deg(angle_deg: float) -> float:
     """SUMO angle (deg, 0 = north, clockwise) -> psi (rad, CCW from +x), in (-pi, pi]."""
-    psi = math.radians(90.0 - angle_deg)
-    return math.atan2(math.sin(psi), math.cos(psi))
+    psi = math.remainder(math.radians(90.0 - angle_deg), 2.0 * math.pi)  # [-pi, pi]
+    return psi + 2.0 * math.pi if psi <= -math.pi else psi
 
 
 def front_from_centre(

@@ -451,7 +451,7 @@ def _csv_cell(value: Any) -> str:
     if value is None:
         return ""
     if isinstance(value, (float, np.floating)):
-        return f"{float(value):.9g}" if math.isfinite(value) else ""
+        return repr(float(value)) if math.isfinite(value) else ""  # shortest exact form
     return str(value)
 
 

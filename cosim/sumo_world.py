@@ -144,8 +144,29 @@ class SumoWorld:
 
     # --- setup -------------------------------------------------------------------------------
 
+    def lane_shapes(self) -> dict[str, tuple[tuple[float, float], ...]]:
+        """The two lanes' shapes as the running SUMO has them (world x, y in metres)."""
+        return {
+            lane: tuple(libsumo.lane.getShape(lane))
+            for lane in (self.net.ego_lane_id, self.net.opposite_lane_id)
+        }
+
+    def _check_net(self) -> None:
+        """The loaded net must agree with the Road read from the file by sumolib."""
+        road = self.net.road
+        expected = {
+            self.net.ego_lane_id: road.ego_lane_center_d,
+            self.net.opposite_lane_id: road.opposite_lane_center_d,
+        }
+        for lane, shape in self.lane_shapes().items():
+            for x, y in shape:
+                _, d = road.to_road(x, y)
+                if abs(float(d) - expected[lane]) > 0.01:
+                    raise RuntimeError(f"SUMO's lane {lane} point ({x}, {y}) is off the road model")
+
     def _setup(self) -> None:
         sc = self.scenario
+        self._check_net()
         libsumo.route.add(_EGO_ROUTE, [self.net.ego_edge_id])
         libsumo.route.add(_OPP_ROUTE, [self.net.opposite_edge_id])
         libsumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
