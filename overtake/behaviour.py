@@ -214,7 +214,8 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
     """p_ref, psi_ref, v_ref of each manoeuvre (paper's list), in the road frame."""
     ego, road, lead, shape = scene.ego, scene.road, scene.lead, scene.lead_shape
     lane_d = road.ego_lane_center_d
-    lane_keep = Reference(ego.s_m + b.d_lanekeep_m, lane_d, 0.0, b.desired_speed_mps, True)
+    d_lanekeep = max(b.d_lanekeep_min_m, ego.v_mps * b.lanekeep_lookahead_s)
+    lane_keep = Reference(ego.s_m + d_lanekeep, lane_d, 0.0, b.desired_speed_mps, True)
     if state is Maneuver.LANE_KEEP or lead is None or shape is None:
         return lane_keep
     # The paper's target is the rear vertex itself. The vertex is a corner of the unsafe

@@ -58,9 +58,17 @@ class RiskMapParams:
 
     def validate(self) -> None:
         _positive(
-            self, "sensing_radius_m", "grid_resolution_m", "risk_max", "risk_threshold",
-            "road_eta_per_m", "yukawa_amplitude", "yukawa_alpha_per_m", "polygon_inflation",
-            "triangle_d0_m", "triangle_max_m",
+            self,
+            "sensing_radius_m",
+            "grid_resolution_m",
+            "risk_max",
+            "risk_threshold",
+            "road_eta_per_m",
+            "yukawa_amplitude",
+            "yukawa_alpha_per_m",
+            "polygon_inflation",
+            "triangle_d0_m",
+            "triangle_max_m",
         )
         if self.risk_threshold >= self.risk_max:
             raise ValueError("risk_threshold must be below risk_max")
@@ -71,7 +79,12 @@ class BehaviourParams:
     """FSM events and the per-state references, Section III-B-2."""
 
     desired_speed_mps: float = 10.0  # [m/s] v_des, paper scenario
-    d_lanekeep_m: float = 30.0  # [m] L reference distance ahead (assumed)
+    # L: p_ref is d_lanekeep = max(d_lanekeep_min_m, v_ego * lanekeep_lookahead_s) ahead. With
+    # the 1 s horizon it lies inside R, so eq. (13) returns it and the lateral error to the
+    # lane centre is corrected; a p_ref beyond R returns R's apex, which lies on the ego's own
+    # heading and leaves a lateral offset uncorrected.
+    d_lanekeep_min_m: float = 2.0  # [m] (assumed)
+    lanekeep_lookahead_s: float = 1.0  # [s] (assumed: the horizon T_h)
     follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to LV rear vertex (paper: fixed)
     follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
@@ -88,12 +101,26 @@ class BehaviourParams:
     abort: bool = True  # False: sigma_4 never fires (ablation)
 
     def validate(self) -> None:
-        _positive(self, "d_lanekeep_m", "follow_trigger_gap_m", "overtake_speed_gain_mps",
-                  "max_pass_speed_mps")
+        _positive(
+            self,
+            "d_lanekeep_min_m",
+            "lanekeep_lookahead_s",
+            "follow_trigger_gap_m",
+            "overtake_speed_gain_mps",
+            "max_pass_speed_mps",
+        )
         _non_negative(
-            self, "desired_speed_mps", "follow_trigger_headway_s", "follow_gap_gain_per_s",
-            "merge_time_s", "lane_band_m", "d_safe_overtake_zone_m", "abort_speed_drop_mps",
-            "overtake_margin_s", "abort_margin_s", "merge_clear_gap_m",
+            self,
+            "desired_speed_mps",
+            "follow_trigger_headway_s",
+            "follow_gap_gain_per_s",
+            "merge_time_s",
+            "lane_band_m",
+            "d_safe_overtake_zone_m",
+            "abort_speed_drop_mps",
+            "overtake_margin_s",
+            "abort_margin_s",
+            "merge_clear_gap_m",
         )
 
 
@@ -105,9 +132,15 @@ class NmpcParams:
     step_s: float = 0.1  # [s] Ts, paper (T_h = N * Ts = 1 s)
     # Per-stage weights on (x, y, psi, v), stages 0..N-1; stage N reuses the last. Paper.
     q_diag: tuple[tuple[float, float, float, float], ...] = (
-        (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10), (0, 5, 20, 10),
-        (0, 10, 20, 10), (0, 10, 20, 10),
-        (0, 10, 50, 10), (0, 10, 50, 10),
+        (0, 5, 20, 10),
+        (0, 5, 20, 10),
+        (0, 5, 20, 10),
+        (0, 5, 20, 10),
+        (0, 5, 20, 10),
+        (0, 10, 20, 10),
+        (0, 10, 20, 10),
+        (0, 10, 50, 10),
+        (0, 10, 50, 10),
         (0, 50, 50, 30),
     )
     r_diag: tuple[float, float] = (5.0, 50.0)  # on (a, delta), every stage, paper

@@ -7,8 +7,10 @@ from enum import Enum
 
 import numpy as np
 import shapely
+import shapely.affinity
 
 from overtake.fsm import Maneuver
+from overtake.riskmap import SafeSetQuery
 
 
 class SolveStatus(str, Enum):
@@ -55,8 +57,25 @@ class Plan:
     v_ref_mps: float  # [m/s]
     psi_ref_rad: float  # [rad] world frame
     lead_vehicle_id: str | None
-    safe_reachable: shapely.MultiPoint  # S_SR grid points, world frame (for plotting)
-    reachable_set: shapely.Polygon  # R, world frame
+    safe_set_query: SafeSetQuery  # S_SR, evaluated in full only when plotted
+    reachable_road: shapely.Polygon  # R in the road frame
     interim_fallback: bool  # S_SR was empty; the in-lane braking reference was used
     nmpc: NmpcResult | None
-    timings_ms: dict[str, float]  # per stage: fsm, reachable, safe_set, interim, nmpc, total
+    timings_ms: dict[str, float]  # perception, fsm, reachable, safe_set_interim, nmpc, total
+
+    @property
+    def safe_reachable(self) -> shapely.MultiPoint:
+        """S_SR grid points in the world frame (computed on first use, for plotting)."""
+        full = self.safe_set_query.full
+        if full.empty:
+            return shapely.MultiPoint()
+        x, y = self.safe_set_query.road.to_world(full.s_m, full.d_m)
+        return shapely.MultiPoint(np.column_stack([x, y]))
+
+    @property
+    def reachable_set(self) -> shapely.Polygon:
+        """R in the world frame."""
+        road = self.safe_set_query.road
+        c, s = np.cos(road.heading_rad), np.sin(road.heading_rad)
+        return shapely.affinity.affine_transform(
+            self.reachable_road, [c, -s, s, c, road.origin_x_m, road.origin_y_m])

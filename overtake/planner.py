@@ -12,37 +12,23 @@ import math
 import time
 
 import numpy as np
-import shapely
-import shapely.affinity
 
 from overtake import behaviour, fsm
-from overtake.behaviour import EgoRoadState, Reference
+from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
 from overtake.plan import ControlSource, NmpcResult, Plan
 from overtake.reachability import reachable_set
-from overtake.riskmap import SafeSet, obstacle_clearance_m, safe_set
-from overtake.snapshot import Road, Snapshot
+from overtake.riskmap import (
+    SafeSetQuery,
+    obstacle_clearance_m,
+    safe_reachable_area,
+)
+from overtake.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
-
-
-def intermediate_point(safe: SafeSet, ref: Reference) -> tuple[float, float] | None:
-    """Eq. (13): the point of S_SR closest to p_ref, or None if S_SR is empty."""
-    if safe.empty:
-        return None
-    i = int(np.argmin((safe.s_m - ref.s_m) ** 2 + (safe.d_m - ref.d_m) ** 2))
-    return float(safe.s_m[i]), float(safe.d_m[i])
-
-
-def restrict_to_lane(safe: SafeSet, road: Road, band_m: float) -> SafeSet:
-    """Points within ``band_m`` of the ego-lane centre: L and F keep the lane. Without it,
-    an ego too close behind the lead finds the nearest safe points beside the lead's rear
-    vertex (R holds nothing behind the ego) and drifts towards the centre line."""
-    keep = np.abs(safe.d_m - road.ego_lane_center_d) <= band_m + 1e-9
-    return SafeSet(safe.s_m[keep], safe.d_m[keep], safe.evaluated)
 
 
 class Planner:
@@ -75,6 +61,7 @@ class Planner:
         ego = EgoRoadState(float(s), float(d), wrap_angle(snap.ego.psi_rad - road.heading_rad),
                            snap.ego.v_mps)
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
+        timings["perception"] = _ms(t_start)
 
         # -- behaviour: events, FSM, reference ----------------------------------------
         t = time.perf_counter()
@@ -96,21 +83,20 @@ class Planner:
         reach = reachable_set(ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps, veh,
                               cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
         timings["reachable"] = _ms(t)
-        t = time.perf_counter()
-        shapes = [obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles]
-        sr = safe_set(reach, ego.s_m, ego.d_m, road, shapes, veh, cfg.risk)
-        if ref.in_lane_only:
-            sr = restrict_to_lane(sr, road, b.lane_band_m)
-        timings["safe_set"] = _ms(t)
 
-        # -- intermediate reference, eq. (13) -----------------------------------------
+        # -- safe set and intermediate reference, eq. (13) ------------------------------
+        # One stage: the risk map is evaluated lazily, only where the argmin search looks.
         t = time.perf_counter()
+        shapes = tuple(obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles)
+        area = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk,
+                                   b.lane_band_m if ref.in_lane_only else None)
+        query = SafeSetQuery(area, road, shapes, veh, cfg.risk)
         fallback = False
         v_ref = ref.v_mps
         if not cfg.intermediate_reference:
             interim = (ref.s_m, ref.d_m)
         else:
-            found = intermediate_point(sr, ref)
+            found = query.nearest(ref.s_m, ref.d_m)
             if found is None:
                 # Nothing safe and reachable: stay in lane; in F keep the gap law's speed
                 # (it is already below v_LV when too close), otherwise brake to a stop.
@@ -121,7 +107,7 @@ class Planner:
             else:
                 interim = found
         x_ref = np.array([interim[0], interim[1], ref.psi_rad, v_ref])
-        timings["interim"] = _ms(t)
+        timings["safe_set_interim"] = _ms(t)
 
         # -- trajectory planning --------------------------------------------------------
         t = time.perf_counter()
@@ -158,8 +144,6 @@ class Planner:
         px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])
         ref_xy = road.to_world(ref.s_m, ref.d_m)
         int_xy = road.to_world(interim[0], interim[1])
-        sr_world = _to_world_points(sr, road)
-        reach_world = _to_world_geom(reach, road)
         return Plan(
             time_s=snap.time_s,
             maneuver=new_state,
@@ -175,8 +159,8 @@ class Planner:
             v_ref_mps=float(v_ref),
             psi_ref_rad=float(ref.psi_rad + road.heading_rad),
             lead_vehicle_id=scene.lead.vehicle_id if scene.lead is not None else None,
-            safe_reachable=sr_world,
-            reachable_set=reach_world,
+            safe_set_query=query,
+            reachable_road=reach,
             interim_fallback=fallback,
             nmpc=result,
             timings_ms=timings,
@@ -185,13 +169,3 @@ class Planner:
 
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
-
-
-def _to_world_points(safe: SafeSet, road: Road) -> shapely.MultiPoint:
-    x, y = road.to_world(safe.s_m, safe.d_m)
-    return shapely.MultiPoint(np.column_stack([x, y])) if safe.s_m.size else shapely.MultiPoint()
-
-
-def _to_world_geom(geom: shapely.Geometry, road: Road) -> shapely.Geometry:
-    g = shapely.affinity.rotate(geom, math.degrees(road.heading_rad), origin=(0.0, 0.0))
-    return shapely.affinity.translate(g, road.origin_x_m, road.origin_y_m)

@@ -12,7 +12,11 @@ The hull is grown by ``_MARGIN_M``: at the speed bound, where the throttle famil
 random piecewise-constant inputs were seen to end up to 0.05 m outside the bare hull.
 
 R depends on the ego's pose only through a rigid motion, so it is computed in the ego frame
-for the current speed and then placed at the ego's pose.
+and then placed at the ego's pose. In the ego frame it depends on the speed alone: speeds are
+binned (``_SPEED_BIN_MPS``) and R for a speed in [v_lo, v_hi] is the hull of the end points
+from both bin edges, cached per bin. End points move continuously with v0, so the hull of
+both edges (plus the margin) contains those of every speed between; a test checks it at
+random speeds.
 """
 
 from __future__ import annotations
@@ -22,13 +26,13 @@ from functools import lru_cache
 
 import numpy as np
 import shapely
-import shapely.affinity
 
 from overtake import dynamics
 from overtake.config import VehicleParams
 from overtake.dynamics import StateIndex
 
 _MARGIN_M = 0.1  # [m] outward growth of the hull (see the module docstring)
+_SPEED_BIN_MPS = 0.5  # [m/s] width of the cached speed bins
 
 
 @lru_cache(maxsize=8)
@@ -60,13 +64,22 @@ def end_points(v0_mps: float, p: VehicleParams, steps: int, dt_s: float) -> np.n
     return x[:2]
 
 
+@lru_cache(maxsize=512)
+def _ego_frame_ring(bin_index: int, p: VehicleParams, steps: int, dt_s: float) -> np.ndarray:
+    """(K, 2) exterior ring of R in the ego frame for every speed of one bin."""
+    v_lo = min(max(bin_index * _SPEED_BIN_MPS, p.v_min_mps), p.v_max_mps)
+    v_hi = min(max((bin_index + 1) * _SPEED_BIN_MPS, p.v_min_mps), p.v_max_mps)
+    pts = np.hstack([end_points(v_lo, p, steps, dt_s), end_points(v_hi, p, steps, dt_s)])
+    hull = shapely.MultiPoint(pts.T).convex_hull.buffer(_MARGIN_M, quad_segs=4)
+    return np.asarray(hull.exterior.coords)
+
+
 def reachable_set(
     x_m: float, y_m: float, psi_rad: float, v_mps: float, p: VehicleParams, steps: int,
     dt_s: float,
 ) -> shapely.Polygon:
     """R as a polygon, in the same frame as (x, y, psi)."""
-    pts = end_points(v_mps, p, steps, dt_s)
-    hull = shapely.MultiPoint(np.column_stack([pts[0], pts[1]])).convex_hull
-    hull = hull.buffer(_MARGIN_M, quad_segs=4)
-    hull = shapely.affinity.rotate(hull, math.degrees(psi_rad), origin=(0.0, 0.0))
-    return shapely.affinity.translate(hull, x_m, y_m)
+    ring = _ego_frame_ring(int(math.floor(v_mps / _SPEED_BIN_MPS)), p, steps, dt_s)
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    world = ring @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
+    return shapely.Polygon(world)

@@ -15,7 +15,9 @@ Only the grid points that can matter are evaluated: those inside a region of int
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -25,6 +27,7 @@ from overtake.geometry import ObstacleShape, distance_to_convex
 from overtake.snapshot import Road
 
 _CULL_DISTANCE_M = 12.0  # obstacles farther than this from the region add < 1e-3 risk
+_FIRST_SHELL_M = 1.0  # [m] radius beyond the area's nearest point searched first
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,92 @@ def grid_in(region: shapely.Geometry, resolution_m: float, d_offset_m: float = 0
     return gs[keep], gd[keep]
 
 
+@dataclass(frozen=True)
+class SafeSetQuery:
+    """S restricted to an area (R, the sensing disc and any lane band): evaluated on demand.
+
+    ``nearest`` finds eq. (13)'s argmin without evaluating the whole grid: it grows a disc
+    around the target and evaluates only lattice points inside it, until one is safe. Every
+    point nearer than that one was evaluated and found unsafe, and ties are broken by the
+    lattice order exactly as over the full grid, so the result equals the brute-force argmin
+    over ``full()`` (a test checks it). ``full()`` (for plots) evaluates everything once.
+    """
+
+    area: shapely.Geometry
+    road: Road
+    shapes: tuple[ObstacleShape, ...]
+    ego: VehicleParams
+    params: RiskMapParams
+
+    def _lattice(self, bounds: tuple[float, float, float, float]) -> tuple:
+        res, off = self.params.grid_resolution_m, self.road.ego_lane_center_d
+        s0, d0, s1, d1 = bounds
+        ss = np.arange(np.ceil(s0 / res), np.floor(s1 / res) + 1) * res
+        dd = np.arange(np.ceil((d0 - off) / res), np.floor((d1 - off) / res) + 1) * res + off
+        gs, gd = np.meshgrid(ss, dd, indexing="xy")
+        return gs.ravel(), gd.ravel()
+
+    def _risk(self, gs: np.ndarray, gd: np.ndarray) -> np.ndarray:
+        return risk(gs, gd, self.road, self._near, self.ego, self.params)
+
+    @cached_property
+    def _near(self) -> list[ObstacleShape]:
+        bbox = shapely.box(*self.area.bounds)
+        return [sh for sh in self.shapes
+                if shapely.distance(bbox, shapely.Polygon(sh.vertices)) < _CULL_DISTANCE_M]
+
+    @cached_property
+    def full(self) -> SafeSet:
+        if self.area.is_empty:
+            return SafeSet(np.empty(0), np.empty(0), 0)
+        gs, gd = self._lattice(self.area.bounds)
+        shapely.prepare(self.area)
+        inside = shapely.contains_xy(self.area, gs, gd)
+        gs, gd = gs[inside], gd[inside]
+        keep = self._risk(gs, gd) <= self.params.risk_threshold
+        return SafeSet(gs[keep], gd[keep], int(gs.size))
+
+    def nearest(self, target_s_m: float, target_d_m: float) -> tuple[float, float] | None:
+        if self.area.is_empty:
+            return None
+        target = shapely.Point(target_s_m, target_d_m)
+        shapely.prepare(self.area)
+        a0, b0, a1, b1 = self.area.bounds
+        farthest = max(math.hypot(x - target_s_m, y - target_d_m)
+                       for x in (a0, a1) for y in (b0, b1))
+        inner = -1.0
+        radius = self.area.distance(target) + _FIRST_SHELL_M
+        while inner < farthest:
+            box = (max(a0, target_s_m - radius), max(b0, target_d_m - radius),
+                   min(a1, target_s_m + radius), min(b1, target_d_m + radius))
+            gs, gd = self._lattice(box)
+            dist2 = (gs - target_s_m) ** 2 + (gd - target_d_m) ** 2
+            shell = (dist2 <= radius * radius) & (dist2 > inner * inner if inner > 0 else True)
+            gs, gd, dist2 = gs[shell], gd[shell], dist2[shell]
+            inside = shapely.contains_xy(self.area, gs, gd)
+            gs, gd, dist2 = gs[inside], gd[inside], dist2[inside]
+            if gs.size:
+                safe = self._risk(gs, gd) <= self.params.risk_threshold
+                if safe.any():
+                    i = int(np.argmin(np.where(safe, dist2, np.inf)))
+                    return float(gs[i]), float(gd[i])
+            inner, radius = radius, 2.0 * radius
+        return None
+
+
+def safe_reachable_area(region: shapely.Geometry, ego_s_m: float, ego_d_m: float,
+                        road: Road, p: RiskMapParams, lane_band_m: float | None = None
+                        ) -> shapely.Geometry:
+    """R intersected with the sensing disc G, and with a band around the ego-lane centre."""
+    area = region.intersection(
+        shapely.Point(ego_s_m, ego_d_m).buffer(p.sensing_radius_m, quad_segs=32))
+    if lane_band_m is not None:
+        c, half = road.ego_lane_center_d, lane_band_m + 1e-6
+        a0, _, a1, _ = region.bounds
+        area = area.intersection(shapely.box(a0 - 1.0, c - half, a1 + 1.0, c + half))
+    return area
+
+
 def safe_set(
     region: shapely.Geometry,
     ego_s_m: float,
@@ -108,14 +197,5 @@ def safe_set(
     p: RiskMapParams,
 ) -> SafeSet:
     """S intersected with ``region``: grid points in the sensing disc with U <= threshold."""
-    disc = shapely.Point(ego_s_m, ego_d_m).buffer(p.sensing_radius_m, quad_segs=32)
-    area = region.intersection(disc)
-    gs, gd = grid_in(area, p.grid_resolution_m, road.ego_lane_center_d)
-    if gs.size == 0:
-        return SafeSet(gs, gd, 0)
-    bbox = shapely.box(*area.bounds)
-    near = [sh for sh in shapes
-            if shapely.distance(bbox, shapely.Polygon(sh.vertices)) < _CULL_DISTANCE_M]
-    u = risk(gs, gd, road, near, ego, p)
-    keep = u <= p.risk_threshold
-    return SafeSet(gs[keep], gd[keep], int(gs.size))
+    area = safe_reachable_area(region, ego_s_m, ego_d_m, road, p)
+    return SafeSetQuery(area, road, tuple(shapes), ego, p).full

@@ -164,7 +164,7 @@ def test_each_state_has_the_papers_reference():
     scene = build_scene(F, "lead", FOLLOWING, ROAD, (lead,), VEH, RISK)
     ref = {s: behaviour.reference(s, scene, B) for s in Maneuver}
     shape = scene.lead_shape
-    assert ref[L].s_m == pytest.approx(FOLLOWING.s_m + B.d_lanekeep_m)
+    assert ref[L].s_m == pytest.approx(FOLLOWING.s_m + FOLLOWING.v_mps * B.lanekeep_lookahead_s)
     assert ref[L].v_mps == B.desired_speed_mps
     assert ref[F].s_m == pytest.approx(shape.rear_vertex[0])
     assert ref[O].s_m == pytest.approx(shape.front_vertex[0] + B.d_safe_overtake_zone_m)

@@ -6,13 +6,18 @@ import numpy as np
 import pytest
 import shapely
 
-from overtake.behaviour import Reference
 from overtake.config import RiskMapParams, VehicleParams
 from overtake.dynamics import step
 from overtake.geometry import RoadVehicle, footprint, obstacle_shape, triangle_length_m
-from overtake.planner import intermediate_point
 from overtake.reachability import reachable_set
-from overtake.riskmap import SafeSet, risk, road_risk, safe_set
+from overtake.riskmap import (
+    SafeSet,
+    SafeSetQuery,
+    risk,
+    road_risk,
+    safe_reachable_area,
+    safe_set,
+)
 from overtake.snapshot import Direction, Road
 
 EGO = VehicleParams()
@@ -80,7 +85,7 @@ def test_a_faster_ego_keeps_a_longer_unsafe_zone_behind_the_lead():
     assert unsafe_from(20.0) < unsafe_from(10.0) < unsafe_from(5.0)
 
 
-@pytest.mark.parametrize("v0", [0.0, 2.0, 5.0, 10.0, 20.0, 30.0])
+@pytest.mark.parametrize("v0", [0.0, 2.0, 5.0, 7.37, 10.0, 13.81, 20.0, 24.26, 30.0])
 def test_the_reachable_set_contains_what_random_admissible_inputs_reach(v0):
     rng = np.random.default_rng(int(v0 * 10))
     n, dt, m = 10, 0.1, 3000
@@ -105,19 +110,38 @@ def test_the_reachable_set_moves_and_turns_with_the_ego():
     assert c.y > 5.0 + 5.0 and abs(c.x - 100.0) < 1.0
 
 
-def test_the_intermediate_point_is_the_brute_force_argmin_over_the_safe_reachable_set():
-    rng = np.random.default_rng(7)
-    for _ in range(20):
-        pts = rng.uniform(-10, 10, (500, 2))
-        safe = SafeSet(pts[:, 0], pts[:, 1], 500)
-        ref = Reference(*rng.uniform(-30, 30, 2), 0.0, 10.0, False)
-        got = intermediate_point(safe, ref)
-        brute = min(((float(s), float(d)) for s, d in pts),
-                    key=lambda p: math.hypot(p[0] - ref.s_m, p[1] - ref.d_m))
-        assert got == brute
-        assert any(np.allclose(got, p) for p in pts)
+def _brute_force_argmin(safe: SafeSet, s_ref: float, d_ref: float):
+    if safe.empty:
+        return None
+    i = int(np.argmin((safe.s_m - s_ref) ** 2 + (safe.d_m - d_ref) ** 2))
+    return float(safe.s_m[i]), float(safe.d_m[i])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_intermediate_point_is_the_brute_force_argmin_over_the_safe_reachable_set(seed):
+    rng = np.random.default_rng(100 + seed)
+    ego_v = rng.uniform(0, 20)
+    vehicles = _scene_vehicles(rng, 3)
+    shapes = tuple(obstacle_shape(v, ego_v, EGO, RISK) for v in vehicles)
+    reach = reachable_set(0.0, -1.75, rng.normal(0, 0.1), ego_v, EGO, 10, 0.1)
+    for band in (None, 0.3):
+        area = safe_reachable_area(reach, 0.0, -1.75, ROAD, RISK, band)
+        query = SafeSetQuery(area, ROAD, shapes, EGO, RISK)
+        for _ in range(5):
+            s_ref, d_ref = rng.uniform(-20, 40), rng.uniform(-3, 3)
+            got = query.nearest(s_ref, d_ref)
+            assert got == _brute_force_argmin(query.full, s_ref, d_ref)
+            if got is not None:
+                assert shapely.contains_xy(area, *got)
+                assert risk(np.array([got[0]]), np.array([got[1]]), ROAD, list(shapes), EGO,
+                            RISK)[0] <= RISK.risk_threshold
 
 
 def test_an_empty_safe_reachable_set_gives_no_intermediate_point():
-    assert intermediate_point(SafeSet(np.empty(0), np.empty(0), 0),
-                              Reference(10.0, -1.75, 0.0, 10.0, True)) is None
+    boxed_in = [RoadVehicle("a", 8.0, -1.75, 0.0, 0.0, 30.0, 7.0, Direction.SAME)]
+    shapes = tuple(obstacle_shape(v, 10.0, EGO, RISK) for v in boxed_in)
+    reach = reachable_set(0.0, -1.75, 0.0, 10.0, EGO, 10, 0.1)
+    query = SafeSetQuery(safe_reachable_area(reach, 0.0, -1.75, ROAD, RISK), ROAD, shapes,
+                         EGO, RISK)
+    assert query.full.empty
+    assert query.nearest(30.0, -1.75) is None
