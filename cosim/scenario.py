@@ -15,7 +15,7 @@ Sections and keys (defaults in the dataclasses below)::
     [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type
     [perception]      range_m
     [planner]         abort, intermediate_reference, and any PlannerConfig field by its
-                      unique name (e.g. d_lanekeep_m, max_iter, risk_threshold) or inside
+                      unique name (e.g. overtake_margin_s, max_iter, risk_threshold) or inside
                       [planner.vehicle] / [planner.risk] / [planner.behaviour] / [planner.nmpc]
 
 Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the ego's

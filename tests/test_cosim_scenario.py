@@ -145,7 +145,7 @@ range_m = 90
 [planner]
 abort = false
 intermediate_reference = false
-d_lanekeep_m = 25
+overtake_margin_s = 2.5
 max_iter = 40
 risk_threshold = 12.0
 
@@ -170,7 +170,7 @@ ellipse_inflation = 1.3
     assert cfg.behaviour.abort is False
     assert cfg.intermediate_reference is False
     assert cfg.behaviour.desired_speed_mps == 12.5
-    assert cfg.behaviour.d_lanekeep_m == 25.0
+    assert cfg.behaviour.overtake_margin_s == 2.5
     assert cfg.nmpc.max_iter == 40
     assert cfg.risk.risk_threshold == 12.0
     assert cfg.nmpc.ellipse_inflation == 1.3
@@ -185,7 +185,7 @@ def test_overrides_parse_toml_literals() -> None:
     out = apply_overrides(sc, [
         "planner.abort=false", "lead.speed=7.5", "scenario.name=other",
         "vehicles.onc_abort.speed_mps=18", "vehicles.0.depart_s=1",
-        "planner.nmpc.max_iter=50", "planner.d_lanekeep_m=25", "ego.desired_speed=12",
+        "planner.nmpc.max_iter=50", "planner.abort_margin_s=1.5", "ego.desired_speed=12",
         "scenario.seed = 3",
     ])
     assert out.planner.abort is False
@@ -195,7 +195,7 @@ def test_overrides_parse_toml_literals() -> None:
     assert {v.id: v for v in out.vehicles}["onc_abort"].speed_mps == 18.0
     assert out.vehicles[0].depart_s == 1.0
     cfg = planner_config(out)
-    assert cfg.nmpc.max_iter == 50 and cfg.behaviour.d_lanekeep_m == 25.0
+    assert cfg.nmpc.max_iter == 50 and cfg.behaviour.abort_margin_s == 1.5
     assert cfg.behaviour.desired_speed_mps == 12.0 and cfg.behaviour.abort is False
     assert sc.lead.speed_mps == 5.0  # the original is untouched
     assert apply_overrides(sc, []) is sc
@@ -205,7 +205,7 @@ def test_overrides_parse_toml_literals() -> None:
     ("override", "expected"),
     [
         ("ego.desird_speed=3", "ego.desird_speed: unknown key (did you mean 'desired_speed'?)"),
-        ("planner.d_lanekep_m=3", "did you mean 'd_lanekeep_m'?"),
+        ("planner.max_itr=3", "planner.max_itr: unknown key (did you mean 'max_iter'?)"),
         ("egoo.start_s_m=3", "did you mean 'ego'?"),
         ("lead.speed=-1", "lead.speed_mps: must be >= 0"),
         ("vehicles.0.speed_mps=-2", "vehicles[0].speed_mps: must be >= 0"),
@@ -215,7 +215,7 @@ def test_overrides_parse_toml_literals() -> None:
         ("perception.range_m=abc", "perception.range_m: expected a number"),
         ("planner.abort=1", "planner.abort: expected true or false"),
         ("scenario.seed=1.5", "scenario.seed: expected an integer"),
-        ("planner.d_lanekeep_m=-3", "planner.d_lanekeep_m: d_lanekeep_m must be > 0"),
+        ("planner.horizon_steps=0", "planner.horizon_steps: horizon_steps must be >= 1"),
         ("planner.length_m=4", "planner.length_m: set it as ego.length_m"),
         ("planner.q_diag=[[1, 2]]", "planner.q_diag[0]: expected 4 values"),
         ("vehicles.0.direction=up", "vehicles[0].direction: expected one of"),
