@@ -124,6 +124,9 @@ class BehaviourParams:
         )
 
 
+NMPC_BACKENDS = ("ipopt", "fatrop")
+
+
 @dataclass(frozen=True)
 class NmpcParams:
     """Trajectory planner, eqs. (6)-(15), Section IV parameters."""
@@ -163,8 +166,8 @@ class NmpcParams:
             raise ValueError("ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:
             raise ValueError("max_obstacles must be >= 1")
-        if self.backend not in ("ipopt",):
-            raise ValueError(f"backend must be one of ['ipopt'], got {self.backend!r}")
+        if self.backend not in NMPC_BACKENDS:
+            raise ValueError(f"backend must be one of {list(NMPC_BACKENDS)}, got {self.backend!r}")
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,6 @@ log = logging.getLogger(__name__)
 
 _OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
 _FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
-_ACCEPTED = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _FEASIBILITY_TOL = 1e-5
 _ROOT_EPS = 1e-12
 
@@ -89,51 +88,74 @@ class Nmpc:
         r = np.diag(p.r_diag)
 
         cost = 0
-        g_dyn, g_obs = [], []
         for k in range(n):
             e = x_ref - xs[k]
             cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-            g_dyn.append(xs[k + 1] - f(xs[k], us[k]))
         e = x_ref - xs[n]
         cost += ca.mtimes([e.T, q[n], e])
 
-        order = p.ellipse_order
-        for k in range(1, n + 1):
-            t = k * p.step_s
+        # Constraints stage by stage (gap k, then stage k's obstacles; x_0 is fixed so it
+        # has none), the layout FATROP's structure detection needs; IPOPT does not mind.
+        g: list[ca.SX] = []
+        is_equality: list[bool] = []
+
+        def obstacles_at(k: int) -> None:
             for j in range(m):
-                s0, d0, psi, v, a, b = (obs[i, j] for i in range(_OBSTACLE_FIELDS))
-                cs, sn = ca.cos(psi), ca.sin(psi)
-                es, ed = s0 + v * cs * t, d0 + v * sn * t
-                dx = (xs[k][StateIndex.X] - es) * cs + (xs[k][StateIndex.Y] - ed) * sn
-                dy = -(xs[k][StateIndex.X] - es) * sn + (xs[k][StateIndex.Y] - ed) * cs
-                # + eps keeps the root differentiable at the obstacle centre (a guess there
-                # would otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
-                inner = (dx / a) ** order + (dy / b) ** order + _ROOT_EPS
-                g_obs.append(inner ** (1.0 / order) - 1.0)
+                g.append(self._ellipse(xs[k], obs[:, j], k * p.step_s))
+                is_equality.append(False)
+
+        for k in range(n):
+            g.append(xs[k + 1] - f(xs[k], us[k]))
+            is_equality += [True] * N_STATES
+            if k > 0:
+                obstacles_at(k)
+        obstacles_at(n)
 
         w = []
         for k in range(n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        self._n_dyn = N_STATES * n
-        self._n_obs = len(g_obs)
+        self._is_eq = np.array(is_equality)
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
-               "f": cost, "g": ca.vertcat(*g_dyn, *g_obs)}
-        opts = {
-            "expand": True,
-            "print_time": False,
-            "record_time": True,
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "ipopt.max_iter": p.max_iter,
-            "ipopt.tol": 1e-6,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_strategy": "adaptive",
-        }
-        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        self._lbg = np.concatenate([np.zeros(self._n_dyn), np.zeros(self._n_obs)])
-        self._ubg = np.concatenate([np.zeros(self._n_dyn), np.full(self._n_obs, np.inf)])
+               "f": cost, "g": ca.vertcat(*g)}
+        self._solver = ca.nlpsol("nmpc", p.backend, nlp, self._solver_options())
+        self._lbg = np.zeros(self._is_eq.size)
+        self._ubg = np.where(self._is_eq, 0.0, np.inf)
         self._stride = N_STATES + N_INPUTS
+
+    def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
+        """Root-form super-ellipse value of an obstacle moving at constant velocity."""
+        s0, d0, psi, v, a, b = (ob[i] for i in range(_OBSTACLE_FIELDS))
+        cs, sn = ca.cos(psi), ca.sin(psi)
+        es, ed = s0 + v * cs * t_s, d0 + v * sn * t_s
+        dx = (x[StateIndex.X] - es) * cs + (x[StateIndex.Y] - ed) * sn
+        dy = -(x[StateIndex.X] - es) * sn + (x[StateIndex.Y] - ed) * cs
+        n = self.params.ellipse_order
+        # + eps keeps the root differentiable at the obstacle centre (a guess there would
+        # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
+        return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
+
+    def _solver_options(self) -> dict:
+        p = self.params
+        common = {"expand": True, "print_time": False, "record_time": True}
+        if p.backend == "ipopt":
+            return common | {
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": p.max_iter,
+                "ipopt.tol": 1e-6,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_strategy": "adaptive",
+            }
+        # fatrop
+        return common | {
+            "structure_detection": "auto",
+            "equality": [bool(e) for e in self._is_eq],
+            "fatrop.print_level": 0,
+            "fatrop.max_iter": p.max_iter,
+            "fatrop.tol": 1e-6,
+            "fatrop.mu_init": 1e-1,
+        }
 
     def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:
         veh = self.vehicle
@@ -195,9 +217,9 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
-        feasible = (np.abs(g[: self._n_dyn]).max() < _FEASIBILITY_TOL
-                    and (self._n_obs == 0 or g[self._n_dyn:].min() > -_FEASIBILITY_TOL))
-        if message not in _ACCEPTED or not feasible:
+        feasible = (np.abs(g[self._is_eq]).max() < _FEASIBILITY_TOL
+                    and g[~self._is_eq].min() > -_FEASIBILITY_TOL)
+        if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
             return self._failed(message if not feasible else message, elapsed_ms, iters)
