@@ -11,8 +11,8 @@ Sections and keys (defaults in the dataclasses below)::
     [[vehicles]]      id, direction ("same" | "oncoming"), depart_s, start_s_m, speed_mps,
                       type, speed_changes = [{t_s = ..., speed_mps = ...}, ...],
                       ignores_traffic
-    [oncoming]        flow_veh_per_hour, speed_mean_mps, speed_std_mps, type
-    [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type
+    [oncoming]        flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
+    [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
     [perception]      range_m
     [planner]         abort, intermediate_reference, and any PlannerConfig field by its
                       unique name (e.g. overtake_margin_s, max_iter, risk_threshold) or inside
@@ -162,6 +162,9 @@ class FlowSection:
     speed_mean_mps: float = 15.0  # [m/s]
     speed_std_mps: float = 2.0  # [m/s] normal spread, speeds clipped to >= 1 m/s
     type: str = ""  # vType id; "" = "background" (same) or "oncoming"
+    # True: at t = 0 the lane already carries this flow's stationary traffic (as if it had
+    # been running); False: it starts empty and fills from the start of its edge.
+    prefill: bool = False
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ import logging
 import math
 from dataclasses import dataclass
 from types import TracebackType
+from typing import Any
 
 import libsumo
 import sumolib
@@ -28,7 +29,15 @@ from libsumo import constants as tc
 from cosim.geometry import centre_from_front, front_from_centre
 from cosim.netinfo import NetInfo
 from cosim.scenario import Scenario, flow_vtype, lead_start_s_m
-from cosim.traffic import FlowVehicle, flow_rngs, poisson_arrivals
+from cosim.traffic import (
+    FlowVehicle,
+    Occupant,
+    PrefillVehicle,
+    flow_rngs,
+    poisson_arrivals,
+    prefill,
+    prefill_rngs,
+)
 from cosim.world import EGO_ID, SumoCollision, WorldState, perceive
 from overtake.config import VehicleParams
 from overtake.snapshot import Direction, PerceivedVehicle
@@ -60,6 +69,7 @@ class _Planned:
     depart_s: float  # [s] scenario time
     speed_mps: float  # [m/s] initial target speed
     direction: Direction
+    scripted: bool  # False: random flow traffic, for which a late insertion is normal
 
 
 class SumoWorld:
@@ -84,6 +94,9 @@ class SumoWorld:
         self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
         self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
         self.flows: dict[Direction, tuple[FlowVehicle, ...]] = {}
+        self.prefilled: dict[Direction, tuple[PrefillVehicle, ...]] = {}
+        # Vehicles on each lane at t = 0, which prefilled traffic keeps clear of.
+        self._occupants: dict[Direction, list[Occupant]] = {d: [] for d in Direction}
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -195,14 +208,17 @@ class SumoWorld:
                 self._speed_mode[spec.id] = _SPEED_MODE_IGNORE_TRAFFIC
 
         rng_same, rng_onc = flow_rngs(self.seed)
-        for direction, flow, rng, prefix in (
-            (Direction.SAME, sc.same_direction, rng_same, "flow_same"),
-            (Direction.ONCOMING, sc.oncoming, rng_onc, "flow_oncoming"),
+        pre_same, pre_onc = prefill_rngs(self.seed)
+        for direction, flow, rng, pre_rng, prefix in (
+            (Direction.SAME, sc.same_direction, rng_same, pre_same, "flow_same"),
+            (Direction.ONCOMING, sc.oncoming, rng_onc, pre_onc, "flow_oncoming"),
         ):
+            vtype = flow_vtype(flow, direction)
+            if flow.prefill:
+                self._prefill(direction, flow, vtype, pre_rng, prefix)
             arrivals = poisson_arrivals(flow.flow_veh_per_hour, flow.speed_mean_mps,
                                         flow.speed_std_mps, sc.scenario.duration_s, rng)
             self.flows[direction] = arrivals
-            vtype = flow_vtype(flow, direction)
             for i, arrival in enumerate(arrivals):
                 self._add(f"{prefix}.{i}", vtype, direction, arrival.depart_s, None,
                           arrival.speed_mps, 0.0)
@@ -217,19 +233,38 @@ class SumoWorld:
         if EGO_ID not in libsumo.vehicle.getIDList():
             raise RuntimeError("SUMO did not insert the ego at its start position")
 
+    def _prefill(self, direction: Direction, flow: Any, vtype: str, rng: Any, prefix: str
+                 ) -> None:
+        lane = self.net.ego_lane_id if direction is Direction.SAME else self.net.opposite_lane_id
+        vehicles = prefill(
+            flow.flow_veh_per_hour, flow.speed_mean_mps, flow.speed_std_mps,
+            libsumo.lane.getLength(lane), libsumo.vehicletype.getLength(vtype), rng,
+            tuple(self._occupants[direction]),
+        )
+        self.prefilled[direction] = vehicles
+        for i, v in enumerate(vehicles):
+            self._add(f"{prefix}.pre{i}", vtype, direction, 0.0, None, v.speed_mps, 0.0,
+                      front_pos_m=v.front_pos_m)
+
     def _add(
         self, vehicle_id: str, vtype: str, direction: Direction, depart_s: float,
         start_s_m: float | None, speed_mps: float, length_m: float,
+        front_pos_m: float | None = None,
     ) -> None:
-        """Queue a vehicle; ``start_s_m`` is its centre's station, None = start of its edge."""
+        """Queue a vehicle at its centre's station ``start_s_m`` or its front bumper's lane
+        position ``front_pos_m``; neither: at the start of its edge."""
         if direction is Direction.SAME:
             route = _EGO_ROUTE
             lane_pos = self.net.ego_lane_pos_m
         else:
             route = _OPP_ROUTE
             lane_pos = self.net.opposite_lane_pos_m
+        if front_pos_m is None and start_s_m is not None:
+            front_pos_m = lane_pos(start_s_m) + 0.5 * length_m
         # departPos is the front bumper's lane position; "base" puts the rear at the lane start.
-        depart_pos = "base" if start_s_m is None else f"{lane_pos(start_s_m) + 0.5 * length_m:.4f}"
+        depart_pos = "base" if front_pos_m is None else f"{front_pos_m:.4f}"
+        if depart_s == 0.0 and front_pos_m is not None:
+            self._occupants[direction].append(Occupant(front_pos_m, length_m, speed_mps))
         # SUMO depart = scenario depart: inserted during the SUMO step starting then, visible
         # after it, i.e. at scenario time depart_s (scenario time = SUMO time - one step).
         libsumo.vehicle.add(
@@ -237,7 +272,8 @@ class SumoWorld:
             departLane="0", departPos=depart_pos, departSpeed=f"{speed_mps:.4f}",
         )
         self._targets[vehicle_id] = speed_mps
-        self._pending[vehicle_id] = _Planned(vehicle_id, depart_s, speed_mps, direction)
+        scripted = not vehicle_id.startswith("flow_")
+        self._pending[vehicle_id] = _Planned(vehicle_id, depart_s, speed_mps, direction, scripted)
 
     def _schedule(self, vehicle_id: str, changes: tuple) -> None:
         for change in changes:
@@ -290,7 +326,8 @@ class SumoWorld:
                 libsumo.vehicle.setSpeedMode(vehicle_id, self._speed_mode[vehicle_id])
             libsumo.vehicle.setSpeed(vehicle_id, self._targets[vehicle_id])
             if planned is not None and self.time_s - planned.depart_s > _INSERT_LATE_S:
-                logger.info("%s inserted %.1f s late", vehicle_id, self.time_s - planned.depart_s)
+                logger.log(logging.INFO if planned.scripted else logging.DEBUG,
+                           "%s inserted %.1f s late", vehicle_id, self.time_s - planned.depart_s)
         if self._pushed_front is not None:
             r = libsumo.vehicle.getSubscriptionResults(EGO_ID)
             self._check_ego(*r[tc.VAR_POSITION], r[tc.VAR_ROAD_ID])
@@ -300,8 +337,9 @@ class SumoWorld:
             if now - planned.depart_s > _INSERT_LATE_S and planned.vehicle_id not in \
                     self._late_warned:
                 self._late_warned.add(planned.vehicle_id)
-                logger.warning("SUMO has not inserted %s yet (due at %.1f s): its start is "
-                               "blocked or unsafe", planned.vehicle_id, planned.depart_s)
+                logger.log(logging.WARNING if planned.scripted else logging.DEBUG,
+                           "SUMO has not inserted %s yet (due at %.1f s): its start is "
+                           "blocked or unsafe", planned.vehicle_id, planned.depart_s)
 
     # --- reading -----------------------------------------------------------------------------
 

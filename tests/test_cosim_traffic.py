@@ -39,3 +39,25 @@ def test_flow_streams_are_independent() -> None:
     # The oncoming stream does not depend on how much the same-direction one consumed.
     _, oncoming_again = flow_rngs(0)
     assert poisson_arrivals(600, 15, 3, 300, oncoming_again) == b
+
+
+def test_prefill_is_stationary_traffic_with_safe_gaps() -> None:
+    from cosim.traffic import Occupant, prefill, prefill_rngs, safe_gap_m
+
+    lane_m, length_m = 3000.0, 4.5
+    ego = Occupant(front_pos_m=1000.0, length_m=4.8, speed_mps=0.0)
+    counts = []
+    for seed in range(20):
+        cars = prefill(300.0, 15.0, 2.0, lane_m, length_m, prefill_rngs(seed)[1], (ego,))
+        assert cars == prefill(300.0, 15.0, 2.0, lane_m, length_m, prefill_rngs(seed)[1], (ego,))
+        fronts = [c.front_pos_m for c in cars]
+        assert fronts == sorted(fronts, reverse=True)
+        assert all(length_m <= f <= lane_m for f in fronts)
+        everyone = sorted([(c.front_pos_m, length_m, c.speed_mps) for c in cars]
+                          + [(ego.front_pos_m, ego.length_m, ego.speed_mps)], reverse=True)
+        for (f_lead, l_lead, v_lead), (f_fol, _, v_fol) in zip(everyone, everyone[1:]):
+            assert f_lead - l_lead - f_fol >= safe_gap_m(v_fol, v_lead) - 1e-9
+        counts.append(len(cars))
+    # density q / v = 300 veh/h / 15 m/s = 5.6 veh/km: ~16.7 on 3 km (a few lost near the ego)
+    assert 14.0 < np.mean(counts) < 18.0
+    assert prefill(0.0, 15.0, 2.0, lane_m, length_m, prefill_rngs(0)[1]) == ()

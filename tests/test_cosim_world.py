@@ -227,3 +227,48 @@ def test_one_simulation_per_process() -> None:
             SumoWorld(_scenario(), PARAMS).start()
     with SumoWorld(_scenario(), PARAMS) as world:  # and it can start again afterwards
         assert world.read().ego_sumo is not None
+
+
+def _overtook(sc: Scenario) -> bool:
+    """Did the fast same-direction car ever use the opposite lane to pass the slow one?"""
+    with SumoWorld(sc, PARAMS) as world:
+        for _ in range(300):
+            world.move_ego(20.0, -1.75, 0.0, 0.0)
+            world.step()
+            if any(v.y_m > 0 for v in world.read().vehicles if v.vehicle_id == "fast"):
+                return True
+    return False
+
+
+@pytest.mark.sumo
+def test_background_traffic_does_not_overtake_with_lcopposite_0(tmp_path) -> None:
+    vehicles = [
+        {"id": "slow", "direction": "same", "start_s_m": 200.0, "speed_mps": 5.0},
+        {"id": "fast", "direction": "same", "start_s_m": 100.0, "speed_mps": 15.0},
+    ]
+    assert not _overtook(_scenario(vehicles=vehicles))  # shipped vtypes: lcOpposite="0"
+    # The same cars with SUMO's default lcOpposite do overtake through the oncoming lane.
+    eager = tmp_path / "eager.xml"
+    eager.write_text('<additional><vType id="ego" length="4.8" width="1.9"/>'
+                     '<vType id="background" length="4.5" width="1.8" sigma="0"/>'
+                     '<vType id="oncoming"/><vType id="lead"/></additional>')
+    assert _overtook(_scenario(vehicles=vehicles, scenario={"vtypes_file": str(eager)}))
+
+
+@pytest.mark.sumo
+def test_prefilled_traffic_is_on_the_road_at_t0() -> None:
+    sc = _scenario(oncoming={"flow_veh_per_hour": 600.0, "speed_mean_mps": 15.0,
+                             "prefill": True})
+    with SumoWorld(sc, PARAMS) as world:
+        ws = world.read()
+        n_pre = len(world.prefilled[Direction.ONCOMING])
+        expected = {f"flow_oncoming.pre{i}" for i in range(n_pre)}
+        for _ in range(30):
+            world.move_ego(50.0, -1.75, 0.0, 0.0)
+            world.step()
+        later = world.read()
+    assert len(expected) > 20
+    assert {v.vehicle_id for v in ws.vehicles} == expected  # all inserted at once
+    xs = [v.x_m for v in ws.vehicles]
+    assert min(xs) < 500.0 and max(xs) > 2500.0  # spread over the whole road
+    assert not later.collisions
