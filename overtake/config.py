@@ -124,7 +124,9 @@ class BehaviourParams:
         )
 
 
-NMPC_BACKENDS = ("ipopt", "fatrop")
+# ipopt: the reference; fatrop: structure-exploiting interior point; fatrop_c: the whole
+# FATROP solver generated as C and compiled once (falls back to fatrop if that fails).
+NMPC_BACKENDS = ("ipopt", "fatrop", "fatrop_c")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from overtake.codegen import CompileError, compile_function
 from overtake.config import NmpcParams, VehicleParams
 from overtake.dynamics import N_INPUTS, N_STATES, InputIndex, StateIndex, casadi_discrete
 from overtake.geometry import RoadVehicle
@@ -32,6 +33,7 @@ _OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
 _FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
 _FEASIBILITY_TOL = 1e-5
 _ROOT_EPS = 1e-12
+_WARNED_COMPILE = False  # warn once per process when the compiled backend falls back
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,7 @@ class Nmpc:
         self._is_eq = np.array(is_equality)
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
                "f": cost, "g": ca.vertcat(*g)}
-        self._solver = ca.nlpsol("nmpc", p.backend, nlp, self._solver_options())
+        self._solver, self.backend = self._make_solver(nlp)
         self._lbg = np.zeros(self._is_eq.size)
         self._ubg = np.where(self._is_eq, 0.0, np.inf)
         self._stride = N_STATES + N_INPUTS
@@ -135,10 +137,27 @@ class Nmpc:
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
         return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
 
-    def _solver_options(self) -> dict:
+    def _make_solver(self, nlp: dict) -> tuple[ca.Function, str]:
+        """The solver function and the backend actually in use."""
+        p = self.params
+        if p.backend != "fatrop_c":
+            return ca.nlpsol("nmpc", p.backend, nlp, self._solver_options("fatrop"
+                             if p.backend == "fatrop" else "ipopt")), p.backend
+        interpreted = ca.nlpsol("nmpc", "fatrop", nlp, self._solver_options("fatrop"))
+        try:
+            return compile_function(interpreted, "overtake_nmpc_fatrop",
+                                    ("fatrop", "blasfeo")), "fatrop_c"
+        except (CompileError, OSError, RuntimeError) as exc:
+            global _WARNED_COMPILE
+            if not _WARNED_COMPILE:
+                log.warning("compiled NMPC unavailable (%s); using interpreted FATROP", exc)
+                _WARNED_COMPILE = True
+            return interpreted, "fatrop"
+
+    def _solver_options(self, solver: str) -> dict:
         p = self.params
         common = {"expand": True, "print_time": False, "record_time": True}
-        if p.backend == "ipopt":
+        if solver == "ipopt":
             return common | {
                 "ipopt.print_level": 0,
                 "ipopt.sb": "yes",
@@ -209,7 +228,12 @@ class Nmpc:
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
             sol, failure = None, str(exc).splitlines()[0]
         elapsed_ms = (time.perf_counter() - t0) * 1e3
-        stats = self._solver.stats()
+        if self.backend == "fatrop_c":
+            # A compiled solver reports no statistics: success is judged by our own
+            # feasibility check below (dynamics, obstacles, bounds, finite values).
+            stats = {"success": True, "return_status": "compiled", "iter_count": -1}
+        else:
+            stats = self._solver.stats()
         message = failure or str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         if sol is None:
@@ -217,8 +241,11 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
-        feasible = (np.abs(g[self._is_eq]).max() < _FEASIBILITY_TOL
-                    and g[~self._is_eq].min() > -_FEASIBILITY_TOL)
+        feasible = bool(
+            np.isfinite(w).all()
+            and np.abs(g[self._is_eq]).max() < _FEASIBILITY_TOL
+            and g[~self._is_eq].min() > -_FEASIBILITY_TOL
+            and (w >= lbx - _FEASIBILITY_TOL).all() and (w <= ubx + _FEASIBILITY_TOL).all())
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None

@@ -108,3 +108,36 @@ def test_after_a_failure_the_shifted_previous_plan_is_applied_then_braking():
     assert sources[0] is ControlSource.SHIFTED
     assert accels[0] == pytest.approx(good.nmpc.inputs[1, 0])
     assert sources[-1] is ControlSource.BRAKE
+
+
+def _solve_once(backend: str):
+    nmpc = Nmpc(VEH, NmpcParams(backend=backend))
+    lead = RoadVehicle("lead", 12.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
+    return nmpc, nmpc.solve(np.array([0.0, -1.75, 0.0, 10.0]), np.array([30.0, 0.8, 0.0, 10.0]),
+                            [ellipse_for(lead, VEH, PAR)], D_BOUNDS)
+
+
+@pytest.mark.parametrize("backend", ["fatrop", "fatrop_c"])
+def test_every_backend_finds_the_ipopt_solution(backend):
+    _, ref = _solve_once("ipopt")
+    nmpc, res = _solve_once(backend)
+    assert res.ok, res.solver_message
+    np.testing.assert_allclose(res.states, ref.states, atol=1e-4)
+    np.testing.assert_allclose(res.inputs, ref.inputs, atol=1e-3)
+
+
+def test_the_compiled_backend_falls_back_to_interpreted_fatrop_when_compiling_fails(
+        monkeypatch, caplog):
+    import overtake.codegen as codegen
+    import overtake.nmpc as nmpc_module
+
+    def no_compiler() -> str:
+        raise codegen.CompileError("no C compiler found")
+
+    monkeypatch.setattr(codegen, "_compiler", no_compiler)
+    monkeypatch.setattr(nmpc_module, "_WARNED_COMPILE", False)
+    monkeypatch.setenv("OVERTAKE_CACHE_DIR", str(__import__("tempfile").mkdtemp()))
+    nmpc, res = _solve_once("fatrop_c")
+    assert nmpc.backend == "fatrop"
+    assert res.ok
+    assert any("compiled NMPC unavailable" in r.message for r in caplog.records)
