@@ -580,6 +580,7 @@ def _validate(sc: Scenario) -> None:
     _require(s.net_file.is_file(), "scenario.net_file", f"no such file: {s.net_file}")
     _require(s.vtypes_file.is_file(), "scenario.vtypes_file", f"no such file: {s.vtypes_file}")
     vtypes = _vtype_ids(s.vtypes_file)
+    _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
     road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
 
     e = sc.ego

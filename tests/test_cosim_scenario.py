@@ -249,6 +249,12 @@ def test_missing_net_file_names_key_and_file(tmp_path: Path) -> None:
     assert "scenario.net_file" in message and "gone.net.xml" in message
 
 
+def test_vtypes_file_without_the_ego_type(tmp_path: Path) -> None:
+    (tmp_path / "types.xml").write_text('<additional><vType id="lead"/></additional>')
+    path = _write(tmp_path, '[scenario]\nvtypes_file = "types.xml"\n')
+    assert "scenario.vtypes_file" in _error(load_scenario, path)
+
+
 def test_net_that_is_not_a_two_lane_road(tmp_path: Path) -> None:
     net = tmp_path / "bad.net.xml"
     text = (REPO / "sumo_scenarios" / "road.net.xml").read_text()
