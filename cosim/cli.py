@@ -28,6 +28,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="random seed (default: the file's)")
     run.add_argument("--set", dest="overrides", action="append", default=[],
                      metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
+    from cosim.sweep import add_sweep_arguments
+
+    add_sweep_arguments(sub.add_parser(
+        "sweep", help="seeded batch of runs over a parameter grid, with statistics"))
     return p
 
 
@@ -78,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return _cmd_run(args)
+        if args.command == "sweep":
+            from cosim.sweep import cmd_sweep
+
+            return cmd_sweep(args)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
