@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
-from overtake.plan import ControlSource, NmpcResult, Plan
+from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.riskmap import (
     SafeSetQuery,
@@ -49,7 +50,9 @@ class Planner:
         self._steps_since_solve = 0
         self.nmpc.reset()
 
-    def step(self, snap: Snapshot) -> Plan:
+    def step(self, snap: Snapshot, discard_solve: bool = False) -> Plan:
+        """One planning step. ``discard_solve`` (fault injection) treats this step's NMPC
+        result as failed, so the fallbacks run exactly as for a real solver failure."""
         cfg = self.config
         veh, b = cfg.vehicle, cfg.behaviour
         road = snap.road
@@ -122,6 +125,11 @@ class Planner:
         result = self.nmpc.solve(x0, x_ref, obstacles,
                                  (road.right_edge_d + half_w, road.left_edge_d - half_w))
         timings["nmpc"] = _ms(t)
+        injected = discard_solve and result.ok
+        if injected:
+            result = replace(result, status=SolveStatus.FAILED,
+                             solver_message="discarded (fault injection)")
+            self.nmpc.reset()  # a failed solve leaves no warm start either
 
         if result.ok:
             self._last, self._steps_since_solve = result, 0
@@ -137,8 +145,9 @@ class Planner:
                 source = ControlSource.BRAKE
                 u = brake_in_lane(x0, road.ego_lane_center_d, veh)
                 states, inputs = x0[None, :], np.array([u])
-            log.warning("t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,
-                        result.solver_message, source.value)
+            log.log(logging.DEBUG if injected else logging.WARNING,
+                    "t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,
+                    result.solver_message, source.value)
         timings["total"] = _ms(t_start)
 
         px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])

@@ -141,3 +141,14 @@ def test_the_compiled_backend_falls_back_to_interpreted_fatrop_when_compiling_fa
     assert nmpc.backend == "fatrop"
     assert res.ok
     assert any("compiled NMPC unavailable" in r.message for r in caplog.records)
+
+
+def test_a_discarded_solve_counts_as_failed_and_uses_the_shifted_plan():
+    planner = Planner()
+    road = Road(0.0, 0.0, 0.0)
+    first = planner.step(Snapshot(0.0, EgoState(0.0, -1.75, 0.0, 10.0), road, ()))
+    plan = planner.step(Snapshot(0.1, EgoState(1.0, -1.75, 0.0, 10.0), road, ()),
+                        discard_solve=True)
+    assert plan.nmpc.status is SolveStatus.FAILED
+    assert plan.control_source is ControlSource.SHIFTED
+    assert plan.accel_mps2 == pytest.approx(first.nmpc.inputs[1, 0])
