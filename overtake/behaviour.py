@@ -230,7 +230,10 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         v = min(max(v, 0.0), b.desired_speed_mps)
         return Reference(target_s, lane_d, 0.0, v, True)
     if state is Maneuver.OVERTAKE:
-        return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, lane_d, 0.0,
+        # Paper: the target is ahead of the lead in the ego's lane, so eq. (13) yields the
+        # least intrusion the safe set allows. Ablation: the classic full lane change.
+        target_d = road.opposite_lane_center_d if b.full_lane_change else lane_d
+        return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
                          pass_speed_mps(lead, b), False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
     # ahead of the rear target the ego still is, the slower: a fixed small drop left the

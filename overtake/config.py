@@ -98,6 +98,7 @@ class BehaviourParams:
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
     follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
     lane_band_m: float = 0.3  # [m] L and F pick p_interim within this of the lane centre
+    full_lane_change: bool = False  # True: O targets the opposite lane centre (ablation)
     abort: bool = True  # False: sigma_4 never fires (ablation)
 
     def validate(self) -> None:

@@ -78,3 +78,16 @@ def test_without_abort_the_ego_never_enters_the_abort_state():
     oncoming = MovingVehicle("onc", 400.0, 1.75, 15.0, Direction.ONCOMING, visible_from_s=12.0)
     rec = run_closed_loop(planner, [_lead(), oncoming], duration_s=18.0)
     assert "A" not in rec.maneuvers
+
+
+def test_the_full_lane_change_ablation_drives_to_the_opposite_lane_centre(plain_pass):
+    _, minimal = plain_pass
+    cfg = PlannerConfig()
+    cfg = replace(cfg, behaviour=replace(cfg.behaviour, full_lane_change=True))
+    rec = run_closed_loop(Planner(cfg), [_lead()], duration_s=25.0)
+    assert rec.maneuvers == ["L", "F", "O", "L"]
+    assert rec.overlaps == 0
+    full_d = max(x[1] for x in rec.states)
+    minimal_d = max(x[1] for x in minimal.states)
+    assert abs(full_d - 1.75) < 0.2  # opposite lane centre
+    assert minimal_d < full_d - 0.7  # the paper's pass intrudes far less
