@@ -293,6 +293,12 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
             overrides = [f"{k}={toml_literal(v)}" for k, v in params]
             try:
                 resolved = apply_overrides(sc, overrides)
+                # Keys addressing one field (an alias, a sub-table path) would let the last
+                # one win silently, and runs.csv would show a value that was not used.
+                if len(overrides) > 1 and config_hash(resolved) != config_hash(
+                        apply_overrides(sc, overrides[::-1])):
+                    raise SweepError(f"grid keys {', '.join(k for k, _ in grid)}: two of them "
+                                     f"set the same scenario field")
             except ScenarioError as exc:
                 point = ", ".join(overrides)
                 raise SweepError(f"{path}: grid point {point} on {label}: {exc}") from None
@@ -597,7 +603,10 @@ def read_journal(path: Path) -> dict[str, dict[str, Any]]:
 
 class _Journal:
     def __init__(self, path: Path) -> None:
+        torn = path.is_file() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
         self._fh = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        if torn:  # killed mid-write: end that line, or the next record would join it
+            self._fh.write("\n")
 
     def append(self, record: Mapping[str, Any]) -> None:
         self._fh.write(json.dumps(record, allow_nan=True, sort_keys=True) + "\n")
