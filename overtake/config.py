@@ -154,7 +154,7 @@ class NmpcParams:
     ellipse_inflation: float = 1.2  # [-] alpha, authors
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
-    backend: str = "ipopt"
+    backend: str = "fatrop_c"  # fastest backend that passes every test (issue 6 bench)
     max_iter: int = 100  # [-] solver iteration cap
 
     @property

@@ -111,7 +111,7 @@ def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
     assert 10.0 < data["min_distance_m"] < 60.0  # closing in on the 5 m/s lead
     assert set(data["nmpc"]) == {"backend", "solves", "failures", "median_ms", "p95_ms",
                                  "max_ms"}
-    assert data["nmpc"]["backend"] == "ipopt"
+    assert data["nmpc"]["backend"] == PlannerConfig().nmpc.backend  # the fake has no solver
     assert data["nmpc"]["solves"] == 60 and data["nmpc"]["failures"] == 50
     assert data["nmpc"]["max_ms"] == pytest.approx(1.0 + 5.9)
     stages = data["step_ms"]["stages"]
