@@ -9,6 +9,7 @@ workers that compile at the same time never load a half-written library.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
@@ -18,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +42,55 @@ def _compiler() -> str:
     raise CompileError("no C compiler found (set CC, or install gcc)")
 
 
-def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> ca.Function:
+class NativeFunction:
+    """Calls a compiled CasADi function through ctypes with preallocated buffers.
+
+    Calling the library through ``casadi.external`` converts every argument to a DM and back,
+    which costs more than the solve itself for a problem this small; here the inputs are
+    copied into fixed numpy buffers whose pointers the C function reads directly.
+    """
+
+    def __init__(self, library: Path, fn: ca.Function) -> None:
+        self.name = fn.name()
+        self._lib = ctypes.CDLL(str(library))
+        int_size = getattr(self._lib, f"{library.stem.rsplit('-', 1)[0]}_casadi_int_size")()
+        c_int = {4: ctypes.c_int32, 8: ctypes.c_int64}[int_size]
+        entry = getattr(self._lib, self.name)
+        entry.restype = ctypes.c_int
+        self._entry = entry
+        getattr(self._lib, f"{self.name}_incref")()
+        checkout = getattr(self._lib, f"{self.name}_checkout")
+        self._mem = checkout()
+        if self._mem < 0:
+            raise CompileError(f"{self.name}: no memory slot available")
+        sz = [c_int() for _ in range(4)]
+        getattr(self._lib, f"{self.name}_work")(*(ctypes.byref(v) for v in sz))
+        sz_arg, sz_res, sz_iw, sz_w = (v.value for v in sz)
+        self.names_in = [fn.name_in(i) for i in range(fn.n_in())]
+        self.names_out = [fn.name_out(i) for i in range(fn.n_out())]
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise CompileError(f"{self.name}: input {self.names_in[i]} is not dense")
+        self._inputs = [np.zeros(fn.sparsity_in(i).nnz()) for i in range(fn.n_in())]
+        self._outputs = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+        ptr = ctypes.POINTER(ctypes.c_double)
+        self._arg = (ptr * max(sz_arg, len(self._inputs)))(
+            *(a.ctypes.data_as(ptr) for a in self._inputs))
+        self._res = (ptr * max(sz_res, len(self._outputs)))(
+            *(r.ctypes.data_as(ptr) for r in self._outputs))
+        self._iw = (c_int * max(sz_iw, 1))()
+        self._w = (ctypes.c_double * max(sz_w, 1))()
+        self._index = {n: i for i, n in enumerate(self.names_in)}
+
+    def __call__(self, **inputs: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
+        """Returns the C function's status flag (0 = ok) and copies of the outputs."""
+        for name, value in inputs.items():
+            np.copyto(self._inputs[self._index[name]], np.ravel(value))
+        flag = self._entry(self._arg, self._res, self._iw, self._w, self._mem)
+        return int(flag), {n: o.copy() for n, o in zip(self.names_out, self._outputs)}
+
+
+def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> NativeFunction:
     """Generate C for ``fn``, compile it (or reuse the cached build) and load it back."""
     casadi_dir = Path(ca.__file__).parent
     with tempfile.TemporaryDirectory(prefix="overtake-cg-") as tmp:
@@ -67,4 +117,4 @@ def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> ca.Fu
                 last = (proc.stderr.strip().splitlines() or ["unknown error"])[-1]
                 raise CompileError(f"{cc} failed: {last}")
             os.replace(partial, target)
-    return ca.external(fn.name(), str(target))
+    return NativeFunction(target, fn)

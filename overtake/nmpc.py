@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from overtake.codegen import CompileError, compile_function
+from overtake.codegen import CompileError, NativeFunction, compile_function
 from overtake.config import NmpcParams, VehicleParams
 from overtake.dynamics import N_INPUTS, N_STATES, InputIndex, StateIndex, casadi_discrete
 from overtake.geometry import RoadVehicle
@@ -137,7 +137,7 @@ class Nmpc:
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
         return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
 
-    def _make_solver(self, nlp: dict) -> tuple[ca.Function, str]:
+    def _make_solver(self, nlp: dict) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function and the backend actually in use."""
         p = self.params
         if p.backend != "fatrop_c":
@@ -222,17 +222,20 @@ class Nmpc:
         else:
             args["x0"] = self._initial_guess(x0)
         t0 = time.perf_counter()
-        try:
-            sol = self._solver(**args)
-            failure = None
-        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
-            sol, failure = None, str(exc).splitlines()[0]
-        elapsed_ms = (time.perf_counter() - t0) * 1e3
-        if self.backend == "fatrop_c":
-            # A compiled solver reports no statistics: success is judged by our own
-            # feasibility check below (dynamics, obstacles, bounds, finite values).
-            stats = {"success": True, "return_status": "compiled", "iter_count": -1}
+        failure = None
+        if isinstance(self._solver, NativeFunction):
+            flag, sol = self._solver(**args)
+            elapsed_ms = (time.perf_counter() - t0) * 1e3
+            # A compiled solver reports no statistics beyond its flag: success is judged by
+            # the flag and our own feasibility check below (dynamics, obstacles, bounds).
+            stats = {"success": flag == 0, "return_status": f"compiled, flag {flag}",
+                     "iter_count": -1}
         else:
+            try:
+                sol = self._solver(**args)
+            except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
+                sol, failure = None, str(exc).splitlines()[0]
+            elapsed_ms = (time.perf_counter() - t0) * 1e3
             stats = self._solver.stats()
         message = failure or str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
@@ -253,8 +256,8 @@ class Nmpc:
         states, inputs = self._unpack(w)
         self._warm = {"x0": self._shift(w), "lam_x0": np.asarray(sol["lam_x"]).ravel(),
                       "lam_g0": np.asarray(sol["lam_g"]).ravel()}
-        return NmpcResult(SolveStatus.OK, message, states, inputs, float(sol["f"]),
-                          elapsed_ms, iters)
+        cost = float(np.asarray(sol["f"]).ravel()[0])
+        return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
 
     def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
         return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),
