@@ -5,7 +5,8 @@ Sections and keys (defaults in the dataclasses below)::
     [scenario]        name, duration_s, step_s, seed, net_file, vtypes_file, ego_edge,
                       road_end_margin_m
     [ego]             desired_speed_mps (alias desired_speed), start_s_m, start_speed_mps,
-                      length_m, width_m
+                      length_m, width_m, driver ("planner" | "sumo"), sumo_type,
+                      sumo_lane_change_s
     [lead]            enabled, speed_mps (alias speed), start_gap_m, length_m, width_m,
                       type, speed_changes
     [[vehicles]]      id, direction ("same" | "oncoming"), depart_s, start_s_m, speed_mps,
@@ -14,9 +15,17 @@ Sections and keys (defaults in the dataclasses below)::
     [oncoming]        flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
     [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
     [perception]      range_m
+    [faults]          nmpc_failure_rate, position_noise_m, speed_noise_mps, dropout_rate,
+                      actuation_delay_steps (all off by default; planner-driven ego only)
     [planner]         abort, intermediate_reference, and any PlannerConfig field by its
-                      unique name (e.g. overtake_margin_s, max_iter, risk_threshold) or inside
-                      [planner.vehicle] / [planner.risk] / [planner.behaviour] / [planner.nmpc]
+                      unique name (e.g. overtake_margin_s, max_iter, risk_threshold,
+                      full_lane_change) or inside [planner.vehicle] / [planner.risk] /
+                      [planner.behaviour] / [planner.nmpc]
+
+``ego.driver = "sumo"`` is the baseline: SUMO's own car-following and opposite-direction
+overtaking (LC2013) drive the ego, with vType ``ego.sumo_type`` (its ``lcOpposite`` XML
+attribute sets the eagerness), the desired speed as its maximum speed and continuous lane
+changes of ``sumo_lane_change_s``; the planner is not used and ``[planner]`` is ignored.
 
 Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the ego's
 lane from its start. ``lead.start_gap_m`` is the bumper-to-bumper gap (ego front to lead rear)
@@ -118,6 +127,14 @@ class EgoSection:
     start_speed_mps: float = 0.0  # [m/s]
     length_m: float = VehicleParams.length_m  # [m] -> VehicleParams.length_m
     width_m: float = VehicleParams.width_m  # [m] -> VehicleParams.width_m
+    driver: str = "planner"  # "planner" | "sumo" (baseline: SUMO's own driver model)
+    sumo_type: str = "ego_sumo"  # vType of a SUMO-driven ego (needs lcOpposite > 0 to pass)
+    # [s] SUMO's lane-change duration for a SUMO-driven ego; SUMO's default (0) moves a car
+    # sideways by a whole lane in one step, which has no lateral motion to measure.
+    sumo_lane_change_s: float = 3.0
+
+
+EGO_DRIVERS = ("planner", "sumo")
 
 
 @dataclass(frozen=True)
@@ -173,6 +190,22 @@ class PerceptionSection:
 
 
 @dataclass(frozen=True)
+class FaultsSection:
+    """Injected faults (robustness tests). Each draws from its own random stream of the run
+    seed, so switching one on changes neither the traffic nor the other faults' draws."""
+
+    nmpc_failure_rate: float = 0.0  # [-] per step: the NMPC result is discarded as failed
+    position_noise_m: float = 0.0  # [m] std of Gaussian noise on perceived centres (x and y)
+    speed_noise_mps: float = 0.0  # [m/s] std of Gaussian noise on perceived speeds
+    dropout_rate: float = 0.0  # [-] per perceived vehicle and step: it goes unseen
+    actuation_delay_steps: int = 0  # [steps] the plant gets the control planned k steps ago
+
+    @property
+    def active(self) -> bool:
+        return self != FaultsSection()
+
+
+@dataclass(frozen=True)
 class PlannerSection:
     abort: bool = True  # -> BehaviourParams.abort
     intermediate_reference: bool = True  # -> PlannerConfig.intermediate_reference
@@ -190,6 +223,7 @@ class Scenario:
     same_direction: FlowSection = field(default_factory=FlowSection)
     perception: PerceptionSection = field(default_factory=PerceptionSection)
     planner: PlannerSection = field(default_factory=PlannerSection)
+    faults: FaultsSection = field(default_factory=FaultsSection)
     source: Path | None = None  # the TOML file it came from (None: built in code)
 
     def net_info(self) -> NetInfo:
@@ -216,6 +250,7 @@ _SECTIONS: dict[str, type] = {
     "same_direction": FlowSection,
     "perception": PerceptionSection,
     "planner": PlannerSection,
+    "faults": FaultsSection,
 }
 _ALIASES: dict[str, dict[str, str]] = {
     "ego": {"desired_speed": "desired_speed_mps"},
@@ -584,6 +619,13 @@ def _validate(sc: Scenario) -> None:
     road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
 
     e = sc.ego
+    _require(e.driver in EGO_DRIVERS, "ego.driver",
+             f"expected one of {list(EGO_DRIVERS)}, got {e.driver!r}")
+    if e.driver == "sumo":
+        _require(e.sumo_type in vtypes, "ego.sumo_type",
+                 f"unknown vType {e.sumo_type!r}{_suggest(e.sumo_type, vtypes)} in "
+                 f"{s.vtypes_file}")
+    _non_negative(e.sumo_lane_change_s, "ego.sumo_lane_change_s")
     _non_negative(e.desired_speed_mps, "ego.desired_speed_mps")
     _non_negative(e.start_speed_mps, "ego.start_speed_mps")
     _positive(e.length_m, "ego.length_m")
@@ -625,6 +667,17 @@ def _validate(sc: Scenario) -> None:
         _require(vtype in vtypes, f"{name}.type", f"unknown vType {vtype!r}")
 
     _positive(sc.perception.range_m, "perception.range_m")
+    f = sc.faults
+    for name in ("nmpc_failure_rate", "dropout_rate"):
+        value = getattr(f, name)
+        _require(0.0 <= value <= 1.0, f"faults.{name}", f"must be in [0, 1], got {value!r}")
+    _non_negative(f.position_noise_m, "faults.position_noise_m")
+    _non_negative(f.speed_noise_mps, "faults.speed_noise_mps")
+    _non_negative(f.actuation_delay_steps, "faults.actuation_delay_steps")
+    if f.active and e.driver != "planner":
+        first = next(fl.name for fl in fields(f) if getattr(f, fl.name) != fl.default)
+        raise _KeyProblem(f"faults.{first}", "faults apply to the planner; ego.driver is "
+                          f"{e.driver!r}")
     nmpc_step = _planner_config(sc).nmpc.step_s  # also checks the planner field ranges
     if not math.isclose(nmpc_step, s.step_s):
         logger.warning("scenario.step_s %.3f s differs from the NMPC step %.3f s", s.step_s,

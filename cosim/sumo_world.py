@@ -1,4 +1,8 @@
-"""The traffic world: SUMO through libsumo. The only module that drives the simulator.
+"""The traffic world: SUMO through libsumo (or TraCI). The only module that drives the simulator.
+
+The simulation module is injectable: ``sim="libsumo"`` (default, in-process, fast) or
+``sim="traci"`` (a SUMO process over a socket; needed for ``gui=True``, which runs sumo-gui).
+Both expose the same API, so the loop code is the same; the runs are identical.
 
 What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosim_sumo.py):
 
@@ -12,19 +16,26 @@ What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosi
 - On the opposite edge SUMO's oncoming cars treat the ego as a leader driving their way, so
   SUMO's collision list and gaps are unreliable there: ``cosim.safety`` computes its own.
 - libsumo runs one simulation per process; a second ``SumoWorld`` while one is open raises.
+- ``ego.driver = "sumo"``: SUMO drives the ego itself (vType ``ego.sumo_type``, its desired
+  speed as the vehicle's maximum speed, continuous lane changes of ``ego.sumo_lane_change_s``
+  via ``--lanechange.duration``); ``move_ego`` is then not used and ``read().ego_sumo`` is
+  the ego's state.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
+import os
+import subprocess
 from dataclasses import dataclass
-from types import TracebackType
+from pathlib import Path
+from types import ModuleType, TracebackType
 from typing import Any
 
-import libsumo
 import sumolib
-from libsumo import constants as tc
+from traci import constants as tc  # pure Python; the same values as self._sim.constants
 
 from cosim.geometry import centre_from_front, front_from_centre
 from cosim.netinfo import NetInfo
@@ -58,7 +69,24 @@ _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was push
 _SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
 _INSERT_LATE_S = 1.0  # [s] warn when SUMO delays an insertion longer (blocked departPos)
 
+SIM_MODULES = ("libsumo", "traci")
+_GUI_DELAY_MS = 100  # sumo-gui waits this long per step: about real time at 0.1 s steps
+
 _active = False  # libsumo: one simulation per process
+
+
+def has_display() -> bool:
+    """Whether a GUI can open (X11 or Wayland)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def load_sim_module(sim: str | ModuleType) -> ModuleType:
+    """``"libsumo"`` / ``"traci"`` -> the module; a module is returned as it is."""
+    if isinstance(sim, ModuleType):
+        return sim
+    if sim not in SIM_MODULES:
+        raise ValueError(f"sim must be one of {list(SIM_MODULES)}, got {sim!r}")
+    return importlib.import_module(sim)
 
 
 @dataclass(frozen=True)
@@ -76,8 +104,16 @@ class SumoWorld:
     """Context manager around one SUMO run: ``with SumoWorld(sc, params) as world: ...``."""
 
     def __init__(
-        self, scenario: Scenario, vehicle_params: VehicleParams, seed: int | None = None
+        self, scenario: Scenario, vehicle_params: VehicleParams, seed: int | None = None,
+        *, sim: str | ModuleType = "libsumo", gui: bool = False,
+        fcd_file: str | Path | None = None,
     ) -> None:
+        if gui and sim == "libsumo":
+            sim = "traci"  # sumo-gui is a separate process: only TraCI can drive it
+        self._sim = load_sim_module(sim)
+        self.gui = gui
+        self.fcd_file = Path(fcd_file) if fcd_file is not None else None
+        self.sumo_driven = scenario.ego.driver == "sumo"
         self.scenario = scenario
         self.vehicle_params = vehicle_params
         self.seed = scenario.scenario.seed if seed is None else seed
@@ -114,8 +150,9 @@ class SumoWorld:
 
     def sumo_command(self) -> list[str]:
         s = self.scenario.scenario
-        return [
-            sumolib.checkBinary("sumo"),  # the eclipse-sumo pip package's binary
+        cmd = [
+            # the eclipse-sumo pip package's binaries
+            sumolib.checkBinary("sumo-gui" if self.gui else "sumo"),
             "--net-file", str(s.net_file),
             "--additional-files", str(s.vtypes_file),
             "--step-length", f"{self.step_s:.6g}",
@@ -132,6 +169,13 @@ class SumoWorld:
             "--no-warnings", "true",
             "--duration-log.disable", "true",
         ]
+        if self.sumo_driven:
+            cmd += ["--lanechange.duration", f"{self.scenario.ego.sumo_lane_change_s:.6g}"]
+        if self.fcd_file is not None:
+            cmd += ["--fcd-output", str(self.fcd_file)]
+        if self.gui:
+            cmd += ["--start", "true", "--quit-on-end", "true", "--delay", str(_GUI_DELAY_MS)]
+        return cmd
 
     def start(self) -> None:
         global _active
@@ -139,7 +183,13 @@ class SumoWorld:
             return
         if _active:
             raise RuntimeError("libsumo runs one simulation per process; close the other first")
-        libsumo.start(self.sumo_command())
+        if self.gui and not has_display():
+            raise RuntimeError("sumo-gui needs a display (DISPLAY is not set)")
+        if self._sim.__name__ == "traci":
+            # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
+            self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
+        else:
+            self._sim.start(self.sumo_command())
         _active = True
         self._started = True
         try:
@@ -153,14 +203,14 @@ class SumoWorld:
         if self._started:
             self._started = False
             _active = False
-            libsumo.close()
+            self._sim.close()
 
     # --- setup -------------------------------------------------------------------------------
 
     def lane_shapes(self) -> dict[str, tuple[tuple[float, float], ...]]:
         """The two lanes' shapes as the running SUMO has them (world x, y in metres)."""
         return {
-            lane: tuple(libsumo.lane.getShape(lane))
+            lane: tuple(self._sim.lane.getShape(lane))
             for lane in (self.net.ego_lane_id, self.net.opposite_lane_id)
         }
 
@@ -180,27 +230,28 @@ class SumoWorld:
     def _setup(self) -> None:
         sc = self.scenario
         self._check_net()
-        libsumo.route.add(_EGO_ROUTE, [self.net.ego_edge_id])
-        libsumo.route.add(_OPP_ROUTE, [self.net.opposite_edge_id])
-        libsumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
+        self._sim.route.add(_EGO_ROUTE, [self.net.ego_edge_id])
+        self._sim.route.add(_OPP_ROUTE, [self.net.opposite_edge_id])
+        self._sim.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
 
-        # The ego has the planner's footprint.
-        libsumo.vehicletype.setLength("ego", self.vehicle_params.length_m)
-        libsumo.vehicletype.setWidth("ego", self.vehicle_params.width_m)
-        self._add(EGO_ID, "ego", Direction.SAME, 0.0, sc.ego.start_s_m, sc.ego.start_speed_mps,
-                  self.vehicle_params.length_m)
+        # The ego has the planner's footprint (also when SUMO drives it, for the same metrics).
+        ego_type = sc.ego.sumo_type if self.sumo_driven else "ego"
+        self._sim.vehicletype.setLength(ego_type, self.vehicle_params.length_m)
+        self._sim.vehicletype.setWidth(ego_type, self.vehicle_params.width_m)
+        self._add(EGO_ID, ego_type, Direction.SAME, 0.0, sc.ego.start_s_m,
+                  sc.ego.start_speed_mps, self.vehicle_params.length_m)
 
         if sc.lead.enabled:
             lead_type = "lead@run"  # a copy, so the scenario's lead size leaves the type alone
-            libsumo.vehicletype.copy(sc.lead.type, lead_type)
-            libsumo.vehicletype.setLength(lead_type, sc.lead.length_m)
-            libsumo.vehicletype.setWidth(lead_type, sc.lead.width_m)
+            self._sim.vehicletype.copy(sc.lead.type, lead_type)
+            self._sim.vehicletype.setLength(lead_type, sc.lead.length_m)
+            self._sim.vehicletype.setWidth(lead_type, sc.lead.width_m)
             self._add(LEAD_ID, lead_type, Direction.SAME, 0.0, lead_start_s_m(sc),
                       sc.lead.speed_mps, sc.lead.length_m)
             self._schedule(LEAD_ID, sc.lead.speed_changes)
 
         for spec in sc.vehicles:
-            length = libsumo.vehicletype.getLength(spec.vtype)
+            length = self._sim.vehicletype.getLength(spec.vtype)
             self._add(spec.id, spec.vtype, spec.direction, spec.depart_s, spec.start_s_m,
                       spec.speed_mps, length)
             self._schedule(spec.id, spec.speed_changes)
@@ -227,10 +278,10 @@ class SumoWorld:
         # A vehicle added with depart d is inserted during the SUMO step starting at d and
         # shows up (at its departPos, not yet moved) after it. One step here inserts the ego
         # and everything departing at 0; that moment is scenario time 0.
-        libsumo.simulationStep()
-        self._t0_s = libsumo.simulation.getTime()
+        self._sim.simulationStep()
+        self._t0_s = self._sim.simulation.getTime()
         self._after_step()
-        if EGO_ID not in libsumo.vehicle.getIDList():
+        if EGO_ID not in self._sim.vehicle.getIDList():
             raise RuntimeError("SUMO did not insert the ego at its start position")
 
     def _prefill(self, direction: Direction, flow: Any, vtype: str, rng: Any, prefix: str
@@ -238,7 +289,7 @@ class SumoWorld:
         lane = self.net.ego_lane_id if direction is Direction.SAME else self.net.opposite_lane_id
         vehicles = prefill(
             flow.flow_veh_per_hour, flow.speed_mean_mps, flow.speed_std_mps,
-            libsumo.lane.getLength(lane), libsumo.vehicletype.getLength(vtype), rng,
+            self._sim.lane.getLength(lane), self._sim.vehicletype.getLength(vtype), rng,
             tuple(self._occupants[direction]),
         )
         self.prefilled[direction] = vehicles
@@ -267,7 +318,7 @@ class SumoWorld:
             self._occupants[direction].append(Occupant(front_pos_m, length_m, speed_mps))
         # SUMO depart = scenario depart: inserted during the SUMO step starting then, visible
         # after it, i.e. at scenario time depart_s (scenario time = SUMO time - one step).
-        libsumo.vehicle.add(
+        self._sim.vehicle.add(
             vehicle_id, route, typeID=vtype, depart=f"{depart_s:.4f}",
             departLane="0", departPos=depart_pos, departSpeed=f"{speed_mps:.4f}",
         )
@@ -284,15 +335,17 @@ class SumoWorld:
     @property
     def time_s(self) -> float:
         """Scenario time of the current state (0 when the ego appears)."""
-        return round(libsumo.simulation.getTime() - self._t0_s, 9)
+        return round(self._sim.simulation.getTime() - self._t0_s, 9)
 
     def move_ego(self, x_m: float, y_m: float, psi_rad: float, v_mps: float) -> None:
         """Place the ego (centre pose) for the next step; followers see speed ``v_mps``."""
+        if self.sumo_driven:
+            raise RuntimeError("the ego is driven by SUMO (ego.driver = 'sumo')")
         fx, fy, angle = front_from_centre(x_m, y_m, psi_rad, self.vehicle_params.length_m)
-        libsumo.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=2)
+        self._sim.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=2)
         # moveToXY alone reports the speed implied by the displacement; set the true one.
-        libsumo.vehicle.setSpeed(EGO_ID, v_mps)
-        libsumo.vehicle.setPreviousSpeed(EGO_ID, v_mps)
+        self._sim.vehicle.setSpeed(EGO_ID, v_mps)
+        self._sim.vehicle.setPreviousSpeed(EGO_ID, v_mps)
         self._pushed_front = (fx, fy)
 
     def step(self) -> None:
@@ -303,33 +356,36 @@ class SumoWorld:
             self._targets[vehicle_id] = speed
             if vehicle_id not in self._pending:
                 try:
-                    libsumo.vehicle.setSpeed(vehicle_id, speed)
-                except libsumo.TraCIException:
+                    self._sim.vehicle.setSpeed(vehicle_id, speed)
+                except self._sim.TraCIException:
                     logger.debug("speed change for %s skipped: it has left", vehicle_id)
-        libsumo.simulationStep()
+        self._sim.simulationStep()
         self._after_step()
 
     def _after_step(self) -> None:
-        departed = libsumo.simulation.getSubscriptionResults().get(
+        departed = self._sim.simulation.getSubscriptionResults().get(
             tc.VAR_DEPARTED_VEHICLES_IDS, ()
         )
         for vehicle_id in departed:
-            libsumo.vehicle.subscribe(vehicle_id, _SUBSCRIBED)
+            self._sim.vehicle.subscribe(vehicle_id, _SUBSCRIBED)
             planned = self._pending.pop(vehicle_id, None)
             if vehicle_id == EGO_ID:
-                libsumo.vehicle.setSpeedMode(EGO_ID, 0)  # no SUMO safety checks, no limits
-                libsumo.vehicle.setLaneChangeMode(EGO_ID, 0)
+                if self.sumo_driven:  # SUMO's driver, at most the scenario's desired speed
+                    self._sim.vehicle.setMaxSpeed(EGO_ID, self.scenario.ego.desired_speed_mps)
+                    continue
+                self._sim.vehicle.setSpeedMode(EGO_ID, 0)  # no SUMO safety checks, no limits
+                self._sim.vehicle.setLaneChangeMode(EGO_ID, 0)
                 continue
             # setSpeed with the default speed mode: the car holds this speed, never speeds up
             # beyond it, still brakes for its leader and respects its accel/decel limits.
             if vehicle_id in self._speed_mode:
-                libsumo.vehicle.setSpeedMode(vehicle_id, self._speed_mode[vehicle_id])
-            libsumo.vehicle.setSpeed(vehicle_id, self._targets[vehicle_id])
+                self._sim.vehicle.setSpeedMode(vehicle_id, self._speed_mode[vehicle_id])
+            self._sim.vehicle.setSpeed(vehicle_id, self._targets[vehicle_id])
             if planned is not None and self.time_s - planned.depart_s > _INSERT_LATE_S:
                 logger.log(logging.INFO if planned.scripted else logging.DEBUG,
                            "%s inserted %.1f s late", vehicle_id, self.time_s - planned.depart_s)
         if self._pushed_front is not None:
-            r = libsumo.vehicle.getSubscriptionResults(EGO_ID)
+            r = self._sim.vehicle.getSubscriptionResults(EGO_ID)
             self._check_ego(*r[tc.VAR_POSITION], r[tc.VAR_ROAD_ID])
             self._pushed_front = None
         now = self.time_s
@@ -345,7 +401,7 @@ class SumoWorld:
 
     def read(self) -> WorldState:
         """All vehicles (centre poses), SUMO's collisions of the last step, the road."""
-        results = libsumo.vehicle.getAllSubscriptionResults()
+        results = self._sim.vehicle.getAllSubscriptionResults()
         road = self.net.road
         vehicles = []
         ego_sumo = None
@@ -369,7 +425,7 @@ class SumoWorld:
                 vehicles.append(vehicle)
         collisions = tuple(
             SumoCollision(c.collider, c.victim, c.type, c.lane, c.pos)
-            for c in libsumo.simulation.getCollisions()
+            for c in self._sim.simulation.getCollisions()
         )
         return WorldState(
             time_s=self.time_s, road=road, vehicles=tuple(vehicles), ego_sumo=ego_sumo,

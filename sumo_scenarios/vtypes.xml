@@ -7,10 +7,18 @@
      vehicles keep exactly the speeds the scenario gives them.
 
      The ego's length and width are overwritten at run time from the planner's
-     VehicleParams; SUMO never drives it (speedMode 0, laneChangeMode 0, moveToXY). -->
+     VehicleParams; SUMO never drives it (speedMode 0, laneChangeMode 0, moveToXY).
+
+     "ego_sumo" is the baseline ego that SUMO drives itself (ego.driver = "sumo"): LC2013 with
+     opposite-direction overtaking on. lcOpposite="1" is the eagerness measured to pass
+     without collision (FACTS.md section 2: 5 aborted and retried with a 3.5 m head-on gap).
+     speedDev="0": no random speed factor, the run's desired speed is set as its maximum speed
+     (speedFactor 1.2 lets it exceed the 25 m/s lane limit up to 30 m/s). -->
 <additional>
     <vType id="ego" vClass="passenger" length="4.8" width="1.9" minGap="2.0" sigma="0"
            lcOpposite="0" color="0,0.6,1"/>
+    <vType id="ego_sumo" vClass="passenger" length="4.8" width="1.9" minGap="2.0" sigma="0"
+           lcOpposite="1" speedFactor="1.2" speedDev="0" color="0,0.9,0.4"/>
     <vType id="lead" vClass="passenger" length="4.8" width="1.9" minGap="2.5" sigma="0"
            lcOpposite="0" color="1,0.8,0"/>
     <vType id="background" vClass="passenger" length="4.5" width="1.8" minGap="2.5" sigma="0"

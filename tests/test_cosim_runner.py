@@ -24,7 +24,8 @@ SUMMARY_KEYS = {
     "collisions", "sumo_collisions", "overtakes_started", "overtakes_completed", "aborts",
     "maneuvers", "min_distance_m", "min_ttc_oncoming_s", "time_in_opposite_lane_s",
     "max_intrusion_m", "intrusion_integral_m_s", "max_abs_accel_mps2", "max_abs_steer_rad",
-    "nmpc", "step_ms",
+    "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
+    "faults",
 }
 
 
@@ -132,7 +133,7 @@ def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
     assert plans["time_s"].shape == (60,) and plans["ego_state"].shape == (60, 4)
     assert plans["p_ref_xy"].shape == (60, 2)
     assert sorted(p.name for p in out.iterdir()) == [
-        "plans.npz", "scenario.json", "summary.json", "trajectory.csv"]
+        "plans.npz", "scenario.json", "summary.json", "trajectory.csv", "vehicles.csv"]
 
     # The planner sees its own integrated state, the net's road and only visible vehicles.
     snaps = planners[0].snapshots
