@@ -115,15 +115,13 @@ def obstacle_shape(
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
     """Euclidean distance from points to a convex CCW polygon; 0 inside."""
-    v0 = vertices
-    v1 = np.roll(vertices, -1, axis=0)
-    e = v1 - v0  # (K, 2)
-    rx = px[None, :] - v0[:, 0:1]
-    ry = py[None, :] - v0[:, 1:2]
-    ee = (e * e).sum(axis=1)[:, None]
-    t = np.clip((rx * e[:, 0:1] + ry * e[:, 1:2]) / ee, 0.0, 1.0)
-    dx = rx - t * e[:, 0:1]
-    dy = ry - t * e[:, 1:2]
-    dist = np.sqrt(dx * dx + dy * dy).min(axis=0)
-    inside = ((e[:, 0:1] * ry - e[:, 1:2] * rx) >= 0.0).all(axis=0)
+    ex = (np.concatenate([vertices[1:, 0], vertices[:1, 0]]) - vertices[:, 0])[:, None]
+    ey = (np.concatenate([vertices[1:, 1], vertices[:1, 1]]) - vertices[:, 1])[:, None]
+    rx = px[None, :] - vertices[:, 0:1]
+    ry = py[None, :] - vertices[:, 1:2]
+    t = np.clip((rx * ex + ry * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+    dx = rx - t * ex
+    dy = ry - t * ey
+    dist = np.sqrt((dx * dx + dy * dy).min(axis=0))
+    inside = ((ex * ry - ey * rx) >= 0.0).all(axis=0)
     return np.where(inside, 0.0, dist)

@@ -27,7 +27,9 @@ from overtake.geometry import ObstacleShape, distance_to_convex
 from overtake.snapshot import Road
 
 _CULL_DISTANCE_M = 12.0  # obstacles farther than this from the region add < 1e-3 risk
+_TINY_M = 1e-12  # [m] keeps divisions finite where the result is replaced by inf anyway
 _FIRST_SHELL_M = 1.0  # [m] radius beyond the area's nearest point searched first
+_FULL_EVALUATION_POINTS = 1500  # areas with fewer lattice points are evaluated in one pass
 
 
 @dataclass(frozen=True)
@@ -58,21 +60,19 @@ def road_risk(d_m: np.ndarray, road: Road, ego: VehicleParams, p: RiskMapParams)
     half_w = 0.5 * ego.width_m
     risk = np.zeros_like(d_m, dtype=float)
     for clearance in (road.left_edge_d - (d_m + half_w), (d_m - half_w) - road.right_edge_d):
-        with np.errstate(divide="ignore", over="ignore"):
-            term = p.risk_max / np.expm1(p.road_eta_per_m * np.maximum(clearance, 0.0))
-        risk = risk + np.where(clearance > 0.0, term, np.inf)
+        # clamping away from 0 (and from overflow) avoids np.errstate, which is slow
+        e = np.clip(clearance, _TINY_M, 100.0)
+        risk = risk + np.where(clearance > 0.0, p.risk_max / np.expm1(p.road_eta_per_m * e),
+                               np.inf)
     return risk
 
 
 def obstacle_risk(shape: ObstacleShape, s_m: np.ndarray, d_m: np.ndarray, p: RiskMapParams
                   ) -> np.ndarray:
     dist = distance_to_convex(shape.vertices, s_m, d_m)
-    with np.errstate(divide="ignore"):
-        return np.where(
-            dist > 0.0,
-            p.yukawa_amplitude * np.exp(-p.yukawa_alpha_per_m * dist) / dist,
-            np.inf,
-        )
+    safe_d = np.maximum(dist, _TINY_M)
+    return np.where(dist > 0.0,
+                    p.yukawa_amplitude * np.exp(-p.yukawa_alpha_per_m * safe_d) / safe_d, np.inf)
 
 
 def risk(s_m: np.ndarray, d_m: np.ndarray, road: Road, shapes: list[ObstacleShape],
@@ -131,9 +131,15 @@ class SafeSetQuery:
 
     @cached_property
     def _near(self) -> list[ObstacleShape]:
-        bbox = shapely.box(*self.area.bounds)
-        return [sh for sh in self.shapes
-                if shapely.distance(bbox, shapely.Polygon(sh.vertices)) < _CULL_DISTANCE_M]
+        a0, b0, a1, b1 = self.area.bounds
+        near = []
+        for sh in self.shapes:  # box-to-box distance: a lower bound of the polygon distance
+            v = sh.vertices
+            gap_s = max(v[:, 0].min() - a1, a0 - v[:, 0].max(), 0.0)
+            gap_d = max(v[:, 1].min() - b1, b0 - v[:, 1].max(), 0.0)
+            if math.hypot(gap_s, gap_d) < _CULL_DISTANCE_M:
+                near.append(sh)
+        return near
 
     @cached_property
     def full(self) -> SafeSet:
@@ -149,13 +155,23 @@ class SafeSetQuery:
     def nearest(self, target_s_m: float, target_d_m: float) -> tuple[float, float] | None:
         if self.area.is_empty:
             return None
+        res = self.params.grid_resolution_m
+        if self.area.area / (res * res) <= _FULL_EVALUATION_POINTS:
+            # small area (a lane band): one pass over everything beats several shells
+            full = self.full
+            if full.empty:
+                return None
+            i = int(np.argmin((full.s_m - target_s_m) ** 2 + (full.d_m - target_d_m) ** 2))
+            return float(full.s_m[i]), float(full.d_m[i])
         target = shapely.Point(target_s_m, target_d_m)
         shapely.prepare(self.area)
         a0, b0, a1, b1 = self.area.bounds
         farthest = max(math.hypot(x - target_s_m, y - target_d_m)
                        for x in (a0, a1) for y in (b0, b1))
         inner = -1.0
-        radius = self.area.distance(target) + _FIRST_SHELL_M
+        lower = self.area.distance(target)  # no point of the area is nearer than this
+        excess = _FIRST_SHELL_M
+        radius = lower + excess
         while inner < farthest:
             box = (max(a0, target_s_m - radius), max(b0, target_d_m - radius),
                    min(a1, target_s_m + radius), min(b1, target_d_m + radius))
@@ -170,7 +186,9 @@ class SafeSetQuery:
                 if safe.any():
                     i = int(np.argmin(np.where(safe, dist2, np.inf)))
                     return float(gs[i]), float(gd[i])
-            inner, radius = radius, 2.0 * radius
+            # grow the shell's width, not its radius: p_ref is often far outside R
+            excess *= 2.0
+            inner, radius = radius, lower + excess
         return None
 
 
@@ -178,12 +196,16 @@ def safe_reachable_area(region: shapely.Geometry, ego_s_m: float, ego_d_m: float
                         road: Road, p: RiskMapParams, lane_band_m: float | None = None
                         ) -> shapely.Geometry:
     """R intersected with the sensing disc G, and with a band around the ego-lane centre."""
-    area = region.intersection(
-        shapely.Point(ego_s_m, ego_d_m).buffer(p.sensing_radius_m, quad_segs=32))
+    ring = shapely.get_coordinates(region)
+    reach_m = np.hypot(ring[:, 0] - ego_s_m, ring[:, 1] - ego_d_m).max()
+    area = region
+    if reach_m > p.sensing_radius_m:  # at low speed R lies inside G: skip the intersection
+        area = region.intersection(
+            shapely.Point(ego_s_m, ego_d_m).buffer(p.sensing_radius_m, quad_segs=32))
     if lane_band_m is not None:
         c, half = road.ego_lane_center_d, lane_band_m + 1e-6
-        a0, _, a1, _ = region.bounds
-        area = area.intersection(shapely.box(a0 - 1.0, c - half, a1 + 1.0, c + half))
+        a0, _, a1, _ = area.bounds
+        area = shapely.clip_by_rect(area, a0 - 1.0, c - half, a1 + 1.0, c + half)
     return area
 
 
