@@ -72,7 +72,14 @@ from pathlib import Path
 from typing import Any
 
 from cosim import stats as sweep_stats
-from cosim.scenario import Scenario, ScenarioError, apply_overrides, load_scenario, with_seed
+from cosim.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    from_dict,
+    load_scenario,
+    with_seed,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -142,17 +149,28 @@ class SweepSpec:
 
 @dataclass(frozen=True)
 class RunTask:
-    """Everything a worker needs for one run (pickled to the worker and the run process)."""
+    """Everything a worker needs for one run (pickled to the worker and the run process).
+
+    The scenario travels as its plain TOML-shaped dict and is rebuilt (and validated) where it
+    runs: a pickled ``Scenario`` would carry this process's class layout, and a run process
+    or Dask worker with a newer ``cosim.scenario`` (a field added since) would then fail.
+    """
 
     index: int  # position in the deterministic plan order
     run_id: str
     label: str
     params: tuple[tuple[str, Any], ...]
     seed: int
-    scenario: Scenario  # resolved, with the seed applied
+    scenario_data: Mapping[str, Any]  # Scenario.to_dict() of the resolved scenario, seeded
+    source: str | None = None  # the base scenario file (error messages, relative paths)
     timeout_s: float | None = None
     out_dir: str | None = None  # per-run output directory (save_runs), else nothing written
     run_fn: RunFunction | None = None  # None: cosim.runner.run_scenario (tests inject others)
+
+    def build_scenario(self) -> Scenario:
+        source = Path(self.source) if self.source else None
+        return from_dict(self.scenario_data, base_dir=source.parent if source else None,
+                         source=source)
 
 
 @dataclass(frozen=True)
@@ -332,10 +350,10 @@ def _file_digest(path: str) -> str:
         return path
 
 
-def config_hash(scenario: Scenario) -> str:
+def config_hash(scenario: Scenario | Mapping[str, Any]) -> str:
     """Hash of a resolved scenario (its seed included), stable across machines and checkouts:
     the TOML-shaped dict serialised with sorted keys, data files named by content."""
-    d = scenario.to_dict()
+    d = json.loads(json.dumps(scenario if isinstance(scenario, Mapping) else scenario.to_dict()))
     for key in ("net_file", "vtypes_file"):
         if isinstance(d["scenario"].get(key), str):
             d["scenario"][key] = _file_digest(d["scenario"][key])
@@ -350,11 +368,13 @@ def plan_runs(
     tasks = []
     for point in spec.points:
         for seed in range(spec.seeds):
-            scenario = with_seed(point.scenario, seed)
-            run_id = config_hash(scenario)[:16]
+            data = with_seed(point.scenario, seed).to_dict()
+            run_id = config_hash(data)[:16]
             run_out = str(out_dir / "runs" / run_id) if (spec.save_runs and out_dir) else None
+            source = point.scenario.source
             tasks.append(RunTask(index=len(tasks), run_id=run_id, label=point.label,
-                                 params=point.params, seed=seed, scenario=scenario,
+                                 params=point.params, seed=seed, scenario_data=data,
+                                 source=str(source) if source else None,
                                  timeout_s=spec.timeout_s, out_dir=run_out, run_fn=run_fn))
     return tuple(tasks)
 
@@ -377,7 +397,7 @@ def _call_run(task: RunTask) -> dict[str, Any]:
 
         fn = run_scenario
     out_dir = Path(task.out_dir) if task.out_dir else None
-    return _summary_dict(fn(task.scenario, seed=task.seed, out_dir=out_dir))
+    return _summary_dict(fn(task.build_scenario(), seed=task.seed, out_dir=out_dir))
 
 
 def execute_inline(task: RunTask) -> RunOutcome:

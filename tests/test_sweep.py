@@ -89,7 +89,8 @@ def test_spec_parses_grid_in_order_with_relative_base(tmp_path: Path) -> None:
     assert [t.seed for t in tasks[:4]] == [0, 1, 2, 0]
     assert [t.index for t in tasks] == list(range(12))
     assert len({t.run_id for t in tasks}) == 12
-    assert tasks[1].scenario.scenario.seed == 1
+    assert tasks[1].build_scenario().scenario.seed == 1
+    assert tasks[1].build_scenario().oncoming.flow_veh_per_hour == 0.0
     assert not spec.is_batch and spec.timeout_s is None
 
 
@@ -350,8 +351,8 @@ def test_killed_worker_is_recorded_and_others_finish(tmp_path: Path, count_dir: 
         assert "exited with code 7" in bad[0]["error"]
     else:
         assert "worker process died" in bad[0]["error"]
-        assert "one at a time" in caplog.text  # both were in flight: quarantine found it
-        # the innocent one in flight ran twice, the culprit twice (with company, then alone)
+        assert "one at a time" in caplog.text  # two were in flight: quarantine found it
+        # the culprit ran twice: with company (both suspects), then alone (convicted)
         assert executed(count_dir).count("100_0") == 2
     assert all(r["status"] == "ok" and r["maneuvers"] for r in rows if r not in bad)
 

@@ -69,12 +69,21 @@ def raising_run(scenario: Scenario, seed: int | None = None, out_dir: Path | Non
 
 
 def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
-    """Kills its process (a hard crash, as a segfault in libsumo would) for flow 100, seed 0."""
+    """Kills its process (a hard crash, as a segfault in libsumo would) for flow 100, seed 0.
+
+    It dies only once another process has started a run (or after 10 s), and the others take
+    1 s, so another run is in flight when it dies however loaded the machine is.
+    """
     _mark(scenario, seed)
     if scenario.oncoming.flow_veh_per_hour == 100 and seed == 0:
-        time.sleep(0.2)  # mid-run: the other worker is busy too
+        d = os.environ.get(COUNT_DIR_ENV)
+        deadline = time.monotonic() + 10.0
+        while d and time.monotonic() < deadline:
+            if any(f"_{os.getpid()}_" not in p.name for p in Path(d).iterdir()):
+                break
+            time.sleep(0.02)
         os._exit(7)
-    time.sleep(0.2)
+    time.sleep(1.0)
     return fake_summary(scenario, seed)
 
 
