@@ -32,6 +32,10 @@ def _parser() -> argparse.ArgumentParser:
 
     add_sweep_arguments(sub.add_parser(
         "sweep", help="seeded batch of runs over a parameter grid, with statistics"))
+    from cosim.bench import add_bench_arguments
+
+    add_bench_arguments(sub.add_parser(
+        "bench", help="NMPC backends on the same recorded problems; loop cost per stage"))
     return p
 
 
@@ -86,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
             from cosim.sweep import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "bench":
+            from cosim.bench import cmd_bench
+
+            return cmd_bench(args)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
