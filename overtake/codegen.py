@@ -24,6 +24,9 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+_MEMORY_SLOTS = 256  # solver instances that may be alive at once in one process
+
+
 class CompileError(RuntimeError):
     pass
 
@@ -60,9 +63,10 @@ class NativeFunction:
         self._entry = entry
         getattr(self._lib, f"{self.name}_incref")()
         checkout = getattr(self._lib, f"{self.name}_checkout")
+        self._release = getattr(self._lib, f"{self.name}_release")
         self._mem = checkout()
         if self._mem < 0:
-            raise CompileError(f"{self.name}: no memory slot available")
+            raise CompileError(f"{self.name}: all {_MEMORY_SLOTS} memory slots in use")
         sz = [c_int() for _ in range(4)]
         getattr(self._lib, f"{self.name}_work")(*(ctypes.byref(v) for v in sz))
         sz_arg, sz_res, sz_iw, sz_w = (v.value for v in sz)
@@ -82,6 +86,12 @@ class NativeFunction:
         self._w = (ctypes.c_double * max(sz_w, 1))()
         self._index = {n: i for i, n in enumerate(self.names_in)}
 
+    def __del__(self) -> None:
+        mem = getattr(self, "_mem", -1)
+        if mem >= 0:
+            self._release(mem)  # the slot (and its solver memory) is reused by the next one
+            self._mem = -1
+
     def __call__(self, **inputs: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
         """Returns the C function's status flag (0 = ok) and copies of the outputs."""
         for name, value in inputs.items():
@@ -99,8 +109,10 @@ def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> Nativ
         gen.add(fn)
         gen.generate(tmp + os.sep)
         code = src.read_bytes()
-        flags = ["-O2", "-fPIC", "-shared", f"-I{casadi_dir / 'include'}",
-                 f"-L{casadi_dir}", *(f"-l{lib}" for lib in libs),
+        # One memory slot per live solver instance (the default is a single slot per
+        # process, so a second planner could not check one out).
+        flags = ["-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={_MEMORY_SLOTS}",
+                 f"-I{casadi_dir / 'include'}", f"-L{casadi_dir}", *(f"-l{lib}" for lib in libs),
                  f"-Wl,-rpath,{casadi_dir}"]
         cc = _compiler()
         key = hashlib.sha256(

@@ -152,3 +152,16 @@ def test_a_discarded_solve_counts_as_failed_and_uses_the_shifted_plan():
     assert plan.nmpc.status is SolveStatus.FAILED
     assert plan.control_source is ControlSource.SHIFTED
     assert plan.accel_mps2 == pytest.approx(first.nmpc.inputs[1, 0])
+
+
+def test_several_compiled_solvers_live_side_by_side_in_one_process(caplog):
+    solvers = [Nmpc(VEH, NmpcParams(backend="fatrop_c")) for _ in range(3)]
+    assert [s.backend for s in solvers] == ["fatrop_c"] * 3
+    assert not any("compiled NMPC unavailable" in r.message for r in caplog.records)
+    x0 = np.array([0.0, -1.75, 0.0, 10.0])
+    first = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS)
+    other = solvers[1].solve(x0, np.array([10.0, 0.5, 0.0, 12.0]), [], D_BOUNDS)
+    again = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS)
+    assert first.ok and other.ok and again.ok
+    np.testing.assert_allclose(first.states, again.states, atol=1e-6)  # no shared state
+    assert not np.allclose(first.states, other.states)
