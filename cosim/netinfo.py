@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import xml.sax
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,7 +47,11 @@ class NetInfo:
 
 @functools.lru_cache(maxsize=8)
 def _load(net_file: Path, mtime_ns: int, ego_edge_id: str) -> NetInfo:
-    net = sumolib.net.readNet(str(net_file), withInternal=False)
+    try:
+        net = sumolib.net.readNet(str(net_file), withInternal=False)
+    except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
     if not net.hasEdge(ego_edge_id):
         edges = sorted(e.getID() for e in net.getEdges())
         raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {', '.join(edges)})")
