@@ -17,6 +17,11 @@ Definitions:
   ego's laterally, i.e. whose d-interval in the road frame comes within
   ``ttc_lateral_margin_m`` of the ego footprint's d-interval. gap = the longitudinal bumper
   gap along s between the two footprints (0 when they overlap). No such vehicle: no TTC.
+- at fault: a collision is the ego's fault when, at its first step of contact, any part of
+  the ego's footprint is across the centre line (it was where it had no right of way), or
+  the other vehicle drives the ego's way and its centre is ahead of the ego's (the ego ran
+  into it). Being hit from behind in its own lane, or by a vehicle that crossed into the
+  ego's lane, is not.
 - opposite lane: any part of the ego footprint at road-frame d > 0 (across the centre line).
   Intrusion = how far the footprint reaches across (max corner d, m); its integral over time
   is in m*s.
@@ -63,6 +68,7 @@ class Contact:
     vehicle_id: str
     t_start_s: float
     t_end_s: float  # last step still in contact
+    at_fault: bool = False  # see the module docstring
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,7 @@ class StepSafety:
 class SafetySummary:
     collisions: int  # footprint contacts involving the ego
     contacts: tuple[Contact, ...]
+    collisions_at_fault: int  # of those, the ones that were the ego's fault
     sumo_collisions_ego: int  # SUMO's distinct collisions involving the ego
     sumo_collisions_total: int  # SUMO's distinct collisions, all vehicles
     min_distance_m: float | None  # None: never any other vehicle
@@ -108,7 +115,7 @@ class SafetyMonitor:
         self.ego_width_m = ego_width_m
         self.step_s = step_s
         self.ttc_lateral_margin_m = ttc_lateral_margin_m
-        self._open: dict[str, float] = {}  # vehicle id -> contact start time
+        self._open: dict[str, tuple[float, bool]] = {}  # vehicle id -> (start, at fault)
         self._last_t_s = 0.0
         self._contacts: list[Contact] = []
         self._sumo_open: set[tuple[str, str]] = set()
@@ -151,15 +158,16 @@ class SafetyMonitor:
         self._max_steer = max(self._max_steer, abs(steer_rad))
 
         gap_nearest = gap_lead = gap_onc = ttc = None
-        touching = []
+        touching: dict[str, bool] = {}  # vehicle id -> the ego's fault if it starts now
         for v in vehicles:
             v_corners = footprint_corners(v.x_m, v.y_m, v.psi_rad, v.length_m, v.width_m)
             dist = float(ego_fp.distance(shapely.Polygon(v_corners)))
-            if dist <= 0.0:
-                touching.append(v.vehicle_id)
             gap_nearest = dist if gap_nearest is None else min(gap_nearest, dist)
             v_s_c, _ = road.to_road(v.x_m, v.y_m)
             ahead = float(v_s_c) > ego_s_c
+            if dist <= 0.0:
+                touching[v.vehicle_id] = intrusion > 0.0 or (
+                    v.direction is Direction.SAME and ahead)
             if not ahead:
                 continue
             if v.direction is Direction.SAME:
@@ -184,9 +192,10 @@ class SafetyMonitor:
 
         now_touching = set(touching)
         for vehicle_id in now_touching - self._open.keys():
-            self._open[vehicle_id] = time_s
+            self._open[vehicle_id] = (time_s, touching[vehicle_id])
         for vehicle_id in list(self._open.keys() - now_touching):
-            self._contacts.append(Contact(vehicle_id, self._open.pop(vehicle_id), self._last_t_s))
+            t0, fault = self._open.pop(vehicle_id)
+            self._contacts.append(Contact(vehicle_id, t0, self._last_t_s, fault))
         self._last_t_s = time_s
 
         pairs = {tuple(sorted((c.collider, c.victim))) for c in sumo_collisions}
@@ -208,12 +217,14 @@ class SafetyMonitor:
     def summary(self) -> SafetySummary:
         """The figures so far; contacts still open are closed at the last step."""
         contacts = list(self._contacts) + [
-            Contact(vid, t0, self._last_t_s) for vid, t0 in sorted(self._open.items())
+            Contact(vid, t0, self._last_t_s, fault)
+            for vid, (t0, fault) in sorted(self._open.items())
         ]
         contacts.sort(key=lambda c: (c.t_start_s, c.vehicle_id))
         return SafetySummary(
             collisions=len(contacts),
             contacts=tuple(contacts),
+            collisions_at_fault=sum(c.at_fault for c in contacts),
             sumo_collisions_ego=self._sumo_ego,
             sumo_collisions_total=self._sumo_total,
             min_distance_m=self._min_distance,
