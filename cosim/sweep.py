@@ -25,11 +25,16 @@ started by a supervisor task that runs on a worker of a concurrent.futures execu
 ``ProcessPoolExecutor`` (spawn context) or Dask's ``Client.get_executor()``. A fresh process
 per run means libsumo state can never leak between runs, a crash or ``os._exit`` in a run
 only kills that run, a run past ``timeout_s`` can be killed, and multi-threaded Dask workers
-are safe (libsumo is one simulation per process). Supervisors are plain subprocesses because
-Dask workers are daemonic and may not start multiprocessing children. The cost is the
-interpreter start and imports per run (~0.5 s). A supervisor that dies itself (broken local
-pool) is handled too: the pool is recreated and the runs that were in flight are re-run one
-at a time, so the one that breaks the pool alone is recorded as the culprit.
+are safe (libsumo is one simulation per process). Run processes are started with
+``subprocess``, not ``multiprocessing``, because Dask workers are daemonic and may not have
+multiprocessing children. The cost is the interpreter start and imports, ~0.5 s per run
+(measured: invisible next to 60 s runs on 2 workers). A supervisor that dies itself (broken
+local pool) is handled too: the pool is recreated and the runs that were in flight are re-run
+one at a time, so the one that breaks the pool alone is recorded as the culprit. Run output
+(warnings, SUMO messages) is not shown; its last lines are kept in the journal (``log_tail``).
+
+Seeds: seed k is the same at every grid point, so neighbouring densities see correlated
+traffic draws (common random numbers), which makes differences between points less noisy.
 
 Scripts calling ``run_sweep`` need the ``if __name__ == "__main__":`` guard: the local pool
 uses the spawn start method, which re-imports the main module in each worker.
@@ -98,6 +103,7 @@ DENSITY_KEY = "oncoming.flow_veh_per_hour"  # the preferred x axis of the plots
 _CSV_REWRITE_S = 1.0  # [s] at most this often runs.csv is regenerated while running
 _DASK_CONNECT_TIMEOUT_S = 20.0
 _DASK_CAPACITY_REFRESH_S = 10.0
+_MAX_STARTUP_BREAKS = 3  # pool breaks without any finished run before the sweep gives up
 # Environment of each run process: one BLAS/OpenMP thread (K workers x N threads would
 # oversubscribe the cores, and threaded reductions are not bit-reproducible) and a fixed
 # string hash seed (set iteration order must not vary between runs).
@@ -182,6 +188,7 @@ class RunOutcome:
     traceback: str = ""
     run_wall_s: float = 0.0  # [s] including process start-up
     host: str = ""
+    log_tail: str = ""  # last lines the run printed or logged (isolated runs only)
 
 
 @dataclass(frozen=True)
@@ -446,16 +453,17 @@ def execute_run(task: RunTask) -> RunOutcome:
                     proc.kill()
                     proc.wait()
         wall = time.perf_counter() - t0
+        log_tail = _log_tail(log_path, n_lines=20, max_chars=4000, join="\n")
         if result_path.is_file():
             result = json.loads(result_path.read_text(encoding="utf-8"))
             if result.get("interrupted"):
                 return RunOutcome(task.run_id, "interrupted", "interrupted", host=host)
             if "summary" in result:
                 return RunOutcome(task.run_id, "ok", summary=result["summary"], host=host,
-                                  run_wall_s=wall)
+                                  run_wall_s=wall, log_tail=log_tail)
             return RunOutcome(task.run_id, "error", result.get("error", "unknown error"),
                               traceback=result.get("traceback", ""), host=host,
-                              run_wall_s=wall)
+                              run_wall_s=wall, log_tail=log_tail)
         rc = proc.returncode
         if rc == -signal.SIGINT:
             return RunOutcome(task.run_id, "interrupted", "interrupted", host=host)
@@ -463,15 +471,17 @@ def execute_run(task: RunTask) -> RunOutcome:
                else f"exited with code {rc}")
         tail = _log_tail(log_path)
         error = f"run process {how} without a result" + (f"; last output: {tail}" if tail else "")
-        return RunOutcome(task.run_id, "error", _one_line(error), host=host, run_wall_s=wall)
+        return RunOutcome(task.run_id, "error", _one_line(error), host=host, run_wall_s=wall,
+                          log_tail=log_tail)
 
 
-def _log_tail(path: Path, n_lines: int = 3, max_chars: int = 300) -> str:
+def _log_tail(path: Path, n_lines: int = 3, max_chars: int = 300, join: str = " | ") -> str:
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
     except OSError:
         return ""
-    return _one_line(" | ".join(lines[-n_lines:]))[-max_chars:]
+    text = join.join(lines[-n_lines:])
+    return (text if join == "\n" else _one_line(text))[-max_chars:]
 
 
 def _die_with_parent() -> None:
@@ -735,6 +745,23 @@ def _drive(
     pending = deque(tasks)
     quarantine: deque[RunTask] = deque()  # suspects of a pool break, re-run one at a time
     in_flight: dict[cf.Future, RunTask] = {}
+    finished = [0]  # outcomes that came back from a worker, of any status
+    breaks = 0  # pool breaks since the last outcome
+
+    def collect(fut: cf.Future, suspects: list[RunTask]) -> None:
+        if _collect(fut, in_flight.pop(fut), suspects, on_outcome):
+            finished[0] += 1
+
+    def broke() -> None:
+        nonlocal breaks
+        breaks += 1
+        if breaks >= _MAX_STARTUP_BREAKS and not finished[0]:
+            # Workers that die before any run ever finished are not killed by runs.
+            raise SweepError(
+                f"worker processes died {breaks} times before any run finished: every run "
+                f"crashes its worker, or a script calls run_sweep without the "
+                f"'if __name__ == \"__main__\":' guard (spawned workers re-import it)")
+
     executor = backend.new_executor()
     while pending or quarantine or in_flight:
         source, limit = (quarantine, 1) if quarantine else (pending, backend.capacity())
@@ -746,17 +773,20 @@ def _drive(
                 source.appendleft(task)
                 break
         if not in_flight:  # the executor broke between a result and our submission
+            broke()
             executor = backend.new_executor()
             continue
         done, _ = cf.wait(list(in_flight), return_when=cf.FIRST_COMPLETED)
         suspects: list[RunTask] = []
         for fut in done:
-            _collect(fut, in_flight.pop(fut), suspects, on_outcome)
+            collect(fut, suspects)
         if not suspects:
+            breaks = 0
             continue
         # The pool is broken: every other in-flight future fails too, shortly.
         for fut in cf.as_completed(list(in_flight)):
-            _collect(fut, in_flight.pop(fut), suspects, on_outcome)
+            collect(fut, suspects)
+        broke()
         suspects.sort(key=lambda t: t.index)
         if len(suspects) == 1:  # alone in flight (or the only one not finished): the culprit
             task = suspects[0]
@@ -771,17 +801,19 @@ def _drive(
 
 
 def _collect(fut: cf.Future, task: RunTask, suspects: list[RunTask],
-             on_outcome: Callable[[RunTask, RunOutcome], None]) -> None:
+             on_outcome: Callable[[RunTask, RunOutcome], None]) -> bool:
+    """Hand the future's outcome on; False if it is a suspect of a broken pool instead."""
     try:
         outcome = fut.result()
     except cf.BrokenExecutor:
         suspects.append(task)
-        return
+        return False
     except cf.CancelledError:
         outcome = RunOutcome(task.run_id, "error", "cancelled by the executor")
     except Exception as exc:  # e.g. Dask's KilledWorker: Dask already retried it elsewhere
         outcome = RunOutcome(task.run_id, "error", _one_line(f"{type(exc).__name__}: {exc}"))
     on_outcome(task, outcome)
+    return True
 
 
 # --- the sweep -------------------------------------------------------------------------------
@@ -857,6 +889,7 @@ def run_sweep(
             "scenario": task.label, "params": dict(task.params), "seed": task.seed,
             "summary": outcome.summary, "traceback": outcome.traceback,
             "run_wall_s": outcome.run_wall_s, "host": outcome.host,
+            "log_tail": outcome.log_tail,
         }
         journal.append(record)
         records[task.run_id] = record
@@ -887,11 +920,10 @@ def run_sweep(
         bar.close()
         journal.close()
         rows = write_runs_csv()  # also after an interrupt: what finished is kept
-        stat_rows = sweep_stats.aggregate(rows, ["scenario", *grid_keys] if spec.is_batch
-                                          else list(grid_keys))
-        stats_cols = None if stat_rows else (["scenario"] if spec.is_batch else []) + \
-            list(grid_keys)
-        write_csv_atomic(out_dir / STATS_CSV, stat_rows, stats_cols)
+        group_keys = ["scenario", *grid_keys] if spec.is_batch else list(grid_keys)
+        stat_rows = sweep_stats.aggregate(rows, group_keys)
+        # no rows yet: still a header, so readers of stats.csv find the file well-formed
+        write_csv_atomic(out_dir / STATS_CSV, stat_rows, None if stat_rows else group_keys)
         plots = _plot(spec, stat_rows, out_dir)
     executed = state["executed"]
     result = SweepResult(
@@ -959,11 +991,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     skipped = f", {result.n_skipped} already done" if result.n_skipped else ""
-    print(f"sweep       {result.n_planned} runs{skipped}; ran {result.n_executed} on "
-          f"{result.backend}")
-    print(f"throughput  {result.runs_per_min:.1f} runs/min, "
-          f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
-          f"({result.wall_time_s:.1f} s wall)")
+    ran = f"ran {result.n_executed} on {result.backend}" if result.n_executed else "ran none"
+    print(f"sweep       {result.n_planned} runs{skipped}; {ran}")
+    if result.n_executed:
+        print(f"throughput  {result.runs_per_min:.1f} runs/min, "
+              f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
+              f"({result.wall_time_s:.1f} s wall)")
+    else:
+        print("throughput  n/a (nothing left to run)")
     files = [result.runs_csv, result.stats_csv, *result.plots]
     print(f"wrote       {', '.join(str(p) for p in files)}")
     if result.n_errors:

@@ -357,6 +357,25 @@ def test_killed_worker_is_recorded_and_others_finish(tmp_path: Path, count_dir: 
     assert all(r["status"] == "ok" and r["maneuvers"] for r in rows if r not in bad)
 
 
+def test_workers_dying_before_any_run_finishes_stop_the_sweep(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    with pytest.raises(SweepError, match="before any run finished"):
+        run_sweep(basic_spec(tmp_path, seeds=3), out, workers=2, progress=False,
+                  run_fn=hooks.worker_killing_run, isolate=False)
+    assert (out / "runs.csv").exists()  # what is known is still written
+
+
+def test_save_runs_and_log_tail(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    run_sweep(basic_spec(tmp_path, seeds=1, extra="save_runs = true"), out, workers=2,
+              progress=False, run_fn=hooks.fake_run)
+    records = read_journal(out / JOURNAL)
+    assert len(records) == 2
+    for run_id, rec in records.items():
+        assert json.loads((out / "runs" / run_id / "summary.json").read_text())["seed"] == 0
+        assert "fake warning seed 0" in rec["log_tail"]
+
+
 def test_timeout_kills_the_run(tmp_path: Path) -> None:
     out = tmp_path / "out"
     spec = basic_spec(tmp_path, extra="timeout_s = 3")

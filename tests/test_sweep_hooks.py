@@ -7,6 +7,8 @@ No tests here; pytest collects nothing from this file.
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import time
 from pathlib import Path
@@ -57,7 +59,18 @@ def fake_summary(scenario: Scenario, seed: int) -> dict[str, Any]:
 
 def fake_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None) -> dict:
     _mark(scenario, seed)
-    return fake_summary(scenario, seed)
+    summary = fake_summary(scenario, seed)
+    logging.getLogger("fake.runner").warning("fake warning seed %d", seed)  # -> log_tail
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.json").write_text(json.dumps(summary))
+    return summary
+
+
+def worker_killing_run(scenario: Scenario, seed: int | None = None,
+                       out_dir: Path | None = None):
+    """Every run kills its process (with isolate=False: the pool worker)."""
+    os._exit(9)
 
 
 def raising_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
