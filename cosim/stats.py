@@ -8,7 +8,8 @@ Definitions (rates are over the runs that finished without an error, ``n_ok``):
 
 - success: at least one overtake completed and no collision (``collisions == 0``).
 - collision: ``collisions > 0`` (the toolkit's footprint check; SUMO's own list is only
-  reported as the count ``runs_with_sumo_collision``, from ``sumo_collisions.ego``).
+  reported as the count ``runs_with_sumo_collision``, from ``sumo_collisions.ego``; and
+  ``runs_with_collision_at_fault`` once summary.json carries ``collisions_at_fault``).
 - abort_rate: aborts per overtake started, pooled over the grid point's runs; each started
   overtake is one Bernoulli trial (aborted or not), so its Wilson interval uses the number of
   overtakes started as n. Overtakes within one run share its traffic, so they are not quite
@@ -119,6 +120,9 @@ def _group_stats(members: list[Mapping[str, Any]], head: dict[str, Any]) -> dict
     out["runs_with_abort"] = sum(1 for r in ok if _count(r.get("aborts")) > 0)
     out.update(_rate("collision_rate", len(collided), n_ok), n_collision=len(collided))
     # summary.json has sumo_collisions = {ego, total}: flattened, the ego's count is the one.
+    if any("collisions_at_fault" in r for r in ok):  # once summary.json carries it
+        out["runs_with_collision_at_fault"] = sum(
+            1 for r in ok if _count(r.get("collisions_at_fault")) > 0)
     out["runs_with_sumo_collision"] = sum(
         1 for r in ok if _count(r.get("sumo_collisions.ego", r.get("sumo_collisions"))) > 0)
     out["overtake_duration_mean_s"] = _mean(durations)

@@ -277,6 +277,9 @@ def test_aggregate_synthetic_runs() -> None:
     assert dense["runs_with_abort"] == 1
     assert dense["collision_rate"] == pytest.approx(1 / 3)
     assert dense["runs_with_sumo_collision"] == 1
+    assert "runs_with_collision_at_fault" not in dense  # not in these summaries
+    rows[4]["collisions_at_fault"] = 1
+    assert stats.aggregate(rows, ["seed"])[1]["runs_with_collision_at_fault"] == 1
     assert dense["time_in_opposite_lane_mean_s"] == pytest.approx(14.0 / 3)
     assert dense["min_ttc_oncoming_p5_s"] == pytest.approx(np.percentile([2.0, 0.0], 5))
     assert dense["overtake_duration_mean_s"] == pytest.approx(5.0)
