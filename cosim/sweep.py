@@ -93,7 +93,7 @@ else:  # pragma: no cover - exercised on 3.10 only
 
 logger = logging.getLogger(__name__)
 
-SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs")
+SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs", "seed_from_scenario")
 JOURNAL = "runs.jsonl"
 RUNS_CSV = "runs.csv"
 STATS_CSV = "stats.csv"
@@ -139,6 +139,9 @@ class SweepSpec:
     timeout_s: float | None
     save_runs: bool
     points: tuple[GridPoint, ...]  # scenario-major, then the grid's product in spec order
+    # True: a base's seeds are its own [scenario] seed + 0..seeds-1 instead of 0..seeds-1, so
+    # the scenarios of a batch (e.g. a randomized campaign) see different traffic
+    seed_from_scenario: bool = False
 
     @property
     def grid_keys(self) -> tuple[str, ...]:
@@ -277,6 +280,10 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
     save_runs = raw.get("save_runs", False)
     if not isinstance(save_runs, bool):
         raise SweepError(f"{path}: save_runs: expected true or false, got {save_runs!r}")
+    seed_from_scenario = raw.get("seed_from_scenario", False)
+    if not isinstance(seed_from_scenario, bool):
+        raise SweepError(f"{path}: seed_from_scenario: expected true or false, "
+                         f"got {seed_from_scenario!r}")
 
     grid_raw = raw.get("grid", {})
     if not isinstance(grid_raw, dict):
@@ -329,7 +336,8 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
                 raise SweepError(f"{path}: grid point {point} on {label}: {exc}") from None
             points.append(GridPoint(label, params, resolved))
     spec = SweepSpec(path=path.resolve(), bases=tuple(bases), seeds=seeds, grid=tuple(grid),
-                     timeout_s=timeout_s, save_runs=save_runs, points=tuple(points))
+                     timeout_s=timeout_s, save_runs=save_runs, points=tuple(points),
+                     seed_from_scenario=seed_from_scenario)
     _check_distinct(spec)
     return spec
 
@@ -374,7 +382,8 @@ def plan_runs(
     """All runs of the spec in the deterministic order: scenario, grid point, seed."""
     tasks = []
     for point in spec.points:
-        for seed in range(spec.seeds):
+        first = point.scenario.scenario.seed if spec.seed_from_scenario else 0
+        for seed in range(first, first + spec.seeds):
             data = with_seed(point.scenario, seed).to_dict()
             run_id = config_hash(data)[:16]
             run_out = str(out_dir / "runs" / run_id) if (spec.save_runs and out_dir) else None
