@@ -64,7 +64,7 @@ import numpy as np
 
 from cosim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.scenario import FaultsSection, Scenario, planner_config, with_seed
-from cosim.sumo_world import SumoWorld
+from cosim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
 from cosim.world import EGO_ID, WorldState, perceive
 from overtake import dynamics
 from overtake.config import PlannerConfig, VehicleParams
@@ -182,6 +182,7 @@ class RunSummary:
             "end_reason": self.end_reason,
             "driver": self.driver,
             "collisions": self.collisions,
+            "collisions_at_fault": self.safety.collisions_at_fault,
             "sumo_collisions": {"ego": self.sumo_collisions_ego,
                                 "total": self.sumo_collisions_total},
             "overtakes_started": self.overtakes_started,
@@ -248,9 +249,10 @@ def run_scenario(
     """Run one closed-loop co-simulation; with ``out_dir`` write its files there.
 
     ``record_sets``: also write sets.npz (R and the subsampled S_SR of every step, for the
-    animation; costs ~1-3 ms per step). ``fcd``: SUMO writes ``out_dir/fcd.xml`` (replay it
-    in sumo-gui). ``gui``: run live in sumo-gui (through TraCI; needs a display).
-    ``sim``: "libsumo" (default) or "traci", the module that drives SUMO.
+    animation; costs ~1-3 ms per step). ``fcd``: SUMO writes ``out_dir/fcd.xml``, plus the
+    files to replay it: ``sumo-gui -c out_dir/replay.sumocfg``. ``gui``: run live in
+    sumo-gui (through TraCI; needs a display). ``sim``: "libsumo" (default) or "traci", the
+    module that drives SUMO (same loop, same results).
     """
     if seed is not None:
         scenario = with_seed(scenario, seed)
@@ -272,7 +274,7 @@ def run_scenario(
     if fcd:
         assert out_path is not None
         out_path.mkdir(parents=True, exist_ok=True)
-        fcd_file = out_path / "fcd.xml"
+        fcd_file = out_path / FCD_FILE
     with SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
         road = world.net.road
         recorder.road = road
@@ -354,6 +356,8 @@ def run_scenario(
                 summary.overtakes_completed, summary.aborts)
     if out_path is not None:
         write_outputs(out_path, scenario, summary, recorder)
+        if fcd:
+            write_fcd_replay(out_path, scenario, sim_time_s)
     return summary
 
 

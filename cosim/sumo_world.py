@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import subprocess
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType, TracebackType
@@ -53,11 +54,14 @@ from cosim.world import EGO_ID, SumoCollision, WorldState, perceive
 from overtake.config import VehicleParams
 from overtake.snapshot import Direction, PerceivedVehicle
 
-__all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID"]
+__all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID", "write_fcd_replay"]
 
 logger = logging.getLogger(__name__)
 
 LEAD_ID = "lead"
+LEAD_RUN_TYPE = "lead@run"  # the run's copy of the lead's vType (the scenario sets its size)
+FCD_FILE = "fcd.xml"
+REPLAY_FILES = ("fcd_replay.xml", "replay_vtypes.xml", "replay.sumocfg")
 _EGO_ROUTE = "route_ego_edge"
 _OPP_ROUTE = "route_opposite_edge"
 _SUBSCRIBED = (
@@ -242,7 +246,7 @@ class SumoWorld:
                   sc.ego.start_speed_mps, self.vehicle_params.length_m)
 
         if sc.lead.enabled:
-            lead_type = "lead@run"  # a copy, so the scenario's lead size leaves the type alone
+            lead_type = LEAD_RUN_TYPE  # a copy: the scenario's lead size leaves the type alone
             self._sim.vehicletype.copy(sc.lead.type, lead_type)
             self._sim.vehicletype.setLength(lead_type, sc.lead.length_m)
             self._sim.vehicletype.setWidth(lead_type, sc.lead.width_m)
@@ -446,3 +450,57 @@ class SumoWorld:
             if edge_id != expected:
                 self.edge_mismatches += 1
                 logger.warning("ego mapped to edge %r, expected %r", edge_id, expected)
+
+
+# --- FCD replay --------------------------------------------------------------------------------
+
+
+def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
+    """Files to replay ``run_dir/fcd.xml`` in sumo-gui: ``sumo-gui -c run_dir/replay.sumocfg``.
+
+    SUMO's fcd-replay device (``--device.fcd-replay.file``) routes each vehicle over the
+    lanes its FCD records name. The ego's records name the opposite lane while it overtakes,
+    and the two edges are not connected, so the device rejects that route: fcd_replay.xml
+    is fcd.xml with the ego's opposite-lane records mapped onto its own lane at the same
+    station (x, y and angle unchanged, which is what the device displays).
+    replay_vtypes.xml defines the run-time vTypes (the lead's copy) that fcd.xml names.
+    """
+    net = scenario.net_info()
+    tree = ET.parse(run_dir / FCD_FILE)
+    for veh in tree.getroot().iter("vehicle"):
+        if veh.get("id") == EGO_ID and veh.get("lane") == net.opposite_lane_id:
+            s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
+            veh.set("lane", net.ego_lane_id)
+            veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
+    tree.write(run_dir / REPLAY_FILES[0], encoding="UTF-8", xml_declaration=True)
+
+    additional = ET.Element("additional")
+    sc = scenario
+    if sc.lead.enabled:
+        source = next((el for el in ET.parse(sc.scenario.vtypes_file).getroot().iter("vType")
+                       if el.get("id") == sc.lead.type), None)
+        attrs = dict(source.attrib) if source is not None else {}
+        attrs.update(id=LEAD_RUN_TYPE, length=f"{sc.lead.length_m:g}",
+                     width=f"{sc.lead.width_m:g}")
+        ET.SubElement(additional, "vType", attrs)
+    ET.indent(additional)
+    ET.ElementTree(additional).write(run_dir / REPLAY_FILES[1], encoding="UTF-8",
+                                     xml_declaration=True)
+
+    config = ET.Element("configuration")
+    inp = ET.SubElement(config, "input")
+    ET.SubElement(inp, "net-file", value=str(sc.scenario.net_file))
+    ET.SubElement(inp, "additional-files",
+                  value=f"{sc.scenario.vtypes_file},{REPLAY_FILES[1]}")
+    timing = ET.SubElement(config, "time")
+    ET.SubElement(timing, "begin", value="0")
+    ET.SubElement(timing, "end", value=f"{end_s + 2 * sc.scenario.step_s:.6g}")
+    ET.SubElement(timing, "step-length", value=f"{sc.scenario.step_s:.6g}")
+    device = ET.SubElement(config, "device")
+    ET.SubElement(device, "device.fcd-replay.file", value=REPLAY_FILES[0])
+    report = ET.SubElement(config, "report")
+    ET.SubElement(report, "no-warnings", value="true")  # unconnected-edge notes only
+    path = run_dir / REPLAY_FILES[2]
+    ET.indent(config)
+    ET.ElementTree(config).write(path, encoding="UTF-8", xml_declaration=True)
+    return path
