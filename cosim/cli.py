@@ -1,4 +1,12 @@
-"""The ``overtake`` command line: a thin layer over ``cosim.scenario`` and ``cosim.runner``."""
+"""The ``overtake`` command line: a thin layer over ``cosim.scenario`` and ``cosim.runner``.
+
+Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, ``--gui``
+live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
+grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
+``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
+(randomized safety campaign).
+Bad input: one ``error:`` line on stderr, exit code 2, nothing written.
+"""
 
 from __future__ import annotations
 
@@ -28,6 +36,24 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=None, help="random seed (default: the file's)")
     run.add_argument("--set", dest="overrides", action="append", default=[],
                      metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
+    run.add_argument("--plot", action="store_true",
+                     help="record the sets and write the figures and animation.gif to --out")
+    run.add_argument("--fcd", action="store_true",
+                     help="write SUMO FCD output to OUT/fcd.xml and OUT/replay.sumocfg "
+                          "(replay it: sumo-gui -c OUT/replay.sumocfg)")
+    run.add_argument("--gui", action="store_true",
+                     help="run live in sumo-gui through TraCI (needs a display)")
+    plot = sub.add_parser("plot", help="the paper's figures (PNG) and an animation of a run")
+    plot.add_argument("run_dir", type=Path, metavar="DIR", help="a run directory (overtake run)")
+    _add_animation_arguments(plot)
+    from cosim.compare import add_compare_arguments
+
+    add_compare_arguments(sub.add_parser(
+        "compare", help="planner, ablations and SUMO's driver on every point of a sweep spec"))
+    from cosim.report import add_report_arguments
+
+    add_report_arguments(sub.add_parser(
+        "report", help="regenerate docs/results.md and its figures (takes minutes)"))
     from cosim.sweep import add_sweep_arguments
 
     add_sweep_arguments(sub.add_parser(
@@ -36,12 +62,32 @@ def _parser() -> argparse.ArgumentParser:
 
     add_bench_arguments(sub.add_parser(
         "bench", help="NMPC backends on the same recorded problems; loop cost per stage"))
+    from cosim.campaign import add_campaign_arguments
+
+    add_campaign_arguments(sub.add_parser(
+        "campaign", help="randomized safety campaign: variants over random scenarios"))
     return p
+
+
+def _add_animation_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-animation", dest="animation", action="store_false",
+                   help="only the PNG figures")
+    p.add_argument("--every", type=int, default=None, metavar="N",
+                   help="animation: one frame every N steps (default: at most 150 frames)")
+    p.add_argument("--from", dest="t_start_s", type=float, default=None, metavar="T",
+                   help="animation: start at T seconds")
+    p.add_argument("--to", dest="t_end_s", type=float, default=None, metavar="T",
+                   help="animation: end at T seconds")
+    p.add_argument("--format", dest="fmt", choices=("gif", "mp4"), default="gif",
+                   help="animation file format (mp4 needs ffmpeg)")
 
 
 def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
     seq = " ".join(m["state"] for m in d["maneuvers"])
     timeline = ", ".join(f"{m['state']} {m['t_start']:.1f}s" for m in d["maneuvers"])
+    sumo_driven = d.get("driver") == "sumo"
+    if sumo_driven:
+        seq, timeline = "-", "SUMO drives the ego; passes counted from its lane"
 
     def num(v: Any, fmt: str) -> str:
         return "n/a" if v is None else format(v, fmt)
@@ -58,6 +104,9 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
         f"max intrusion {d['max_intrusion_m']:.2f} m",
         f"inputs      max |a| {d['max_abs_accel_mps2']:.2f} m/s^2, "
         f"max |delta| {d['max_abs_steer_rad']:.3f} rad",
+        f"ride        max |jerk| {num(d.get('max_abs_jerk_mps3'), '.1f')} m/s^3, "
+        f"max |lateral accel| {num(d.get('max_lat_accel_mps2'), '.2f')} m/s^2",
+        "nmpc        none (SUMO's driver)" if sumo_driven else
         f"nmpc        {d['nmpc']['backend']}: {d['nmpc']['solves']} solves, "
         f"{d['nmpc']['failures']} failures, median {num(d['nmpc']['median_ms'], '.2f')} ms, "
         f"p95 {num(d['nmpc']['p95_ms'], '.2f')} ms",
@@ -65,17 +114,54 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
         f"({d['realtime_factor']:.0f}x real time)",
         f"wrote       {out_dir / 'summary.json'}, {out_dir / 'trajectory.csv'}",
     ]
+    faults = d.get("faults") or {}
+    if any(faults.values()):
+        lines.insert(-2, "faults      " + ", ".join(f"{k} {v}" for k, v in faults.items()))
     return "\n".join(lines)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from cosim.runner import run_scenario  # imports libsumo: only when a run is asked for
+    from cosim.sumo_world import has_display
 
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
+    if args.gui and not has_display():
+        raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
+                            "replay it where there is one: sumo-gui -c OUT/replay.sumocfg")
     out_dir = args.out or Path("runs") / scenario.scenario.name
-    summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ScenarioError(f"--out {out_dir}: exists and is not a directory")
+    summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir, record_sets=args.plot,
+                           fcd=args.fcd, gui=args.gui)
     print(_format_summary(summary.to_dict(), out_dir))
+    if args.fcd:
+        print(f"fcd         {out_dir / 'fcd.xml'}; replay: sumo-gui -c "
+              f"{out_dir / 'replay.sumocfg'}")
+    if args.plot:
+        from cosim.plots import plot_run
+
+        paths = plot_run(out_dir, animation=True)
+        print(f"figures     {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    import shutil
+
+    from cosim.animation import AnimationError
+    from cosim.plots import RunDirError, plot_run
+
+    if args.every is not None and args.every < 1:
+        raise ScenarioError(f"--every: must be >= 1, got {args.every}")
+    if args.animation and args.fmt == "mp4" and shutil.which("ffmpeg") is None:
+        raise ScenarioError("--format mp4: needs ffmpeg on PATH; use --format gif")
+    try:
+        paths = plot_run(args.run_dir, animation=args.animation, every=args.every,
+                         t_start_s=args.t_start_s, t_end_s=args.t_end_s, fmt=args.fmt)
+    except (RunDirError, AnimationError) as exc:
+        raise ScenarioError(str(exc)) from None
+    print(f"wrote       {', '.join(str(p) for p in paths)}")
     return 0
 
 
@@ -86,14 +172,28 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return _cmd_run(args)
+        if args.command == "plot":
+            return _cmd_plot(args)
         if args.command == "sweep":
             from cosim.sweep import cmd_sweep
 
             return cmd_sweep(args)
+        if args.command == "compare":
+            from cosim.compare import cmd_compare
+
+            return cmd_compare(args)
+        if args.command == "report":
+            from cosim.report import cmd_report
+
+            return cmd_report(args)
         if args.command == "bench":
             from cosim.bench import cmd_bench
 
             return cmd_bench(args)
+        if args.command == "campaign":
+            from cosim.campaign import cmd_campaign
+
+            return cmd_campaign(args)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

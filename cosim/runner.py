@@ -19,11 +19,13 @@ step, the steering column holds the kinematic-bicycle steering angle that gives 
 yaw rate, and the FSM columns are empty ("-"). The same footprint metrics are computed.
 
 summary.json (``RunSummary.to_dict``) is a contract; undefined values are JSON null.
-``sumo_collisions`` is ``{"ego": n, "total": m}`` (distinct SUMO collisions, a second
-opinion); ``realtime_factor`` = simulated time / wall time of the loop (> 1: faster than
-real time); ``nmpc.backend`` is the backend the planner actually used (the compiled one may
-fall back; null without a planner), ``nmpc.solves`` counts planner steps and
-``nmpc.failures`` those whose ``plan.nmpc`` is None or not ok (injected failures included).
+``collisions_at_fault`` counts the footprint collisions that were the ego's fault
+(``cosim.safety``); ``sumo_collisions`` is ``{"ego": n, "total": m}`` (distinct SUMO
+collisions, a second opinion); ``realtime_factor`` = simulated time / wall time of the loop
+(> 1: faster than real time); ``nmpc.backend`` is the backend the planner actually used
+(the compiled one may fall back; null without a planner), ``nmpc.solves`` counts planner
+steps and ``nmpc.failures`` those whose ``plan.nmpc`` is None or not ok (injected failures
+included).
 
 Counting overtakes. With the planner, from the FSM: ``overtakes_started`` = entries into O,
 ``overtakes_completed`` = O -> L, ``aborts`` = O -> A. ``lane_passes`` counts them from the

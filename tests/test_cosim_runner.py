@@ -25,7 +25,7 @@ SUMMARY_KEYS = {
     "maneuvers", "min_distance_m", "min_ttc_oncoming_s", "time_in_opposite_lane_s",
     "max_intrusion_m", "intrusion_integral_m_s", "max_abs_accel_mps2", "max_abs_steer_rad",
     "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
-    "faults",
+    "faults", "collisions_at_fault",
 }
 
 
