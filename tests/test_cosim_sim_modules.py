@@ -78,3 +78,11 @@ def test_fcd_output_and_its_replay_in_sumo(tmp_path: Path) -> None:
 
     assert [xy(a) for a in again[5:118]] == [xy(a) for a in original[5:118]]
     assert any(float(xy(a)[1]) > 0.0 for a in again)
+
+
+def test_gui_command_uses_sumo_gui_through_traci() -> None:
+    world = SumoWorld(_scenario(), VehicleParams(), gui=True)
+    cmd = world.sumo_command()
+    assert Path(cmd[0]).name.startswith("sumo-gui")
+    assert {"--start", "--quit-on-end", "--delay"} <= set(cmd)
+    assert world._sim.__name__ == "traci"  # sumo-gui is another process: TraCI drives it
