@@ -106,3 +106,10 @@ def slow_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None =
     if scenario.oncoming.flow_veh_per_hour == 100 and seed == 0:
         time.sleep(60.0)
     return fake_summary(scenario, seed)
+
+
+def slow_fake_run(scenario: Scenario, seed: int | None = None,
+                  out_dir: Path | None = None) -> dict:
+    """fake_run that takes a while, so a test can kill the sweep while runs are in flight."""
+    time.sleep(0.4)
+    return fake_run(scenario, seed, out_dir)
