@@ -7,7 +7,7 @@ shared/reference/FACTS.md section 1; "paper" = Palatti et al., Section III/IV.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 
 @dataclass(frozen=True)
@@ -198,7 +198,3 @@ def _non_negative(obj: object, *names: str) -> None:
     for name in names:
         if not getattr(obj, name) >= 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(obj, name)!r}")
-
-
-def field_names(cls: type) -> list[str]:
-    return [f.name for f in fields(cls)]

@@ -84,23 +84,6 @@ def risk(s_m: np.ndarray, d_m: np.ndarray, road: Road, shapes: list[ObstacleShap
     return np.minimum(u, p.risk_max)
 
 
-def grid_in(region: shapely.Geometry, resolution_m: float, d_offset_m: float = 0.0
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Lattice points inside a region: s on multiples of the resolution, d on multiples
-    shifted by ``d_offset_m`` (so that the lane centre is a grid line)."""
-    if region.is_empty:
-        return np.empty(0), np.empty(0)
-    s0, d0, s1, d1 = region.bounds
-    ss = np.arange(np.ceil(s0 / resolution_m), np.floor(s1 / resolution_m) + 1) * resolution_m
-    dd = np.arange(np.ceil((d0 - d_offset_m) / resolution_m),
-                   np.floor((d1 - d_offset_m) / resolution_m) + 1) * resolution_m + d_offset_m
-    gs, gd = np.meshgrid(ss, dd, indexing="xy")
-    gs, gd = gs.ravel(), gd.ravel()
-    shapely.prepare(region)
-    keep = shapely.contains_xy(region, gs, gd)
-    return gs[keep], gd[keep]
-
-
 @dataclass(frozen=True)
 class SafeSetQuery:
     """S restricted to an area (R, the sensing disc and any lane band): evaluated on demand.
