@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from overtake.geometry import rectangle as footprint_corners
 from overtake.snapshot import Road
 
 logger = logging.getLogger(__name__)
@@ -176,10 +177,8 @@ def new_figure(width_in: float, height_in: float, layout: str | None = "constrai
 def rectangle(x_m: float, y_m: float, psi_rad: float, length_m: float, width_m: float
               ) -> np.ndarray:
     """(5, 2) closed outline of a footprint."""
-    c, s = math.cos(psi_rad), math.sin(psi_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    local = np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
-    return local @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
+    corners = footprint_corners(x_m, y_m, psi_rad, length_m, width_m)
+    return np.vstack([corners, corners[:1]])
 
 
 def lane_lines(ax: Any, road: Road, s_lo_m: float, s_hi_m: float, d_offset_m: float = 0.0,

@@ -29,7 +29,6 @@ Definitions:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -37,28 +36,8 @@ import numpy as np
 import shapely
 
 from cosim.world import EGO_ID, SumoCollision
+from overtake.geometry import rectangle as footprint_corners
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road
-
-
-def footprint_corners(
-    x_m: float, y_m: float, psi_rad: float, length_m: float, width_m: float
-) -> np.ndarray:
-    """(4, 2) corners of the rotated rectangle, counter-clockwise from rear right."""
-    c, s = math.cos(psi_rad), math.sin(psi_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    local = np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]])
-    rot = np.array([[c, -s], [s, c]])
-    return local @ rot.T + np.array([x_m, y_m])
-
-
-def footprint(
-    x_m: float, y_m: float, psi_rad: float, length_m: float, width_m: float
-) -> shapely.Polygon:
-    return shapely.Polygon(footprint_corners(x_m, y_m, psi_rad, length_m, width_m))
-
-
-def vehicle_footprint(v: PerceivedVehicle) -> shapely.Polygon:
-    return footprint(v.x_m, v.y_m, v.psi_rad, v.length_m, v.width_m)
 
 
 @dataclass(frozen=True)

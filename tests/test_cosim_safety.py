@@ -6,8 +6,10 @@ import math
 
 import pytest
 
-from cosim.safety import SafetyMonitor, footprint, footprint_corners
+from cosim.safety import SafetyMonitor
 from cosim.world import SumoCollision
+from overtake.geometry import footprint
+from overtake.geometry import rectangle as footprint_corners
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road
 
 ROAD = Road(origin_x_m=0.0, origin_y_m=0.0, heading_rad=0.0)
