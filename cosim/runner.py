@@ -328,7 +328,7 @@ def run_scenario(
                 world.step()
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
-                stages = {"perception": t_perceived - t_begin,
+                stages = {"snapshot": t_perceived - t_begin,  # visibility filter, faults
                           "sumo_step": t_stepped - t_planned}
 
             next_safety = monitor.update(

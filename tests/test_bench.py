@@ -22,7 +22,8 @@ def test_bench_replays_the_same_problems_through_each_backend_and_writes_json(tm
         assert fig["failures"] == 0
         assert fig["median_ms"] <= fig["p95_ms"] <= fig["p99_ms"] <= fig["max_ms"]
     assert data["speedup_vs_ipopt"]["ipopt"] == pytest.approx(1.0)
-    for stage in ("perception", "reachable", "safe_set_interim", "fsm", "nmpc", "sumo_step"):
+    for stage in ("snapshot", "perception", "reachable", "safe_set_interim", "fsm", "nmpc",
+                  "sumo_step"):
         assert data["stages_ms"][stage]["median"] >= 0.0
     assert "fatrop_c" in capsys.readouterr().out
 

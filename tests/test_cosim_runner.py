@@ -116,7 +116,7 @@ def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
     assert data["nmpc"]["solves"] == 60 and data["nmpc"]["failures"] == 50
     assert data["nmpc"]["max_ms"] == pytest.approx(1.0 + 5.9)
     stages = data["step_ms"]["stages"]
-    assert {"fsm", "nmpc", "perception", "sumo_step", "safety"} <= set(stages)
+    assert {"fsm", "nmpc", "snapshot", "sumo_step", "safety"} <= set(stages)
     assert all(set(v) == {"median", "p95"} for v in stages.values())
     assert data["step_ms"]["median"] > 0 and data["realtime_factor"] > 1
 
