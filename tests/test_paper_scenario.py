@@ -1,7 +1,5 @@
 """The paper scenario end to end in SUMO, with the real planner (about 3 s)."""
 
-import math
-
 import pytest
 
 from cosim.runner import run_scenario
@@ -49,4 +47,4 @@ def test_without_abort_the_ego_never_aborts_in_the_paper_scenario():
     summary = run_scenario(scenario).to_dict()
     assert summary["aborts"] == 0
     assert "A" not in [m["state"] for m in summary["maneuvers"]]
-    assert math.isfinite(summary["sim_time_s"])
+    assert summary["overtakes_started"] >= 1  # it did attempt the pass the abort would stop

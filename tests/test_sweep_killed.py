@@ -1,6 +1,5 @@
 """Killing the sweep process itself (SIGKILL, no clean-up) loses no finished run."""
 
-import json
 import os
 import signal
 import subprocess
@@ -37,7 +36,8 @@ def test_resume_after_the_sweep_process_is_killed_loses_no_finished_run(tmp_path
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    finished = {rid for rid, r in read_journal(journal).items() if r["status"] == "ok"}
+    before = {rid: r for rid, r in read_journal(journal).items() if r["status"] == "ok"}
+    finished = set(before)
     assert 4 <= len(finished) < 16  # killed mid-sweep, after some runs finished
 
     result = run_sweep(spec, out, workers=2, resume=True, progress=False,
@@ -46,4 +46,5 @@ def test_resume_after_the_sweep_process_is_killed_loses_no_finished_run(tmp_path
     assert result.n_executed == 16 - len(finished) and result.n_errors == 0
     records = read_journal(journal)
     assert finished <= set(records) and len(records) == 16
-    assert all(json.dumps(records[r]["summary"]) for r in finished)
+    # the runs finished before the kill are kept as they were, not re-run
+    assert all(records[r]["summary"] == before[r]["summary"] for r in finished)
