@@ -312,7 +312,8 @@ def run_scenario(
                 ego = _ego(state)
                 visible = faults.perceive(perceive(ws, (ego.x_m, ego.y_m),
                                                    scenario.perception.range_m))
-                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road, vehicles=visible)
+                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road, vehicles=visible,
+                                    visibility_m=scenario.perception.range_m)
                 t_perceived = time.perf_counter()
 
                 if faults.discard_solve():

@@ -16,6 +16,7 @@ from overtake.snapshot import Direction, Road
 
 _PASS_ACCEL_MPS2 = 2.0  # [m/s^2] relative acceleration assumed when predicting a pass
 _LANE_TOLERANCE_M = 0.1  # [m] footprint may touch the centre line by this and count as in lane
+_PREDICTION_STEP_S = 0.1  # [s] time step of the sigma_2 pass prediction
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,7 @@ class Scene:
     lead_shape: ObstacleShape | None
     request_overtake: bool = False
     request_abort: bool = False
+    visibility_m: float = math.inf  # [m] perception limit (Snapshot.visibility_m)
 
 
 @dataclass(frozen=True)
@@ -71,10 +73,12 @@ def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
 
 def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road: Road,
                 vehicles: tuple[RoadVehicle, ...], veh_p: VehicleParams, risk_p: RiskMapParams,
-                request_overtake: bool = False, request_abort: bool = False) -> Scene:
+                request_overtake: bool = False, request_abort: bool = False,
+                visibility_m: float = math.inf) -> Scene:
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
-    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort)
+    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
+                 visibility_m)
 
 
 def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
@@ -108,6 +112,31 @@ def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
                      pass_speed_mps(lead, b) - lead.vs_mps)
     return t + b.merge_time_s
+
+
+def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: VehicleParams,
+                    b: BehaviourParams) -> float:
+    """Predicted time for A to bring the ego back into its lane behind the lead: brake at
+    ``fallback_decel_mps2`` towards v_LV - fallback_speed_drop until the ego's front is
+    ``fallback_gap_m`` behind the lead's rear, then ``return_time_s`` to move back across.
+    Constant lead speed; inf if the ego cannot drop behind (a stopped lead beside it)."""
+    to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
+    if to_lose <= 0.0:
+        return b.return_time_s
+    # losing ground on the lead = gaining it in the mirrored relative frame
+    t = time_to_gain(to_lose, lead.vs_mps - ego_v_mps, min(b.fallback_speed_drop_mps, lead.vs_mps),
+                     b.fallback_decel_mps2)
+    return t + b.return_time_s
+
+
+def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
+                      b: BehaviourParams) -> float:
+    """Time for an unseen oncoming vehicle, centre just beyond the visibility limit, driving
+    at ``unseen_oncoming_speed_mps``, to meet the ego's front."""
+    if math.isinf(scene.visibility_m):
+        return math.inf
+    gap = scene.visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
+    return max(gap, 0.0) / (ego_v_mps + b.unseen_oncoming_speed_mps)
 
 
 def oncoming_not_passed(scene: Scene, veh_p: VehicleParams) -> list[RoadVehicle]:
@@ -199,14 +228,55 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
                 and in_ego_lane(v, scene.road) and lead.s_m < v.s_m < merge_end):
             return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
-    return all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p))
+    if not all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p)):
+        return False
+    return _abortable_throughout(scene, veh_p, b)
+
+
+def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    """Along the predicted pass, the ego can always either finish it or fall back before an
+    oncoming vehicle unseen now (just beyond the visibility limit) could reach it. Without
+    this, a short sight distance lets the ego get beside a long lead where neither is possible
+    once a car appears (safety campaign sample 211: a 11.5 m truck, 93 m visibility)."""
+    if math.isinf(scene.visibility_m):
+        return True
+    lead, shape, ego = scene.lead, scene.lead_shape, scene.ego
+    assert lead is not None and shape is not None
+    dv_max = pass_speed_mps(lead, b) - lead.vs_mps
+    front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
+    r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
+    dt = _PREDICTION_STEP_S
+    while r < front_rel:
+        ego_v = lead.vs_mps + u
+        t_c = time_to_gain(front_rel - r, u, dv_max) + b.merge_time_s
+        t_f = fallback_time_s(lead.s_m + r, ego_v, lead, veh_p, b)
+        if min(t_c, t_f) + b.unseen_margin_s > phantom_arrival_s(scene, ego_v, veh_p, b):
+            return False
+        u_next = min(u + _PASS_ACCEL_MPS2 * dt, max(dv_max, u))
+        if u_next <= 0.0 and u <= 0.0:
+            return False  # no progress: the pass would never finish
+        r += 0.5 * (u + u_next) * dt
+        u = u_next
+    return True
 
 
 def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
-    t_meet = meeting_time_s(scene, veh_p)
-    if math.isinf(t_meet):
+    """sigma_4: an oncoming vehicle (seen, or unseen beyond the visibility limit) meets the
+    ego before the pass completes, and falling back is the quicker way out of the opposite
+    lane. When finishing is quicker, aborting would only keep the ego there longer."""
+    ego = scene.ego
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_seen = meeting_time_s(scene, veh_p)
+    seen_conflict = t_seen < t_c + b.abort_margin_s
+    # Unseen: abort only at the point of no return, i.e. when the fall back would take too
+    # long one step from now; before that, falling back is still possible and the pass goes on.
+    t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
+    t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b)  # type: ignore[arg-type]
+    unseen_conflict = (t_c + b.unseen_margin_s > t_unseen
+                       and t_f + _PREDICTION_STEP_S + b.unseen_margin_s > t_unseen)
+    if not (seen_conflict or unseen_conflict):
         return False
-    return t_meet < remaining_pass_time_s(scene, veh_p, b) + b.abort_margin_s
+    return t_f <= t_c
 
 
 def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0

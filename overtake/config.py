@@ -94,6 +94,17 @@ class BehaviourParams:
     overtake_margin_s: float = 2.0  # [s] sigma_2 margin on the predicted pass time (assumed)
     abort_margin_s: float = 1.0  # [s] sigma_4 margin on the remaining pass time (assumed)
     merge_time_s: float = 2.0  # [s] allowance to merge back after sigma_3 (assumed)
+    # Abort feasibility, sigma_2 and sigma_4 (not in the paper, which does not say when an abort
+    # is still possible): the fall back brakes at this, stops this far behind the lead's rear,
+    # then needs return_time_s to move back across the centre line (all assumed).
+    fallback_decel_mps2: float = 6.0  # [m/s^2] 60 % of the NMPC's braking bound
+    fallback_speed_drop_mps: float = 5.0  # [m/s] the fall back slows to v_LV - this, at most
+    fallback_gap_m: float = 2.0  # [m] ego front to lead rear when the fall back is done
+    return_time_s: float = 1.5  # [s] lateral move back into the own lane
+    unseen_margin_s: float = 0.5  # [s] margin on the unseen vehicle's (worst-case) arrival
+    # An unseen oncoming vehicle may be just beyond the visibility limit (Snapshot.visibility_m)
+    unseen_oncoming_speed_mps: float = 25.0  # [m/s] the shipped road's speed limit (assumed)
+    unseen_oncoming_length_m: float = 4.5  # [m] passenger car (assumed)
     max_pass_speed_mps: float = 25.0  # [m/s] sigma_2 never plans a pass faster than this
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
     follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
@@ -109,6 +120,8 @@ class BehaviourParams:
             "follow_trigger_gap_m",
             "overtake_speed_gain_mps",
             "max_pass_speed_mps",
+            "fallback_decel_mps2",
+            "unseen_oncoming_speed_mps",
         )
         _non_negative(
             self,
@@ -122,6 +135,11 @@ class BehaviourParams:
             "overtake_margin_s",
             "abort_margin_s",
             "merge_clear_gap_m",
+            "fallback_gap_m",
+            "fallback_speed_drop_mps",
+            "return_time_s",
+            "unseen_margin_s",
+            "unseen_oncoming_length_m",
         )
 
 

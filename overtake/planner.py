@@ -69,7 +69,8 @@ class Planner:
         # -- behaviour: events, FSM, reference ----------------------------------------
         t = time.perf_counter()
         scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
-                                      cfg.risk, snap.request_overtake, snap.request_abort)
+                                      cfg.risk, snap.request_overtake, snap.request_abort,
+                                      snap.visibility_m)
         holding = behaviour.events(scene, veh, b)
         new_state = fsm.transition(self.state, holding)
         if new_state is not self.state:

@@ -103,3 +103,6 @@ class Snapshot:
     vehicles: tuple[PerceivedVehicle, ...]  # what the ego perceives this step
     request_overtake: bool = False  # manual sigma_2
     request_abort: bool = False  # manual sigma_4
+    # [m] centre distance beyond which vehicles are not perceived (crest, bend). sigma_2 and
+    # sigma_4 assume an unseen oncoming vehicle may be just beyond it; inf: no such limit.
+    visibility_m: float = math.inf
