@@ -29,8 +29,9 @@ Definitions:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
@@ -78,6 +79,22 @@ class SafetySummary:
     max_abs_steer_rad: float
 
 
+_BOUND_SLACK_M = 1e-6  # [m] widens the disc bounds far beyond the rounding of the corners
+
+
+@dataclass
+class _Candidate:
+    """One vehicle of a step, before any exact footprint check."""
+
+    vehicle: PerceivedVehicle
+    ahead: bool  # its centre at a larger road station than the ego's
+    lower: float  # [m] lower bound of the footprint distance (bounding discs)
+    figure: Direction | None  # the gap it may be the nearest for besides gap_nearest
+    ttc_candidate: bool  # oncoming, ahead, closing, and maybe within the lateral margin
+    bound: float = math.inf  # [m] smallest upper bound among the figures it belongs to
+    corners: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
+
+
 class SafetyMonitor:
     """Call ``update`` once per step with the state after that step."""
 
@@ -94,6 +111,9 @@ class SafetyMonitor:
         self.ego_width_m = ego_width_m
         self.step_s = step_s
         self.ttc_lateral_margin_m = ttc_lateral_margin_m
+        self._cos_h, self._sin_h = math.cos(road.heading_rad), math.sin(road.heading_rad)
+        self._ego_outer_m = 0.5 * math.hypot(ego_length_m, ego_width_m)
+        self._ego_inner_m = 0.5 * min(ego_length_m, ego_width_m)
         self._open: dict[str, tuple[float, bool]] = {}  # vehicle id -> (start, at fault)
         self._last_t_s = 0.0
         self._contacts: list[Contact] = []
@@ -122,12 +142,13 @@ class SafetyMonitor:
         road = self.road
         corners = footprint_corners(ego.x_m, ego.y_m, ego.psi_rad, self.ego_length_m,
                                     self.ego_width_m)
-        ego_fp = shapely.Polygon(corners)
         ego_s, ego_d = road.to_road(corners[:, 0], corners[:, 1])
-        ego_s_c, _ = road.to_road(ego.x_m, ego.y_m)
-        ego_s_c = float(ego_s_c)
+        cos_h, sin_h = self._cos_h, self._sin_h
+        # the same operations as Road.to_road, on Python floats (bit-identical, no numpy calls)
+        ego_s_c = cos_h * (ego.x_m - road.origin_x_m) + sin_h * (ego.y_m - road.origin_y_m)
+        ego_d_max, ego_d_min = float(np.max(ego_d)), float(np.min(ego_d))
 
-        intrusion = max(0.0, float(np.max(ego_d)))
+        intrusion = max(0.0, ego_d_max)
         if count_time:
             if intrusion > 0.0:
                 self._opposite_s += self.step_s
@@ -136,29 +157,39 @@ class SafetyMonitor:
         self._max_accel = max(self._max_accel, abs(accel_mps2))
         self._max_steer = max(self._max_steer, abs(steer_rad))
 
+        # Exact footprint distances (shapely) only for the vehicles that can be the nearest of
+        # a figure or touch the ego: bounding and inscribed discs bound each distance from
+        # below and above, and a vehicle whose lower bound exceeds the smallest upper bound
+        # of its figure cannot change that figure's minimum. The exact values are unchanged.
+        scan = self._scan(ego, ego_s_c, ego_d_min, ego_d_max, vehicles)
         gap_nearest = gap_lead = gap_onc = ttc = None
         touching: dict[str, bool] = {}  # vehicle id -> the ego's fault if it starts now
-        for v in vehicles:
-            v_corners = footprint_corners(v.x_m, v.y_m, v.psi_rad, v.length_m, v.width_m)
-            dist = float(ego_fp.distance(shapely.Polygon(v_corners)))
-            gap_nearest = dist if gap_nearest is None else min(gap_nearest, dist)
-            v_s_c, _ = road.to_road(v.x_m, v.y_m)
-            ahead = float(v_s_c) > ego_s_c
-            if dist <= 0.0:
-                touching[v.vehicle_id] = intrusion > 0.0 or (
-                    v.direction is Direction.SAME and ahead)
-            if not ahead:
+        exact = [c for c in scan if c.lower <= c.bound]
+        if exact:
+            dists = shapely.distance(shapely.Polygon(corners),
+                                     shapely.polygons(np.stack([c.corners for c in exact])))
+            for c, dist in zip(exact, dists.tolist()):
+                v = c.vehicle
+                gap_nearest = dist if gap_nearest is None else min(gap_nearest, dist)
+                if dist <= 0.0:
+                    touching[v.vehicle_id] = intrusion > 0.0 or (
+                        v.direction is Direction.SAME and c.ahead)
+                if not c.ahead:
+                    continue
+                if v.direction is Direction.SAME:
+                    gap_lead = dist if gap_lead is None else min(gap_lead, dist)
+                else:
+                    gap_onc = dist if gap_onc is None else min(gap_onc, dist)
+        ego_s_max = float(np.max(ego_s))
+        for c in scan:
+            if not c.ttc_candidate:
                 continue
-            if v.direction is Direction.SAME:
-                gap_lead = dist if gap_lead is None else min(gap_lead, dist)
-                continue
-            gap_onc = dist if gap_onc is None else min(gap_onc, dist)
-            v_s, v_d = road.to_road(v_corners[:, 0], v_corners[:, 1])
-            lateral_gap = max(float(np.min(v_d)) - float(np.max(ego_d)),
-                              float(np.min(ego_d)) - float(np.max(v_d)))
+            v = c.vehicle
+            v_s, v_d = road.to_road(c.corners[:, 0], c.corners[:, 1])
+            lateral_gap = max(float(np.min(v_d)) - ego_d_max, ego_d_min - float(np.max(v_d)))
             closing = ego.v_mps + v.v_mps
-            if lateral_gap <= self.ttc_lateral_margin_m and closing > 0.0:
-                long_gap = max(0.0, float(np.min(v_s)) - float(np.max(ego_s)))
+            if lateral_gap <= self.ttc_lateral_margin_m:
+                long_gap = max(0.0, float(np.min(v_s)) - ego_s_max)
                 t = long_gap / closing
                 ttc = t if ttc is None else min(ttc, t)
 
@@ -192,6 +223,40 @@ class SafetyMonitor:
             intrusion_m=intrusion,
             in_contact=tuple(sorted(now_touching)),
         )
+
+    def _scan(self, ego: EgoState, ego_s_c: float, ego_d_min: float, ego_d_max: float,
+              vehicles: Iterable[PerceivedVehicle]) -> list[_Candidate]:
+        """Per vehicle: whether it is ahead, distance bounds, and whether it needs exact
+        footprint checks (``lower <= bound``, set per figure) or a TTC (``ttc_candidate``)."""
+        road = self.road
+        cos_h, sin_h = self._cos_h, self._sin_h
+        margin = self.ttc_lateral_margin_m
+        scan: list[_Candidate] = []
+        best = {None: math.inf, Direction.SAME: math.inf, Direction.ONCOMING: math.inf}
+        for v in vehicles:
+            centre = math.hypot(v.x_m - ego.x_m, v.y_m - ego.y_m)
+            outer = 0.5 * math.hypot(v.length_m, v.width_m)
+            lower = centre - self._ego_outer_m - outer - _BOUND_SLACK_M
+            upper = max(0.0, centre - self._ego_inner_m - 0.5 * min(v.length_m, v.width_m)) \
+                + _BOUND_SLACK_M
+            dx, dy = v.x_m - road.origin_x_m, v.y_m - road.origin_y_m
+            ahead = cos_h * dx + sin_h * dy > ego_s_c  # Road.to_road's station, exactly
+            figure = v.direction if ahead else None
+            best[None] = min(best[None], upper)
+            if figure is not None:
+                best[figure] = min(best[figure], upper)
+            ttc = False
+            if ahead and v.direction is Direction.ONCOMING and ego.v_mps + v.v_mps > 0.0:
+                d_c = -sin_h * dx + cos_h * dy
+                lateral_lower = max(d_c - outer - ego_d_max, ego_d_min - d_c - outer)
+                ttc = lateral_lower - _BOUND_SLACK_M <= margin
+            scan.append(_Candidate(v, ahead, lower, figure, ttc))
+        for c in scan:
+            c.bound = max(best[None], best[c.figure]) if c.figure is not None else best[None]
+            if c.lower <= c.bound or c.ttc_candidate:
+                v = c.vehicle
+                c.corners = footprint_corners(v.x_m, v.y_m, v.psi_rad, v.length_m, v.width_m)
+        return scan
 
     def summary(self) -> SafetySummary:
         """The figures so far; contacts still open are closed at the last step."""
