@@ -237,26 +237,33 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     """Along the predicted pass, the ego can always either finish it or fall back before an
     oncoming vehicle unseen now (just beyond the visibility limit) could reach it. Without
     this, a short sight distance lets the ego get beside a long lead where neither is possible
-    once a car appears (safety campaign sample 211: a 11.5 m truck, 93 m visibility)."""
+    once a car appears (safety campaign sample 211: a 11.5 m truck, 93 m visibility).
+
+    The pass is predicted twice, with the slowest and the fastest relative acceleration the
+    ego may use (a slow pass lingers beside the lead, a fast one is far ahead when it has to
+    brake), against the arrival at the pass speed (the soonest). ``unseen_margin_s`` here is
+    the hysteresis over sigma_4's point of no return, which uses none."""
     if math.isinf(scene.visibility_m):
         return True
     lead, shape, ego = scene.lead, scene.lead_shape, scene.ego
     assert lead is not None and shape is not None
-    dv_max = pass_speed_mps(lead, b) - lead.vs_mps
+    v_pass = pass_speed_mps(lead, b)
+    dv_max = v_pass - lead.vs_mps
+    if dv_max <= 0.0:
+        return False
     front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
-    r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
+    t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
     dt = _PREDICTION_STEP_S
-    while r < front_rel:
-        ego_v = lead.vs_mps + u
-        t_c = time_to_gain(front_rel - r, u, dv_max) + b.merge_time_s
-        t_f = fallback_time_s(lead.s_m + r, ego_v, lead, veh_p, b)
-        if min(t_c, t_f) + b.unseen_margin_s > phantom_arrival_s(scene, ego_v, veh_p, b):
-            return False
-        u_next = min(u + _PASS_ACCEL_MPS2 * dt, max(dv_max, u))
-        if u_next <= 0.0 and u <= 0.0:
-            return False  # no progress: the pass would never finish
-        r += 0.5 * (u + u_next) * dt
-        u = u_next
+    for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
+        r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
+        while r < front_rel:
+            t_c = time_to_gain(front_rel - r, u, dv_max) + b.merge_time_s
+            if t_c > t_unseen and fallback_time_s(
+                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b) > t_unseen:
+                return False
+            u_next = min(u + accel * dt, max(dv_max, u))
+            r += 0.5 * (u + u_next) * dt
+            u = u_next
     return True
 
 
@@ -270,10 +277,10 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     seen_conflict = t_seen < t_c + b.abort_margin_s
     # Unseen: abort only at the point of no return, i.e. when the fall back would take too
     # long one step from now; before that, falling back is still possible and the pass goes on.
+    # No margin: the unseen car is already the worst case, and sigma_2 kept one.
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b)  # type: ignore[arg-type]
-    unseen_conflict = (t_c + b.unseen_margin_s > t_unseen
-                       and t_f + _PREDICTION_STEP_S + b.unseen_margin_s > t_unseen)
+    unseen_conflict = t_c > t_unseen and t_f + _PREDICTION_STEP_S > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c

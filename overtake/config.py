@@ -102,6 +102,10 @@ class BehaviourParams:
     fallback_gap_m: float = 2.0  # [m] ego front to lead rear when the fall back is done
     return_time_s: float = 1.5  # [s] lateral move back into the own lane
     unseen_margin_s: float = 0.5  # [s] margin on the unseen vehicle's (worst-case) arrival
+    # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.4-2.4
+    # m/s^2 the NMPC reaches in O (measured), so that a pass judged abortable does not meet
+    # sigma_4's point of no return when nothing comes into view
+    abortable_check_accel_mps2: float = 1.0
     # An unseen oncoming vehicle may be just beyond the visibility limit (Snapshot.visibility_m)
     unseen_oncoming_speed_mps: float = 25.0  # [m/s] the shipped road's speed limit (assumed)
     unseen_oncoming_length_m: float = 4.5  # [m] passenger car (assumed)
@@ -122,6 +126,7 @@ class BehaviourParams:
             "max_pass_speed_mps",
             "fallback_decel_mps2",
             "unseen_oncoming_speed_mps",
+            "abortable_check_accel_mps2",
         )
         _non_negative(
             self,
