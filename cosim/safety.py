@@ -142,11 +142,11 @@ class SafetyMonitor:
         road = self.road
         corners = footprint_corners(ego.x_m, ego.y_m, ego.psi_rad, self.ego_length_m,
                                     self.ego_width_m)
-        ego_s, ego_d = road.to_road(corners[:, 0], corners[:, 1])
+        ego_s, ego_d = (a.tolist() for a in road.to_road(corners[:, 0], corners[:, 1]))
         cos_h, sin_h = self._cos_h, self._sin_h
         # the same operations as Road.to_road, on Python floats (bit-identical, no numpy calls)
         ego_s_c = cos_h * (ego.x_m - road.origin_x_m) + sin_h * (ego.y_m - road.origin_y_m)
-        ego_d_max, ego_d_min = float(np.max(ego_d)), float(np.min(ego_d))
+        ego_d_max, ego_d_min = max(ego_d), min(ego_d)  # lists: cheaper than np.max here
 
         intrusion = max(0.0, ego_d_max)
         if count_time:
@@ -166,8 +166,9 @@ class SafetyMonitor:
         touching: dict[str, bool] = {}  # vehicle id -> the ego's fault if it starts now
         exact = [c for c in scan if c.lower <= c.bound]
         if exact:
-            dists = shapely.distance(shapely.Polygon(corners),
-                                     shapely.polygons(np.stack([c.corners for c in exact])))
+            # one construction call for all footprints; the same rings as shapely.Polygon
+            polygons = shapely.polygons(np.stack([corners, *(c.corners for c in exact)]))
+            dists = shapely.distance(polygons[0], polygons[1:])
             for c, dist in zip(exact, dists.tolist()):
                 v = c.vehicle
                 gap_nearest = dist if gap_nearest is None else min(gap_nearest, dist)
@@ -180,16 +181,16 @@ class SafetyMonitor:
                     gap_lead = dist if gap_lead is None else min(gap_lead, dist)
                 else:
                     gap_onc = dist if gap_onc is None else min(gap_onc, dist)
-        ego_s_max = float(np.max(ego_s))
+        ego_s_max = max(ego_s)
         for c in scan:
             if not c.ttc_candidate:
                 continue
             v = c.vehicle
-            v_s, v_d = road.to_road(c.corners[:, 0], c.corners[:, 1])
-            lateral_gap = max(float(np.min(v_d)) - ego_d_max, ego_d_min - float(np.max(v_d)))
+            v_s, v_d = (a.tolist() for a in road.to_road(c.corners[:, 0], c.corners[:, 1]))
+            lateral_gap = max(min(v_d) - ego_d_max, ego_d_min - max(v_d))
             closing = ego.v_mps + v.v_mps
             if lateral_gap <= self.ttc_lateral_margin_m:
-                long_gap = max(0.0, float(np.min(v_s)) - ego_s_max)
+                long_gap = max(0.0, min(v_s) - ego_s_max)
                 t = long_gap / closing
                 ttc = t if ttc is None else min(ttc, t)
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import shapely
@@ -57,7 +57,12 @@ def obstacle_clearance_m(p: RiskMapParams) -> float:
 
 
 def road_risk(d_m: np.ndarray, road: Road, ego: VehicleParams, p: RiskMapParams) -> np.ndarray:
-    half_w = 0.5 * ego.width_m
+    return _road_risk(d_m, road, ego.width_m, p)
+
+
+def _road_risk(d_m: np.ndarray, road: Road, ego_width_m: float, p: RiskMapParams
+               ) -> np.ndarray:
+    half_w = 0.5 * ego_width_m
     risk = np.zeros_like(d_m, dtype=float)
     for clearance in (road.left_edge_d - (d_m + half_w), (d_m - half_w) - road.right_edge_d):
         # clamping away from 0 (and from overflow) avoids np.errstate, which is slow
@@ -136,43 +141,118 @@ class SafeSetQuery:
         return SafeSet(gs[keep], gd[keep], int(gs.size))
 
     def nearest(self, target_s_m: float, target_d_m: float) -> tuple[float, float] | None:
+        """Eq. (13): the safe lattice point of the area nearest the target (ties: the first in
+        lattice order), or None. Exactly the brute-force argmin over ``full()``.
+
+        Lattice points are taken in rings of growing squared distance to the target (the
+        nearest few first), and each ring is evaluated only if no earlier one held a safe
+        point; within a ring the first minimum in lattice order wins, as over the full grid.
+        Each point's risk is computed with the same operations as ``risk()`` (the road term
+        per lattice row, from a cached table), so the result is the brute-force one.
+        """
         if self.area.is_empty:
             return None
-        res = self.params.grid_resolution_m
-        if self.area.area / (res * res) <= _FULL_EVALUATION_POINTS:
-            # small area (a lane band): one pass over everything beats several shells
-            full = self.full
-            if full.empty:
-                return None
-            i = int(np.argmin((full.s_m - target_s_m) ** 2 + (full.d_m - target_d_m) ** 2))
-            return float(full.s_m[i]), float(full.d_m[i])
-        target = shapely.Point(target_s_m, target_d_m)
-        shapely.prepare(self.area)
+        p = self.params
+        res, off, thr = p.grid_resolution_m, self.road.ego_lane_center_d, p.risk_threshold
         a0, b0, a1, b1 = self.area.bounds
-        farthest = max(math.hypot(x - target_s_m, y - target_d_m)
-                       for x in (a0, a1) for y in (b0, b1))
-        inner = -1.0
-        lower = self.area.distance(target)  # no point of the area is nearer than this
-        excess = _FIRST_SHELL_M
-        radius = lower + excess
-        while inner < farthest:
-            box = (max(a0, target_s_m - radius), max(b0, target_d_m - radius),
-                   min(a1, target_s_m + radius), min(b1, target_d_m + radius))
-            gs, gd = self._lattice(box)
-            dist2 = (gs - target_s_m) ** 2 + (gd - target_d_m) ** 2
-            shell = (dist2 <= radius * radius) & (dist2 > inner * inner if inner > 0 else True)
-            gs, gd, dist2 = gs[shell], gd[shell], dist2[shell]
+        # integer lattice indices: the same values as _lattice's np.ceil / np.floor / arange
+        i0, i1 = math.ceil(a0 / res), math.floor(a1 / res)
+        j0, j1 = math.ceil((b0 - off) / res), math.floor((b1 - off) / res)
+        if i1 < i0 or j1 < j0:
+            return None
+        ss = np.arange(i0, i1 + 1, dtype=float) * res
+        dd = np.arange(j0, j1 + 1, dtype=float) * res + off
+        road_u = _road_risk_rows(self.road, self.ego.width_m, p, j0, j1 - j0 + 1)
+        # the obstacles only add risk, so rows whose road risk alone exceeds U_thr are unsafe
+        open_rows = np.flatnonzero(road_u <= thr)
+        if open_rows.size == 0:
+            return None
+        dd, road_u = dd[open_rows], road_u[open_rows]
+        dist2 = ((dd - target_d_m) ** 2)[:, None] + ((ss - target_s_m) ** 2)[None, :]
+        dist2 = dist2.ravel()
+        n = dist2.size
+        ranks = [k for k in _RING_POINTS if k < n]
+        limits = np.partition(dist2, ranks)[ranks].tolist() if ranks else []
+        shapely.prepare(self.area)
+        edges = [_ConvexEdges(sh.vertices) for sh in self._near]
+        below = -math.inf
+        for limit in [*limits, math.inf]:
+            ring = np.flatnonzero((dist2 > below) & (dist2 <= limit)) if math.isfinite(
+                below) or math.isfinite(limit) else np.arange(n)
+            below = limit
+            if ring.size == 0:
+                continue
+            row, col = np.divmod(ring, ss.size)
+            gs, gd = ss[col], dd[row]
             inside = shapely.contains_xy(self.area, gs, gd)
-            gs, gd, dist2 = gs[inside], gd[inside], dist2[inside]
-            if gs.size:
-                safe = self._risk(gs, gd) <= self.params.risk_threshold
-                if safe.any():
-                    i = int(np.argmin(np.where(safe, dist2, np.inf)))
-                    return float(gs[i]), float(gd[i])
-            # grow the shell's width, not its radius: p_ref is often far outside R
-            excess *= 2.0
-            inner, radius = radius, lower + excess
+            if not inside.any():
+                continue
+            ring, row, gs, gd = ring[inside], row[inside], gs[inside], gd[inside]
+            u = road_u[row]
+            for e in edges:  # the same sum, in the same order, as risk()
+                u = u + e.yukawa(gs, gd, p)
+            safe = np.minimum(u, p.risk_max) <= thr
+            if safe.any():
+                i = int(np.argmin(np.where(safe, dist2[ring], np.inf)))
+                return float(gs[i]), float(gd[i])
         return None
+
+
+_RING_POINTS = (48, 512, 4096)  # ring sizes (points nearest the target) before the rest
+
+
+class _ConvexEdges:
+    """``distance_to_convex`` and ``obstacle_risk`` with the edge vectors precomputed: the
+    same operations on the same values, so the same results."""
+
+    def __init__(self, vertices: np.ndarray) -> None:
+        self.vx, self.vy = vertices[:, 0:1], vertices[:, 1:2]
+        self.ex = (np.concatenate([vertices[1:, 0], vertices[:1, 0]]) - vertices[:, 0])[:, None]
+        self.ey = (np.concatenate([vertices[1:, 1], vertices[:1, 1]]) - vertices[:, 1])[:, None]
+        self.ee = self.ex * self.ex + self.ey * self.ey
+
+    def yukawa(self, px: np.ndarray, py: np.ndarray, p: RiskMapParams) -> np.ndarray:
+        ex, ey = self.ex, self.ey
+        rx = px - self.vx
+        ry = py - self.vy
+        # minimum(maximum()) instead of clip: 3 us less; they differ only in the sign of a
+        # zero t, which leaves dx * dx and dy * dy (and so the distance) unchanged
+        t = np.minimum(np.maximum((rx * ex + ry * ey) / self.ee, 0.0), 1.0)
+        dx = rx - t * ex
+        dy = ry - t * ey
+        dist = np.sqrt((dx * dx + dy * dy).min(axis=0))
+        inside = (ex * ry - ey * rx).min(axis=0) >= 0.0  # on the inner side of every edge
+        dist[inside] = 0.0
+        safe_d = np.maximum(dist, _TINY_M)
+        u = p.yukawa_amplitude * np.exp(-p.yukawa_alpha_per_m * safe_d) / safe_d
+        u[~(dist > 0.0)] = np.inf  # inside or on the boundary (and NaN, as np.where did)
+        return u
+
+
+@lru_cache(maxsize=64)
+def _road_risk_table(road: Road, ego_width_m: float, p: RiskMapParams) -> tuple[int, np.ndarray]:
+    """road_risk at every lattice row from well beyond the right edge to beyond the left one:
+    (index of the first row, risks)."""
+    res, off = p.grid_resolution_m, road.ego_lane_center_d
+    lo = math.floor((road.right_edge_d - ego_width_m - off) / res) - 2
+    hi = math.ceil((road.left_edge_d + ego_width_m - off) / res) + 2
+    rows = np.arange(lo, hi + 1, dtype=float)
+    return lo, _road_risk(rows * res + off, road, ego_width_m, p)
+
+
+def _road_risk_rows(road: Road, ego_width_m: float, p: RiskMapParams, first: int, count: int
+                    ) -> np.ndarray:
+    """road_risk at ``count`` lattice rows from row index ``first``, from the cached table;
+    rows beyond it are past an edge (infinite risk, as road_risk gives there)."""
+    lo, table = _road_risk_table(road, ego_width_m, p)
+    i0, i1 = first - lo, first - lo + count
+    if 0 <= i0 and i1 <= table.size:
+        return table[i0:i1]
+    out = np.full(count, np.inf)
+    j0, j1 = max(i0, 0), min(i1, table.size)
+    if j0 < j1:
+        out[j0 - i0:j1 - i0] = table[j0:j1]
+    return out
 
 
 def safe_reachable_area(region: shapely.Geometry, ego_s_m: float, ego_d_m: float,
