@@ -69,6 +69,7 @@ from cosim.scenario import FaultsSection, Scenario, planner_config, with_seed
 from cosim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
 from cosim.world import EGO_ID, WorldState, perceive
 from overtake.config import PlannerConfig, VehicleParams
+from overtake.geometry import to_road_point
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
 
 logger = logging.getLogger(__name__)
@@ -339,8 +340,8 @@ def run_scenario(
         loop_start = time.perf_counter()
         for _ in range(n_steps):
             t_begin = time.perf_counter()
-            s_ego, _ = road.to_road(state[0], state[1])
-            if float(s_ego) >= road.length_m - sc.road_end_margin_m:
+            s_ego, _ = to_road_point(road, state[0], state[1])
+            if s_ego >= road.length_m - sc.road_end_margin_m:
                 end_reason = "road_end"
                 break
             if planner is None:
@@ -521,23 +522,25 @@ class _LanePassCounter:
 
     def update(self, road: Road, state: np.ndarray, intrusion_m: float,
                vehicles: Sequence[PerceivedVehicle]) -> None:
-        s_ego = float(road.to_road(state[0], state[1])[0])
-        stations = {v.vehicle_id: road.to_road(v.x_m, v.y_m) for v in vehicles}
+        s_ego = to_road_point(road, state[0], state[1])[0]
         if not self._open:
             if intrusion_m > PASS_INTRUSION_M:
                 self._open = True
                 self.started += 1
-                ahead = [(float(s), v.vehicle_id) for v in vehicles
-                         for s, d in [stations[v.vehicle_id]]
-                         if v.direction is Direction.SAME and float(s) > s_ego
-                         and float(d) < road.centre_line_d]
+                ahead = [(s, v.vehicle_id) for v in vehicles
+                         for s, d in [to_road_point(road, v.x_m, v.y_m)]
+                         if v.direction is Direction.SAME and s > s_ego
+                         and d < road.centre_line_d]
                 if ahead:
                     self._target_s, self._target = min(ahead)
                 else:
                     self._target, self._target_s = None, None
             return
-        if self._target is not None and self._target in stations:
-            self._target_s = float(stations[self._target][0])
+        if self._target is not None:  # only the target's station is needed while open
+            for v in vehicles:
+                if v.vehicle_id == self._target:
+                    self._target_s = to_road_point(road, v.x_m, v.y_m)[0]
+                    break
         if intrusion_m <= 0.0:
             self._open = False
             if self._target_s is None or s_ego > self._target_s:

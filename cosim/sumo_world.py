@@ -52,6 +52,7 @@ from cosim.traffic import (
 )
 from cosim.world import EGO_ID, SumoCollision, WorldState, perceive
 from overtake.config import VehicleParams
+from overtake.geometry import to_road_point
 from overtake.snapshot import Direction, PerceivedVehicle
 
 __all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID", "write_fcd_replay"]
@@ -64,10 +65,11 @@ FCD_FILE = "fcd.xml"
 REPLAY_FILES = ("fcd_replay.xml", "replay_vtypes.xml", "replay.sumocfg")
 _EGO_ROUTE = "route_ego_edge"
 _OPP_ROUTE = "route_opposite_edge"
-_SUBSCRIBED = (
-    tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_LENGTH, tc.VAR_WIDTH,
-    tc.VAR_LANE_ID, tc.VAR_ROAD_ID,
-)
+# Read every step. A vehicle's length and width never change once it is inserted (the run's
+# vTypes are sized before), so they are read once at departure (``_sizes``), and only the
+# ego's edge is needed: fewer variables for libsumo to collect and convert each step.
+_SUBSCRIBED = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
+_SUBSCRIBED_EGO = (*_SUBSCRIBED, tc.VAR_ROAD_ID)
 _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was pushed
 # speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
 _SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
@@ -131,6 +133,7 @@ class SumoWorld:
         self._speed_changes: list[tuple[float, str, float]] = []  # (t_s, id, speed)
         self._speed_mode: dict[str, int] = {}  # vehicles not on SUMO's default speed mode
         self._pushed_front: tuple[float, float] | None = None
+        self._sizes: dict[str, tuple[float, float]] = {}  # vehicle id -> (length, width) [m]
         self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
         self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
         self.flows: dict[Direction, tuple[FlowVehicle, ...]] = {}
@@ -371,7 +374,10 @@ class SumoWorld:
             tc.VAR_DEPARTED_VEHICLES_IDS, ()
         )
         for vehicle_id in departed:
-            self._sim.vehicle.subscribe(vehicle_id, _SUBSCRIBED)
+            self._sim.vehicle.subscribe(vehicle_id,
+                                        _SUBSCRIBED_EGO if vehicle_id == EGO_ID else _SUBSCRIBED)
+            self._sizes[vehicle_id] = (self._sim.vehicle.getLength(vehicle_id),
+                                       self._sim.vehicle.getWidth(vehicle_id))
             planned = self._pending.pop(vehicle_id, None)
             if vehicle_id == EGO_ID:
                 if self.sumo_driven:  # SUMO's driver, at most the scenario's desired speed
@@ -407,12 +413,13 @@ class SumoWorld:
         """All vehicles (centre poses), SUMO's collisions of the last step, the road."""
         results = self._sim.vehicle.getAllSubscriptionResults()
         road = self.net.road
+        sizes = self._sizes
         vehicles = []
         ego_sumo = None
         ego_edge = ""
         for vehicle_id in sorted(results):
             r = results[vehicle_id]
-            length = r[tc.VAR_LENGTH]
+            length, width = sizes[vehicle_id]
             fx, fy = r[tc.VAR_POSITION]
             cx, cy, psi = centre_from_front(fx, fy, r[tc.VAR_ANGLE], length)
             direction = (
@@ -420,7 +427,7 @@ class SumoWorld:
             )
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
-                length_m=length, width_m=r[tc.VAR_WIDTH], direction=direction,
+                length_m=length, width_m=width, direction=direction,
             )
             if vehicle_id == EGO_ID:
                 ego_sumo = vehicle
@@ -444,8 +451,8 @@ class SumoWorld:
             self.move_mismatches += 1
             logger.warning("SUMO put the ego %.3f m from where it was pushed", error)
         # Expected mapping: the edge whose lane the front bumper is on.
-        _, d = self.net.road.to_road(px, py)
-        if abs(float(d)) > 0.05:  # right on the centre line either edge is fine
+        _, d = to_road_point(self.net.road, px, py)
+        if abs(d) > 0.05:  # right on the centre line either edge is fine
             expected = self.net.opposite_edge_id if d > 0 else self.net.ego_edge_id
             if edge_id != expected:
                 self.edge_mismatches += 1

@@ -18,12 +18,13 @@ from overtake import behaviour, fsm
 from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
-from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
+from overtake.geometry import obstacle_shape, to_road_point, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.riskmap import (
     SafeSetQuery,
+    may_be_near,
     obstacle_clearance_m,
     safe_reachable_area,
 )
@@ -60,8 +61,8 @@ class Planner:
         t_start = time.perf_counter()
 
         # -- perception in the road frame ---------------------------------------------
-        s, d = road.to_road(snap.ego.x_m, snap.ego.y_m)
-        ego = EgoRoadState(float(s), float(d), wrap_angle(snap.ego.psi_rad - road.heading_rad),
+        s, d = to_road_point(road, snap.ego.x_m, snap.ego.y_m)
+        ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_rad),
                            snap.ego.v_mps)
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
         timings["perception"] = _ms(t_start)
@@ -91,9 +92,13 @@ class Planner:
         # -- safe set and intermediate reference, eq. (13) ------------------------------
         # One stage: the risk map is evaluated lazily, only where the argmin search looks.
         t = time.perf_counter()
-        shapes = tuple(obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles)
         area = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk,
                                    b.lane_band_m if ref.in_lane_only else None)
+        # shapes only for the vehicles the query would not cull anyway (~10 us each)
+        bounds = area.bounds
+        shapes = () if area.is_empty else tuple(
+            obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
+            if may_be_near(v, ego.v_mps, veh, cfg.risk, bounds))
         query = SafeSetQuery(area, road, shapes, veh, cfg.risk)
         fallback = False
         v_ref = ref.v_mps
@@ -116,12 +121,10 @@ class Planner:
         # -- trajectory planning --------------------------------------------------------
         t = time.perf_counter()
         x0 = np.array([ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps])
-        near = sorted(
-            (v for v in vehicles if math.hypot(v.s_m - ego.s_m, v.d_m - ego.d_m)
-             <= cfg.nmpc.obstacle_range_m),
-            key=lambda v: math.hypot(v.s_m - ego.s_m, v.d_m - ego.d_m),
-        )
-        obstacles = [ellipse_for(v, veh, cfg.nmpc) for v in near]
+        ranged = ((math.hypot(v.s_m - ego.s_m, v.d_m - ego.d_m), i, v)
+                  for i, v in enumerate(vehicles))
+        near = sorted(r for r in ranged if r[0] <= cfg.nmpc.obstacle_range_m)  # stable
+        obstacles = [ellipse_for(v, veh, cfg.nmpc) for _, _, v in near]
         half_w = 0.5 * veh.width_m
         result = self.nmpc.solve(x0, x_ref, obstacles,
                                  (road.right_edge_d + half_w, road.left_edge_d - half_w))

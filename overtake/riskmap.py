@@ -23,10 +23,11 @@ import numpy as np
 import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
-from overtake.geometry import ObstacleShape, distance_to_convex
+from overtake.geometry import ObstacleShape, RoadVehicle, distance_to_convex, triangle_length_m
 from overtake.snapshot import Road
 
 _CULL_DISTANCE_M = 12.0  # obstacles farther than this from the region add < 1e-3 risk
+_CULL_SLACK_M = 1e-6  # [m] far above the rounding of the hexagon's vertices
 _TINY_M = 1e-12  # [m] keeps divisions finite where the result is replaced by inf anyway
 _FIRST_SHELL_M = 1.0  # [m] radius beyond the area's nearest point searched first
 _FULL_EVALUATION_POINTS = 1500  # areas with fewer lattice points are evaluated in one pass
@@ -87,6 +88,21 @@ def risk(s_m: np.ndarray, d_m: np.ndarray, road: Road, shapes: list[ObstacleShap
     for shape in shapes:
         u = u + obstacle_risk(shape, s_m, d_m, p)
     return np.minimum(u, p.risk_max)
+
+
+def may_be_near(veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams,
+                area_bounds: tuple[float, float, float, float]) -> bool:
+    """False only if ``SafeSetQuery`` would cull this vehicle's obstacle shape for an area
+    with these bounds, so the shape need not be built: every hexagon vertex lies within
+    ``reach`` of the vehicle's centre, which bounds the box-to-box gap from below."""
+    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
+    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
+    reach = max(hl + triangle_length_m(ego_v_mps, veh.v_mps, p), math.hypot(hl, hw)) \
+        + _CULL_SLACK_M
+    a0, b0, a1, b1 = area_bounds
+    gap_s = max(veh.s_m - reach - a1, a0 - veh.s_m - reach, 0.0)
+    gap_d = max(veh.d_m - reach - b1, b0 - veh.d_m - reach, 0.0)
+    return not math.hypot(gap_s, gap_d) >= _CULL_DISTANCE_M + _CULL_SLACK_M
 
 
 @dataclass(frozen=True)

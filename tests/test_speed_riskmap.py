@@ -75,3 +75,35 @@ def test_cached_road_risk_rows_equal_road_risk() -> None:
             want = road_risk(rows * res + off, road, EGO, RISK)
             got = _road_risk_rows(road, EGO.width_m, RISK, first, count)
             assert got.tobytes() == want.tobytes()
+
+
+def test_the_pre_cull_never_drops_a_shape_the_query_keeps() -> None:
+    from overtake.riskmap import may_be_near
+
+    rng = np.random.default_rng(3)
+    road = Road(0.0, 0.0, 0.0, 3.5)
+    dropped = 0
+    for _ in range(300):
+        s0, v = float(rng.uniform(0, 500)), float(rng.uniform(0, 22))
+        reach = reachable_set(s0, -1.75, rng.normal(0, 0.1), v, EGO, 10, 0.1)
+        area = safe_reachable_area(reach, s0, -1.75, road, RISK,
+                                   None if rng.random() < 0.5 else 0.3)
+        vehicles = _vehicles(rng, s0 + rng.uniform(-40, 40), 6)
+        shapes = tuple(obstacle_shape(x, v, EGO, RISK) for x in vehicles)
+        kept = SafeSetQuery(area, road, shapes, EGO, RISK)._near
+        for x, shape in zip(vehicles, shapes):
+            if not may_be_near(x, v, EGO, RISK, area.bounds):
+                dropped += 1
+                assert all(sh is not shape for sh in kept)
+    assert dropped > 100
+
+
+def test_to_road_point_equals_road_to_road() -> None:
+    from overtake.geometry import to_road_point
+
+    rng = np.random.default_rng(4)
+    for heading in (0.0, 0.4, -2.5, math.pi):
+        road = Road(17.25, -3.5, heading, 3.5)
+        for x, y in rng.uniform(-3000, 3000, (500, 2)):
+            s, d = road.to_road(x, y)
+            assert to_road_point(road, x, y) == (float(s), float(d))
