@@ -142,7 +142,7 @@ class SafetyMonitor:
         road = self.road
         corners = footprint_corners(ego.x_m, ego.y_m, ego.psi_rad, self.ego_length_m,
                                     self.ego_width_m)
-        ego_s, ego_d = (a.tolist() for a in road.to_road(corners[:, 0], corners[:, 1]))
+        ego_s, ego_d = self._to_road(corners)
         cos_h, sin_h = self._cos_h, self._sin_h
         # the same operations as Road.to_road, on Python floats (bit-identical, no numpy calls)
         ego_s_c = cos_h * (ego.x_m - road.origin_x_m) + sin_h * (ego.y_m - road.origin_y_m)
@@ -186,7 +186,7 @@ class SafetyMonitor:
             if not c.ttc_candidate:
                 continue
             v = c.vehicle
-            v_s, v_d = (a.tolist() for a in road.to_road(c.corners[:, 0], c.corners[:, 1]))
+            v_s, v_d = self._to_road(c.corners)
             lateral_gap = max(min(v_d) - ego_d_max, ego_d_min - max(v_d))
             closing = ego.v_mps + v.v_mps
             if lateral_gap <= self.ttc_lateral_margin_m:
@@ -224,6 +224,14 @@ class SafetyMonitor:
             intrusion_m=intrusion,
             in_contact=tuple(sorted(now_touching)),
         )
+
+    def _to_road(self, corners: np.ndarray) -> tuple[list[float], list[float]]:
+        """Road.to_road of the corners on Python floats: the same operations (so values),
+        without numpy's per-call cost on four points."""
+        c, s = self._cos_h, self._sin_h
+        ox, oy = self.road.origin_x_m, self.road.origin_y_m
+        rel = [(x - ox, y - oy) for x, y in corners.tolist()]
+        return [c * dx + s * dy for dx, dy in rel], [-s * dx + c * dy for dx, dy in rel]
 
     def _scan(self, ego: EgoState, ego_s_c: float, ego_d_min: float, ego_d_max: float,
               vehicles: Iterable[PerceivedVehicle]) -> list[_Candidate]:

@@ -85,6 +85,7 @@ class NativeFunction:
         self._iw = (c_int * max(sz_iw, 1))()
         self._w = (ctypes.c_double * max(sz_w, 1))()
         self._index = {n: i for i, n in enumerate(self.names_in)}
+        self._named_outputs = tuple(zip(self.names_out, self._outputs))
 
     def __del__(self) -> None:
         mem = getattr(self, "_mem", -1)
@@ -94,10 +95,15 @@ class NativeFunction:
 
     def __call__(self, **inputs: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
         """Returns the C function's status flag (0 = ok) and copies of the outputs."""
+        buffers, index = self._inputs, self._index
         for name, value in inputs.items():
-            np.copyto(self._inputs[self._index[name]], np.ravel(value))
+            buf = buffers[index[name]]
+            if type(value) is np.ndarray and value.shape == buf.shape:
+                buf[...] = value  # the usual case; np.copyto(np.ravel()) costs 3x more
+            else:
+                np.copyto(buf, np.ravel(value))
         flag = self._entry(self._arg, self._res, self._iw, self._w, self._mem)
-        return int(flag), {n: o.copy() for n, o in zip(self.names_out, self._outputs)}
+        return int(flag), {n: o.copy() for n, o in self._named_outputs}
 
 
 def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> NativeFunction:

@@ -65,12 +65,22 @@ def end_points(v0_mps: float, p: VehicleParams, steps: int, dt_s: float) -> np.n
 
 
 @lru_cache(maxsize=512)
+def _end_points_cached(v0_mps: float, p: VehicleParams, steps: int, dt_s: float) -> np.ndarray:
+    """end_points, kept: neighbouring speed bins share an edge speed (~1.2 ms each)."""
+    pts = end_points(v0_mps, p, steps, dt_s)
+    pts.setflags(write=False)
+    return pts
+
+
+@lru_cache(maxsize=512)
 def _ego_frame_ring(bin_index: int, p: VehicleParams, steps: int, dt_s: float) -> np.ndarray:
     """(K, 2) exterior ring of R in the ego frame for every speed of one bin."""
     v_lo = min(max(bin_index * _SPEED_BIN_MPS, p.v_min_mps), p.v_max_mps)
     v_hi = min(max((bin_index + 1) * _SPEED_BIN_MPS, p.v_min_mps), p.v_max_mps)
-    pts = np.hstack([end_points(v_lo, p, steps, dt_s), end_points(v_hi, p, steps, dt_s)])
-    hull = shapely.MultiPoint(pts.T).convex_hull.buffer(_MARGIN_M, quad_segs=4)
+    pts = np.hstack([_end_points_cached(v_lo, p, steps, dt_s),
+                     _end_points_cached(v_hi, p, steps, dt_s)])
+    # shapely.multipoints: the same MultiPoint as the constructor, a third cheaper
+    hull = shapely.multipoints(pts.T).convex_hull.buffer(_MARGIN_M, quad_segs=4)
     return np.asarray(hull.exterior.coords)
 
 
@@ -82,4 +92,4 @@ def reachable_set(
     ring = _ego_frame_ring(int(math.floor(v_mps / _SPEED_BIN_MPS)), p, steps, dt_s)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     world = ring @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
-    return shapely.Polygon(world)
+    return shapely.polygons(world)  # the Polygon constructor builds the same, slower

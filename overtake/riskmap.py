@@ -134,13 +134,17 @@ class SafeSetQuery:
         return risk(gs, gd, self.road, self._near, self.ego, self.params)
 
     @cached_property
+    def _bounds(self) -> tuple[float, float, float, float]:
+        return self.area.bounds  # type: ignore[no-any-return]
+
+    @cached_property
     def _near(self) -> list[ObstacleShape]:
-        a0, b0, a1, b1 = self.area.bounds
+        a0, b0, a1, b1 = self._bounds
         near = []
         for sh in self.shapes:  # box-to-box distance: a lower bound of the polygon distance
-            v = sh.vertices
-            gap_s = max(v[:, 0].min() - a1, a0 - v[:, 0].max(), 0.0)
-            gap_d = max(v[:, 1].min() - b1, b0 - v[:, 1].max(), 0.0)
+            xs, ys = sh.vertices.T.tolist()  # Python min/max: the same values, cheaper
+            gap_s = max(min(xs) - a1, a0 - max(xs), 0.0)
+            gap_d = max(min(ys) - b1, b0 - max(ys), 0.0)
             if math.hypot(gap_s, gap_d) < _CULL_DISTANCE_M:
                 near.append(sh)
         return near
@@ -170,7 +174,7 @@ class SafeSetQuery:
             return None
         p = self.params
         res, off, thr = p.grid_resolution_m, self.road.ego_lane_center_d, p.risk_threshold
-        a0, b0, a1, b1 = self.area.bounds
+        a0, b0, a1, b1 = self._bounds
         # integer lattice indices: the same values as _lattice's np.ceil / np.floor / arange
         i0, i1 = math.ceil(a0 / res), math.floor(a1 / res)
         j0, j1 = math.ceil((b0 - off) / res), math.floor((b1 - off) / res)
@@ -190,7 +194,8 @@ class SafeSetQuery:
         ranks = [k for k in _RING_POINTS if k < n]
         limits = np.partition(dist2, ranks)[ranks].tolist() if ranks else []
         shapely.prepare(self.area)
-        edges = [_ConvexEdges(sh.vertices) for sh in self._near]
+        near = self._near
+        obstacles = _Hexagons(np.stack([sh.vertices for sh in near])) if near else None
         below = -math.inf
         for limit in [*limits, math.inf]:
             ring = np.flatnonzero((dist2 > below) & (dist2 <= limit)) if math.isfinite(
@@ -205,8 +210,8 @@ class SafeSetQuery:
                 continue
             ring, row, gs, gd = ring[inside], row[inside], gs[inside], gd[inside]
             u = road_u[row]
-            for e in edges:  # the same sum, in the same order, as risk()
-                u = u + e.yukawa(gs, gd, p)
+            if obstacles is not None:
+                u = obstacles.add_risk(u, gs, gd, p)
             safe = np.minimum(u, p.risk_max) <= thr
             if safe.any():
                 i = int(np.argmin(np.where(safe, dist2[ring], np.inf)))
@@ -217,17 +222,25 @@ class SafeSetQuery:
 _RING_POINTS = (48, 512, 4096)  # ring sizes (points nearest the target) before the rest
 
 
-class _ConvexEdges:
-    """``distance_to_convex`` and ``obstacle_risk`` with the edge vectors precomputed: the
-    same operations on the same values, so the same results."""
+class _Hexagons:
+    """``obstacle_risk`` of several convex obstacles at once, their edges stacked: per point
+    and obstacle the same operations on the same values as ``distance_to_convex`` and
+    ``obstacle_risk``, so the same results, with one set of numpy calls for all of them."""
 
     def __init__(self, vertices: np.ndarray) -> None:
-        self.vx, self.vy = vertices[:, 0:1], vertices[:, 1:2]
-        self.ex = (np.concatenate([vertices[1:, 0], vertices[:1, 0]]) - vertices[:, 0])[:, None]
-        self.ey = (np.concatenate([vertices[1:, 1], vertices[:1, 1]]) - vertices[:, 1])[:, None]
+        m, k, _ = vertices.shape  # obstacles, vertices each
+        nxt = np.concatenate([vertices[:, 1:], vertices[:, :1]], axis=1)
+        self.shape = (m, k)
+        self.vx = vertices[:, :, 0].reshape(m * k, 1)
+        self.vy = vertices[:, :, 1].reshape(m * k, 1)
+        self.ex = (nxt[:, :, 0] - vertices[:, :, 0]).reshape(m * k, 1)
+        self.ey = (nxt[:, :, 1] - vertices[:, :, 1]).reshape(m * k, 1)
         self.ee = self.ex * self.ex + self.ey * self.ey
 
-    def yukawa(self, px: np.ndarray, py: np.ndarray, p: RiskMapParams) -> np.ndarray:
+    def add_risk(self, u: np.ndarray, px: np.ndarray, py: np.ndarray, p: RiskMapParams
+                 ) -> np.ndarray:
+        """u + each obstacle's risk at the points, added in obstacle order as risk() does."""
+        m, k = self.shape
         ex, ey = self.ex, self.ey
         rx = px - self.vx
         ry = py - self.vy
@@ -236,12 +249,14 @@ class _ConvexEdges:
         t = np.minimum(np.maximum((rx * ex + ry * ey) / self.ee, 0.0), 1.0)
         dx = rx - t * ex
         dy = ry - t * ey
-        dist = np.sqrt((dx * dx + dy * dy).min(axis=0))
-        inside = (ex * ry - ey * rx).min(axis=0) >= 0.0  # on the inner side of every edge
-        dist[inside] = 0.0
+        dist = np.sqrt((dx * dx + dy * dy).reshape(m, k, -1).min(axis=1))
+        # on the inner side of every edge of its obstacle: inside (distance 0)
+        dist[(ex * ry - ey * rx).reshape(m, k, -1).min(axis=1) >= 0.0] = 0.0
         safe_d = np.maximum(dist, _TINY_M)
-        u = p.yukawa_amplitude * np.exp(-p.yukawa_alpha_per_m * safe_d) / safe_d
-        u[~(dist > 0.0)] = np.inf  # inside or on the boundary (and NaN, as np.where did)
+        r = p.yukawa_amplitude * np.exp(-p.yukawa_alpha_per_m * safe_d) / safe_d
+        r[~(dist > 0.0)] = np.inf  # inside or on the boundary (and NaN, as np.where did)
+        for j in range(m):
+            u = u + r[j]
         return u
 
 
