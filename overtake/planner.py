@@ -18,7 +18,13 @@ from overtake import behaviour, fsm
 from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
-from overtake.geometry import obstacle_shape, to_road_point, to_road_vehicle, wrap_angle
+from overtake.geometry import (
+    obstacle_shape,
+    to_road_point,
+    to_road_vehicle,
+    to_world_point,
+    wrap_angle,
+)
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
@@ -155,8 +161,8 @@ class Planner:
         timings["total"] = _ms(t_start)
 
         px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])
-        ref_xy = road.to_world(ref.s_m, ref.d_m)
-        int_xy = road.to_world(interim[0], interim[1])
+        ref_xy = to_world_point(road, ref.s_m, ref.d_m)
+        int_xy = to_world_point(road, interim[0], interim[1])
         return Plan(
             time_s=snap.time_s,
             maneuver=new_state,
@@ -167,8 +173,8 @@ class Planner:
             predicted_xy=np.column_stack([px, py]),
             predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_rad,
             predicted_v_mps=states[:, StateIndex.V].copy(),
-            p_ref_xy=(float(ref_xy[0]), float(ref_xy[1])),
-            p_interim_xy=(float(int_xy[0]), float(int_xy[1])),
+            p_ref_xy=ref_xy,
+            p_interim_xy=int_xy,
             v_ref_mps=float(v_ref),
             psi_ref_rad=float(ref.psi_rad + road.heading_rad),
             lead_vehicle_id=scene.lead.vehicle_id if scene.lead is not None else None,

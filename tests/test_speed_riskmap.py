@@ -107,3 +107,14 @@ def test_to_road_point_equals_road_to_road() -> None:
         for x, y in rng.uniform(-3000, 3000, (500, 2)):
             s, d = road.to_road(x, y)
             assert to_road_point(road, x, y) == (float(s), float(d))
+
+
+def test_to_world_point_equals_road_to_world() -> None:
+    from overtake.geometry import to_world_point
+
+    rng = np.random.default_rng(5)
+    for heading in (0.0, 0.4, -2.5, math.pi):
+        road = Road(17.25, -3.5, heading, 3.5)
+        for s, d in rng.uniform(-3000, 3000, (500, 2)):
+            x, y = road.to_world(s, d)
+            assert to_world_point(road, s, d) == (float(x), float(y))
