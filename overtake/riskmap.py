@@ -16,6 +16,7 @@ Only the grid points that can matter are evaluated: those inside a region of int
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -164,11 +165,14 @@ class SafeSetQuery:
         """Eq. (13): the safe lattice point of the area nearest the target (ties: the first in
         lattice order), or None. Exactly the brute-force argmin over ``full()``.
 
-        Lattice points are taken in rings of growing squared distance to the target (the
-        nearest few first), and each ring is evaluated only if no earlier one held a safe
-        point; within a ring the first minimum in lattice order wins, as over the full grid.
-        Each point's risk is computed with the same operations as ``risk()`` (the road term
-        per lattice row, from a cached table), so the result is the brute-force one.
+        Lattice points are taken in rings of growing squared distance to the target, and a
+        ring is evaluated only if no earlier one held a safe point; within a ring the first
+        minimum in lattice order wins, as over the full grid. Small areas (a lane band) are
+        ranked whole (the nearest 48 points first, then 512, then the rest); large ones are
+        searched in shells around the target that grow from the area's nearest point, so
+        only lattice points near the answer are touched. Each point's risk is computed with
+        the same operations as ``risk()`` (the road term per lattice row, from a cached
+        table), so the result is the brute-force one.
         """
         if self.area.is_empty:
             return None
@@ -188,35 +192,82 @@ class SafeSetQuery:
         if open_rows.size == 0:
             return None
         dd, road_u = dd[open_rows], road_u[open_rows]
-        dist2 = ((dd - target_d_m) ** 2)[:, None] + ((ss - target_s_m) ** 2)[None, :]
-        dist2 = dist2.ravel()
-        n = dist2.size
-        ranks = [k for k in _RING_POINTS if k < n]
-        limits = np.partition(dist2, ranks)[ranks].tolist() if ranks else []
+        dd2 = (dd - target_d_m) ** 2  # dist2 = dd2[row] + ds2[col], as (s-ts)^2 + (d-td)^2
+        ds2 = (ss - target_s_m) ** 2
+        if self.area.area / (res * res) <= _FULL_EVALUATION_POINTS:
+            rings = _rings_by_rank(dd2, ds2)
+        else:
+            farthest = max(math.hypot(x - target_s_m, y - target_d_m)
+                           for x in (a0, a1) for y in (b0, b1))
+            lower = self.area.distance(shapely.Point(target_s_m, target_d_m))
+            rings = _rings_by_shell(ss, dd, dd2, ds2, target_s_m, target_d_m, lower, farthest,
+                                    res)
         shapely.prepare(self.area)
         near = self._near
         obstacles = _Hexagons(np.stack([sh.vertices for sh in near])) if near else None
-        below = -math.inf
-        for limit in [*limits, math.inf]:
-            ring = np.flatnonzero((dist2 > below) & (dist2 <= limit)) if math.isfinite(
-                below) or math.isfinite(limit) else np.arange(n)
-            below = limit
-            if ring.size == 0:
-                continue
-            row, col = np.divmod(ring, ss.size)
+        for row, col, dist2 in rings:
             gs, gd = ss[col], dd[row]
             inside = shapely.contains_xy(self.area, gs, gd)
             if not inside.any():
                 continue
-            ring, row, gs, gd = ring[inside], row[inside], gs[inside], gd[inside]
+            row, gs, gd, dist2 = row[inside], gs[inside], gd[inside], dist2[inside]
             u = road_u[row]
             if obstacles is not None:
                 u = obstacles.add_risk(u, gs, gd, p)
             safe = np.minimum(u, p.risk_max) <= thr
             if safe.any():
-                i = int(np.argmin(np.where(safe, dist2[ring], np.inf)))
+                i = int(np.argmin(np.where(safe, dist2, np.inf)))
                 return float(gs[i]), float(gd[i])
         return None
+
+
+def _rings_by_rank(dd2: np.ndarray, ds2: np.ndarray) -> Iterator[tuple[np.ndarray, ...]]:
+    """(rows, columns, squared distances) of the whole grid in rings of _RING_POINTS nearest
+    points, each ring in lattice order."""
+    ncol = ds2.size
+    dist2 = (dd2[:, None] + ds2[None, :]).ravel()
+    ranks = [k for k in _RING_POINTS if k < dist2.size]
+    limits = np.partition(dist2, ranks)[ranks].tolist() if ranks else []
+    below = -math.inf
+    for limit in [*limits, math.inf]:
+        ring = np.flatnonzero((dist2 > below) & (dist2 <= limit))
+        below = limit
+        if ring.size:
+            row, col = np.divmod(ring, ncol)
+            yield row, col, dist2[ring]
+
+
+def _rings_by_shell(ss: np.ndarray, dd: np.ndarray, dd2: np.ndarray, ds2: np.ndarray,
+                    target_s_m: float, target_d_m: float, lower: float, farthest: float,
+                    res: float) -> Iterator[tuple[np.ndarray, ...]]:
+    """The same, in shells (inner, radius] of growing width around the target (radius from
+    the area's nearest point). Per lattice row only the columns within the radius are
+    taken (padded by one lattice step against rounding; the exact squared distances
+    decide), so the work follows the shell, not its bounding box."""
+    excess = _FIRST_SHELL_M
+    inner = -1.0
+    radius = lower + excess
+    while inner < farthest:
+        r2 = radius * radius
+        half = np.sqrt(np.maximum(r2 - dd2, 0.0)) + res
+        lo = np.searchsorted(ss, target_s_m - half, "left")
+        hi = np.searchsorted(ss, target_s_m + half, "right")
+        hi[dd2 > r2 + 2.0 * radius * res + res * res] = 0  # rows beyond the radius
+        counts = np.maximum(hi - lo, 0)
+        total = int(counts.sum())
+        if total:
+            row = np.repeat(np.arange(dd2.size), counts)
+            starts = np.cumsum(counts) - counts
+            col = np.arange(total) - np.repeat(starts - lo, counts)
+            dist2 = dd2[row] + ds2[col]
+            shell = dist2 <= r2
+            if inner > 0:
+                shell &= dist2 > inner * inner
+            if shell.any():
+                yield row[shell], col[shell], dist2[shell]
+        # grow the shell's width, not its radius: p_ref is often far outside R
+        excess *= 2.0
+        inner, radius = radius, lower + excess
 
 
 _RING_POINTS = (48, 512, 4096)  # ring sizes (points nearest the target) before the rest
