@@ -30,7 +30,7 @@ from overtake.snapshot import Road
 _CULL_DISTANCE_M = 12.0  # obstacles farther than this from the region add < 1e-3 risk
 _CULL_SLACK_M = 1e-6  # [m] far above the rounding of the hexagon's vertices
 _TINY_M = 1e-12  # [m] keeps divisions finite where the result is replaced by inf anyway
-_FIRST_SHELL_M = 1.0  # [m] radius beyond the area's nearest point searched first
+_FIRST_SHELL_M = 0.5  # [m] width of the first shell beyond the area's nearest point (speed only)
 _FULL_EVALUATION_POINTS = 1500  # areas with fewer lattice points are evaluated in one pass
 
 
