@@ -221,13 +221,17 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
         return False
     if pass_speed_mps(lead, b) > b.max_pass_speed_mps:
         return False
-    # room to merge back in front of the lead
+    horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
+    # Room to merge back in front of the lead, now and when the pass ends: a slower car ahead
+    # of the lead closes the gap meanwhile (campaign sample 306: the ego, having passed, found
+    # the lane ahead taken and stayed in the opposite lane for 8 s).
     merge_end = scene.lead_shape.front_vertex[0] + b.d_safe_overtake_zone_m + b.merge_clear_gap_m
     for v in scene.vehicles:
         if (v.vehicle_id != lead.vehicle_id and v.direction is Direction.SAME
-                and in_ego_lane(v, scene.road) and lead.s_m < v.s_m < merge_end):
-            return False
-    horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
+                and in_ego_lane(v, scene.road) and v.s_m > lead.s_m):
+            closing_m = max(lead.vs_mps - v.vs_mps, 0.0) * horizon
+            if v.s_m < merge_end or v.rear_s_m - closing_m < merge_end:
+                return False
     if not all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p)):
         return False
     return _abortable_throughout(scene, veh_p, b)

@@ -125,3 +125,15 @@ def test_a_pass_judged_abortable_meets_no_point_of_no_return_when_nothing_comes_
                 s, t = s + v * 0.1, t + 0.1
             checked += 1
     assert checked >= 8  # at least two of the passes were judged favourable
+
+
+def test_sigma_2_waits_when_a_slower_car_ahead_of_the_lead_would_close_the_merge_gap():
+    lead = _lead(0.0, v=9.0)
+    following = EgoRoadState(-15.0, -1.75, 0.0, 9.0)
+    scene = _scene(F, following, [lead])
+    merge_end = scene.lead_shape.front_vertex[0] + B.d_safe_overtake_zone_m + B.merge_clear_gap_m
+    ahead_s = merge_end + 10.0  # clear of the merge zone now
+    same_speed = RoadVehicle("ahead", ahead_s, -1.75, 0.0, 9.0, 4.5, 1.8, Direction.SAME)
+    slower = replace(same_speed, v_mps=6.0)
+    assert Event.OVERTAKE_FAVOURABLE in _events(F, following, [lead, same_speed])
+    assert Event.OVERTAKE_FAVOURABLE not in _events(F, following, [lead, slower])
