@@ -123,7 +123,20 @@ class Nmpc:
         self._solver, self.backend = self._make_solver(nlp)
         self._lbg = np.zeros(self._is_eq.size)
         self._ubg = np.where(self._is_eq, 0.0, np.inf)
+        self._eq_idx = np.flatnonzero(self._is_eq)
+        self._ineq_idx = np.flatnonzero(~self._is_eq)
         self._stride = N_STATES + N_INPUTS
+        # Per-call inputs are copies of these templates with a few slots overwritten: the
+        # Python around a 0.4 ms solve was ~0.1 ms of array building.
+        lo_x = np.array([-np.inf, -np.inf, -np.inf, veh.v_min_mps])
+        hi_x = np.array([np.inf, np.inf, np.inf, veh.v_max_mps])
+        lo_u = np.array([veh.a_min_mps2, -veh.delta_max_rad])
+        hi_u = np.array([veh.a_max_mps2, veh.delta_max_rad])
+        self._lbx_template = np.concatenate([np.concatenate([lo_x, lo_u])] * n + [lo_x])
+        self._ubx_template = np.concatenate([np.concatenate([hi_x, hi_u])] * n + [hi_x])
+        self._y_idx = np.arange(n + 1) * self._stride + StateIndex.Y
+        self._par_template = np.concatenate(
+            [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
 
     def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
@@ -177,22 +190,21 @@ class Nmpc:
         }
 
     def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:
-        veh = self.vehicle
-        lo_x = np.array([-np.inf, d_bounds[0], -np.inf, veh.v_min_mps])
-        hi_x = np.array([np.inf, d_bounds[1], np.inf, veh.v_max_mps])
-        lo_u = np.array([veh.a_min_mps2, -veh.delta_max_rad])
-        hi_u = np.array([veh.a_max_mps2, veh.delta_max_rad])
-        lbx = np.concatenate([np.concatenate([lo_x, lo_u])] * self.n + [lo_x])
-        ubx = np.concatenate([np.concatenate([hi_x, hi_u])] * self.n + [hi_x])
+        lbx = self._lbx_template.copy()
+        ubx = self._ubx_template.copy()
+        lbx[self._y_idx] = d_bounds[0]
+        ubx[self._y_idx] = d_bounds[1]
         lbx[:N_STATES] = x0
         ubx[:N_STATES] = x0
         return lbx, ubx
 
     def _params(self, x_ref: np.ndarray, obstacles: list[Obstacle]) -> np.ndarray:
-        table = np.tile(np.array([[_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0]]).T, (1, self.m))
+        par = self._par_template.copy()
+        par[:N_STATES] = x_ref
         for j, o in enumerate(obstacles[: self.m]):
-            table[:, j] = [o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m]
-        return np.concatenate([x_ref, table.ravel(order="F")])
+            start = N_STATES + j * _OBSTACLE_FIELDS
+            par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m)
+        return par
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
         from overtake.dynamics import step
@@ -244,11 +256,13 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
+        # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
         feasible = bool(
             np.isfinite(w).all()
-            and np.abs(g[self._is_eq]).max() < _FEASIBILITY_TOL
-            and g[~self._is_eq].min() > -_FEASIBILITY_TOL
-            and (w >= lbx - _FEASIBILITY_TOL).all() and (w <= ubx + _FEASIBILITY_TOL).all())
+            and np.abs(g[self._eq_idx]).max() < _FEASIBILITY_TOL
+            and g[self._ineq_idx].min() > -_FEASIBILITY_TOL
+            and not (w < lbx - _FEASIBILITY_TOL).any()
+            and not (w > ubx + _FEASIBILITY_TOL).any())
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
@@ -265,7 +279,9 @@ class Nmpc:
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         body = w[: self.n * self._stride].reshape(self.n, self._stride)
-        states = np.vstack([body[:, :N_STATES], w[-N_STATES:]])
+        states = np.empty((self.n + 1, N_STATES))
+        states[: self.n] = body[:, :N_STATES]
+        states[self.n] = w[-N_STATES:]
         inputs = body[:, N_STATES:].copy()
         return states, inputs
 
