@@ -374,8 +374,8 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         "intervals in the table before ranking variants.",
         f"- **What the abort buys.** The planner aborted {aborts('planner')} overtakes it "
         "started: oncoming cars come into view at the 150 m visibility limit during a pass. "
-        "Without the abort every started pass is completed, here without a collision (the "
-        "oncoming traffic keeps its speed and sigma_2's margins are generous), but closer to "
+        "Without the abort every started pass is completed (runs with a collision: "
+        f"{collisions['planner_no_abort']}), but closer to "
         "the oncoming cars: the lowest per-density 5th percentile of the minimum TTC is "
         f"{_f(ttc_min('planner_no_abort'))} s without the abort against "
         f"{_f(ttc_min('planner'))} s with it (field studies call a pass that ends below 3 s "
@@ -391,9 +391,10 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         f"first crosses the centre line at {_f(sumo_cross, '.1f')} s (the planner's first "
         f"pass starts at {_f(o_times[0] if o_times else math.nan, '.1f')} s): it never "
         "starts the pass the planner has to abort.",
-        "- **Simulation differences.** The oncoming cars are scripted or Poisson traffic "
-        "that does not react to the ego (SUMO takes an ego on their lane for a "
-        "same-direction leader); the ego is the project's kinematic bicycle (RK4), not the "
+        "- **Simulation differences.** The oncoming cars are scripted cars that hold their "
+        "speed, or Poisson traffic whose only reaction to an ego on their lane is SUMO's car "
+        "following, which takes it for a same-direction leader (it may brake, late); the "
+        "ego is the project's kinematic bicycle (RK4), not the "
         "paper's 14-DOF vehicle; safety figures come from footprints, not from SUMO.",
         "",
     ]
