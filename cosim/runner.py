@@ -4,7 +4,7 @@ Each step (``scenario.step_s``, 0.1 s by default)::
 
     world state at t -> perceive (visibility range) [-> injected perception faults]
     -> Snapshot(t, ego, road, vehicles) -> planner.step [-> actuation delay]
-    -> integrate the ego (overtake.dynamics.step's RK4, 4 substeps; plant_step)
+    -> integrate the ego (overtake.dynamics.step's RK4, 4 substeps, on floats)
     -> world.move_ego -> world.step -> safety monitor (footprints at t + dt) -> record row t
 
 The ego's state is the integrated one; it is never read back from SUMO (SUMO only mirrors it
@@ -68,6 +68,7 @@ from cosim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.scenario import FaultsSection, Scenario, planner_config, with_seed
 from cosim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
 from cosim.world import EGO_ID, WorldState, perceive
+from overtake import dynamics
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.geometry import to_road_point
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
@@ -231,53 +232,6 @@ class RunSummary:
         return _json_safe(out)
 
 
-def plant_step(state: np.ndarray, control: tuple[float, float], p: VehicleParams, dt_s: float,
-               substeps: int) -> np.ndarray:
-    """``overtake.dynamics.step`` for one ego, on Python floats: the same operations in the
-    same order (numpy ufuncs for the transcendental functions), so the result is bit-identical
-    (tests/test_speed_plant.py), at a tenth of the cost of numpy's 4-element arrays."""
-    x, y, psi, v = (float(c) for c in state)
-    a_in, delta_in = float(control[0]), float(control[1])
-    wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m
-    v_min, v_max = p.v_min_mps, p.v_max_mps
-    h = dt_s / substeps
-    half, sixth = 0.5 * h, h / 6.0
-    tan_d = beta = cos_b = math.nan
-    last_delta = None
-    for _ in range(substeps):
-        a = min(max(a_in, (v_min - v) / h), (v_max - v) / h)  # np.clip
-        a = a + 0.0 * v
-        delta = delta_in + 0.0 * v
-        if last_delta is None or not _same_float(delta, last_delta):
-            tan_d = float(np.tan(delta))
-            beta = float(np.arctan(lr_wb * tan_d))
-            cos_b = float(np.cos(beta))
-            last_delta = delta
-
-        k1 = _bicycle_rates(psi, v, a, beta, cos_b, tan_d, wheelbase)
-        k2 = _bicycle_rates(psi + half * k1[2], v + half * k1[3], a, beta, cos_b, tan_d,
-                            wheelbase)
-        k3 = _bicycle_rates(psi + half * k2[2], v + half * k2[3], a, beta, cos_b, tan_d,
-                            wheelbase)
-        k4 = _bicycle_rates(psi + h * k3[2], v + h * k3[3], a, beta, cos_b, tan_d, wheelbase)
-        x, y, psi, v = (s + sixth * (((r1 + 2.0 * r2) + 2.0 * r3) + r4)
-                        for s, r1, r2, r3, r4 in zip((x, y, psi, v), k1, k2, k3, k4))
-        v = min(max(v, v_min), v_max)
-    return np.array([x, y, psi, v])
-
-
-def _bicycle_rates(psi: float, v: float, a: float, beta: float, cos_b: float, tan_d: float,
-                   wheelbase: float) -> tuple[float, float, float, float]:
-    """``overtake.dynamics.continuous`` with the steering terms precomputed."""
-    return (v * float(np.cos(psi + beta)), v * float(np.sin(psi + beta)),
-            v / wheelbase * cos_b * tan_d, a + 0.0 * v)
-
-
-def _same_float(a: float, b: float) -> bool:
-    """Equal including the sign of zero (tan(-0.0) is -0.0)."""
-    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
-
-
 def default_planner_factory(config: PlannerConfig) -> PlannerLike:
     from overtake.planner import Planner  # imported late: the planner is optional here
 
@@ -370,7 +324,8 @@ def run_scenario(
                 t_planned = time.perf_counter()
 
                 applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
-                next_state = plant_step(state, applied, config.vehicle, step_s, PLANT_SUBSTEPS)
+                next_state = dynamics.step_floats(state, applied, config.vehicle, step_s,
+                                                  PLANT_SUBSTEPS)
                 world.move_ego(*(float(v) for v in next_state))
                 world.step()
                 next_ws = world.read()

@@ -7,6 +7,7 @@ vectorised: state arrays may carry extra trailing dimensions (many trajectories 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
@@ -89,6 +90,55 @@ def step(
         x = rk4(x, np.stack([a + 0.0 * v, u[InputIndex.DELTA] + 0.0 * v]), p, h)
         x[StateIndex.V] = np.clip(x[StateIndex.V], p.v_min_mps, p.v_max_mps)
     return x
+
+
+def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParams, dt_s: float,
+               substeps: int) -> np.ndarray:
+    """``step`` for one vehicle on Python floats, for the co-simulation's plant: the same
+    operations in the same order (numpy ufuncs for the transcendental functions), so the
+    result is bit-identical (tests/test_speed_plant.py), at a tenth of the cost of numpy's
+    4-element arrays. It repeats ``continuous``'s equations in scalar form; the test pins the
+    two together, so a change to the model that misses this copy fails."""
+    x, y, psi, v = (float(c) for c in state)
+    a_in, delta_in = float(control[0]), float(control[1])
+    wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m
+    v_min, v_max = p.v_min_mps, p.v_max_mps
+    h = dt_s / substeps
+    half, sixth = 0.5 * h, h / 6.0
+    tan_d = beta = cos_b = math.nan
+    last_delta = None
+    for _ in range(substeps):
+        a = min(max(a_in, (v_min - v) / h), (v_max - v) / h)  # np.clip
+        a = a + 0.0 * v
+        delta = delta_in + 0.0 * v
+        if last_delta is None or not _same_float(delta, last_delta):
+            tan_d = float(np.tan(delta))
+            beta = float(np.arctan(lr_wb * tan_d))
+            cos_b = float(np.cos(beta))
+            last_delta = delta
+
+        k1 = _bicycle_rates(psi, v, a, beta, cos_b, tan_d, wheelbase)
+        k2 = _bicycle_rates(psi + half * k1[2], v + half * k1[3], a, beta, cos_b, tan_d,
+                            wheelbase)
+        k3 = _bicycle_rates(psi + half * k2[2], v + half * k2[3], a, beta, cos_b, tan_d,
+                            wheelbase)
+        k4 = _bicycle_rates(psi + h * k3[2], v + h * k3[3], a, beta, cos_b, tan_d, wheelbase)
+        x, y, psi, v = (s + sixth * (((r1 + 2.0 * r2) + 2.0 * r3) + r4)
+                        for s, r1, r2, r3, r4 in zip((x, y, psi, v), k1, k2, k3, k4))
+        v = min(max(v, v_min), v_max)
+    return np.array([x, y, psi, v])
+
+
+def _bicycle_rates(psi: float, v: float, a: float, beta: float, cos_b: float, tan_d: float,
+                   wheelbase: float) -> tuple[float, float, float, float]:
+    """``continuous`` with the steering terms precomputed."""
+    return (v * float(np.cos(psi + beta)), v * float(np.sin(psi + beta)),
+            v / wheelbase * cos_b * tan_d, a + 0.0 * v)
+
+
+def _same_float(a: float, b: float) -> bool:
+    """Equal including the sign of zero (tan(-0.0) is -0.0)."""
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def casadi_discrete(p: VehicleParams, dt_s: float) -> ca.Function:

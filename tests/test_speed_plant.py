@@ -1,10 +1,10 @@
-"""The runner's scalar plant step is bit-identical to overtake.dynamics.step."""
+"""The plant's scalar step (dynamics.step_floats) is bit-identical to dynamics.step."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from cosim.runner import PLANT_SUBSTEPS, plant_step
+from cosim.runner import PLANT_SUBSTEPS
 from overtake import dynamics
 from overtake.config import VehicleParams
 
@@ -26,5 +26,5 @@ def test_plant_step_matches_dynamics_step_bit_for_bit() -> None:
     for state, control in cases:
         for dt, substeps in ((0.1, PLANT_SUBSTEPS), (0.1, 1), (0.05, 3)):
             want = dynamics.step(state, np.array(control, dtype=float), p, dt, substeps)
-            got = plant_step(state, control, p, dt, substeps)
+            got = dynamics.step_floats(state, control, p, dt, substeps)
             assert got.tobytes() == want.tobytes(), (state, control, dt, substeps)
