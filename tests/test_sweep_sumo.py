@@ -61,6 +61,14 @@ def test_shipped_density_sweep_validates() -> None:
     assert (base.lead.speed_mps, base.ego.desired_speed_mps) == (5.0, 10.0)
 
 
+def test_the_ipopt_density_sweep_differs_from_the_shipped_one_only_in_the_backend() -> None:
+    shipped = load_sweep_spec(DATA / "density_sweep.toml")
+    ipopt = load_sweep_spec(DATA / "density_sweep_ipopt.toml")
+    assert (ipopt.bases, ipopt.seeds) == (shipped.bases, shipped.seeds)
+    assert dict(ipopt.grid) == dict(shipped.grid) | {"planner.backend": ("ipopt",)}
+    assert len(ipopt.points) == len(shipped.points)
+
+
 @pytest.mark.sumo
 def test_tiny_real_sweep_two_workers(two_workers: SweepResult) -> None:
     out = two_workers.out_dir
