@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import difflib
 import math
 import os
 import sys
@@ -39,13 +38,8 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from cosim.scenario import ScenarioError, apply_overrides, load_scenario
+from cosim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml, suggest
 from cosim.sweep import load_sweep_spec, run_sweep, toml_literal
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 _SPEC_KEYS = ("base", "samples", "seed", "variants", "sample", "timeout_s")
 _SEP = "__"  # sample file names: <variant>__<index>
@@ -98,17 +92,10 @@ def _fail(where: Path, key: str, message: str) -> CampaignError:
 
 def load_campaign_spec(path: str | Path) -> CampaignSpec:
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CampaignError(f"{path}: cannot read campaign spec ({exc.strerror})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{path}: malformed TOML: {exc}") from exc
+    raw = read_toml(path, "campaign spec", CampaignError)
     for key in raw:
         if key not in _SPEC_KEYS:
-            near = difflib.get_close_matches(key, _SPEC_KEYS, n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
-            raise _fail(path, key, f"unknown key{hint}")
+            raise _fail(path, key, f"unknown key{suggest(key, _SPEC_KEYS)}")
     if "base" not in raw:
         raise _fail(path, "base", "missing")
     base = Path(raw["base"])

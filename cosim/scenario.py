@@ -286,17 +286,29 @@ _PLANNER_FIELDS = _planner_field_index()
 # --- loading ---------------------------------------------------------------------------------
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read, parse and validate a scenario TOML file."""
-    path = Path(path)
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """A TOML file as a dict; an unreadable or malformed file raises ``error`` with one line
+    naming the file (scenario files, sweep and campaign specs)."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario file ({exc.strerror})") from exc
+        raise error(f"{path}: cannot read {what} ({exc.strerror})") from exc
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: malformed TOML: {exc}") from exc
+        raise error(f"{path}: malformed TOML: {exc}") from exc
+
+
+def suggest(name: str, candidates: Iterable[str]) -> str:
+    """" (did you mean 'x'?)" for the nearest candidate, or ""."""
+    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, parse and validate a scenario TOML file."""
+    path = Path(path)
+    raw = read_toml(path, "scenario file", ScenarioError)
     return from_dict(raw, base_dir=path.resolve().parent, source=path.resolve())
 
 
@@ -348,7 +360,7 @@ def apply_overrides(scenario: Scenario, overrides: Iterable[str]) -> Scenario:
             continue
         if section not in raw:
             raise ScenarioError(
-                f"override {item!r}: unknown section {section!r}{_suggest(section, raw)}"
+                f"override {item!r}: unknown section {section!r}{suggest(section, raw)}"
             )
         node = raw[section]
         for key in keys[1:-1]:
@@ -406,16 +418,11 @@ class _KeyProblem(Exception):
         self.message = message
 
 
-def _suggest(name: str, candidates: Iterable[str]) -> str:
-    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _build(raw: Mapping[str, Any], base: Path, source: Path | None) -> Scenario:
     valid_sections = [*_SECTIONS, "vehicles"]
     for name in raw:
         if name not in valid_sections:
-            raise _KeyProblem(name, f"unknown section{_suggest(name, valid_sections)}")
+            raise _KeyProblem(name, f"unknown section{suggest(name, valid_sections)}")
     kwargs: dict[str, Any] = {}
     for name, cls in _SECTIONS.items():
         table = raw.get(name, {})
@@ -447,7 +454,7 @@ def _build_section(
         name = aliases.get(key, key)
         if name not in names:
             raise _KeyProblem(
-                f"{where}.{key}", f"unknown key{_suggest(key, [*names, *aliases])}"
+                f"{where}.{key}", f"unknown key{suggest(key, [*names, *aliases])}"
             )
         if name in values:
             raise _KeyProblem(f"{where}.{key}", f"given twice (also as {name!r})")
@@ -478,7 +485,7 @@ def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
             for name, sub_value in value.items():
                 if name not in names:
                     raise _KeyProblem(
-                        f"{where}.{name}", f"unknown key{_suggest(name, names)}"
+                        f"{where}.{name}", f"unknown key{suggest(name, names)}"
                     )
                 extra[(key, name)] = _planner_value(key, name, sub_value, f"{where}.{name}")
         elif key in _PLANNER_FIELDS:
@@ -490,7 +497,7 @@ def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
             extra[(subs[0], key)] = _planner_value(subs[0], key, value, where)
         else:
             candidates = [*own, *_PLANNER_SUBS, *_PLANNER_FIELDS]
-            raise _KeyProblem(where, f"unknown key{_suggest(key, candidates)}")
+            raise _KeyProblem(where, f"unknown key{suggest(key, candidates)}")
     ordered = tuple(sorted((sub, name, v) for (sub, name), v in extra.items()))
     return PlannerSection(**values, fields=ordered)
 
@@ -571,7 +578,7 @@ def _find_vehicle(vehicles: list[dict[str, Any]], key: str, item: str) -> dict[s
     if key.isdigit() and int(key) < len(vehicles):
         return vehicles[int(key)]
     ids = [str(v.get("id")) for v in vehicles]
-    raise ScenarioError(f"override {item!r}: no scripted vehicle {key!r}{_suggest(key, ids)}")
+    raise ScenarioError(f"override {item!r}: no scripted vehicle {key!r}{suggest(key, ids)}")
 
 
 def _plain(value: Any) -> Any:
@@ -623,7 +630,7 @@ def _validate(sc: Scenario) -> None:
              f"expected one of {list(EGO_DRIVERS)}, got {e.driver!r}")
     if e.driver == "sumo":
         _require(e.sumo_type in vtypes, "ego.sumo_type",
-                 f"unknown vType {e.sumo_type!r}{_suggest(e.sumo_type, vtypes)} in "
+                 f"unknown vType {e.sumo_type!r}{suggest(e.sumo_type, vtypes)} in "
                  f"{s.vtypes_file}")
     _non_negative(e.sumo_lane_change_s, "ego.sumo_lane_change_s")
     _non_negative(e.desired_speed_mps, "ego.desired_speed_mps")
@@ -638,7 +645,7 @@ def _validate(sc: Scenario) -> None:
     _positive(ld.length_m, "lead.length_m")
     _positive(ld.width_m, "lead.width_m")
     _require(ld.type in vtypes, "lead.type",
-             f"unknown vType {ld.type!r}{_suggest(ld.type, vtypes)}")
+             f"unknown vType {ld.type!r}{suggest(ld.type, vtypes)}")
     _speed_changes(ld.speed_changes, "lead.speed_changes")
     if ld.enabled:
         lead_s = lead_start_s_m(sc)
@@ -655,7 +662,7 @@ def _validate(sc: Scenario) -> None:
         _non_negative(v.speed_mps, f"{where}.speed_mps")
         _station(v.start_s_m, f"{where}.start_s_m", road.length_m)
         _require(v.vtype in vtypes, f"{where}.type",
-                 f"unknown vType {v.vtype!r}{_suggest(v.vtype, vtypes)}")
+                 f"unknown vType {v.vtype!r}{suggest(v.vtype, vtypes)}")
         _speed_changes(v.speed_changes, f"{where}.speed_changes")
 
     for name in ("oncoming", "same_direction"):

@@ -52,7 +52,6 @@ import concurrent.futures as cf
 import contextlib
 import csv
 import dataclasses
-import difflib
 import functools
 import hashlib
 import io
@@ -83,13 +82,10 @@ from cosim.scenario import (
     apply_overrides,
     from_dict,
     load_scenario,
+    read_toml,
+    suggest,
     with_seed,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on 3.10 only
-    import tomli as tomllib
 
 logger = logging.getLogger(__name__)
 
@@ -236,19 +232,11 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
     """Read and fully validate a sweep spec: every grid point's overrides are applied to every
     base scenario here, so a bad key or value fails before anything runs or is written."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SweepError(f"{path}: cannot read sweep spec ({exc.strerror})") from exc
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{path}: malformed TOML: {exc}") from exc
+    raw = read_toml(path, "sweep spec", SweepError)
     for key in raw:
         if key not in SPEC_KEYS:
-            close = difflib.get_close_matches(key, SPEC_KEYS, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise SweepError(f"{path}: {key}: unknown key{hint}; expected {', '.join(SPEC_KEYS)}")
+            raise SweepError(f"{path}: {key}: unknown key{suggest(key, SPEC_KEYS)}; expected "
+                             f"{', '.join(SPEC_KEYS)}")
 
     base_raw = raw.get("base")
     if base_raw is None:
