@@ -81,6 +81,7 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str) -> NetInfo:
         heading_rad=heading,
         lane_width_m=width,
         length_m=ego_lane.getLength(),
+        speed_limit_mps=opp_lane.getSpeed(),
     )
     for label, lane, d_expected in (
         ("ego", ego_lane, road.ego_lane_center_d),

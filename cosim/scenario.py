@@ -44,6 +44,7 @@ import difflib
 import logging
 import math
 import sys
+import types
 import typing
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
@@ -557,6 +558,10 @@ def _convert(hint: Any, value: Any, where: str, base: Path) -> Any:
             _convert(arg, item, f"{where}[{i}]", base)
             for i, (arg, item) in enumerate(zip(args, value))
         )
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        # optional field: TOML has no null, so a value given is of the other type
+        (other,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _convert(other, value, where, base)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, Mapping):
             raise _KeyProblem(where, f"expected a table like {{t_s = 0.0, ...}}, got {value!r}")

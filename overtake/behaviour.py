@@ -132,11 +132,15 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
 def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
                       b: BehaviourParams) -> float:
     """Time for an unseen oncoming vehicle, centre just beyond the visibility limit, driving
-    at ``unseen_oncoming_speed_mps``, to meet the ego's front."""
+    at ``unseen_oncoming_speed_mps`` (default: the opposite lane's limit), to meet the ego's
+    front."""
     if math.isinf(scene.visibility_m):
         return math.inf
+    speed = b.unseen_oncoming_speed_mps
+    if speed is None:
+        speed = scene.road.speed_limit_mps
     gap = scene.visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
-    return max(gap, 0.0) / (ego_v_mps + b.unseen_oncoming_speed_mps)
+    return max(gap, 0.0) / (ego_v_mps + speed)
 
 
 def oncoming_not_passed(scene: Scene, veh_p: VehicleParams) -> list[RoadVehicle]:

@@ -101,13 +101,14 @@ class BehaviourParams:
     fallback_speed_drop_mps: float = 5.0  # [m/s] the fall back slows to v_LV - this, at most
     fallback_gap_m: float = 2.0  # [m] ego front to lead rear when the fall back is done
     return_time_s: float = 1.5  # [s] lateral move back into the own lane
-    unseen_margin_s: float = 0.5  # [s] margin on the unseen vehicle's (worst-case) arrival
+    unseen_margin_s: float = 0.5  # [s] sigma_2's margin on the unseen car's arrival (hysteresis)
     # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.4-2.4
     # m/s^2 the NMPC reaches in O (measured), so that a pass judged abortable does not meet
     # sigma_4's point of no return when nothing comes into view
     abortable_check_accel_mps2: float = 1.0
     # An unseen oncoming vehicle may be just beyond the visibility limit (Snapshot.visibility_m)
-    unseen_oncoming_speed_mps: float = 25.0  # [m/s] the shipped road's speed limit (assumed)
+    # [m/s] its speed; None: the opposite lane's speed limit (Road.speed_limit_mps)
+    unseen_oncoming_speed_mps: float | None = None
     unseen_oncoming_length_m: float = 4.5  # [m] passenger car (assumed)
     max_pass_speed_mps: float = 25.0  # [m/s] sigma_2 never plans a pass faster than this
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
@@ -125,9 +126,10 @@ class BehaviourParams:
             "overtake_speed_gain_mps",
             "max_pass_speed_mps",
             "fallback_decel_mps2",
-            "unseen_oncoming_speed_mps",
             "abortable_check_accel_mps2",
         )
+        if self.unseen_oncoming_speed_mps is not None:
+            _positive(self, "unseen_oncoming_speed_mps")
         _non_negative(
             self,
             "desired_speed_mps",

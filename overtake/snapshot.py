@@ -59,6 +59,9 @@ class Road:
     heading_rad: float  # [rad] ego's driving direction, CCW from world x
     lane_width_m: float = 3.5  # [m]
     length_m: float = 3000.0  # [m] road length from the origin along s
+    # [m/s] of the opposite lane: what sigma_2 assumes for an unseen oncoming car unless
+    # planner.unseen_oncoming_speed_mps says otherwise (cosim reads it from the net)
+    speed_limit_mps: float = 25.0
 
     # Lateral offsets in the road frame (d, metres, positive to the left).
     @property

@@ -137,3 +137,22 @@ def test_sigma_2_waits_when_a_slower_car_ahead_of_the_lead_would_close_the_merge
     slower = replace(same_speed, v_mps=6.0)
     assert Event.OVERTAKE_FAVOURABLE in _events(F, following, [lead, same_speed])
     assert Event.OVERTAKE_FAVOURABLE not in _events(F, following, [lead, slower])
+
+
+def test_an_unseen_car_drives_at_the_roads_limit_unless_the_planner_is_told_otherwise():
+    ego = EgoRoadState(0.0, 0.6, 0.0, 10.0)
+    fast_road = replace(ROAD, speed_limit_mps=30.0)
+    slow = build_scene(O, "lead", ego, ROAD, (_lead(),), VEH, RISK, visibility_m=150.0)
+    fast = replace(slow, road=fast_road)
+    assert phantom_arrival_s(fast, 10.0, VEH, B) < phantom_arrival_s(slow, 10.0, VEH, B)
+    told = replace(B, unseen_oncoming_speed_mps=30.0)
+    assert phantom_arrival_s(slow, 10.0, VEH, told) == phantom_arrival_s(fast, 10.0, VEH, B)
+
+
+def test_the_shipped_net_gives_the_road_its_speed_limit():
+    from cosim.netinfo import load_net_info
+    from cosim.scenario import default_scenario_path, load_scenario
+
+    scenario = load_scenario(default_scenario_path())
+    road = load_net_info(scenario.scenario.net_file, scenario.scenario.ego_edge).road
+    assert road.speed_limit_mps == 25.0  # road.edg.xml: speed="25.0"
