@@ -21,6 +21,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from overtake.cache import cache_dir
+
 log = logging.getLogger(__name__)
 
 
@@ -29,13 +31,6 @@ _MEMORY_SLOTS = 256  # solver instances that may be alive at once in one process
 
 class CompileError(RuntimeError):
     pass
-
-
-def cache_dir() -> Path:
-    if os.environ.get("OVERTAKE_CACHE_DIR"):
-        return Path(os.environ["OVERTAKE_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "overtake"
 
 
 def _compiler() -> str:

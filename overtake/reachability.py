@@ -17,22 +17,35 @@ binned (``_SPEED_BIN_MPS``) and R for a speed in [v_lo, v_hi] is the hull of the
 from both bin edges, cached per bin. End points move continuously with v0, so the hull of
 both edges (plus the margin) contains those of every speed between; a test checks it at
 random speeds.
+
+A run meets about twenty speed bins at ~1.9 ms each, a twelfth of a paper run's wall time,
+and every run of a sweep is a fresh process: the rings of all bins from v_min to v_max are
+therefore computed once per machine and kept in the cache directory (``overtake.cache``),
+keyed by the vehicle, the horizon and the source of this module and of the dynamics.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import logging
 import math
+import zipfile
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import shapely
 
 from overtake import dynamics
+from overtake.cache import cache_dir, write_atomically
 from overtake.config import VehicleParams
 from overtake.dynamics import StateIndex
 
 _MARGIN_M = 0.1  # [m] outward growth of the hull (see the module docstring)
 _SPEED_BIN_MPS = 0.5  # [m/s] width of the cached speed bins
+
+log = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=8)
@@ -84,12 +97,48 @@ def _ego_frame_ring(bin_index: int, p: VehicleParams, steps: int, dt_s: float) -
     return np.asarray(hull.exterior.coords)
 
 
+def ring_table_path(p: VehicleParams, steps: int, dt_s: float) -> Path:
+    """Cache file of the rings for this vehicle and horizon."""
+    digest = hashlib.sha256(
+        repr((p, steps, dt_s, _MARGIN_M, _SPEED_BIN_MPS, np.__version__,
+              shapely.__version__)).encode()
+        + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
+    return cache_dir() / f"reachable-{digest.hexdigest()[:16]}.npz"
+
+
+@lru_cache(maxsize=8)
+def _ring_table(p: VehicleParams, steps: int, dt_s: float) -> tuple[np.ndarray, ...]:
+    """``_ego_frame_ring`` of every bin up to v_max, from the cache file or made (and kept)."""
+    path = ring_table_path(p, steps, dt_s)
+    try:
+        with np.load(path) as f:
+            coords, offsets = f["coords"], f["offsets"]
+        return tuple(np.split(coords, offsets[1:-1]))
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        log.warning("rebuilding unreadable reachable-set cache %s (%s)", path, exc)
+    n_bins = int(math.floor(p.v_max_mps / _SPEED_BIN_MPS)) + 1
+    rings = tuple(_ego_frame_ring(b, p, steps, dt_s) for b in range(n_bins))
+    offsets = np.cumsum([0] + [len(r) for r in rings])
+    try:
+        buf = io.BytesIO()
+        np.savez(buf, coords=np.concatenate(rings), offsets=offsets)
+        write_atomically(path, buf.getvalue())
+    except OSError as exc:  # an unwritable cache costs time, never the run
+        log.warning("cannot keep the reachable-set cache at %s (%s)", path, exc)
+    return rings
+
+
 def reachable_set(
     x_m: float, y_m: float, psi_rad: float, v_mps: float, p: VehicleParams, steps: int,
     dt_s: float,
 ) -> shapely.Polygon:
     """R as a polygon, in the same frame as (x, y, psi)."""
-    ring = _ego_frame_ring(int(math.floor(v_mps / _SPEED_BIN_MPS)), p, steps, dt_s)
+    bin_index = int(math.floor(v_mps / _SPEED_BIN_MPS))
+    table = _ring_table(p, steps, dt_s)
+    ring = table[bin_index] if 0 <= bin_index < len(table) else _ego_frame_ring(
+        bin_index, p, steps, dt_s)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     world = ring @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
     return shapely.polygons(world)  # the Polygon constructor builds the same, slower
