@@ -1,10 +1,13 @@
 """Compile a CasADi solver to a shared library with the machine's C compiler, cached.
 
-The generated C source is hashed together with the compiler command and the CasADi
-version; the library is stored under the user cache directory
-(``$OVERTAKE_CACHE_DIR``, else ``$XDG_CACHE_HOME/overtake``, else ``~/.cache/overtake``).
-Compilation writes to a temporary file and renames it into place, so parallel sweep
-workers that compile at the same time never load a half-written library.
+The library is stored under the user cache directory (``overtake.cache``), named by a hash
+of what defines the problem (the caller's key material: its parameters and the source of the
+modules that build it), the compiler command, the CasADi version and this module's source.
+A cache hit loads the library without building the CasADi function at all (generating the
+code only to hash it cost ~0.1 s in every process, and every sweep run is one); the library
+describes its own inputs and outputs. Compilation writes to a temporary file and
+renames it into place, so parallel sweep workers that compile at the same time never load a
+half-written library.
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -48,30 +53,27 @@ class NativeFunction:
     copied into fixed numpy buffers whose pointers the C function reads directly.
     """
 
-    def __init__(self, library: Path, fn: ca.Function) -> None:
-        self.name = fn.name()
+    def __init__(self, library: Path, entry: str) -> None:
+        self.name = entry
         self._lib = ctypes.CDLL(str(library))
         int_size = getattr(self._lib, f"{library.stem.rsplit('-', 1)[0]}_casadi_int_size")()
         c_int = {4: ctypes.c_int32, 8: ctypes.c_int64}[int_size]
-        entry = getattr(self._lib, self.name)
-        entry.restype = ctypes.c_int
-        self._entry = entry
-        getattr(self._lib, f"{self.name}_incref")()
-        checkout = getattr(self._lib, f"{self.name}_checkout")
-        self._release = getattr(self._lib, f"{self.name}_release")
-        self._mem = checkout()
+        fn = self._symbols(entry, c_int)
+        self._entry = fn["entry"]
+        fn["incref"]()
+        self._release = fn["release"]
+        self._mem = fn["checkout"]()
         if self._mem < 0:
-            raise CompileError(f"{self.name}: all {_MEMORY_SLOTS} memory slots in use")
+            raise CompileError(f"{entry}: all {_MEMORY_SLOTS} memory slots in use")
         sz = [c_int() for _ in range(4)]
-        getattr(self._lib, f"{self.name}_work")(*(ctypes.byref(v) for v in sz))
+        fn["work"](*(ctypes.byref(v) for v in sz))
         sz_arg, sz_res, sz_iw, sz_w = (v.value for v in sz)
-        self.names_in = [fn.name_in(i) for i in range(fn.n_in())]
-        self.names_out = [fn.name_out(i) for i in range(fn.n_out())]
-        for i in range(fn.n_in()):
-            if not fn.sparsity_in(i).is_dense():
-                raise CompileError(f"{self.name}: input {self.names_in[i]} is not dense")
-        self._inputs = [np.zeros(fn.sparsity_in(i).nnz()) for i in range(fn.n_in())]
-        self._outputs = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+        self.names_in = [fn["name_in"](i).decode() for i in range(fn["n_in"]())]
+        self.names_out = [fn["name_out"](i).decode() for i in range(fn["n_out"]())]
+        self._inputs = [np.zeros(self._dense_size(fn["sparsity_in"](i), n))
+                        for i, n in enumerate(self.names_in)]
+        self._outputs = [np.zeros(self._dense_size(fn["sparsity_out"](i), n))
+                         for i, n in enumerate(self.names_out)]
         ptr = ctypes.POINTER(ctypes.c_double)
         self._arg = (ptr * max(sz_arg, len(self._inputs)))(
             *(a.ctypes.data_as(ptr) for a in self._inputs))
@@ -81,6 +83,38 @@ class NativeFunction:
         self._w = (ctypes.c_double * max(sz_w, 1))()
         self._index = {n: i for i, n in enumerate(self.names_in)}
         self._named_outputs = tuple(zip(self.names_out, self._outputs))
+
+    def _symbols(self, entry: str, c_int: type) -> dict[str, Any]:
+        """The C API CasADi generates for a function ``entry``, with its types."""
+        lib, int_ptr = self._lib, ctypes.POINTER(c_int)
+        spec: dict[str, tuple[str, Any, list]] = {
+            "entry": (entry, ctypes.c_int, []),
+            "incref": (f"{entry}_incref", None, []),
+            "checkout": (f"{entry}_checkout", ctypes.c_int, []),
+            "release": (f"{entry}_release", None, [ctypes.c_int]),
+            "work": (f"{entry}_work", ctypes.c_int, [int_ptr] * 4),
+            "n_in": (f"{entry}_n_in", c_int, []),
+            "n_out": (f"{entry}_n_out", c_int, []),
+            "name_in": (f"{entry}_name_in", ctypes.c_char_p, [c_int]),
+            "name_out": (f"{entry}_name_out", ctypes.c_char_p, [c_int]),
+            "sparsity_in": (f"{entry}_sparsity_in", int_ptr, [c_int]),
+            "sparsity_out": (f"{entry}_sparsity_out", int_ptr, [c_int]),
+        }
+        out = {}
+        for key, (symbol, restype, argtypes) in spec.items():
+            f = getattr(lib, symbol)
+            f.restype = restype
+            if argtypes:
+                f.argtypes = argtypes
+            out[key] = f
+        return out
+
+    def _dense_size(self, sparsity: Any, what: str) -> int:
+        """Entries of a dense argument; CasADi's compressed pattern is (rows, cols, 1)."""
+        rows, cols, dense = sparsity[0], sparsity[1], sparsity[2]
+        if dense != 1 and rows * cols > 0:
+            raise CompileError(f"{self.name}: {what} is not dense")
+        return int(rows * cols)
 
     def __del__(self) -> None:
         mem = getattr(self, "_mem", -1)
@@ -101,25 +135,30 @@ class NativeFunction:
         return int(flag), {n: o.copy() for n, o in self._named_outputs}
 
 
-def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> NativeFunction:
-    """Generate C for ``fn``, compile it (or reuse the cached build) and load it back."""
+def load_or_compile(name: str, entry: str, key_material: bytes,
+                    build: Callable[[], ca.Function], libs: tuple[str, ...]) -> NativeFunction:
+    """The cached library for ``key_material``, or ``build()``'s function generated as C,
+    compiled and cached. ``entry`` is the name of the function ``build`` returns."""
     casadi_dir = Path(ca.__file__).parent
-    with tempfile.TemporaryDirectory(prefix="overtake-cg-") as tmp:
-        src = Path(tmp) / f"{name}.c"
-        gen = ca.CodeGenerator(src.name, {"with_header": False, "main": False})
-        gen.add(fn)
-        gen.generate(tmp + os.sep)
-        code = src.read_bytes()
-        # One memory slot per live solver instance (the default is a single slot per
-        # process, so a second planner could not check one out).
-        flags = ["-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={_MEMORY_SLOTS}",
-                 f"-I{casadi_dir / 'include'}", f"-L{casadi_dir}", *(f"-l{lib}" for lib in libs),
-                 f"-Wl,-rpath,{casadi_dir}"]
-        cc = _compiler()
-        key = hashlib.sha256(
-            code + " ".join([cc, *flags, ca.__version__]).encode()).hexdigest()[:16]
-        target = cache_dir() / f"{name}-{key}.so"
-        if not target.exists():
+    # One memory slot per live solver instance (the default is a single slot per process, so
+    # a second planner could not check one out).
+    flags = ["-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={_MEMORY_SLOTS}",
+             f"-I{casadi_dir / 'include'}", f"-L{casadi_dir}", *(f"-l{lib}" for lib in libs),
+             f"-Wl,-rpath,{casadi_dir}"]
+    cc = _compiler()
+    key = hashlib.sha256(
+        key_material + Path(__file__).read_bytes()
+        + " ".join([cc, *flags, ca.__version__]).encode()).hexdigest()[:16]
+    target = cache_dir() / f"{name}-{key}.so"
+    if not target.exists():
+        fn = build()
+        if fn.name() != entry:
+            raise CompileError(f"{name}: built function is {fn.name()!r}, not {entry!r}")
+        with tempfile.TemporaryDirectory(prefix="overtake-cg-") as tmp:
+            src = Path(tmp) / f"{name}.c"
+            gen = ca.CodeGenerator(src.name, {"with_header": False, "main": False})
+            gen.add(fn)
+            gen.generate(tmp + os.sep)
             target.parent.mkdir(parents=True, exist_ok=True)
             partial = target.with_suffix(f".{os.getpid()}.tmp")
             log.info("compiling %s with %s (once; cached at %s)", name, cc, target)
@@ -130,4 +169,4 @@ def compile_function(fn: ca.Function, name: str, libs: tuple[str, ...]) -> Nativ
                 last = (proc.stderr.strip().splitlines() or ["unknown error"])[-1]
                 raise CompileError(f"{cc} failed: {last}")
             os.replace(partial, target)
-    return NativeFunction(target, fn)
+    return NativeFunction(target, entry)

@@ -17,11 +17,13 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from overtake.codegen import CompileError, NativeFunction, compile_function
+from overtake import dynamics
+from overtake.codegen import CompileError, NativeFunction, load_or_compile
 from overtake.config import NmpcParams, VehicleParams
 from overtake.dynamics import N_INPUTS, N_STATES, InputIndex, StateIndex, casadi_discrete
 from overtake.geometry import RoadVehicle
@@ -85,47 +87,12 @@ class Nmpc:
 
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
-        p, veh, n, m = self.params, self.vehicle, self.n, self.m
-        f = casadi_discrete(veh, p.step_s)
-        xs = [ca.SX.sym(f"x{k}", N_STATES) for k in range(n + 1)]
-        us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
-        x_ref = ca.SX.sym("x_ref", N_STATES)
-        obs = ca.SX.sym("obs", _OBSTACLE_FIELDS, m)
-        q = [np.diag(p.q_diag[min(k, len(p.q_diag) - 1)]) for k in range(n + 1)]
-        r = np.diag(p.r_diag)
-
-        cost = 0
-        for k in range(n):
-            e = x_ref - xs[k]
-            cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-        e = x_ref - xs[n]
-        cost += ca.mtimes([e.T, q[n], e])
-
+        veh, n, m = self.vehicle, self.n, self.m
         # Constraints stage by stage (gap k, then stage k's obstacles; x_0 is fixed so it
         # has none), the layout FATROP's structure detection needs; IPOPT does not mind.
-        g: list[ca.SX] = []
-        is_equality: list[bool] = []
-
-        def obstacles_at(k: int) -> None:
-            for j in range(m):
-                g.append(self._ellipse(xs[k], obs[:, j], k * p.step_s))
-                is_equality.append(False)
-
-        for k in range(n):
-            g.append(xs[k + 1] - f(xs[k], us[k]))
-            is_equality += [True] * N_STATES
-            if k > 0:
-                obstacles_at(k)
-        obstacles_at(n)
-
-        w = []
-        for k in range(n):
-            w += [xs[k], us[k]]
-        w.append(xs[n])
-        self._is_eq = np.array(is_equality)
-        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
-               "f": cost, "g": ca.vertcat(*g)}
-        self._solver, self.backend = self._make_solver(nlp)
+        stage = [True] * N_STATES + [False] * m
+        self._is_eq = np.array([True] * N_STATES + stage * (n - 1) + [False] * m)
+        self._solver, self.backend = self._make_solver()
         self._lbg = np.zeros(self._is_eq.size)
         self._ubg = np.where(self._is_eq, 0.0, np.inf)
         self._eq_idx = np.flatnonzero(self._is_eq)
@@ -143,6 +110,41 @@ class Nmpc:
         self._par_template = np.concatenate(
             [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
 
+    def _nlp(self) -> dict:
+        """The NLP in CasADi symbols; decision variables x_0 u_0 x_1 u_1 ... x_N."""
+        p, veh, n, m = self.params, self.vehicle, self.n, self.m
+        f = casadi_discrete(veh, p.step_s)
+        xs = [ca.SX.sym(f"x{k}", N_STATES) for k in range(n + 1)]
+        us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
+        x_ref = ca.SX.sym("x_ref", N_STATES)
+        obs = ca.SX.sym("obs", _OBSTACLE_FIELDS, m)
+        q = [np.diag(p.q_diag[min(k, len(p.q_diag) - 1)]) for k in range(n + 1)]
+        r = np.diag(p.r_diag)
+
+        cost = 0
+        for k in range(n):
+            e = x_ref - xs[k]
+            cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
+        e = x_ref - xs[n]
+        cost += ca.mtimes([e.T, q[n], e])
+
+        g: list[ca.SX] = []  # in the order of self._is_eq
+        for k in range(n):
+            g.append(xs[k + 1] - f(xs[k], us[k]))
+            if k > 0:
+                g += [self._ellipse(xs[k], obs[:, j], k * p.step_s) for j in range(m)]
+        g += [self._ellipse(xs[n], obs[:, j], n * p.step_s) for j in range(m)]
+
+        w = []
+        for k in range(n):
+            w += [xs[k], us[k]]
+        w.append(xs[n])
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
+               "f": cost, "g": ca.vertcat(*g)}
+        if nlp["g"].numel() != self._is_eq.size:
+            raise RuntimeError("NMPC constraint layout does not match its equality flags")
+        return nlp
+
     def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
         s0, d0, psi, v, a, b = (ob[i] for i in range(_OBSTACLE_FIELDS))
@@ -155,22 +157,28 @@ class Nmpc:
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
         return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
 
-    def _make_solver(self, nlp: dict) -> tuple[ca.Function | NativeFunction, str]:
+    def _make_solver(self) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function and the backend actually in use."""
         p = self.params
         if p.backend != "fatrop_c":
-            return ca.nlpsol("nmpc", p.backend, nlp, self._solver_options("fatrop"
-                             if p.backend == "fatrop" else "ipopt")), p.backend
-        interpreted = ca.nlpsol("nmpc", "fatrop", nlp, self._solver_options("fatrop"))
+            return ca.nlpsol("nmpc", p.backend, self._nlp(), self._solver_options(
+                "fatrop" if p.backend == "fatrop" else "ipopt")), p.backend
+        # What defines the compiled problem: every parameter, the solver options and the
+        # source that turns them into the NLP (this module and the shared dynamics).
+        key = (repr((self.vehicle, p, self._solver_options("fatrop"))).encode()
+               + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
-            return compile_function(interpreted, "overtake_nmpc_fatrop",
-                                    ("fatrop", "blasfeo")), "fatrop_c"
+            return load_or_compile(
+                "overtake_nmpc_fatrop", "nmpc", key,
+                lambda: ca.nlpsol("nmpc", "fatrop", self._nlp(), self._solver_options("fatrop")),
+                ("fatrop", "blasfeo")), "fatrop_c"
         except (CompileError, OSError, RuntimeError) as exc:
             global _WARNED_COMPILE
             if not _WARNED_COMPILE:
                 log.warning("compiled NMPC unavailable (%s); using interpreted FATROP", exc)
                 _WARNED_COMPILE = True
-            return interpreted, "fatrop"
+            return ca.nlpsol("nmpc", "fatrop", self._nlp(), self._solver_options("fatrop")), \
+                "fatrop"
 
     def _solver_options(self, solver: str) -> dict:
         p = self.params

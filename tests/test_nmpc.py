@@ -143,6 +143,39 @@ def test_the_compiled_backend_falls_back_to_interpreted_fatrop_when_compiling_fa
     assert any("compiled NMPC unavailable" in r.message for r in caplog.records)
 
 
+def test_a_cached_compiled_solver_loads_without_building_the_nlp(monkeypatch):
+    import overtake.nmpc as nmpc_module
+
+    _, first = _solve_once("fatrop_c")  # compiles into the cache if it is not there yet
+
+    def no_nlp(self):  # type: ignore[no-untyped-def]
+        raise AssertionError("the NLP was built although the library is cached")
+
+    monkeypatch.setattr(nmpc_module.Nmpc, "_nlp", no_nlp)
+    nmpc, again = _solve_once("fatrop_c")
+    assert nmpc.backend == "fatrop_c"
+    assert np.array_equal(again.states, first.states)
+
+
+def test_every_parameter_of_the_problem_is_part_of_the_compiled_solvers_key(monkeypatch):
+    import overtake.codegen as codegen
+    import overtake.nmpc as nmpc_module
+
+    keys = []
+
+    def record(name, entry, key_material, build, libs):  # type: ignore[no-untyped-def]
+        keys.append(key_material)
+        raise codegen.CompileError("recording only")
+
+    monkeypatch.setattr(nmpc_module, "load_or_compile", record)
+    monkeypatch.setattr(nmpc_module, "_WARNED_COMPILE", True)
+    Nmpc(VEH, NmpcParams(backend="fatrop_c"))
+    Nmpc(VEH, NmpcParams(backend="fatrop_c", ellipse_inflation=1.3))
+    Nmpc(VehicleParams(wheelbase_m=2.9), NmpcParams(backend="fatrop_c"))
+    Nmpc(VEH, NmpcParams(backend="fatrop_c"))
+    assert len(set(keys)) == 3 and keys[0] == keys[3]
+
+
 def test_a_discarded_solve_counts_as_failed_and_uses_the_shifted_plan():
     planner = Planner()
     road = Road(0.0, 0.0, 0.0)
