@@ -41,6 +41,11 @@ _ROOT_EPS = 1e-12
 # and on four denser recorded runs; the first input moved by at most 2e-7).
 _FATROP_MU_INIT = 1e-5
 _WARNED_COMPILE = False  # warn once per process when the compiled backend falls back
+# Solvers are built for these obstacle counts (and for max_obstacles); each step uses the
+# smallest that holds its obstacles. Unused slots are parked far away, but their
+# constraints still cost every iteration: with 2 slots instead of 6 a paper-scenario solve
+# (at most 2 obstacles) took 0.20 ms instead of 0.27 ms.
+_SLOT_TIERS = (1, 2, 4)
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,28 @@ def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n:
     return float(((dx / obs.a_m) ** n + (dy / obs.b_m) ** n) ** (1.0 / n) - 1.0)
 
 
+@dataclass
+class _Slots:
+    """One solver, for up to ``m`` obstacles, and the constant parts of its calls."""
+
+    m: int
+    solver: ca.Function | NativeFunction
+    backend: str
+    lbg: np.ndarray
+    ubg: np.ndarray
+    eq_idx: np.ndarray
+    ineq_idx: np.ndarray
+    par_template: np.ndarray
+    g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
+
+
+def constraint_layout(n: int, m: int) -> np.ndarray:
+    """Equality flags of g, stage by stage: gap k, then stage k's m obstacles (x_0 is fixed,
+    so stage 0 has none), the layout FATROP's structure detection needs; IPOPT does not mind."""
+    stage = [True] * N_STATES + [False] * m
+    return np.array([True] * N_STATES + stage * (n - 1) + [False] * m)
+
+
 class Nmpc:
     def __init__(self, vehicle: VehicleParams, params: NmpcParams) -> None:
         self.vehicle = vehicle
@@ -88,16 +115,13 @@ class Nmpc:
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
         veh, n, m = self.vehicle, self.n, self.m
-        # Constraints stage by stage (gap k, then stage k's obstacles; x_0 is fixed so it
-        # has none), the layout FATROP's structure detection needs; IPOPT does not mind.
-        stage = [True] * N_STATES + [False] * m
-        self._is_eq = np.array([True] * N_STATES + stage * (n - 1) + [False] * m)
-        self._solver, self.backend = self._make_solver()
-        self._lbg = np.zeros(self._is_eq.size)
-        self._ubg = np.where(self._is_eq, 0.0, np.inf)
-        self._eq_idx = np.flatnonzero(self._is_eq)
-        self._ineq_idx = np.flatnonzero(~self._is_eq)
+        tiers = sorted({t for t in _SLOT_TIERS if t < m} | {m})
+        self._slots = [self._make_slots(t) for t in tiers]
+        backends = {sl.backend for sl in self._slots}
+        # the backend in use; "fatrop" if any solver had to fall back to it
+        self.backend = backends.pop() if len(backends) == 1 else "fatrop"
         self._stride = N_STATES + N_INPUTS
+        self._g_full_size = constraint_layout(n, m).size
         # Per-call inputs are copies of these templates with a few slots overwritten: the
         # Python around a 0.4 ms solve was ~0.1 ms of array building.
         lo_x = np.array([-np.inf, -np.inf, -np.inf, veh.v_min_mps])
@@ -107,12 +131,10 @@ class Nmpc:
         self._lbx_template = np.concatenate([np.concatenate([lo_x, lo_u])] * n + [lo_x])
         self._ubx_template = np.concatenate([np.concatenate([hi_x, hi_u])] * n + [hi_x])
         self._y_idx = np.arange(n + 1) * self._stride + StateIndex.Y
-        self._par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
 
-    def _nlp(self) -> dict:
-        """The NLP in CasADi symbols; decision variables x_0 u_0 x_1 u_1 ... x_N."""
-        p, veh, n, m = self.params, self.vehicle, self.n, self.m
+    def _nlp(self, m: int) -> dict:
+        """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N."""
+        p, veh, n = self.params, self.vehicle, self.n
         f = casadi_discrete(veh, p.step_s)
         xs = [ca.SX.sym(f"x{k}", N_STATES) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
@@ -128,7 +150,7 @@ class Nmpc:
         e = x_ref - xs[n]
         cost += ca.mtimes([e.T, q[n], e])
 
-        g: list[ca.SX] = []  # in the order of self._is_eq
+        g: list[ca.SX] = []  # in the order of constraint_layout
         for k in range(n):
             g.append(xs[k + 1] - f(xs[k], us[k]))
             if k > 0:
@@ -141,7 +163,7 @@ class Nmpc:
         w.append(xs[n])
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
                "f": cost, "g": ca.vertcat(*g)}
-        if nlp["g"].numel() != self._is_eq.size:
+        if nlp["g"].numel() != constraint_layout(n, m).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
@@ -157,30 +179,47 @@ class Nmpc:
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
         return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
 
-    def _make_solver(self) -> tuple[ca.Function | NativeFunction, str]:
-        """The solver function and the backend actually in use."""
+    def _make_slots(self, m: int) -> _Slots:
+        n, full_m = self.n, self.m
+        is_eq = constraint_layout(n, m)
+        solver, backend = self._make_solver(m)
+        # stage k >= 1 of the full layout starts at N_STATES + (k - 1) * (N_STATES + full_m)
+        starts = N_STATES + np.arange(n) * (N_STATES + full_m)
+        g_in_full = np.concatenate(
+            [np.arange(N_STATES)]
+            + [np.concatenate([st + np.arange(N_STATES), st + N_STATES + np.arange(m)])
+               for st in starts[:-1]]
+            + [starts[-1] + np.arange(m)])
+        par_template = np.concatenate(
+            [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
+        return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
+                      np.flatnonzero(is_eq), np.flatnonzero(~is_eq), par_template, g_in_full)
+
+    def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
+        """The solver function for m obstacles and the backend actually in use."""
         p = self.params
         if p.backend != "fatrop_c":
-            return ca.nlpsol("nmpc", p.backend, self._nlp(), self._solver_options(
-                "fatrop" if p.backend == "fatrop" else "ipopt")), p.backend
-        # What defines the compiled problem: every parameter, the solver options and the
-        # source that turns them into the NLP (this module and the shared dynamics).
-        key = (repr((self.vehicle, p, self._solver_options("fatrop"))).encode()
+            return ca.nlpsol("nmpc", p.backend, self._nlp(m), self._solver_options(
+                "fatrop" if p.backend == "fatrop" else "ipopt", m)), p.backend
+        # What defines the compiled problem: every parameter, the slot count, the solver
+        # options and the source that turns them into the NLP (this module, the dynamics).
+        key = (repr((self.vehicle, p, m, self._solver_options("fatrop", m))).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
             return load_or_compile(
-                "overtake_nmpc_fatrop", "nmpc", key,
-                lambda: ca.nlpsol("nmpc", "fatrop", self._nlp(), self._solver_options("fatrop")),
+                f"overtake_nmpc_fatrop_m{m}", "nmpc", key,
+                lambda: ca.nlpsol("nmpc", "fatrop", self._nlp(m),
+                                  self._solver_options("fatrop", m)),
                 ("fatrop", "blasfeo")), "fatrop_c"
         except (CompileError, OSError, RuntimeError) as exc:
             global _WARNED_COMPILE
             if not _WARNED_COMPILE:
                 log.warning("compiled NMPC unavailable (%s); using interpreted FATROP", exc)
                 _WARNED_COMPILE = True
-            return ca.nlpsol("nmpc", "fatrop", self._nlp(), self._solver_options("fatrop")), \
-                "fatrop"
+            return ca.nlpsol("nmpc", "fatrop", self._nlp(m),
+                             self._solver_options("fatrop", m)), "fatrop"
 
-    def _solver_options(self, solver: str) -> dict:
+    def _solver_options(self, solver: str, m: int) -> dict:
         p = self.params
         common = {"expand": True, "print_time": False, "record_time": True}
         if solver == "ipopt":
@@ -195,7 +234,7 @@ class Nmpc:
         # fatrop
         return common | {
             "structure_detection": "auto",
-            "equality": [bool(e) for e in self._is_eq],
+            "equality": [bool(e) for e in constraint_layout(self.n, m)],
             "fatrop.print_level": 0,
             "fatrop.max_iter": p.max_iter,
             "fatrop.tol": 1e-6,
@@ -211,10 +250,11 @@ class Nmpc:
         ubx[:N_STATES] = x0
         return lbx, ubx
 
-    def _params(self, x_ref: np.ndarray, obstacles: list[Obstacle]) -> np.ndarray:
-        par = self._par_template.copy()
+    def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle]
+                ) -> np.ndarray:
+        par = slots.par_template.copy()
         par[:N_STATES] = x_ref
-        for j, o in enumerate(obstacles[: self.m]):
+        for j, o in enumerate(obstacles[: slots.m]):
             start = N_STATES + j * _OBSTACLE_FIELDS
             par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m)
         return par
@@ -238,18 +278,23 @@ class Nmpc:
               d_bounds: tuple[float, float]) -> NmpcResult:
         """Plan from the measured state x0 (road frame) towards x_ref."""
         x0 = np.asarray(x0, dtype=float)
+        count = min(len(obstacles), self.m)
+        slots = next(sl for sl in self._slots if sl.m >= count)
         lbx, ubx = self._bounds(x0, d_bounds)
-        par = self._params(np.asarray(x_ref, dtype=float), obstacles)
-        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
+        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": slots.lbg, "ubg": slots.ubg}
         if self._warm is not None:
-            args.update(self._warm)
+            args["x0"] = self._warm["x0"]
             args["x0"][:N_STATES] = x0
+            args["lam_x0"] = self._warm["lam_x0"]
+            args["lam_g0"] = self._warm["lam_g_full"][slots.g_in_full]
         else:
             args["x0"] = self._initial_guess(x0)
+        solver = slots.solver
         t0 = time.perf_counter()
         failure = None
-        if isinstance(self._solver, NativeFunction):
-            flag, sol = self._solver(**args)
+        if isinstance(solver, NativeFunction):
+            flag, sol = solver(**args)
             elapsed_ms = (time.perf_counter() - t0) * 1e3
             # A compiled solver reports no statistics beyond its flag: success is judged by
             # the flag and our own feasibility check below (dynamics, obstacles, bounds).
@@ -257,11 +302,11 @@ class Nmpc:
                      "iter_count": -1}
         else:
             try:
-                sol = self._solver(**args)
+                sol = solver(**args)
             except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
                 sol, failure = None, str(exc).splitlines()[0]
             elapsed_ms = (time.perf_counter() - t0) * 1e3
-            stats = self._solver.stats()
+            stats = solver.stats()
         message = failure or str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         if sol is None:
@@ -272,8 +317,8 @@ class Nmpc:
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
         feasible = bool(
             np.isfinite(w).all()
-            and np.abs(g[self._eq_idx]).max() < _FEASIBILITY_TOL
-            and g[self._ineq_idx].min() > -_FEASIBILITY_TOL
+            and np.abs(g[slots.eq_idx]).max() < _FEASIBILITY_TOL
+            and g[slots.ineq_idx].min() > -_FEASIBILITY_TOL
             and not (w < lbx - _FEASIBILITY_TOL).any()
             and not (w > ubx + _FEASIBILITY_TOL).any())
         if not stats.get("success", False) or not feasible:
@@ -281,8 +326,11 @@ class Nmpc:
             self._warm = None
             return self._failed(message if not feasible else message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
+        # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
+        lam_g_full = np.zeros(self._g_full_size)
+        lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
         self._warm = {"x0": self._shift(w), "lam_x0": np.asarray(sol["lam_x"]).ravel(),
-                      "lam_g0": np.asarray(sol["lam_g"]).ravel()}
+                      "lam_g_full": lam_g_full}
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
 

@@ -169,11 +169,46 @@ def test_every_parameter_of_the_problem_is_part_of_the_compiled_solvers_key(monk
 
     monkeypatch.setattr(nmpc_module, "load_or_compile", record)
     monkeypatch.setattr(nmpc_module, "_WARNED_COMPILE", True)
-    Nmpc(VEH, NmpcParams(backend="fatrop_c"))
-    Nmpc(VEH, NmpcParams(backend="fatrop_c", ellipse_inflation=1.3))
-    Nmpc(VehicleParams(wheelbase_m=2.9), NmpcParams(backend="fatrop_c"))
-    Nmpc(VEH, NmpcParams(backend="fatrop_c"))
-    assert len(set(keys)) == 3 and keys[0] == keys[3]
+    per_solver = []
+    for vehicle, params in [(VEH, NmpcParams(backend="fatrop_c")),
+                            (VEH, NmpcParams(backend="fatrop_c", ellipse_inflation=1.3)),
+                            (VehicleParams(wheelbase_m=2.9), NmpcParams(backend="fatrop_c")),
+                            (VEH, NmpcParams(backend="fatrop_c"))]:
+        keys.clear()
+        Nmpc(vehicle, params)
+        per_solver.append(tuple(keys))
+    slots = len(per_solver[0])  # one compiled solver per obstacle-slot count
+    assert slots > 1 and len(set(per_solver[0])) == slots
+    assert len({k for ks in per_solver for k in ks}) == 3 * slots
+    assert per_solver[0] == per_solver[3]
+
+
+def _traffic(count: int) -> list:
+    """A slower lead car close ahead in the ego lane, then oncoming cars further away."""
+    cars = [RoadVehicle("lead", 12.0, -1.75, 0.0, 6.0, 4.5, 1.8, Direction.SAME)]
+    cars += [RoadVehicle(f"on{i}", 50.0 + 12.0 * i, 1.75, math.pi, 12.0, 4.5, 1.8,
+                         Direction.ONCOMING) for i in range(5)]
+    return [ellipse_for(v, VEH, PAR) for v in cars[:count]]
+
+
+def test_a_smaller_solver_for_fewer_obstacles_plans_what_the_full_one_plans(monkeypatch):
+    import overtake.nmpc as nmpc_module
+
+    tiered = Nmpc(VEH, PAR)
+    monkeypatch.setattr(nmpc_module, "_SLOT_TIERS", ())
+    full = Nmpc(VEH, PAR)  # only the max_obstacles solver
+    assert [s.m for s in full._slots] == [PAR.max_obstacles]
+    assert len(tiered._slots) > 1
+    x = np.array([0.0, -1.75, 0.0, 10.0])
+    # obstacle counts that switch solvers up and down between warm-started solves
+    for count in (0, 1, 3, 2, 6, 5, 1, 4):
+        # the reference lies on the centre line next to the lead: its constraint binds
+        args = (x, np.array([x[0] + 15.0, 0.0, 0.0, 12.0]), _traffic(count), D_BOUNDS)
+        a, b = tiered.solve(*args), full.solve(*args)
+        assert a.ok and b.ok, (count, a.solver_message, b.solver_message)
+        np.testing.assert_allclose(a.states, b.states, atol=1e-5)
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-5)
+        x = a.states[1]
 
 
 def test_a_discarded_solve_counts_as_failed_and_uses_the_shifted_plan():
