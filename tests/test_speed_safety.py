@@ -1,14 +1,16 @@
-"""The bounded SafetyMonitor (exact shapely checks only where a figure can change) gives the
-same figures, bit for bit, as checking every footprint exactly (the reference below)."""
+"""The bounded SafetyMonitor (exact shapely checks only where a figure can change, corners
+only where they are needed, in reused buffers) gives the same figures, bit for bit, as
+checking every footprint exactly (the reference below)."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 import shapely
 
-from cosim.safety import SafetyMonitor
+from cosim.safety import SafetyMonitor, _Footprints, _rect_row
 from overtake.geometry import rectangle
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road
 
@@ -68,6 +70,15 @@ def _scene(rng: np.random.Generator, road: Road, k: int) -> tuple:
     return ego, vehicles
 
 
+def _assert_exact(monitor: SafetyMonitor, road: Road, step: int, ego: EgoState,
+                  vehicles: list[PerceivedVehicle]) -> None:
+    got = monitor.update(step * 0.1, ego, vehicles)
+    gap_nearest, gap_lead, gap_onc, ttc, touching, intrusion = _reference(road, ego, vehicles)
+    assert (got.gap_nearest_m, got.gap_lead_m, got.gap_oncoming_m, got.ttc_oncoming_s,
+            got.intrusion_m) == (gap_nearest, gap_lead, gap_onc, ttc, intrusion)
+    assert got.in_contact == tuple(sorted(touching))
+
+
 def test_bounded_checks_match_exact_checks_bit_for_bit() -> None:
     rng = np.random.default_rng(2026)
     for heading in (0.0, 0.7, -2.9):
@@ -75,9 +86,81 @@ def test_bounded_checks_match_exact_checks_bit_for_bit() -> None:
         monitor = SafetyMonitor(road, L, W, 0.1)
         for step in range(1500):
             ego, vehicles = _scene(rng, road, int(rng.integers(0, 12)))
-            got = monitor.update(step * 0.1, ego, vehicles)
-            gap_nearest, gap_lead, gap_onc, ttc, touching, intrusion = _reference(
-                road, ego, vehicles)
-            assert (got.gap_nearest_m, got.gap_lead_m, got.gap_oncoming_m, got.ttc_oncoming_s,
-                    got.intrusion_m) == (gap_nearest, gap_lead, gap_onc, ttc, intrusion)
-            assert got.in_contact == tuple(sorted(touching))
+            _assert_exact(monitor, road, step, ego, vehicles)
+
+
+def test_footprint_corners_and_polygons_are_rectangles_bit_for_bit() -> None:
+    # rectangle's matmul may round like fused multiply-adds: the batch must match it exactly
+    rng = np.random.default_rng(7)
+    for n in range(1, 13):
+        footprints = _Footprints(n, (n + 1) // 2)
+        for _ in range(200):
+            poses = [(float(rng.uniform(-5e3, 5e3)), float(rng.uniform(-5e3, 5e3)),
+                      float(rng.uniform(-7.0, 7.0)), float(rng.uniform(0.1, 20.0)),
+                      float(rng.uniform(0.1, 4.0))) for _ in range(n)]
+            rows: list[float] = []
+            for x, y, psi, length, width in poses:
+                rows += _rect_row(x, y, math.cos(psi), math.sin(psi), 0.5 * length, 0.5 * width)
+            corners = footprints.compute(rows)
+            expected = np.stack([rectangle(*pose) for pose in poses])
+            assert corners == expected.reshape(n, 8).tolist()
+            polygons = shapely.polygons(expected[:footprints.m])
+            assert (shapely.get_coordinates(footprints.polygons).tobytes()
+                    == shapely.get_coordinates(polygons).tobytes())
+
+
+def test_dense_traffic_around_the_ego_matches_exact_checks() -> None:
+    # many vehicles within a few metres: many exact distances in one shapely call, contacts
+    rng = np.random.default_rng(11)
+    road = Road(origin_x_m=-7.0, origin_y_m=3.0, heading_rad=0.3)
+    monitor = SafetyMonitor(road, L, W, 0.1)
+    for step in range(300):
+        ego, vehicles = _scene(rng, road, 0)
+        s0, d0 = road.to_road(ego.x_m, ego.y_m)
+        for i in range(int(rng.integers(4, 20))):
+            x, y = road.to_world(s0 + rng.normal(0.0, 6.0), d0 + rng.normal(0.0, 3.0))
+            oncoming = bool(rng.random() < 0.5)
+            vehicles.append(PerceivedVehicle(
+                f"d{i}", float(x), float(y), float(rng.uniform(-math.pi, math.pi)),
+                float(rng.uniform(0.0, 20.0)), float(rng.uniform(3.0, 8.0)), 1.8,
+                Direction.ONCOMING if oncoming else Direction.SAME))
+        _assert_exact(monitor, road, step, ego, vehicles)
+
+
+def test_ttc_of_an_oncoming_car_far_ahead_in_the_ego_path_matches_exact_checks() -> None:
+    # nearer cars set every gap, so only the TTC needs the far car's corners
+    road = Road(origin_x_m=0.0, origin_y_m=0.0, heading_rad=0.0)
+    monitor = SafetyMonitor(road, L, W, 0.1)
+    near = [PerceivedVehicle("lead", 20.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME),
+            PerceivedVehicle("passing", 60.0, 1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING)]
+    for step, (d_far, psi) in enumerate([(-1.75, math.pi), (-0.4, math.pi + 0.1),
+                                         (0.9, math.pi), (1.75, math.pi), (3.0, 2.0)]):
+        far = PerceivedVehicle("far", 600.0, d_far, psi, 20.0, 4.5, 1.8, Direction.ONCOMING)
+        _assert_exact(monitor, road, step, EgoState(0.0, -1.75, 0.05, 15.0), [*near, far])
+    far = PerceivedVehicle("far", 600.0, -1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING)
+    got = monitor.update(9.9, EgoState(0.0, -1.75, 0.0, 15.0), [*near, far])
+    assert got.ttc_oncoming_s == pytest.approx((600.0 - 2.25 - 2.4) / 35.0)
+    # the passing car's corner, 1.65 m across from the ego's
+    assert got.gap_oncoming_m == pytest.approx(math.hypot(60.0 - 2.25 - 2.4, 1.65))
+
+
+def test_zero_length_vehicle_matches_exact_checks() -> None:
+    # its ring closes on its own: shapely keeps it at four points
+    road = Road(origin_x_m=0.0, origin_y_m=0.0, heading_rad=0.0)
+    monitor = SafetyMonitor(road, L, W, 0.1)
+    ego = EgoState(0.0, -1.75, 0.1, 10.0)
+    for step, x in enumerate([1.0, 2.0, 2.5, 3.0, 8.0]):
+        _assert_exact(monitor, road, step, ego, [
+            PerceivedVehicle("dot", x, -1.75, 0.3, 0.0, 0.0, 1.0, Direction.SAME),
+            PerceivedVehicle("car", 9.0, -1.0, 0.0, 0.0, 4.5, 1.8, Direction.SAME)])
+
+
+def test_vehicles_given_as_a_generator_count_as_the_same_list() -> None:
+    rng = np.random.default_rng(3)
+    road = Road(origin_x_m=0.0, origin_y_m=0.0, heading_rad=1.1)
+    from_list, from_generator = SafetyMonitor(road, L, W, 0.1), SafetyMonitor(road, L, W, 0.1)
+    for step in range(200):
+        ego, vehicles = _scene(rng, road, int(rng.integers(0, 8)))
+        assert (from_generator.update(step * 0.1, ego, (v for v in vehicles))
+                == from_list.update(step * 0.1, ego, vehicles))
+    assert from_generator.summary() == from_list.summary()
