@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import casadi as ca
@@ -46,6 +46,13 @@ _WARNED_COMPILE = False  # warn once per process when the compiled backend falls
 # constraints still cost every iteration: with 2 slots instead of 6 a paper-scenario solve
 # (at most 2 obstacles) took 0.20 ms instead of 0.27 ms.
 _SLOT_TIERS = (1, 2, 4)
+# Parameters that reach the solver only as call inputs (bounds, obstacle semi-axes) or not at
+# all: a change needs no new compiled solver. The safety campaign draws the ego's footprint
+# per sample; keying on it compiled four solvers for every run. Everything else is in the key.
+_RUNTIME_VEHICLE = {"length_m": 0.0, "width_m": 0.0, "a_min_mps2": 0.0, "a_max_mps2": 0.0,
+                    "delta_max_rad": 0.0, "v_min_mps": 0.0, "v_max_mps": 0.0}
+_RUNTIME_NMPC = {"ellipse_inflation": 0.0, "max_obstacles": 0, "obstacle_range_m": 0.0,
+                 "backend": ""}
 
 
 @dataclass(frozen=True)
@@ -201,9 +208,12 @@ class Nmpc:
         if p.backend != "fatrop_c":
             return ca.nlpsol("nmpc", p.backend, self._nlp(m), self._solver_options(
                 "fatrop" if p.backend == "fatrop" else "ipopt", m)), p.backend
-        # What defines the compiled problem: every parameter, the slot count, the solver
-        # options and the source that turns them into the NLP (this module, the dynamics).
-        key = (repr((self.vehicle, p, m, self._solver_options("fatrop", m))).encode()
+        # What defines the compiled problem: the parameters that enter it, the slot count,
+        # the solver options and the source that turns them into the NLP (this module, the
+        # dynamics).
+        defining = (replace(self.vehicle, **_RUNTIME_VEHICLE), replace(p, **_RUNTIME_NMPC), m,
+                    self._solver_options("fatrop", m))
+        key = (repr(defining).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
             return load_or_compile(

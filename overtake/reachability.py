@@ -21,7 +21,8 @@ random speeds.
 A run meets about twenty speed bins at ~1.9 ms each, a twelfth of a paper run's wall time,
 and every run of a sweep is a fresh process: the rings of all bins from v_min to v_max are
 therefore computed once per machine and kept in the cache directory (``overtake.cache``),
-keyed by the vehicle, the horizon and the source of this module and of the dynamics.
+keyed by the vehicle's motion limits, the horizon and the source of this module and of the
+dynamics.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import io
 import logging
 import math
 import zipfile
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -99,8 +101,10 @@ def _ego_frame_ring(bin_index: int, p: VehicleParams, steps: int, dt_s: float) -
 
 def ring_table_path(p: VehicleParams, steps: int, dt_s: float) -> Path:
     """Cache file of the rings for this vehicle and horizon."""
+    # the footprint does not enter R (the campaign draws it per sample)
+    motion = replace(p, length_m=0.0, width_m=0.0)
     digest = hashlib.sha256(
-        repr((p, steps, dt_s, _MARGIN_M, _SPEED_BIN_MPS, np.__version__,
+        repr((motion, steps, dt_s, _MARGIN_M, _SPEED_BIN_MPS, np.__version__,
               shapely.__version__)).encode()
         + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
     return cache_dir() / f"reachable-{digest.hexdigest()[:16]}.npz"

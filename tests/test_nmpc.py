@@ -157,11 +157,12 @@ def test_a_cached_compiled_solver_loads_without_building_the_nlp(monkeypatch):
     assert np.array_equal(again.states, first.states)
 
 
-def test_every_parameter_of_the_problem_is_part_of_the_compiled_solvers_key(monkeypatch):
+def test_the_compiled_solvers_key_changes_with_what_shapes_the_nlp_and_only_with_that(
+        monkeypatch):
     import overtake.codegen as codegen
     import overtake.nmpc as nmpc_module
 
-    keys = []
+    keys: list[bytes] = []
 
     def record(name, entry, key_material, build, libs):  # type: ignore[no-untyped-def]
         keys.append(key_material)
@@ -169,18 +170,22 @@ def test_every_parameter_of_the_problem_is_part_of_the_compiled_solvers_key(monk
 
     monkeypatch.setattr(nmpc_module, "load_or_compile", record)
     monkeypatch.setattr(nmpc_module, "_WARNED_COMPILE", True)
-    per_solver = []
-    for vehicle, params in [(VEH, NmpcParams(backend="fatrop_c")),
-                            (VEH, NmpcParams(backend="fatrop_c", ellipse_inflation=1.3)),
-                            (VehicleParams(wheelbase_m=2.9), NmpcParams(backend="fatrop_c")),
-                            (VEH, NmpcParams(backend="fatrop_c"))]:
+
+    def keys_of(vehicle: VehicleParams, **nmpc: object) -> tuple[bytes, ...]:
         keys.clear()
-        Nmpc(vehicle, params)
-        per_solver.append(tuple(keys))
-    slots = len(per_solver[0])  # one compiled solver per obstacle-slot count
-    assert slots > 1 and len(set(per_solver[0])) == slots
-    assert len({k for ks in per_solver for k in ks}) == 3 * slots
-    assert per_solver[0] == per_solver[3]
+        Nmpc(vehicle, NmpcParams(backend="fatrop_c", **nmpc))  # type: ignore[arg-type]
+        return tuple(keys)
+
+    base = keys_of(VEH)
+    assert len(base) > 1 and len(set(base)) == len(base)  # one solver per slot count
+    assert keys_of(VEH) == base
+    # enter the generated code: the dynamics, the weights, the super-ellipse order
+    for changed in (keys_of(VehicleParams(wheelbase_m=2.9)), keys_of(VEH, ellipse_order=4),
+                    keys_of(VEH, r_diag=(1.0, 50.0))):
+        assert not set(changed) & set(base)
+    # reach the solver as call inputs: footprint (via the semi-axes), bounds, inflation
+    assert keys_of(VehicleParams(length_m=5.1, width_m=2.0, v_max_mps=20.0)) == base
+    assert keys_of(VEH, ellipse_inflation=1.3) == base
 
 
 def _traffic(count: int) -> list:

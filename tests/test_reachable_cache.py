@@ -44,10 +44,12 @@ def test_the_sets_read_back_from_the_cache_file_equal_those_computed_afresh(fres
     assert again.equals_exact(first, 0.0)
 
 
-def test_another_vehicle_gets_its_own_cache_file(fresh_cache):
+def test_other_motion_limits_get_their_own_cache_file_another_footprint_does_not(
+        fresh_cache):
     a = reachability.ring_table_path(VehicleParams(), STEPS, DT_S)
-    b = reachability.ring_table_path(VehicleParams(a_max_mps2=2.0), STEPS, DT_S)
-    assert a != b
+    assert reachability.ring_table_path(VehicleParams(a_max_mps2=2.0), STEPS, DT_S) != a
+    assert reachability.ring_table_path(VehicleParams(length_m=5.0, width_m=2.0), STEPS,
+                                        DT_S) == a
 
 
 def test_an_unreadable_cache_file_is_rebuilt_with_a_warning(fresh_cache, caplog):
