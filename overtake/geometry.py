@@ -111,11 +111,20 @@ class ObstacleShape:
     rear_vertex: tuple[float, float]  # [m] nose of the rear triangle
     triangle_front_m: float  # [m]
     triangle_rear_m: float  # [m]
+    # finite vertices in convex CCW position (up to rounding): the risk map may then bound
+    # the distance to the hexagon by the distance to its edges' lines
+    convex: bool = False
 
 
 def obstacle_shape(
     veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams
 ) -> ObstacleShape:
+    # a pure function of immutable arguments, called twice a step for the lead (behaviour
+    # layer, then risk map): a recent call with the very same arguments has the answer
+    hit = _RECENT_SHAPES.get(id(veh))
+    if hit is not None and hit[0] is veh and hit[2] is ego and hit[3] is p \
+            and _same_float(hit[1], ego_v_mps):
+        return hit[4]  # type: ignore[no-any-return]
     hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
     hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
     tri = triangle_length_m(ego_v_mps, veh.v_mps, p)
@@ -125,7 +134,25 @@ def obstacle_shape(
     c, s = math.cos(veh.psi_rad), math.sin(veh.psi_rad)
     rot = np.array([[c, -s], [s, c]])
     verts = local @ rot.T + np.array([veh.s_m, veh.d_m])
-    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri)
+    # CCW and convex for hl, hw > 0 and tri >= 0; the bounds keep every angle and edge far
+    # from degenerate, so rounding cannot blur inside from outside
+    convex = 1e-2 <= hl <= 1e3 and 1e-2 <= hw <= 1e3 and 0.0 <= tri <= 1e3 and math.isfinite(
+        veh.s_m + veh.d_m + veh.psi_rad)
+    shape = ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri, convex)
+    if len(_RECENT_SHAPES) >= _RECENT_SHAPES_MAX:
+        _RECENT_SHAPES.clear()  # a step asks for a few; clear() is atomic
+    # the entry holds the vehicle, so its id cannot be reused while it is there
+    _RECENT_SHAPES[id(veh)] = (veh, ego_v_mps, ego, p, shape)
+    return shape
+
+
+_RECENT_SHAPES: dict[int, tuple] = {}
+_RECENT_SHAPES_MAX = 32
+
+
+def _same_float(a: float, b: float) -> bool:
+    """Equal, and of the same sign (0.0 and -0.0 are equal but may round differently)."""
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:

@@ -1,11 +1,14 @@
-"""The ring search of SafeSetQuery.nearest and its cached road-risk rows give exactly the
-brute-force results (argmin over ``full()``, ``road_risk``) on many random scenes."""
+"""SafeSetQuery.nearest (its windowed search, exact shortcuts and caches), the cached
+road-risk rows, the reachable area and the obstacle shapes give exactly the brute-force or
+first-written results (argmin over ``full()``, ``road_risk``, ...) on many random scenes."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
+import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
 from overtake.geometry import RoadVehicle, obstacle_shape
@@ -13,7 +16,7 @@ from overtake.reachability import reachable_set
 from overtake.riskmap import (
     SafeSet,
     SafeSetQuery,
-    _road_risk_rows,
+    _open_rows,
     road_risk,
     safe_reachable_area,
 )
@@ -42,7 +45,7 @@ def _vehicles(rng: np.random.Generator, s0: float, n: int) -> list[RoadVehicle]:
     return out
 
 
-def test_ring_search_equals_the_brute_force_argmin() -> None:
+def test_the_search_equals_the_brute_force_argmin_on_random_scenes() -> None:
     rng = np.random.default_rng(7)
     found = empty = 0
     for _ in range(120):
@@ -66,15 +69,24 @@ def test_ring_search_equals_the_brute_force_argmin() -> None:
     assert found > 100 and empty > 20  # both outcomes exercised
 
 
-def test_cached_road_risk_rows_equal_road_risk() -> None:
+def test_the_cached_open_rows_are_the_rows_road_risk_leaves_open() -> None:
+    """Positions and road risks of the open rows of a band, from the cached row table, are
+    np.arange positions and road_risk bit for bit; no open row gives None."""
     for lane in (3.0, 3.5):
         road = Road(5.0, -2.0, 0.3, lane)
         res, off = RISK.grid_resolution_m, road.ego_lane_center_d
-        for first, count in ((-400, 900), (-60, 80), (-3, 7), (30, 5), (-700, 3)):
-            rows = np.arange(first, first + count, dtype=float)
-            want = road_risk(rows * res + off, road, EGO, RISK)
-            got = _road_risk_rows(road, EGO.width_m, RISK, first, count)
-            assert got.tobytes() == want.tobytes()
+        for first, count in ((-400, 900), (-60, 80), (-3, 7), (30, 5), (-700, 3), (2, 1)):
+            positions = np.arange(first, first + count, dtype=float) * res + off
+            want = road_risk(positions, road, EGO, RISK)
+            is_open = want <= RISK.risk_threshold
+            rows = _open_rows(road, EGO.width_m, RISK, first, first + count - 1)
+            if not is_open.any():
+                assert rows is None
+                continue
+            assert rows is not None
+            assert rows.dd.tobytes() == positions[is_open].tobytes()
+            assert rows.road_u.tobytes() == want[is_open].tobytes()
+            assert rows.d_list == positions[is_open].tolist()
 
 
 def test_the_pre_cull_never_drops_a_shape_the_query_keeps() -> None:
@@ -118,3 +130,213 @@ def test_to_world_point_equals_road_to_world() -> None:
         for s, d in rng.uniform(-3000, 3000, (500, 2)):
             x, y = road.to_world(s, d)
             assert to_world_point(road, s, d) == (float(x), float(y))
+
+
+def _brute_force_nearest(query: SafeSetQuery, s_ref: float, d_ref: float
+                         ) -> tuple[float, float] | None:
+    """eq. (13) over the whole grid; a fresh query, so nothing is shared with the search."""
+    fresh = SafeSetQuery(query.area, query.road, query.shapes, query.ego, query.params)
+    return _argmin(fresh.full, s_ref, d_ref)
+
+
+def _scene(rng: np.random.Generator, road: Road, v: float, s0: float, d0: float, n: int
+           ) -> tuple[RoadVehicle, ...]:
+    """Vehicles around the ego, one of them often right ahead in its lane (a lead)."""
+    vehicles = _vehicles(rng, s0, n)
+    if rng.random() < 0.7:
+        vehicles.append(RoadVehicle("lead", s0 + rng.uniform(4, 25), road.ego_lane_center_d,
+                                    rng.normal(0, 0.03), rng.uniform(0, v + 1), 4.5, 1.8,
+                                    Direction.SAME))
+    return tuple(vehicles)
+
+
+def test_the_search_equals_the_brute_force_argmin_where_its_shortcuts_decide() -> None:
+    """Targets right at the lead's clearance (where most points need the exact risk), in the
+    area among the obstacles, ahead of it and beside it; bands, wide areas and the sensing
+    disc at speed."""
+    from overtake.riskmap import obstacle_clearance_m
+
+    rng = np.random.default_rng(11)
+    clearance = obstacle_clearance_m(RISK)
+    found = empty = 0
+    for _ in range(50):
+        road = Road(0.0, 0.0, 0.0, float(rng.choice([3.0, 3.5])))
+        lane = road.ego_lane_center_d
+        s0, v = float(rng.uniform(0, 2500)), float(rng.choice([rng.uniform(0, 8), 24.0]))
+        d0 = lane + rng.normal(0, 0.3)
+        vehicles = _scene(rng, road, v, s0, d0, int(rng.integers(0, 7)))
+        shapes = tuple(obstacle_shape(x, v, EGO, RISK) for x in vehicles)
+        reach = reachable_set(s0, d0, rng.normal(0, 0.05), v, EGO, 10, 0.1)
+        targets = [(s0 + rng.uniform(-15, 60), float(rng.uniform(-4, 4)))]
+        targets += [(sh.rear_vertex[0] - clearance + rng.normal(0, 0.05), lane)
+                    for sh in shapes if sh.vehicle.vehicle_id == "lead"]
+        for band in (None, 0.3):
+            query = SafeSetQuery(safe_reachable_area(reach, s0, d0, road, RISK, band), road,
+                                 shapes, EGO, RISK)
+            if not query.area.is_empty:  # and in the area, near the obstacles
+                a0, _, a1, _ = query.area.bounds
+                targets += [(float(rng.uniform(a0, a1)), lane + rng.uniform(-0.5, 0.5))
+                            for _ in range(2)]
+            for s_ref, d_ref in targets:
+                got = SafeSetQuery(query.area, road, shapes, EGO, RISK).nearest(s_ref, d_ref)
+                assert got == _brute_force_nearest(query, s_ref, d_ref)
+                found += got is not None
+                empty += got is None
+    assert found > 100 and empty > 20
+
+
+def test_without_its_shortcuts_the_search_still_equals_the_brute_force_argmin() -> None:
+    """Shapes not known convex, or a potential too weak on contact, switch the shortcuts
+    off; other thresholds change what is far. The answers stay exact."""
+    import dataclasses
+
+    rng = np.random.default_rng(12)
+    variants = [RiskMapParams(yukawa_amplitude=1e-12), RiskMapParams(risk_threshold=99.0),
+                RiskMapParams(risk_threshold=2.0)]
+    checked = 0
+    for _ in range(40):
+        road = Road(0.0, 0.0, 0.0, 3.5)
+        s0, v = float(rng.uniform(0, 500)), float(rng.uniform(0, 15))
+        vehicles = _scene(rng, road, v, s0, -1.75, int(rng.integers(1, 5)))
+        reach = reachable_set(s0, -1.75, 0.0, v, EGO, 10, 0.1)
+        for params in (RISK, *variants):
+            shapes = tuple(obstacle_shape(x, v, EGO, params) for x in vehicles)
+            if params is RISK:
+                shapes = tuple(dataclasses.replace(sh, convex=False) for sh in shapes)
+            for band in (None, 0.3):
+                area = safe_reachable_area(reach, s0, -1.75, road, params, band)
+                query = SafeSetQuery(area, road, shapes, EGO, params)
+                s_ref, d_ref = s0 + rng.uniform(-5, 30), float(rng.uniform(-3, 1))
+                assert query.nearest(s_ref, d_ref) == _brute_force_nearest(query, s_ref, d_ref)
+                checked += 1
+    assert checked == 320
+
+
+def test_a_point_the_far_distance_from_every_hexagon_is_safe() -> None:
+    """What the screen calls far is safe by the risk itself, for any number of hexagons."""
+    from overtake.riskmap import _far_table, _road_risk_table
+
+    road = Road(0.0, 0.0, 0.0, 3.5)
+    lo, table = _road_risk_table(road, EGO.width_m, RISK)
+    for active, ignored in ((1, 0), (2, 0), (3, 1), (5, 2)):
+        far = _far_table(road, EGO.width_m, RISK, active, ignored)
+        rows = np.flatnonzero(np.isfinite(far))
+        assert rows.size > 20
+        # the potential at exactly D (and at the ignore distance) summed with the road's
+        d = far[rows]
+        u = table[rows] + active * RISK.yukawa_amplitude * np.exp(
+            -RISK.yukawa_alpha_per_m * d) / d
+        u += ignored * RISK.yukawa_amplitude * np.exp(-RISK.yukawa_alpha_per_m * 6.0) / 6.0
+        assert (u <= RISK.risk_threshold).all()
+        assert np.isinf(far[~np.isfinite(table)]).all()  # past an edge: never far
+
+
+def test_obstacle_shapes_are_convex_counter_clockwise_hexagons() -> None:
+    rng = np.random.default_rng(13)
+    for x in _vehicles(rng, 100.0, 200):
+        sh = obstacle_shape(x, float(rng.uniform(0, 25)), EGO, RISK)
+        poly = shapely.Polygon(sh.vertices)
+        assert sh.convex and poly.is_valid and poly.exterior.is_ccw
+        assert poly.convex_hull.area == pytest.approx(poly.area, rel=1e-12)
+        assert len(shapely.get_coordinates(poly.convex_hull)) == 7  # all six are corners
+
+
+def test_a_shape_asked_for_again_is_the_shape_built_from_scratch() -> None:
+    """obstacle_shape remembers recent answers (the lead's is asked for twice a step): they
+    are what a fresh build gives, and 0.0 and -0.0 m/s are not confused."""
+    import dataclasses
+
+    rng = np.random.default_rng(14)
+    params = RiskMapParams(triangle_min_m=0.0)  # a zero speed then gives a zero triangle
+    for x in _vehicles(rng, 50.0, 30):
+        for v in (float(rng.uniform(0, 20)), 0.0, -0.0):
+            first = obstacle_shape(x, v, EGO, params)
+            again = obstacle_shape(x, v, EGO, params)
+            fresh = obstacle_shape(dataclasses.replace(x), v, EGO, params)  # not remembered
+            for sh in (again, fresh):
+                assert sh.vertices.tobytes() == first.vertices.tobytes()
+                assert sh.front_vertex == first.front_vertex
+                assert sh.rear_vertex == first.rear_vertex
+                assert math.copysign(1.0, sh.triangle_front_m) == math.copysign(
+                    1.0, first.triangle_front_m)
+                assert (sh.triangle_front_m, sh.convex) == (first.triangle_front_m, first.convex)
+        positive = obstacle_shape(x, 0.0, EGO, params)
+        negative = obstacle_shape(x, -0.0, EGO, params)
+        assert math.copysign(1.0, positive.triangle_front_m) == 1.0
+        assert math.copysign(1.0, negative.triangle_front_m) == -1.0
+
+
+def _reference_area(region: shapely.Geometry, ego_s: float, ego_d: float, road: Road,
+                    p: RiskMapParams, band: float | None) -> shapely.Geometry:
+    """safe_reachable_area as first written: the sensing disc tested vertex by vertex."""
+    ring = shapely.get_coordinates(region)
+    area = region
+    if np.hypot(ring[:, 0] - ego_s, ring[:, 1] - ego_d).max() > p.sensing_radius_m:
+        area = region.intersection(
+            shapely.Point(ego_s, ego_d).buffer(p.sensing_radius_m, quad_segs=32))
+    if band is not None:
+        c, half = road.ego_lane_center_d, band + 1e-6
+        a0, _, a1, _ = area.bounds
+        area = shapely.clip_by_rect(area, a0 - 1.0, c - half, a1 + 1.0, c + half)
+    return area
+
+
+def test_the_safe_reachable_area_is_the_one_of_the_vertex_by_vertex_disc_test() -> None:
+    rng = np.random.default_rng(15)
+    road = Road(0.0, 0.0, 0.0, 3.5)
+    for v in np.linspace(0.0, 30.0, 61):
+        s0, d0 = float(rng.uniform(0, 500)), -1.75 + rng.normal(0, 0.5)
+        reach = reachable_set(s0, d0, rng.normal(0, 0.3), float(v), EGO, 10, 0.1)
+        for band in (None, 0.3, 1.0):
+            got = safe_reachable_area(reach, s0, d0, road, RISK, band)
+            want = _reference_area(reach, s0, d0, road, RISK, band)
+            assert shapely.to_wkb(got) == shapely.to_wkb(want)
+
+
+def test_the_pre_cull_is_the_triangle_length_formula() -> None:
+    """may_be_near computes the triangle inline: the same decision as with the function."""
+    from overtake.geometry import triangle_length_m
+    from overtake.riskmap import _CULL_DISTANCE_M, _CULL_SLACK_M, may_be_near
+
+    def reference(x: RoadVehicle, v: float, bounds: tuple[float, ...]) -> bool:
+        hl = 0.5 * RISK.polygon_inflation * x.length_m + 0.5 * EGO.length_m
+        hw = 0.5 * RISK.polygon_inflation * x.width_m + 0.5 * EGO.width_m
+        reach = max(hl + triangle_length_m(v, x.v_mps, RISK), math.hypot(hl, hw)) \
+            + _CULL_SLACK_M
+        a0, b0, a1, b1 = bounds
+        gap_s = max(x.s_m - reach - a1, a0 - x.s_m - reach, 0.0)
+        gap_d = max(x.d_m - reach - b1, b0 - x.d_m - reach, 0.0)
+        return not math.hypot(gap_s, gap_d) >= _CULL_DISTANCE_M + _CULL_SLACK_M
+
+    rng = np.random.default_rng(16)
+    outcomes = set()
+    for _ in range(2000):
+        x = _vehicles(rng, float(rng.uniform(-80, 80)), 1)[0]
+        v = float(rng.uniform(0, 30))
+        a0, b0 = float(rng.uniform(-20, 20)), float(rng.uniform(-4, 0))
+        bounds = (a0, b0, a0 + rng.uniform(0, 20), b0 + rng.uniform(0, 4))
+        got = may_be_near(x, v, EGO, RISK, bounds)
+        assert got == reference(x, v, bounds)
+        outcomes.add(got)
+    assert outcomes == {True, False}
+
+
+def test_a_nearer_point_beyond_the_first_window_beats_the_one_found_in_it() -> None:
+    """Obstacles block the lattice near the target: the first window's best lies in a
+    corner, farther than the window reaches, and a point beyond the window is nearer."""
+    road = Road(0.0, 0.0, 0.0, 3.5)
+    s0, v = 407.83448285952903, 5.123174615439636
+    vehicles = (
+        RoadVehicle("v0", 399.5272536961267, 1.2347981211304253, 3.0540072589986393,
+                    6.422919866037602, 5.422786567502365, 1.939490372022818,
+                    Direction.ONCOMING),
+        RoadVehicle("v1", 404.20313571185864, -1.494121236332643, -0.06667507946747074,
+                    9.115705225224719, 5.295813965986595, 1.994157013444241, Direction.SAME),
+        RoadVehicle("lead", 431.5348215153325, -1.75, 0.027544820824963855,
+                    0.20053651419157917, 4.5, 1.8, Direction.SAME))
+    shapes = tuple(obstacle_shape(x, v, EGO, RISK) for x in vehicles)
+    area = safe_reachable_area(reachable_set(s0, -1.75, 0.0, v, EGO, 10, 0.1), s0, -1.75,
+                               road, RISK, 0.3)
+    query = SafeSetQuery(area, road, shapes, EGO, RISK)
+    target = (413.9376475579439, -2.1054204735972872)
+    assert query.nearest(*target) == _brute_force_nearest(query, *target) == (414.1, -1.55)
