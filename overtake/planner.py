@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from overtake import behaviour, fsm
+from overtake import behaviour, fsm, reachability
 from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
@@ -44,6 +44,9 @@ class Planner:
         self.config = config or PlannerConfig()
         self.config.validate()
         self.nmpc = Nmpc(self.config.vehicle, self.config.nmpc)
+        # like the compiled solver, the reachable-set table is made before the first step
+        reachability.prepare(self.config.vehicle, self.config.nmpc.horizon_steps,
+                             self.config.nmpc.step_s)
         self._clearance_m = obstacle_clearance_m(self.config.risk)
         self.state = fsm.INITIAL_STATE
         self._lead_id: str | None = None

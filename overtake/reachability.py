@@ -134,6 +134,11 @@ def _ring_table(p: VehicleParams, steps: int, dt_s: float) -> tuple[np.ndarray, 
     return rings
 
 
+def prepare(p: VehicleParams, steps: int, dt_s: float) -> None:
+    """Load (or, once per machine, build) the table now, so the first step does not pay it."""
+    _ring_table(p, steps, dt_s)
+
+
 def reachable_set(
     x_m: float, y_m: float, psi_rad: float, v_mps: float, p: VehicleParams, steps: int,
     dt_s: float,

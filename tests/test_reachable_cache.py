@@ -69,3 +69,17 @@ def test_a_speed_above_the_limit_still_gets_a_set(fresh_cache):
     over = reachability.reachable_set(0.0, 0.0, 0.0, p.v_max_mps + 3.0, p, STEPS, DT_S)
     at = reachability.reachable_set(0.0, 0.0, 0.0, p.v_max_mps, p, STEPS, DT_S)
     assert over.equals_exact(at, 1e-12)  # both bins clamp to v_max
+
+
+def test_a_new_planner_has_its_table_before_the_first_step(fresh_cache, monkeypatch):
+    import overtake.planner as planner_module
+    from overtake.config import PlannerConfig
+
+    # the solvers are beside the point here; building them would compile into the empty cache
+    monkeypatch.setattr(planner_module, "Nmpc", lambda vehicle, params: None)
+    config = PlannerConfig()
+    planner_module.Planner(config)
+    path = reachability.ring_table_path(config.vehicle, config.nmpc.horizon_steps,
+                                        config.nmpc.step_s)
+    assert path.exists()
+    assert reachability._ring_table.cache_info().currsize == 1
