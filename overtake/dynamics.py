@@ -17,6 +17,7 @@ import casadi as ca
 import numpy as np
 
 from overtake.config import VehicleParams
+from overtake.floats import same_float
 
 
 class StateIndex(IntEnum):
@@ -111,7 +112,7 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
         a = min(max(a_in, (v_min - v) / h), (v_max - v) / h)  # np.clip
         a = a + 0.0 * v
         delta = delta_in + 0.0 * v
-        if last_delta is None or not _same_float(delta, last_delta):
+        if last_delta is None or not same_float(delta, last_delta):
             tan_d = float(np.tan(delta))
             beta = float(np.arctan(lr_wb * tan_d))
             cos_b = float(np.cos(beta))
@@ -134,11 +135,6 @@ def _bicycle_rates(psi: float, v: float, a: float, beta: float, cos_b: float, ta
     """``continuous`` with the steering terms precomputed."""
     return (v * float(np.cos(psi + beta)), v * float(np.sin(psi + beta)),
             v / wheelbase * cos_b * tan_d, a + 0.0 * v)
-
-
-def _same_float(a: float, b: float) -> bool:
-    """Equal including the sign of zero (tan(-0.0) is -0.0)."""
-    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def casadi_discrete(p: VehicleParams, dt_s: float) -> ca.Function:

@@ -15,6 +15,7 @@ import numpy as np
 import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
+from overtake.floats import same_float
 from overtake.snapshot import Direction, PerceivedVehicle, Road
 
 
@@ -123,7 +124,7 @@ def obstacle_shape(
     # layer, then risk map): a recent call with the very same arguments has the answer
     hit = _RECENT_SHAPES.get(id(veh))
     if hit is not None and hit[0] is veh and hit[2] is ego and hit[3] is p \
-            and _same_float(hit[1], ego_v_mps):
+            and same_float(hit[1], ego_v_mps):
         return hit[4]  # type: ignore[no-any-return]
     hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
     hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
@@ -148,11 +149,6 @@ def obstacle_shape(
 
 _RECENT_SHAPES: dict[int, tuple] = {}
 _RECENT_SHAPES_MAX = 32
-
-
-def _same_float(a: float, b: float) -> bool:
-    """Equal, and of the same sign (0.0 and -0.0 are equal but may round differently)."""
-    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:

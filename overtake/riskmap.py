@@ -27,6 +27,7 @@ import numpy as np
 import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
+from overtake.floats import same_float
 from overtake.geometry import ObstacleShape, RoadVehicle, distance_to_convex
 from overtake.snapshot import Road
 
@@ -325,7 +326,7 @@ class _Rows:
     def dd2(self, target_d_m: float) -> np.ndarray:
         """(dd - target_d_m) ** 2, kept for the last target (a lane's centre, mostly)."""
         last = self._dd2
-        if last is None or not _same_float(last[0], target_d_m):
+        if last is None or not same_float(last[0], target_d_m):
             d2 = (self.dd - target_d_m) ** 2
             d2.setflags(write=False)
             self._dd2 = last = (target_d_m, d2)
@@ -743,11 +744,6 @@ def _edge_index(which: list[int], count: int, k: int) -> slice | np.ndarray:
     if len(which) == 1:
         return slice(which[0] * k, which[0] * k + k)
     return np.concatenate([np.arange(j * k, j * k + k) for j in which])
-
-
-def _same_float(a: float, b: float) -> bool:
-    """Equal and of the same sign (0.0 and -0.0 are equal, but not alike everywhere)."""
-    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def _box_gap(box: tuple, s0: float, s1: float, d0: float, d1: float) -> float:
