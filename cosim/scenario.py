@@ -256,6 +256,7 @@ _SECTIONS: dict[str, type] = {
 _ALIASES: dict[str, dict[str, str]] = {
     "ego": {"desired_speed": "desired_speed_mps"},
     "lead": {"speed": "speed_mps"},
+    "planner": {"nmpc_backend": "backend"},  # the name issue 6 gives the switch
 }
 _PATH_FIELDS = ("net_file", "vtypes_file")
 # PlannerConfig sub-configs a [planner] key may address.
@@ -474,8 +475,13 @@ def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
     own = {f.name for f in fields(PlannerSection)} - {"fields"}
     values: dict[str, Any] = {}
     extra: dict[tuple[str, str], Any] = {}
+    aliases = _ALIASES["planner"]
+    for alias, name in aliases.items():
+        if alias in table and name in table:
+            raise _KeyProblem(f"planner.{alias}", f"given twice (also as {name!r})")
     for key, value in table.items():
         where = f"planner.{key}"
+        key = aliases.get(key, key)
         if key in own:
             values[key] = _convert(bool, value, where, Path())
         elif key in _PLANNER_SUBS:

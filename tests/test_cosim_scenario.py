@@ -282,3 +282,13 @@ def test_bad_files_raise_one_line_errors(tmp_path: Path, text: str, expected: st
     message = _error(load_scenario, _write(tmp_path, text))
     assert expected in message
     assert str(tmp_path) in message  # names the file
+
+
+def test_planner_nmpc_backend_is_another_name_for_planner_backend(tmp_path: Path) -> None:
+    from_file = load_scenario(_write(tmp_path, '[planner]\nnmpc_backend = "ipopt"\n'))
+    assert planner_config(from_file).nmpc.backend == "ipopt"
+    overridden = apply_overrides(load_scenario(default_scenario_path()),
+                                 ["planner.nmpc_backend=fatrop"])
+    assert planner_config(overridden).nmpc.backend == "fatrop"
+    with pytest.raises(ScenarioError, match="given twice"):
+        load_scenario(_write(tmp_path, '[planner]\nnmpc_backend = "ipopt"\nbackend = "ipopt"\n'))
