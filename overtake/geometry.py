@@ -15,7 +15,6 @@ import numpy as np
 import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
-from overtake.floats import same_float
 from overtake.snapshot import Direction, PerceivedVehicle, Road
 
 
@@ -120,12 +119,6 @@ class ObstacleShape:
 def obstacle_shape(
     veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams
 ) -> ObstacleShape:
-    # a pure function of immutable arguments, called twice a step for the lead (behaviour
-    # layer, then risk map): a recent call with the very same arguments has the answer
-    hit = _RECENT_SHAPES.get(id(veh))
-    if hit is not None and hit[0] is veh and hit[2] is ego and hit[3] is p \
-            and same_float(hit[1], ego_v_mps):
-        return hit[4]  # type: ignore[no-any-return]
     hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
     hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
     tri = triangle_length_m(ego_v_mps, veh.v_mps, p)
@@ -139,16 +132,7 @@ def obstacle_shape(
     # from degenerate, so rounding cannot blur inside from outside
     convex = 1e-2 <= hl <= 1e3 and 1e-2 <= hw <= 1e3 and 0.0 <= tri <= 1e3 and math.isfinite(
         veh.s_m + veh.d_m + veh.psi_rad)
-    shape = ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri, convex)
-    if len(_RECENT_SHAPES) >= _RECENT_SHAPES_MAX:
-        _RECENT_SHAPES.clear()  # a step asks for a few; clear() is atomic
-    # the entry holds the vehicle, so its id cannot be reused while it is there
-    _RECENT_SHAPES[id(veh)] = (veh, ego_v_mps, ego, p, shape)
-    return shape
-
-
-_RECENT_SHAPES: dict[int, tuple] = {}
-_RECENT_SHAPES_MAX = 32
+    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri, convex)
 
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:

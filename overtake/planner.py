@@ -103,10 +103,12 @@ class Planner:
         t = time.perf_counter()
         area = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk,
                                    b.lane_band_m if ref.in_lane_only else None)
-        # shapes only for the vehicles the query would not cull anyway (~10 us each)
+        # shapes only for the vehicles the query would not cull anyway (~10 us each); the
+        # lead's was made for the behaviour layer already (same vehicle, same ego speed)
         bounds = area.bounds
         shapes = () if area.is_empty else tuple(
-            obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
+            scene.lead_shape if v is scene.lead and scene.lead_shape is not None
+            else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
             if may_be_near(v, ego.v_mps, veh, cfg.risk, bounds))
         query = SafeSetQuery(area, road, shapes, veh, cfg.risk)
         fallback = False

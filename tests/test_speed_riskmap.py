@@ -241,31 +241,6 @@ def test_obstacle_shapes_are_convex_counter_clockwise_hexagons() -> None:
         assert len(shapely.get_coordinates(poly.convex_hull)) == 7  # all six are corners
 
 
-def test_a_shape_asked_for_again_is_the_shape_built_from_scratch() -> None:
-    """obstacle_shape remembers recent answers (the lead's is asked for twice a step): they
-    are what a fresh build gives, and 0.0 and -0.0 m/s are not confused."""
-    import dataclasses
-
-    rng = np.random.default_rng(14)
-    params = RiskMapParams(triangle_min_m=0.0)  # a zero speed then gives a zero triangle
-    for x in _vehicles(rng, 50.0, 30):
-        for v in (float(rng.uniform(0, 20)), 0.0, -0.0):
-            first = obstacle_shape(x, v, EGO, params)
-            again = obstacle_shape(x, v, EGO, params)
-            fresh = obstacle_shape(dataclasses.replace(x), v, EGO, params)  # not remembered
-            for sh in (again, fresh):
-                assert sh.vertices.tobytes() == first.vertices.tobytes()
-                assert sh.front_vertex == first.front_vertex
-                assert sh.rear_vertex == first.rear_vertex
-                assert math.copysign(1.0, sh.triangle_front_m) == math.copysign(
-                    1.0, first.triangle_front_m)
-                assert (sh.triangle_front_m, sh.convex) == (first.triangle_front_m, first.convex)
-        positive = obstacle_shape(x, 0.0, EGO, params)
-        negative = obstacle_shape(x, -0.0, EGO, params)
-        assert math.copysign(1.0, positive.triangle_front_m) == 1.0
-        assert math.copysign(1.0, negative.triangle_front_m) == -1.0
-
-
 def _reference_area(region: shapely.Geometry, ego_s: float, ego_d: float, road: Road,
                     p: RiskMapParams, band: float | None) -> shapely.Geometry:
     """safe_reachable_area as first written: the sensing disc tested vertex by vertex."""
