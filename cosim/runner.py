@@ -70,7 +70,6 @@ from cosim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
 from cosim.world import EGO_ID, WorldState, perceive
 from overtake import dynamics
 from overtake.config import PlannerConfig, VehicleParams
-from overtake.geometry import to_road_point
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
 
 logger = logging.getLogger(__name__)
@@ -294,7 +293,7 @@ def run_scenario(
         loop_start = time.perf_counter()
         for _ in range(n_steps):
             t_begin = time.perf_counter()
-            s_ego, _ = to_road_point(road, state[0], state[1])
+            s_ego, _ = road.to_road_point(state[0], state[1])
             if s_ego >= road.length_m - sc.road_end_margin_m:
                 end_reason = "road_end"
                 break
@@ -477,13 +476,13 @@ class _LanePassCounter:
 
     def update(self, road: Road, state: np.ndarray, intrusion_m: float,
                vehicles: Sequence[PerceivedVehicle]) -> None:
-        s_ego = to_road_point(road, state[0], state[1])[0]
+        s_ego = road.to_road_point(state[0], state[1])[0]
         if not self._open:
             if intrusion_m > PASS_INTRUSION_M:
                 self._open = True
                 self.started += 1
                 ahead = [(s, v.vehicle_id) for v in vehicles
-                         for s, d in [to_road_point(road, v.x_m, v.y_m)]
+                         for s, d in [road.to_road_point(v.x_m, v.y_m)]
                          if v.direction is Direction.SAME and s > s_ego
                          and d < road.centre_line_d]
                 if ahead:
@@ -494,7 +493,7 @@ class _LanePassCounter:
         if self._target is not None:  # only the target's station is needed while open
             for v in vehicles:
                 if v.vehicle_id == self._target:
-                    self._target_s = to_road_point(road, v.x_m, v.y_m)[0]
+                    self._target_s = road.to_road_point(v.x_m, v.y_m)[0]
                     break
         if intrusion_m <= 0.0:
             self._open = False

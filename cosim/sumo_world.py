@@ -52,7 +52,6 @@ from cosim.traffic import (
 )
 from cosim.world import EGO_ID, SumoCollision, WorldState, perceive
 from overtake.config import VehicleParams
-from overtake.geometry import to_road_point
 from overtake.snapshot import Direction, PerceivedVehicle
 
 __all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID", "write_fcd_replay"]
@@ -451,7 +450,7 @@ class SumoWorld:
             self.move_mismatches += 1
             logger.warning("SUMO put the ego %.3f m from where it was pushed", error)
         # Expected mapping: the edge whose lane the front bumper is on.
-        _, d = to_road_point(self.net.road, px, py)
+        _, d = self.net.road.to_road_point(px, py)
         if abs(d) > 0.05:  # right on the centre line either edge is fine
             expected = self.net.opposite_edge_id if d > 0 else self.net.ego_edge_id
             if edge_id != expected:

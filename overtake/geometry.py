@@ -51,26 +51,11 @@ class RoadVehicle:
 
 
 def to_road_vehicle(v: PerceivedVehicle, road: Road) -> RoadVehicle:
-    s, d = to_road_point(road, v.x_m, v.y_m)
+    s, d = road.to_road_point(v.x_m, v.y_m)
     return RoadVehicle(
         v.vehicle_id, s, d, wrap_angle(v.psi_rad - road.heading_rad), v.v_mps,
         v.length_m, v.width_m, v.direction,
     )
-
-
-def to_world_point(road: Road, s_m: float, d_m: float) -> tuple[float, float]:
-    """``Road.to_world`` for one point on Python floats (the same operations and values)."""
-    c, s = math.cos(road.heading_rad), math.sin(road.heading_rad)
-    s_m, d_m = float(s_m), float(d_m)
-    return road.origin_x_m + c * s_m - s * d_m, road.origin_y_m + s * s_m + c * d_m
-
-
-def to_road_point(road: Road, x_m: float, y_m: float) -> tuple[float, float]:
-    """``Road.to_road`` for one point on Python floats: the same operations, so the same
-    values, without numpy's per-call cost on scalars."""
-    c, s = math.cos(road.heading_rad), math.sin(road.heading_rad)
-    dx, dy = float(x_m) - road.origin_x_m, float(y_m) - road.origin_y_m
-    return c * dx + s * dy, -s * dx + c * dy
 
 
 def wrap_angle(a_rad: float) -> float:

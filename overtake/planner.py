@@ -18,13 +18,7 @@ from overtake import behaviour, fsm, reachability
 from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
-from overtake.geometry import (
-    obstacle_shape,
-    to_road_point,
-    to_road_vehicle,
-    to_world_point,
-    wrap_angle,
-)
+from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
@@ -70,7 +64,7 @@ class Planner:
         t_start = time.perf_counter()
 
         # -- perception in the road frame ---------------------------------------------
-        s, d = to_road_point(road, snap.ego.x_m, snap.ego.y_m)
+        s, d = road.to_road_point(snap.ego.x_m, snap.ego.y_m)
         ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_rad),
                            snap.ego.v_mps)
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
@@ -166,8 +160,8 @@ class Planner:
         timings["total"] = _ms(t_start)
 
         px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])
-        ref_xy = to_world_point(road, ref.s_m, ref.d_m)
-        int_xy = to_world_point(road, interim[0], interim[1])
+        ref_xy = road.to_world_point(ref.s_m, ref.d_m)
+        int_xy = road.to_world_point(interim[0], interim[1])
         return Plan(
             time_s=snap.time_s,
             maneuver=new_state,

@@ -97,6 +97,18 @@ class Road:
         s_arr, d_arr = np.asarray(s_m), np.asarray(d_m)
         return self.origin_x_m + c * s_arr - s * d_arr, self.origin_y_m + s * s_arr + c * d_arr
 
+    # One point on Python floats: the same operations as above, so the same values, without
+    # numpy's per-call cost on scalars (several calls every step).
+    def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        dx, dy = float(x_m) - self.origin_x_m, float(y_m) - self.origin_y_m
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        s_m, d_m = float(s_m), float(d_m)
+        return self.origin_x_m + c * s_m - s * d_m, self.origin_y_m + s * s_m + c * d_m
+
 
 @dataclass(frozen=True)
 class Snapshot:

@@ -110,26 +110,15 @@ def test_the_pre_cull_never_drops_a_shape_the_query_keeps() -> None:
     assert dropped > 100
 
 
-def test_to_road_point_equals_road_to_road() -> None:
-    from overtake.geometry import to_road_point
-
+def test_the_one_point_frame_transforms_give_the_array_transforms_values() -> None:
     rng = np.random.default_rng(4)
     for heading in (0.0, 0.4, -2.5, math.pi):
         road = Road(17.25, -3.5, heading, 3.5)
-        for x, y in rng.uniform(-3000, 3000, (500, 2)):
-            s, d = road.to_road(x, y)
-            assert to_road_point(road, x, y) == (float(s), float(d))
-
-
-def test_to_world_point_equals_road_to_world() -> None:
-    from overtake.geometry import to_world_point
-
-    rng = np.random.default_rng(5)
-    for heading in (0.0, 0.4, -2.5, math.pi):
-        road = Road(17.25, -3.5, heading, 3.5)
-        for s, d in rng.uniform(-3000, 3000, (500, 2)):
-            x, y = road.to_world(s, d)
-            assert to_world_point(road, s, d) == (float(x), float(y))
+        for u, w in rng.uniform(-3000, 3000, (500, 2)):
+            s, d = road.to_road(u, w)
+            assert road.to_road_point(u, w) == (float(s), float(d))
+            x, y = road.to_world(u, w)
+            assert road.to_world_point(u, w) == (float(x), float(y))
 
 
 def _brute_force_nearest(query: SafeSetQuery, s_ref: float, d_ref: float
