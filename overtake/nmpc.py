@@ -103,11 +103,17 @@ class _Slots:
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
 
 
+def constraint_slots(n: int, m: int) -> np.ndarray:
+    """For each entry of g, its obstacle slot, -1 for the dynamics gaps; stage by stage: gap
+    k, then stage k's m obstacles (x_0 is fixed, so stage 0 has none), the layout FATROP's
+    structure detection needs; IPOPT does not mind."""
+    stage = [-1] * N_STATES + list(range(m))
+    return np.array([-1] * N_STATES + stage * (n - 1) + list(range(m)))
+
+
 def constraint_layout(n: int, m: int) -> np.ndarray:
-    """Equality flags of g, stage by stage: gap k, then stage k's m obstacles (x_0 is fixed,
-    so stage 0 has none), the layout FATROP's structure detection needs; IPOPT does not mind."""
-    stage = [True] * N_STATES + [False] * m
-    return np.array([True] * N_STATES + stage * (n - 1) + [False] * m)
+    """Equality flags of g."""
+    return constraint_slots(n, m) < 0
 
 
 class Nmpc:
@@ -187,16 +193,10 @@ class Nmpc:
         return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
 
     def _make_slots(self, m: int) -> _Slots:
-        n, full_m = self.n, self.m
-        is_eq = constraint_layout(n, m)
+        is_eq = constraint_layout(self.n, m)
         solver, backend = self._make_solver(m)
-        # stage k >= 1 of the full layout starts at N_STATES + (k - 1) * (N_STATES + full_m)
-        starts = N_STATES + np.arange(n) * (N_STATES + full_m)
-        g_in_full = np.concatenate(
-            [np.arange(N_STATES)]
-            + [np.concatenate([st + np.arange(N_STATES), st + N_STATES + np.arange(m)])
-               for st in starts[:-1]]
-            + [starts[-1] + np.arange(m)])
+        # the full layout's entries that this solver has: the gaps and its first m slots
+        g_in_full = np.flatnonzero(constraint_slots(self.n, self.m) < m)
         par_template = np.concatenate(
             [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
         return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
@@ -205,9 +205,12 @@ class Nmpc:
     def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function for m obstacles and the backend actually in use."""
         p = self.params
+
+        def interpreted(backend: str) -> ca.Function:
+            return ca.nlpsol("nmpc", backend, self._nlp(m), self._solver_options(backend, m))
+
         if p.backend != "fatrop_c":
-            return ca.nlpsol("nmpc", p.backend, self._nlp(m), self._solver_options(
-                "fatrop" if p.backend == "fatrop" else "ipopt", m)), p.backend
+            return interpreted(p.backend), p.backend
         # What defines the compiled problem: the parameters that enter it, the slot count,
         # the solver options and the source that turns them into the NLP (this module, the
         # dynamics).
@@ -216,18 +219,15 @@ class Nmpc:
         key = (repr(defining).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
-            return load_or_compile(
-                f"overtake_nmpc_fatrop_m{m}", "nmpc", key,
-                lambda: ca.nlpsol("nmpc", "fatrop", self._nlp(m),
-                                  self._solver_options("fatrop", m)),
-                ("fatrop", "blasfeo")), "fatrop_c"
+            return load_or_compile(f"overtake_nmpc_fatrop_m{m}", "nmpc", key,
+                                   lambda: interpreted("fatrop"),
+                                   ("fatrop", "blasfeo")), "fatrop_c"
         except (CompileError, OSError, RuntimeError) as exc:
             global _WARNED_COMPILE
             if not _WARNED_COMPILE:
                 log.warning("compiled NMPC unavailable (%s); using interpreted FATROP", exc)
                 _WARNED_COMPILE = True
-            return ca.nlpsol("nmpc", "fatrop", self._nlp(m),
-                             self._solver_options("fatrop", m)), "fatrop"
+            return interpreted("fatrop"), "fatrop"
 
     def _solver_options(self, solver: str, m: int) -> dict:
         p = self.params
@@ -270,13 +270,11 @@ class Nmpc:
         return par
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
-        from overtake.dynamics import step
-
         w = []
         x = x0.copy()
         for _ in range(self.n):
             w += [x, np.zeros(N_INPUTS)]
-            x = step(x, np.zeros(N_INPUTS), self.vehicle, self.params.step_s)
+            x = dynamics.step(x, np.zeros(N_INPUTS), self.vehicle, self.params.step_s)
         w.append(x)
         return np.concatenate(w)
 
@@ -334,7 +332,7 @@ class Nmpc:
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
-            return self._failed(message if not feasible else message, elapsed_ms, iters)
+            return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
         # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
         lam_g_full = np.zeros(self._g_full_size)
