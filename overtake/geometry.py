@@ -101,12 +101,19 @@ class ObstacleShape:
     convex: bool = False
 
 
+def hexagon_half_sizes(veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams,
+                       p: RiskMapParams) -> tuple[float, float, float]:
+    """(half length, half width, triangle nose) of the vehicle's hexagon: the inflated
+    rectangle grown by the ego's half size, and the velocity triangles' length."""
+    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
+    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
+    return hl, hw, triangle_length_m(ego_v_mps, veh.v_mps, p)
+
+
 def obstacle_shape(
     veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams
 ) -> ObstacleShape:
-    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
-    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
-    tri = triangle_length_m(ego_v_mps, veh.v_mps, p)
+    hl, hw, tri = hexagon_half_sizes(veh, ego_v_mps, ego, p)
     local = np.array(
         [[hl + tri, 0.0], [hl, hw], [-hl, hw], [-hl - tri, 0.0], [-hl, -hw], [hl, -hw]]
     )

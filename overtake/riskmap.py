@@ -28,7 +28,12 @@ import shapely
 
 from overtake.config import RiskMapParams, VehicleParams
 from overtake.floats import same_float
-from overtake.geometry import ObstacleShape, RoadVehicle, distance_to_convex
+from overtake.geometry import (
+    ObstacleShape,
+    RoadVehicle,
+    distance_to_convex,
+    hexagon_half_sizes,
+)
 from overtake.snapshot import Road
 
 _CULL_DISTANCE_M = 12.0  # obstacles farther than this from the region add < 1e-3 risk
@@ -98,12 +103,7 @@ def may_be_near(veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskM
     """False only if ``SafeSetQuery`` would cull this vehicle's obstacle shape for an area
     with these bounds, so the shape need not be built: every hexagon vertex lies within
     ``reach`` of the vehicle's centre, which bounds the box-to-box gap from below."""
-    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
-    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
-    # triangle_length_m inlined (the same operations): this runs for every vehicle
-    raw = p.triangle_tf_s * ego_v_mps / p.triangle_d0_m * math.exp(
-        p.triangle_gamma_s_per_m * abs(veh.v_mps))
-    tri = min(max(raw, p.triangle_min_m), p.triangle_max_m)
+    hl, hw, tri = hexagon_half_sizes(veh, ego_v_mps, ego, p)
     reach = max(hl + tri, math.hypot(hl, hw)) + _CULL_SLACK_M
     a0, b0, a1, b1 = area_bounds
     s, d = veh.s_m, veh.d_m
@@ -294,21 +294,8 @@ class _RowTable:
 
 
 @lru_cache(maxsize=16)
-def _row_table_cached(road: Road, ego_width_m: float, p: RiskMapParams) -> _RowTable:
-    return _RowTable(road, ego_width_m, p)
-
-
-_LAST_TABLE: list[tuple] = [()]  # one-entry memo of _row_table: the same road and parameters
-
-
 def _row_table(road: Road, ego_width_m: float, p: RiskMapParams) -> _RowTable:
-    """The cached row table (the last one by identity, which spares hashing dataclasses)."""
-    last = _LAST_TABLE[0]
-    if last and last[0] is road and last[2] is p and last[1] == ego_width_m:
-        return last[3]  # type: ignore[no-any-return]
-    table = _row_table_cached(road, ego_width_m, p)
-    _LAST_TABLE[0] = (road, ego_width_m, p, table)
-    return table
+    return _RowTable(road, ego_width_m, p)
 
 
 class _Rows:
@@ -753,18 +740,11 @@ def _box_gap(box: tuple, s0: float, s1: float, d0: float, d1: float) -> float:
     return math.hypot(max(x0 - s1, s0 - x1, 0.0), max(y0 - d1, d0 - y1, 0.0))
 
 
-_PARAMS_OK: list[tuple] = [()]  # one-entry memo of _shortcuts_hold: the same parameters
-
-
+@lru_cache(maxsize=16)
 def _shortcuts_hold(p: RiskMapParams) -> bool:
     """Whether the potential permits ``_Screen``'s shortcuts (see there)."""
-    last = _PARAMS_OK[0]
-    if last and last[0] is p:
-        return last[1]  # type: ignore[no-any-return]
-    ok = (p.risk_threshold < p.risk_max and p.yukawa_amplitude > 0.0
-          and p.yukawa_alpha_per_m > 0.0 and _contact_risk(p) > 2.0 * p.risk_threshold)
-    _PARAMS_OK[0] = (p, ok)
-    return ok
+    return (p.risk_threshold < p.risk_max and p.yukawa_amplitude > 0.0
+            and p.yukawa_alpha_per_m > 0.0 and _contact_risk(p) > 2.0 * p.risk_threshold)
 
 
 def _contact_risk(p: RiskMapParams) -> float:
