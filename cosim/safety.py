@@ -289,15 +289,10 @@ class SafetyMonitor:
         )
 
     def _to_road(self, corners: list[float]) -> tuple[list[float], list[float]]:
-        """Road.to_road of four corners (x0, y0, ..., x3, y3) on Python floats: the same
-        operations (so values), without numpy's per-call cost on four points."""
-        c, s = self._cos_h, self._sin_h
-        ox, oy = self.road.origin_x_m, self.road.origin_y_m
-        ax, ay, bx, by, cx, cy, dx, dy = corners
-        ax, ay, bx, by = ax - ox, ay - oy, bx - ox, by - oy
-        cx, cy, dx, dy = cx - ox, cy - oy, dx - ox, dy - oy
-        return ([c * ax + s * ay, c * bx + s * by, c * cx + s * cy, c * dx + s * dy],
-                [-s * ax + c * ay, -s * bx + c * by, -s * cx + c * cy, -s * dx + c * dy])
+        """Road frame (s, d) of four corners (x0, y0, ..., x3, y3)."""
+        to_road = self.road.to_road_point
+        a, b, c, d = (to_road(corners[k], corners[k + 1]) for k in (0, 2, 4, 6))
+        return [a[0], b[0], c[0], d[0]], [a[1], b[1], c[1], d[1]]
 
     def _scan(self, ego: EgoState, ce: float, se: float, vehicles: Sequence[PerceivedVehicle],
               rows: list[float]) -> tuple[list[int], list[tuple[int, int]], list[int]]:
@@ -312,8 +307,7 @@ class SafetyMonitor:
         ox, oy = road.origin_x_m, road.origin_y_m
         cos_h, sin_h = self._cos_h, self._sin_h
         ex, ey, ev = ego.x_m, ego.y_m, ego.v_mps
-        # the same operations as Road.to_road, on Python floats (bit-identical, no numpy calls)
-        ego_s_c = cos_h * (ex - ox) + sin_h * (ey - oy)
+        ego_s_c, ego_d_c = road.to_road_point(ex, ey)
         outer_e, inner_e = self._ego_outer_m, self._ego_inner_m
         slack = _BOUND_SLACK_M
         same, oncoming = Direction.SAME, Direction.ONCOMING
@@ -362,7 +356,6 @@ class SafetyMonitor:
         if maybe_ttc:
             row_of = {i: row for row, i in enumerate(exact, start=1)}
             hl, hw = self._ego_hl_m, self._ego_hw_m
-            ego_d_c = -sin_h * (ex - ox) + cos_h * (ey - oy)
             reach = (hl * abs(se * cos_h - ce * sin_h) + hw * abs(ce * cos_h + se * sin_h)
                      + self.ttc_lateral_margin_m + slack)
             for i in maybe_ttc:
