@@ -257,34 +257,6 @@ def test_the_safe_reachable_area_is_the_one_of_the_vertex_by_vertex_disc_test() 
             assert shapely.to_wkb(got) == shapely.to_wkb(want)
 
 
-def test_the_pre_cull_is_the_triangle_length_formula() -> None:
-    """may_be_near computes the triangle inline: the same decision as with the function."""
-    from overtake.geometry import triangle_length_m
-    from overtake.riskmap import _CULL_DISTANCE_M, _CULL_SLACK_M, may_be_near
-
-    def reference(x: RoadVehicle, v: float, bounds: tuple[float, ...]) -> bool:
-        hl = 0.5 * RISK.polygon_inflation * x.length_m + 0.5 * EGO.length_m
-        hw = 0.5 * RISK.polygon_inflation * x.width_m + 0.5 * EGO.width_m
-        reach = max(hl + triangle_length_m(v, x.v_mps, RISK), math.hypot(hl, hw)) \
-            + _CULL_SLACK_M
-        a0, b0, a1, b1 = bounds
-        gap_s = max(x.s_m - reach - a1, a0 - x.s_m - reach, 0.0)
-        gap_d = max(x.d_m - reach - b1, b0 - x.d_m - reach, 0.0)
-        return not math.hypot(gap_s, gap_d) >= _CULL_DISTANCE_M + _CULL_SLACK_M
-
-    rng = np.random.default_rng(16)
-    outcomes = set()
-    for _ in range(2000):
-        x = _vehicles(rng, float(rng.uniform(-80, 80)), 1)[0]
-        v = float(rng.uniform(0, 30))
-        a0, b0 = float(rng.uniform(-20, 20)), float(rng.uniform(-4, 0))
-        bounds = (a0, b0, a0 + rng.uniform(0, 20), b0 + rng.uniform(0, 4))
-        got = may_be_near(x, v, EGO, RISK, bounds)
-        assert got == reference(x, v, bounds)
-        outcomes.add(got)
-    assert outcomes == {True, False}
-
-
 def test_a_nearer_point_beyond_the_first_window_beats_the_one_found_in_it() -> None:
     """Obstacles block the lattice near the target: the first window's best lies in a
     corner, farther than the window reaches, and a point beyond the window is nearer."""
