@@ -8,7 +8,8 @@ per-stage cost of one loop step.
    previous solution as in closed loop. Solve times are wall time around the solver call.
 
 Figures are printed and optionally written as JSON:
-``backends.<name>.{median_ms, p95_ms, p99_ms, max_ms, failures}``,
+``backends.<name>.{median_ms, p95_ms, p99_ms, max_ms, failures, mean_iterations}``
+(mean_iterations: null for the compiled solver, which reports none),
 ``speedup_vs_ipopt.<name>`` (ratio of median solve times, same run),
 ``stages_ms.<stage>.median`` (and ``p95``), ``realtime_factor``.
 """
@@ -59,6 +60,7 @@ class BackendFigures:
     max_ms: float
     failures: int
     solves: int
+    mean_iterations: float | None  # None: the solver reports none (compiled)
 
 
 @dataclass(frozen=True)
@@ -75,7 +77,7 @@ class BenchResult:
             "backends": {
                 name: {"backend_used": f.backend, "median_ms": f.median_ms, "p95_ms": f.p95_ms,
                        "p99_ms": f.p99_ms, "max_ms": f.max_ms, "failures": f.failures,
-                       "solves": f.solves}
+                       "solves": f.solves, "mean_iterations": f.mean_iterations}
                 for name, f in self.backends.items()
             },
             "speedup_vs_ipopt": self.speedup_vs_ipopt,
@@ -108,14 +110,17 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
 
 def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> BackendFigures:
     nmpc = Nmpc(config.vehicle, replace(config.nmpc, backend=backend))
-    times, failures = [], 0
+    times, iterations, failures = [], [], 0
     for prob in problems:
         res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds)
         times.append(res.solve_time_ms)
+        iterations.append(res.iterations)
         failures += not res.ok
     t = np.asarray(times)
+    mean_iter = float(np.mean(iterations)) if min(iterations, default=-1) >= 0 else None
     return BackendFigures(nmpc.backend, float(np.median(t)), float(np.percentile(t, 95)),
-                          float(np.percentile(t, 99)), float(t.max()), failures, len(t))
+                          float(np.percentile(t, 99)), float(t.max()), failures, len(t),
+                          mean_iter)
 
 
 def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = None,
@@ -164,12 +169,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
           "per backend in this process")
     print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s} "
-          f"{'failures':>8s} {'vs ipopt':>8s}")
+          f"{'failures':>8s} {'iters':>6s} {'vs ipopt':>8s}")
     for name, f in result.backends.items():
         used = "" if f.backend == name else f"  (fell back to {f.backend})"
         speed = result.speedup_vs_ipopt.get(name)
+        iters = "-" if f.mean_iterations is None else format(f.mean_iterations, ".2f")
         print(f"{name:10s} {f.median_ms:7.3f}ms {f.p95_ms:7.3f}ms {f.p99_ms:7.3f}ms "
-              f"{f.max_ms:7.2f}ms {f.failures:8d} "
+              f"{f.max_ms:7.2f}ms {f.failures:8d} {iters:>6s} "
               f"{'' if speed is None else format(speed, '7.1f') + 'x'}{used}")
     print("loop step by stage (the recording run, default backend), median / p95 ms:")
     for name, v in result.stages_ms.items():

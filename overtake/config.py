@@ -181,6 +181,11 @@ class NmpcParams:
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (issue 6 bench)
     max_iter: int = 100  # [-] solver iteration cap
+    # [-] FATROP's initial barrier parameter. Every solve but the first starts from the shifted
+    # last solution, already near the central path: 1e-5 instead of 1e-1 cuts the mean
+    # iterations on the paper scenario's problems from 5.56 to 3.83 (`overtake bench
+    # --backends fatrop [--set planner.nmpc.fatrop_mu_init=0.1]`; README, NMPC backends)
+    fatrop_mu_init: float = 1e-5
 
     @property
     def horizon_s(self) -> float:
@@ -189,7 +194,7 @@ class NmpcParams:
     def validate(self) -> None:
         if self.horizon_steps < 1:
             raise ValueError("horizon_steps must be >= 1")
-        _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m")
+        _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m", "fatrop_mu_init")
         if self.ellipse_order < 2 or self.ellipse_order % 2:
             raise ValueError("ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:

@@ -35,11 +35,6 @@ _OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
 _FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
 _FEASIBILITY_TOL = 1e-5
 _ROOT_EPS = 1e-12
-# FATROP's initial barrier parameter. Every solve but the first is warm-started from the last
-# solution, which already sits near the central path: starting at 1e-5 instead of 1e-1 cut
-# the mean iterations from 7.2 to 4.3 on the paper scenario's problems (zero failures there
-# and on four denser recorded runs; the first input moved by at most 2e-7).
-_FATROP_MU_INIT = 1e-5
 _WARNED_COMPILE = False  # warn once per process when the compiled backend falls back
 # Solvers are built for these obstacle counts (and for max_obstacles); each step uses the
 # smallest that holds its obstacles. Unused slots are parked far away, but their
@@ -248,7 +243,7 @@ class Nmpc:
             "fatrop.print_level": 0,
             "fatrop.max_iter": p.max_iter,
             "fatrop.tol": 1e-6,
-            "fatrop.mu_init": _FATROP_MU_INIT,
+            "fatrop.mu_init": p.fatrop_mu_init,
         }
 
     def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:

@@ -21,6 +21,8 @@ def test_bench_replays_the_same_problems_through_each_backend_and_writes_json(tm
         assert fig["solves"] == data["problems"] == 60
         assert fig["failures"] == 0
         assert fig["median_ms"] <= fig["p95_ms"] <= fig["p99_ms"] <= fig["max_ms"]
+    assert data["backends"]["ipopt"]["mean_iterations"] >= 1.0  # IPOPT reports its count
+    assert data["backends"]["fatrop_c"]["mean_iterations"] is None  # the compiled one none
     assert data["speedup_vs_ipopt"]["ipopt"] == pytest.approx(1.0)
     for stage in ("snapshot", "perception", "reachable", "safe_set_interim", "fsm", "nmpc",
                   "sumo_step"):
