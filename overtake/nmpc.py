@@ -39,7 +39,9 @@ _WARNED_COMPILE = False  # warn once per process when the compiled backend falls
 # Solvers are built for these obstacle counts (and for max_obstacles); each step uses the
 # smallest that holds its obstacles. Unused slots are parked far away, but their
 # constraints still cost every iteration: with 2 slots instead of 6 a paper-scenario solve
-# (at most 2 obstacles) took 0.20 ms instead of 0.27 ms.
+# (at most 2 obstacles) took 0.20 ms instead of 0.27 ms (a one-off replay of its recorded
+# problems; `overtake bench`, fatrop_c median: 0.36 ms at c4fcc06, before the barrier start
+# and the slots, 0.15 ms at a03f4de).
 _SLOT_TIERS = (1, 2, 4)
 # Parameters that reach the solver only as call inputs (bounds, obstacle semi-axes) or not at
 # all: a change needs no new compiled solver. The safety campaign draws the ego's footprint
