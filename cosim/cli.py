@@ -1,4 +1,4 @@
-"""The ``overtake`` command line: a thin layer over ``cosim.scenario`` and ``cosim.runner``.
+"""The ``overtake`` command line: a thin layer over ``cosim.sim.scenario`` and ``cosim.sim.runner``.
 
 Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, ``--gui``
 live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cosim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
+from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -46,23 +46,23 @@ def _parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="the paper's figures (PNG) and an animation of a run")
     plot.add_argument("run_dir", type=Path, metavar="DIR", help="a run directory (overtake run)")
     _add_animation_arguments(plot)
-    from cosim.compare import add_compare_arguments
+    from cosim.studies.compare import add_compare_arguments
 
     add_compare_arguments(sub.add_parser(
         "compare", help="planner, ablations and SUMO's driver on every point of a sweep spec"))
-    from cosim.report import add_report_arguments
+    from cosim.figures.report import add_report_arguments
 
     add_report_arguments(sub.add_parser(
         "report", help="regenerate docs/results.md and its figures (takes minutes)"))
-    from cosim.sweep import add_sweep_arguments
+    from cosim.studies.sweep import add_sweep_arguments
 
     add_sweep_arguments(sub.add_parser(
         "sweep", help="seeded batch of runs over a parameter grid, with statistics"))
-    from cosim.bench import add_bench_arguments
+    from cosim.studies.bench import add_bench_arguments
 
     add_bench_arguments(sub.add_parser(
         "bench", help="NMPC backends on the same recorded problems; loop cost per stage"))
-    from cosim.campaign import add_campaign_arguments
+    from cosim.studies.campaign import add_campaign_arguments
 
     add_campaign_arguments(sub.add_parser(
         "campaign", help="randomized safety campaign: variants over random scenarios"))
@@ -121,8 +121,8 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from cosim.runner import run_scenario  # imports libsumo: only when a run is asked for
-    from cosim.sumo_world import has_display
+    from cosim.sim.runner import run_scenario  # imports libsumo: only when a run is asked for
+    from cosim.sim.sumo_world import has_display
 
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
@@ -139,7 +139,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"fcd         {out_dir / 'fcd.xml'}; replay: sumo-gui -c "
               f"{out_dir / 'replay.sumocfg'}")
     if args.plot:
-        from cosim.plots import plot_run
+        from cosim.figures.plots import plot_run
 
         paths = plot_run(out_dir, animation=True)
         print(f"figures     {', '.join(str(p) for p in paths)}")
@@ -149,8 +149,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     import shutil
 
-    from cosim.animation import AnimationError
-    from cosim.plots import RunDirError, plot_run
+    from cosim.figures.animation import AnimationError
+    from cosim.figures.plots import RunDirError, plot_run
 
     if args.every is not None and args.every < 1:
         raise ScenarioError(f"--every: must be >= 1, got {args.every}")
@@ -175,23 +175,23 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "plot":
             return _cmd_plot(args)
         if args.command == "sweep":
-            from cosim.sweep import cmd_sweep
+            from cosim.studies.sweep import cmd_sweep
 
             return cmd_sweep(args)
         if args.command == "compare":
-            from cosim.compare import cmd_compare
+            from cosim.studies.compare import cmd_compare
 
             return cmd_compare(args)
         if args.command == "report":
-            from cosim.report import cmd_report
+            from cosim.figures.report import cmd_report
 
             return cmd_report(args)
         if args.command == "bench":
-            from cosim.bench import cmd_bench
+            from cosim.studies.bench import cmd_bench
 
             return cmd_bench(args)
         if args.command == "campaign":
-            from cosim.campaign import cmd_campaign
+            from cosim.studies.campaign import cmd_campaign
 
             return cmd_campaign(args)
     except ScenarioError as exc:

@@ -8,8 +8,9 @@ temporary file that is renamed into place, so parallel processes never read a pa
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
+
+from overtake.files import atomic_write_bytes
 
 
 def cache_dir() -> Path:
@@ -20,13 +21,6 @@ def cache_dir() -> Path:
 
 
 def write_atomically(target: Path, data: bytes) -> None:
-    """Write ``data`` to ``target`` via a temporary file in the same directory."""
+    """Write ``data`` to ``target`` (creating its directory) so no reader sees a partial file."""
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(target, data)

@@ -1,4 +1,2 @@
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).parent))  # tests import their helpers (closed_loop)
+"""Shared fixtures. The tests are a package (tests/__init__.py), so helpers import as
+``tests.helpers.*`` from the repository root, which pytest puts on sys.path."""

@@ -1,0 +1,1 @@
+"""Figures and the report, from run directories and study outputs."""

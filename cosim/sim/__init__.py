@@ -1,0 +1,1 @@
+"""The co-simulation with SUMO: world, scenario, runner, safety bookkeeping (imports overtake)."""

@@ -1,0 +1,836 @@
+"""The closed loop: SUMO world -> perception -> planner -> bicycle plant -> SUMO.
+
+Each step (``scenario.step_s``, 0.1 s by default)::
+
+    world state at t -> perceive (visibility range) [-> injected perception faults]
+    -> Snapshot(t, ego, road, vehicles) -> planner.step [-> actuation delay]
+    -> integrate the ego (overtake.dynamics.step's RK4, 4 substeps, on floats)
+    -> world.move_ego -> world.step -> safety monitor (footprints at t + dt) -> record row t
+
+The ego's state is the integrated one; it is never read back from SUMO (SUMO only mirrors it
+for the other vehicles). A row of trajectory.csv holds the state at t, the plan computed
+from it, the control applied from t to t + dt and the gaps at t. The run ends at
+``duration_s`` ("duration") or when the ego's centre is within ``road_end_margin_m`` of the
+road end ("road_end").
+
+With ``ego.driver = "sumo"`` (the baseline) there is no planner: SUMO drives the ego, its
+state is read from SUMO each step, the applied acceleration is the speed difference over the
+step, the steering column holds the kinematic-bicycle steering angle that gives the measured
+yaw rate, and the FSM columns are empty ("-"). The same footprint metrics are computed.
+
+summary.json (``RunSummary.to_dict``) is a contract; undefined values are JSON null.
+``collisions_at_fault`` counts the footprint collisions that were the ego's fault
+(``cosim.sim.safety``); ``sumo_collisions`` is ``{"ego": n, "total": m}`` (distinct SUMO
+collisions, a second opinion); ``realtime_factor`` = simulated time / wall time of the loop
+(> 1: faster than real time); ``nmpc.backend`` is the backend the planner actually used
+(the compiled one may fall back; null without a planner), ``nmpc.solves`` counts planner
+steps and ``nmpc.failures`` those whose ``plan.nmpc`` is None or not ok (injected failures
+included).
+
+Counting overtakes. With the planner, from the FSM: ``overtakes_started`` = entries into O,
+``overtakes_completed`` = O -> L, ``aborts`` = O -> A. ``lane_passes`` counts them from the
+ego's lane for any driver (the only count a SUMO-driven ego has, so then also the one in
+``overtakes_*`` / ``aborts``): a pass starts when the ego's footprint first reaches more
+than ``PASS_INTRUSION_M`` across the centre line; its target is the nearest same-direction
+vehicle ahead in the ego's lane at that moment; it ends when the whole footprint is back in
+the ego's lane, "completed" if the ego's centre is then ahead of the target's centre (or
+there was no target), "aborted" if behind it. A pass still open when the run ends is only
+started.
+
+Ride figures: ``max_abs_jerk_mps3`` = max |a_k - a_(k-1)| / dt over the applied
+accelerations; ``max_lat_accel_mps2`` = max |v * psi_dot| with psi_dot = the wrapped heading
+difference between consecutive steps / dt and v their mean speed (for the planner this is
+v^2 * curvature of the integrated bicycle path).
+
+Faults (``[faults]``, see ``cosim.sim.scenario.FaultsSection``) are drawn from their own random
+streams of the run seed; ``faults`` in summary.json counts what was injected.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import ModuleType
+from typing import IO, Any, Protocol
+
+import numpy as np
+
+from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
+from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
+from cosim.sim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
+from cosim.sim.world import EGO_ID, WorldState, perceive
+from overtake import dynamics
+from overtake.config import PlannerConfig, VehicleParams
+from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
+
+logger = logging.getLogger(__name__)
+
+PLANT_SUBSTEPS = 4  # RK4 substeps per co-simulation step for the ego plant
+PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-keeping wobble)
+SET_LATTICE_M = 0.5  # [m] recorded S_SR points are snapped to this lattice (small files)
+NO_MANEUVER = "-"  # the FSM columns of a SUMO-driven ego
+
+TRAJECTORY_COLUMNS = (
+    "time_s", "x_m", "y_m", "psi_rad", "v_mps", "accel_mps2", "steer_rad", "maneuver",
+    "p_ref_x_m", "p_ref_y_m", "p_interim_x_m", "p_interim_y_m",
+    "gap_nearest_m", "gap_lead_m", "gap_oncoming_m", "control_source", "v_ref_mps",
+)
+VEHICLE_COLUMNS = (
+    "time_s", "id", "x_m", "y_m", "psi_rad", "v_mps", "length_m", "width_m", "direction",
+)
+
+
+class PlannerLike(Protocol):
+    def step(self, snapshot: Snapshot) -> Any: ...  # returns an overtake.plan.Plan
+
+
+PlannerFactory = Callable[[PlannerConfig], PlannerLike]
+
+
+@dataclass(frozen=True)
+class ManeuverSpan:
+    state: str  # "L" | "F" | "O" | "A"
+    t_start: float  # [s]
+    t_end: float  # [s]
+
+
+@dataclass(frozen=True)
+class NmpcStats:
+    backend: str | None  # in use (None: no planner)
+    solves: int  # planner steps
+    failures: int  # steps with no NMPC result or a failed one
+    median_ms: float | None
+    p95_ms: float | None
+    max_ms: float | None
+
+
+@dataclass(frozen=True)
+class TimingStats:
+    median: float | None  # [ms]
+    p95: float | None  # [ms]
+
+
+@dataclass(frozen=True)
+class StepTimings:
+    median: float | None  # [ms] wall time of a whole loop step
+    p95: float | None  # [ms]
+    stages: tuple[tuple[str, TimingStats], ...]  # per stage, sorted by name
+
+
+@dataclass(frozen=True)
+class LanePasses:
+    started: int
+    completed: int
+    aborted: int
+
+
+@dataclass(frozen=True)
+class FaultCounts:
+    nmpc_discarded: int  # planner steps whose NMPC result was discarded
+    noisy_observations: int  # perceived vehicle-steps with position/speed noise
+    dropouts: int  # perceived vehicle-steps removed from the snapshot
+    actuation_delay_steps: int  # the configured delay k
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    scenario: str
+    seed: int
+    sim_time_s: float
+    wall_time_s: float
+    realtime_factor: float | None
+    end_reason: str  # "duration" | "road_end"
+    driver: str  # "planner" | "sumo"
+    collisions: int
+    sumo_collisions_ego: int
+    sumo_collisions_total: int
+    overtakes_started: int
+    overtakes_completed: int
+    aborts: int
+    lane_passes: LanePasses
+    maneuvers: tuple[ManeuverSpan, ...]
+    min_distance_m: float | None
+    min_ttc_oncoming_s: float | None
+    time_in_opposite_lane_s: float
+    max_intrusion_m: float
+    intrusion_integral_m_s: float
+    max_abs_accel_mps2: float
+    max_abs_steer_rad: float
+    max_abs_jerk_mps3: float | None
+    max_lat_accel_mps2: float | None
+    nmpc: NmpcStats
+    step_ms: StepTimings
+    faults: FaultCounts
+    safety: SafetySummary = field(repr=False)  # details (contacts), not in summary.json
+    out_dir: Path | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The summary.json dict (exact keys; None for undefined values)."""
+        out = {
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+            "realtime_factor": self.realtime_factor,
+            "end_reason": self.end_reason,
+            "driver": self.driver,
+            "collisions": self.collisions,
+            "collisions_at_fault": self.safety.collisions_at_fault,
+            "sumo_collisions": {"ego": self.sumo_collisions_ego,
+                                "total": self.sumo_collisions_total},
+            "overtakes_started": self.overtakes_started,
+            "overtakes_completed": self.overtakes_completed,
+            "aborts": self.aborts,
+            "lane_passes": {"started": self.lane_passes.started,
+                            "completed": self.lane_passes.completed,
+                            "aborted": self.lane_passes.aborted},
+            "maneuvers": [
+                {"state": m.state, "t_start": m.t_start, "t_end": m.t_end}
+                for m in self.maneuvers
+            ],
+            "min_distance_m": self.min_distance_m,
+            "min_ttc_oncoming_s": self.min_ttc_oncoming_s,
+            "time_in_opposite_lane_s": self.time_in_opposite_lane_s,
+            "max_intrusion_m": self.max_intrusion_m,
+            "intrusion_integral_m_s": self.intrusion_integral_m_s,
+            "max_abs_accel_mps2": self.max_abs_accel_mps2,
+            "max_abs_steer_rad": self.max_abs_steer_rad,
+            "max_abs_jerk_mps3": self.max_abs_jerk_mps3,
+            "max_lat_accel_mps2": self.max_lat_accel_mps2,
+            "nmpc": {
+                "backend": self.nmpc.backend,
+                "solves": self.nmpc.solves,
+                "failures": self.nmpc.failures,
+                "median_ms": self.nmpc.median_ms,
+                "p95_ms": self.nmpc.p95_ms,
+                "max_ms": self.nmpc.max_ms,
+            },
+            "step_ms": {
+                "median": self.step_ms.median,
+                "p95": self.step_ms.p95,
+                "stages": {
+                    name: {"median": st.median, "p95": st.p95} for name, st in self.step_ms.stages
+                },
+            },
+            "faults": {
+                "nmpc_discarded": self.faults.nmpc_discarded,
+                "noisy_observations": self.faults.noisy_observations,
+                "dropouts": self.faults.dropouts,
+                "actuation_delay_steps": self.faults.actuation_delay_steps,
+            },
+        }
+        return _json_safe(out)
+
+
+def default_planner_factory(config: PlannerConfig) -> PlannerLike:
+    from overtake.planner import Planner  # imported late: the planner is optional here
+
+    return Planner(config)
+
+
+def run_scenario(
+    scenario: Scenario,
+    seed: int | None = None,
+    out_dir: str | Path | None = None,
+    planner_factory: PlannerFactory | None = None,
+    *,
+    record_sets: bool = False,
+    fcd: bool = False,
+    gui: bool = False,
+    sim: str | ModuleType = "libsumo",
+) -> RunSummary:
+    """Run one closed-loop co-simulation; with ``out_dir`` write its files there.
+
+    ``record_sets``: also write sets.npz (R and the subsampled S_SR of every step, for the
+    animation; costs ~1-3 ms per step). ``fcd``: SUMO writes ``out_dir/fcd.xml``, plus the
+    files to replay it: ``sumo-gui -c out_dir/replay.sumocfg``. ``gui``: run live in
+    sumo-gui (through TraCI; needs a display). ``sim``: "libsumo" (default) or "traci", the
+    module that drives SUMO (same loop, same results).
+    """
+    if seed is not None:
+        scenario = with_seed(scenario, seed)
+    seed = scenario.scenario.seed
+    config = planner_config(scenario)  # validated before anything runs or is written
+    out_path = Path(out_dir) if out_dir is not None else None
+    if fcd and out_path is None:
+        raise ValueError("fcd=True needs an out_dir for fcd.xml")
+    sumo_driven = scenario.ego.driver == "sumo"
+    planner = None if sumo_driven else (planner_factory or default_planner_factory)(config)
+    faults = _FaultInjector(scenario.faults, seed)
+    recorder = _Recorder(config.vehicle, record_sets and not sumo_driven)
+
+    sc = scenario.scenario
+    step_s = sc.step_s
+    n_steps = int(round(sc.duration_s / step_s))
+    end_reason = "duration"
+    fcd_file = None
+    if fcd:
+        assert out_path is not None
+        out_path.mkdir(parents=True, exist_ok=True)
+        fcd_file = out_path / FCD_FILE
+    with SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
+        road = world.net.road
+        recorder.road = road
+        if sumo_driven:
+            state = _sumo_ego_state(world.read())
+        else:
+            x0, y0 = road.to_world(scenario.ego.start_s_m, road.ego_lane_center_d)
+            state = np.array([float(x0), float(y0), road.heading_rad,
+                              scenario.ego.start_speed_mps])
+        monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
+        ws = world.read()
+        step_safety = monitor.update(ws.time_s, _ego(state), ws.vehicles,
+                                     sumo_collisions=ws.collisions, count_time=False)
+        loop_start = time.perf_counter()
+        for _ in range(n_steps):
+            t_begin = time.perf_counter()
+            s_ego, _ = road.to_road_point(state[0], state[1])
+            if s_ego >= road.length_m - sc.road_end_margin_m:
+                end_reason = "road_end"
+                break
+            if planner is None:
+                world.step()
+                next_ws = world.read()
+                t_stepped = time.perf_counter()
+                if next_ws.ego_sumo is None:  # SUMO took it off the road
+                    end_reason = "road_end"
+                    break
+                next_state = _sumo_ego_state(next_ws)
+                plan: Any = _sumo_plan(state, next_state, config.vehicle, step_s)
+                applied = (plan.accel_mps2, plan.steer_rad)
+                stages = {"sumo_step": t_stepped - t_begin}
+            else:
+                ego = _ego(state)
+                visible = faults.perceive(perceive(ws, (ego.x_m, ego.y_m),
+                                                   scenario.perception.range_m))
+                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road, vehicles=visible,
+                                    visibility_m=scenario.perception.range_m)
+                t_perceived = time.perf_counter()
+
+                if faults.discard_solve():
+                    plan = planner.step(snapshot, discard_solve=True)  # type: ignore[call-arg]
+                else:
+                    plan = planner.step(snapshot)
+                t_planned = time.perf_counter()
+
+                applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
+                next_state = dynamics.step_floats(state, applied, config.vehicle, step_s,
+                                                  PLANT_SUBSTEPS)
+                world.move_ego(*(float(v) for v in next_state))
+                world.step()
+                next_ws = world.read()
+                t_stepped = time.perf_counter()
+                stages = {"snapshot": t_perceived - t_begin,  # visibility filter, faults
+                          "sumo_step": t_stepped - t_planned}
+
+            next_safety = monitor.update(
+                next_ws.time_s, _ego(next_state), next_ws.vehicles,
+                applied[0], applied[1], next_ws.collisions,
+            )
+            recorder.record(ws, state, plan, applied, step_safety)
+            t_end = time.perf_counter()
+            stages["safety"] = t_end - t_stepped
+
+            recorder.timing((t_end - t_begin) * 1e3, {k: v * 1e3 for k, v in stages.items()},
+                            getattr(plan, "timings_ms", None) or {})
+            recorder.record_sets(plan)  # outside the timed step: only for plotting
+            state, ws, step_safety = next_state, next_ws, next_safety
+        wall_s = time.perf_counter() - loop_start
+        sim_time_s = ws.time_s
+        if world.move_mismatches or world.edge_mismatches:
+            logger.warning("ego placement mismatches: %d position, %d edge",
+                           world.move_mismatches, world.edge_mismatches)
+
+    backend = None if planner is None else str(
+        getattr(getattr(planner, "nmpc", None), "backend", config.nmpc.backend))
+    summary = recorder.summary(scenario, seed, backend, sim_time_s, wall_s, end_reason,
+                               monitor.summary(), faults.counts(), out_path)
+    logger.info("%s seed %d: %s after %.1f s, %d collisions, %d overtakes, %d aborts",
+                sc.name, seed, end_reason, sim_time_s, summary.collisions,
+                summary.overtakes_completed, summary.aborts)
+    if out_path is not None:
+        write_outputs(out_path, scenario, summary, recorder)
+        if fcd:
+            write_fcd_replay(out_path, scenario, sim_time_s)
+    return summary
+
+
+def _ego(state: np.ndarray) -> EgoState:
+    return EgoState(float(state[0]), float(state[1]), float(state[2]), float(state[3]))
+
+
+def _sumo_ego_state(ws: WorldState) -> np.ndarray:
+    ego = ws.ego_sumo
+    if ego is None:
+        raise RuntimeError("SUMO has no ego vehicle")
+    return np.array([ego.x_m, ego.y_m, ego.psi_rad, ego.v_mps], dtype=float)
+
+
+def _wrap(angle_rad: float) -> float:
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class _SumoPlan:
+    """What a SUMO-driven step looks like to the recorder (no planner, no FSM)."""
+
+    accel_mps2: float
+    steer_rad: float
+    maneuver: str = NO_MANEUVER
+    control_source: str = "sumo"
+    nmpc: None = None
+
+
+def _sumo_plan(state: np.ndarray, next_state: np.ndarray, p: VehicleParams, dt_s: float
+               ) -> _SumoPlan:
+    """The acceleration SUMO applied and the bicycle steering angle of its yaw rate:
+    psi_dot = v / l_r * sin(beta), tan(delta) = wheelbase / l_r * tan(beta)."""
+    accel = (next_state[3] - state[3]) / dt_s
+    v = 0.5 * (state[3] + next_state[3])
+    steer = 0.0
+    if v > 0.1:
+        psi_dot = _wrap(float(next_state[2] - state[2])) / dt_s
+        beta = math.asin(max(-1.0, min(1.0, psi_dot * p.l_r_m / v)))
+        steer = math.atan(p.wheelbase_m / p.l_r_m * math.tan(beta))
+    return _SumoPlan(float(accel), float(steer))
+
+
+def _maneuver_name(maneuver: Any) -> str:
+    return str(getattr(maneuver, "value", maneuver))
+
+
+class _FaultInjector:
+    """The ``[faults]`` of a run, each from its own stream of the run seed."""
+
+    def __init__(self, faults: FaultsSection, seed: int) -> None:
+        self.faults = faults
+        # Children 0-3 of the seed are the traffic's (cosim.sim.traffic); 4-7 are the faults'.
+        streams = np.random.SeedSequence(seed).spawn(8)[4:]
+        self._rng_nmpc, self._rng_pos, self._rng_speed, self._rng_drop = (
+            np.random.default_rng(s) for s in streams)
+        self.nmpc_discarded = 0
+        self.noisy_observations = 0
+        self.dropouts = 0
+        k = faults.actuation_delay_steps
+        # Before the first plan is due the plant holds a zero input (coasts).
+        self._pending: deque[tuple[float, float]] = deque([(0.0, 0.0)] * k)
+
+    def discard_solve(self) -> bool:
+        if self.faults.nmpc_failure_rate <= 0.0:
+            return False
+        hit = bool(self._rng_nmpc.random() < self.faults.nmpc_failure_rate)
+        self.nmpc_discarded += hit
+        return hit
+
+    def perceive(self, vehicles: tuple[PerceivedVehicle, ...]) -> tuple[PerceivedVehicle, ...]:
+        f = self.faults
+        if f.dropout_rate > 0.0 and vehicles:
+            keep = self._rng_drop.random(len(vehicles)) >= f.dropout_rate
+            self.dropouts += int(np.count_nonzero(~keep))
+            vehicles = tuple(v for v, k in zip(vehicles, keep) if k)
+        if (f.position_noise_m <= 0.0 and f.speed_noise_mps <= 0.0) or not vehicles:
+            return vehicles
+        n = len(vehicles)
+        dxy = self._rng_pos.normal(0.0, f.position_noise_m, (n, 2)) if f.position_noise_m \
+            else np.zeros((n, 2))
+        dv = self._rng_speed.normal(0.0, f.speed_noise_mps, n) if f.speed_noise_mps \
+            else np.zeros(n)
+        self.noisy_observations += n
+        return tuple(
+            replace(v, x_m=v.x_m + float(d[0]), y_m=v.y_m + float(d[1]),
+                    v_mps=max(0.0, v.v_mps + float(e)))
+            for v, d, e in zip(vehicles, dxy, dv)
+        )
+
+    def actuate(self, accel_mps2: float, steer_rad: float) -> tuple[float, float]:
+        """The control the plant gets this step: the planned one ``k`` steps ago."""
+        if self.faults.actuation_delay_steps == 0:
+            return (accel_mps2, steer_rad)
+        self._pending.append((accel_mps2, steer_rad))
+        return self._pending.popleft()
+
+    def counts(self) -> FaultCounts:
+        return FaultCounts(self.nmpc_discarded, self.noisy_observations, self.dropouts,
+                           self.faults.actuation_delay_steps)
+
+
+class _LanePassCounter:
+    """Overtakes counted from the ego's lane (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.started = 0
+        self.completed = 0
+        self.aborted = 0
+        self._open = False
+        self._target: str | None = None
+        self._target_s: float | None = None  # last known centre station of the target
+
+    def update(self, road: Road, state: np.ndarray, intrusion_m: float,
+               vehicles: Sequence[PerceivedVehicle]) -> None:
+        s_ego = road.to_road_point(state[0], state[1])[0]
+        if not self._open:
+            if intrusion_m > PASS_INTRUSION_M:
+                self._open = True
+                self.started += 1
+                ahead = [(s, v.vehicle_id) for v in vehicles
+                         for s, d in [road.to_road_point(v.x_m, v.y_m)]
+                         if v.direction is Direction.SAME and s > s_ego
+                         and d < road.centre_line_d]
+                if ahead:
+                    self._target_s, self._target = min(ahead)
+                else:
+                    self._target, self._target_s = None, None
+            return
+        if self._target is not None:  # only the target's station is needed while open
+            for v in vehicles:
+                if v.vehicle_id == self._target:
+                    self._target_s = road.to_road_point(v.x_m, v.y_m)[0]
+                    break
+        if intrusion_m <= 0.0:
+            self._open = False
+            if self._target_s is None or s_ego > self._target_s:
+                self.completed += 1
+            else:
+                self.aborted += 1
+
+    def counts(self) -> LanePasses:
+        return LanePasses(self.started, self.completed, self.aborted)
+
+
+class _Recorder:
+    """Collects the per-step rows, plans, vehicles, sets and timings of one run."""
+
+    def __init__(self, vehicle: VehicleParams, record_sets: bool = False) -> None:
+        self.vehicle = vehicle
+        self.road: Road | None = None
+        self.rows: list[dict[str, Any]] = []
+        self.vehicle_rows: list[tuple[Any, ...]] = []
+        self.plans: list[dict[str, Any]] = []
+        self.step_ms: list[float] = []
+        self.stage_ms: dict[str, list[float]] = {}
+        self.spans: list[list[Any]] = []  # [state, t_start, t_end]
+        self.transitions: list[tuple[str, str]] = []
+        self.nmpc_steps = 0
+        self.nmpc_failures = 0
+        self.nmpc_ms: list[float] = []
+        self.lane = _LanePassCounter()
+        self.want_sets = record_sets
+        self.sets_time_s: list[float] = []
+        self.reach_rings: list[np.ndarray] = []
+        self.safe_points: list[np.ndarray] = []
+
+    def record(self, ws: WorldState, state: np.ndarray, plan: Any,
+               applied: tuple[float, float], safety: StepSafety) -> None:
+        time_s = ws.time_s
+        maneuver = _maneuver_name(plan.maneuver)
+        if maneuver != NO_MANEUVER:
+            if not self.spans:
+                self.spans.append([maneuver, time_s, time_s])
+            elif self.spans[-1][0] != maneuver:
+                self.transitions.append((self.spans[-1][0], maneuver))
+                logger.info("t = %5.1f s: %s -> %s", time_s, self.spans[-1][0], maneuver)
+                self.spans[-1][2] = time_s
+                self.spans.append([maneuver, time_s, time_s])
+
+        if not isinstance(plan, _SumoPlan):
+            nmpc = getattr(plan, "nmpc", None)
+            self.nmpc_steps += 1
+            if nmpc is None or not nmpc.ok:
+                self.nmpc_failures += 1
+            if nmpc is not None:
+                self.nmpc_ms.append(float(nmpc.solve_time_ms))
+        else:
+            nmpc = None
+        assert self.road is not None
+        self.lane.update(self.road, state, safety.intrusion_m, ws.vehicles)
+
+        p_ref = _pair(getattr(plan, "p_ref_xy", None))
+        p_interim = _pair(getattr(plan, "p_interim_xy", None))
+        v_ref = getattr(plan, "v_ref_mps", None)
+        source = getattr(plan, "control_source", "")
+        self.rows.append({
+            "time_s": time_s,
+            "x_m": state[0], "y_m": state[1], "psi_rad": state[2], "v_mps": state[3],
+            "accel_mps2": applied[0], "steer_rad": applied[1],
+            "maneuver": maneuver,
+            "p_ref_x_m": p_ref[0], "p_ref_y_m": p_ref[1],
+            "p_interim_x_m": p_interim[0], "p_interim_y_m": p_interim[1],
+            "gap_nearest_m": safety.gap_nearest_m,
+            "gap_lead_m": safety.gap_lead_m,
+            "gap_oncoming_m": safety.gap_oncoming_m,
+            "control_source": str(getattr(source, "value", source)),
+            "v_ref_mps": math.nan if v_ref is None else float(v_ref),
+        })
+        self.vehicle_rows.append((time_s, EGO_ID, *state, self.vehicle.length_m,
+                                  self.vehicle.width_m, Direction.SAME.value))
+        for v in ws.vehicles:
+            self.vehicle_rows.append((time_s, v.vehicle_id, v.x_m, v.y_m, v.psi_rad, v.v_mps,
+                                      v.length_m, v.width_m, v.direction.value))
+        self.plans.append({
+            "time_s": time_s,
+            "state": np.asarray(state, dtype=float).copy(),
+            "maneuver": maneuver,
+            "p_ref_xy": p_ref,
+            "p_interim_xy": p_interim,
+            "v_ref_mps": math.nan if v_ref is None else float(v_ref),
+            "planned_u": (float(plan.accel_mps2), float(plan.steer_rad)),
+            "predicted_xy": _array_or_none(getattr(plan, "predicted_xy", None)),
+            "predicted_psi_rad": _array_or_none(getattr(plan, "predicted_psi_rad", None)),
+            "predicted_v_mps": _array_or_none(getattr(plan, "predicted_v_mps", None)),
+            "nmpc_ok": bool(nmpc is not None and nmpc.ok),
+        })
+
+    def record_sets(self, plan: Any) -> None:
+        """R (world polygon ring) and S_SR (world points, one per occupied lattice cell)."""
+        if not self.want_sets or not hasattr(plan, "reachable_set"):
+            return
+        import shapely
+
+        self.sets_time_s.append(float(plan.time_s))
+        reach = plan.reachable_set
+        ring = np.asarray(reach.exterior.coords, dtype=float) if not reach.is_empty \
+            else np.zeros((0, 2))
+        self.reach_rings.append(ring)
+        pts = shapely.get_coordinates(plan.safe_reachable)
+        if len(pts):
+            pts = np.unique(np.round(pts / SET_LATTICE_M), axis=0) * SET_LATTICE_M
+        self.safe_points.append(np.asarray(pts, dtype=float).reshape(-1, 2))
+
+    def timing(self, step_ms: float, own: dict[str, float], planner: dict[str, float]) -> None:
+        self.step_ms.append(step_ms)
+        for name, value in {**planner, **own}.items():
+            self.stage_ms.setdefault(name, []).append(float(value))
+
+    def ride(self, step_s: float) -> tuple[float | None, float | None]:
+        """(max |jerk|, max |lateral acceleration|) of the recorded steps."""
+        if len(self.rows) < 2:
+            return None, None
+        a = np.array([r["accel_mps2"] for r in self.rows], dtype=float)
+        jerk = float(np.max(np.abs(np.diff(a)))) / step_s
+        psi = np.array([r["psi_rad"] for r in self.rows], dtype=float)
+        v = np.array([r["v_mps"] for r in self.rows], dtype=float)
+        dpsi = (np.diff(psi) + math.pi) % (2.0 * math.pi) - math.pi
+        lat = float(np.max(np.abs(0.5 * (v[1:] + v[:-1]) * dpsi / step_s)))
+        return jerk, lat
+
+    def summary(
+        self, scenario: Scenario, seed: int, backend: str | None, sim_time_s: float,
+        wall_s: float, end_reason: str, safety: SafetySummary, faults: FaultCounts,
+        out_dir: Path | None,
+    ) -> RunSummary:
+        spans = tuple(
+            ManeuverSpan(state, t0, sim_time_s if i == len(self.spans) - 1 else t1)
+            for i, (state, t0, t1) in enumerate(self.spans)
+        )
+        lane = self.lane.counts()
+        if scenario.ego.driver == "sumo":
+            started, completed, aborts = lane.started, lane.completed, lane.aborted
+        else:
+            started = sum(1 for _, new in self.transitions if new == "O")
+            completed = self.transitions.count(("O", "L"))
+            aborts = self.transitions.count(("O", "A"))
+        jerk, lat = self.ride(scenario.scenario.step_s)
+        return RunSummary(
+            scenario=scenario.scenario.name,
+            seed=seed,
+            sim_time_s=sim_time_s,
+            wall_time_s=wall_s,
+            realtime_factor=sim_time_s / wall_s if wall_s > 0 else None,
+            end_reason=end_reason,
+            driver=scenario.ego.driver,
+            collisions=safety.collisions,
+            sumo_collisions_ego=safety.sumo_collisions_ego,
+            sumo_collisions_total=safety.sumo_collisions_total,
+            overtakes_started=started,
+            overtakes_completed=completed,
+            aborts=aborts,
+            lane_passes=lane,
+            maneuvers=spans,
+            min_distance_m=safety.min_distance_m,
+            min_ttc_oncoming_s=safety.min_ttc_oncoming_s,
+            time_in_opposite_lane_s=safety.time_in_opposite_lane_s,
+            max_intrusion_m=safety.max_intrusion_m,
+            intrusion_integral_m_s=safety.intrusion_integral_m_s,
+            max_abs_accel_mps2=safety.max_abs_accel_mps2,
+            max_abs_steer_rad=safety.max_abs_steer_rad,
+            max_abs_jerk_mps3=jerk,
+            max_lat_accel_mps2=lat,
+            nmpc=NmpcStats(
+                backend=backend,
+                solves=self.nmpc_steps,
+                failures=self.nmpc_failures,
+                median_ms=_percentile(self.nmpc_ms, 50),
+                p95_ms=_percentile(self.nmpc_ms, 95),
+                max_ms=max(self.nmpc_ms) if self.nmpc_ms else None,
+            ),
+            step_ms=StepTimings(
+                median=_percentile(self.step_ms, 50),
+                p95=_percentile(self.step_ms, 95),
+                stages=tuple(
+                    (name, TimingStats(_percentile(v, 50), _percentile(v, 95)))
+                    for name, v in sorted(self.stage_ms.items())
+                ),
+            ),
+            faults=faults,
+            safety=safety,
+            out_dir=out_dir,
+        )
+
+    def plans_arrays(self) -> dict[str, np.ndarray]:
+        """The per-step plans as arrays for plans.npz (predictions NaN-padded), plus the road
+        and the vehicle limits the plots need."""
+        k = len(self.plans)
+        n = max((len(p["predicted_xy"]) for p in self.plans
+                 if p["predicted_xy"] is not None), default=0)
+        xy = np.full((k, n, 2), np.nan)
+        psi = np.full((k, n), np.nan)
+        v = np.full((k, n), np.nan)
+        for i, p in enumerate(self.plans):
+            for arr, key in ((xy, "predicted_xy"), (psi, "predicted_psi_rad"),
+                             (v, "predicted_v_mps")):
+                if p[key] is not None:
+                    arr[i, : len(p[key])] = p[key]
+        road = self.road
+        vp = self.vehicle
+        return {
+            "time_s": np.array([p["time_s"] for p in self.plans], dtype=float),
+            "ego_state": np.array([p["state"] for p in self.plans], dtype=float).reshape(k, 4),
+            "maneuver": np.array([p["maneuver"] for p in self.plans], dtype="U1"),
+            "p_ref_xy": np.array([p["p_ref_xy"] for p in self.plans], dtype=float).reshape(k, 2),
+            "p_interim_xy": np.array(
+                [p["p_interim_xy"] for p in self.plans], dtype=float).reshape(k, 2),
+            "v_ref_mps": np.array([p["v_ref_mps"] for p in self.plans], dtype=float),
+            "planned_u": np.array([p["planned_u"] for p in self.plans],
+                                  dtype=float).reshape(k, 2),
+            "predicted_xy": xy,
+            "predicted_psi_rad": psi,
+            "predicted_v_mps": v,
+            "nmpc_ok": np.array([p["nmpc_ok"] for p in self.plans], dtype=bool),
+            # origin x, y [m], heading [rad], lane width [m], length [m]
+            "road": np.array([road.origin_x_m, road.origin_y_m, road.heading_rad,
+                              road.lane_width_m, road.length_m] if road else [], dtype=float),
+            # a_min, a_max [m/s^2], delta_max [rad], v_max [m/s], ego length, width [m]
+            "limits": np.array([vp.a_min_mps2, vp.a_max_mps2, vp.delta_max_rad, vp.v_max_mps,
+                                vp.length_m, vp.width_m], dtype=float),
+        }
+
+    def sets_arrays(self) -> dict[str, np.ndarray]:
+        """Ragged per-step sets: step i's R ring is reach_xy[reach_offsets[i]:...[i+1]]."""
+        return {
+            "time_s": np.array(self.sets_time_s, dtype=float),
+            "reach_offsets": _offsets(self.reach_rings),
+            "reach_xy": _stack(self.reach_rings),
+            "safe_offsets": _offsets(self.safe_points),
+            "safe_xy": _stack(self.safe_points),
+            "lattice_m": np.array(SET_LATTICE_M),
+        }
+
+
+def _offsets(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+
+
+def _stack(parts: list[np.ndarray]) -> np.ndarray:
+    # float32: centimetre precision at 3 km is plenty for plots and halves the file
+    return (np.concatenate(parts) if parts else np.zeros((0, 2))).astype(np.float32)
+
+
+def _pair(value: Any) -> tuple[float, float]:
+    if value is None:
+        return (math.nan, math.nan)
+    a, b = value
+    return (float(a), float(b))
+
+
+def _array_or_none(value: Any) -> np.ndarray | None:
+    return None if value is None else np.asarray(value, dtype=float)
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN / inf -> None, numpy scalars -> Python, recursively."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+# --- output files ------------------------------------------------------------------------------
+
+
+def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder
+                  ) -> None:
+    """summary.json, trajectory.csv, vehicles.csv, plans.npz, scenario.json (the resolved
+    scenario) and, when sets were recorded, sets.npz."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out_dir / "summary.json",
+                  lambda f: f.write(json.dumps(summary.to_dict(), indent=2, allow_nan=False)))
+    _atomic_write(out_dir / "scenario.json",
+                  lambda f: f.write(json.dumps(_json_safe(scenario.to_dict()), indent=2)))
+    _atomic_write(out_dir / "trajectory.csv", lambda f: _write_csv(f, recorder.rows))
+    _atomic_write(out_dir / "vehicles.csv",
+                  lambda f: _write_rows(f, VEHICLE_COLUMNS, recorder.vehicle_rows))
+    _atomic_write(out_dir / "plans.npz", lambda f: np.savez(f, **recorder.plans_arrays()),
+                  binary=True)
+    if recorder.want_sets:
+        _atomic_write(out_dir / "sets.npz",
+                      lambda f: np.savez_compressed(f, **recorder.sets_arrays()), binary=True)
+
+
+def _write_csv(f: IO[str], rows: Iterable[dict[str, Any]]) -> None:
+    writer = csv.writer(f, lineterminator="\n")
+    writer.writerow(TRAJECTORY_COLUMNS)
+    for row in rows:
+        writer.writerow([_csv_cell(row[c]) for c in TRAJECTORY_COLUMNS])
+
+
+def _write_rows(f: IO[str], columns: Sequence[str], rows: Iterable[tuple[Any, ...]]) -> None:
+    """vehicles.csv: 0.1 mm / 0.1 mrad is plenty for plots and keeps the file small."""
+    writer = csv.writer(f, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([f"{v:.4f}" if isinstance(v, (float, np.floating)) else v
+                         for v in row])
+
+
+def _csv_cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value)) if math.isfinite(value) else ""  # shortest exact form
+    return str(value)
+
+
+def _atomic_write(path: Path, write: Callable[[Any], Any], binary: bool = False) -> None:
+    """Write to a temporary file in the same directory, then os.replace it into place."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    mode: dict[str, Any] = {"mode": "wb"} if binary else {
+        "mode": "w", "encoding": "utf-8", "newline": ""}
+    try:
+        with os.fdopen(fd, **mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

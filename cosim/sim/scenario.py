@@ -1,0 +1,737 @@
+"""Scenario files (TOML) -> a frozen, validated ``Scenario`` tree.
+
+Sections and keys (defaults in the dataclasses below)::
+
+    [scenario]        name, duration_s, step_s, seed, net_file, vtypes_file, ego_edge,
+                      road_end_margin_m
+    [ego]             desired_speed_mps (alias desired_speed), start_s_m, start_speed_mps,
+                      length_m, width_m, driver ("planner" | "sumo"), sumo_type,
+                      sumo_lane_change_s
+    [lead]            enabled, speed_mps (alias speed), start_gap_m, length_m, width_m,
+                      type, speed_changes
+    [[vehicles]]      id, direction ("same" | "oncoming"), depart_s, start_s_m, speed_mps,
+                      type, speed_changes = [{t_s = ..., speed_mps = ...}, ...],
+                      ignores_traffic
+    [oncoming]        flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
+    [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
+    [perception]      range_m
+    [faults]          nmpc_failure_rate, position_noise_m, speed_noise_mps, dropout_rate,
+                      actuation_delay_steps (all off by default; planner-driven ego only)
+    [planner]         abort, intermediate_reference, and any PlannerConfig field by its
+                      unique name (e.g. overtake_margin_s, max_iter, risk_threshold,
+                      full_lane_change) or inside [planner.vehicle] / [planner.risk] /
+                      [planner.behaviour] / [planner.nmpc]
+
+``ego.driver = "sumo"`` is the baseline: SUMO's own car-following and opposite-direction
+overtaking (LC2013) drive the ego, with vType ``ego.sumo_type`` (its ``lcOpposite`` XML
+attribute sets the eagerness), the desired speed as its maximum speed and continuous lane
+changes of ``sumo_lane_change_s``; the planner is not used and ``[planner]`` is ignored.
+
+Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the ego's
+lane from its start. ``lead.start_gap_m`` is the bumper-to-bumper gap (ego front to lead rear)
+at t = 0. Relative paths are relative to the TOML file; ``net_file`` and ``vtypes_file``
+default to the shipped files (see ``shipped_data_dir``).
+
+Every problem (unknown key, wrong type, value out of range, malformed TOML, missing file)
+raises ``ScenarioError`` with a one-line message naming the file and the key, before
+anything is run or written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import logging
+import math
+import sys
+import types
+import typing
+import xml.etree.ElementTree as ET
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from overtake.config import (
+    BehaviourParams,
+    NmpcParams,
+    PlannerConfig,
+    RiskMapParams,
+    VehicleParams,
+)
+from overtake.snapshot import Direction
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+from cosim.sim.netinfo import NetError, NetInfo, load_net_info
+
+logger = logging.getLogger(__name__)
+
+SCENARIO_FILE_NAME = "paper_overtake_abort.toml"
+_REPO_DATA_DIR = Path(__file__).resolve().parents[2] / "sumo_scenarios"
+_PACKAGE_DATA_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is invalid. The message is one line naming key or file."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))  # guarantee a single line
+
+
+def shipped_data_dir() -> Path:
+    """Where the shipped net, vehicle types and scenarios live.
+
+    In a source checkout (also an editable install) that is the repo's ``sumo_scenarios/``:
+    the files there are the ones being edited and rebuilt. An installed wheel has no repo,
+    so it falls back to the copies packaged in ``cosim/scenarios/``, which
+    ``sumo_scenarios/build_net.py`` keeps identical (a test checks it).
+    """
+    if (_REPO_DATA_DIR / SCENARIO_FILE_NAME).is_file():
+        return _REPO_DATA_DIR
+    return _PACKAGE_DATA_DIR
+
+
+def default_scenario_path() -> Path:
+    """The paper scenario, ``paper_overtake_abort.toml``."""
+    return shipped_data_dir() / SCENARIO_FILE_NAME
+
+
+# --- the dataclass tree ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SpeedChange:
+    t_s: float  # [s] scenario time at which the new speed is commanded
+    speed_mps: float  # [m/s] new target speed (reached with the vType's accel/decel)
+
+
+@dataclass(frozen=True)
+class ScenarioSection:
+    name: str = "unnamed"
+    duration_s: float = 40.0  # [s]
+    step_s: float = 0.1  # [s] co-simulation and SUMO step
+    seed: int = 0  # SUMO --seed and the traffic-flow generator
+    net_file: Path = field(default_factory=lambda: shipped_data_dir() / "road.net.xml")
+    vtypes_file: Path = field(default_factory=lambda: shipped_data_dir() / "vtypes.xml")
+    ego_edge: str = "eastbound"  # the ego's edge; its lane's opposite neighbour is the other
+    road_end_margin_m: float = 100.0  # [m] the run ends when the ego is this close to the end
+
+
+@dataclass(frozen=True)
+class EgoSection:
+    desired_speed_mps: float = BehaviourParams.desired_speed_mps  # [m/s] -> v_des
+    start_s_m: float = 50.0  # [m] road station of the ego's centre at t = 0
+    start_speed_mps: float = 0.0  # [m/s]
+    length_m: float = VehicleParams.length_m  # [m] -> VehicleParams.length_m
+    width_m: float = VehicleParams.width_m  # [m] -> VehicleParams.width_m
+    driver: str = "planner"  # "planner" | "sumo" (baseline: SUMO's own driver model)
+    sumo_type: str = "ego_sumo"  # vType of a SUMO-driven ego (needs lcOpposite > 0 to pass)
+    # [s] SUMO's lane-change duration for a SUMO-driven ego; SUMO's default (0) moves a car
+    # sideways by a whole lane in one step, which has no lateral motion to measure.
+    sumo_lane_change_s: float = 3.0
+
+
+EGO_DRIVERS = ("planner", "sumo")
+
+
+@dataclass(frozen=True)
+class LeadSection:
+    enabled: bool = True
+    speed_mps: float = 5.0  # [m/s]
+    start_gap_m: float = 35.0  # [m] bumper to bumper: ego front to lead rear at t = 0
+    length_m: float = 4.8  # [m]
+    width_m: float = 1.9  # [m]
+    type: str = "lead"  # vType id in the vtypes file
+    speed_changes: tuple[SpeedChange, ...] = ()
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """A scripted vehicle: appears at ``depart_s`` at station ``start_s_m``."""
+
+    id: str
+    direction: Direction
+    start_s_m: float  # [m] road station of its centre when it appears
+    speed_mps: float  # [m/s]
+    depart_s: float = 0.0  # [s]
+    type: str = ""  # vType id; "" = "background" (same) or "oncoming"
+    speed_changes: tuple[SpeedChange, ...] = ()
+    # True: drive the scripted speeds whatever the traffic (SUMO speedMode 6: only the accel
+    # and decel limits). For oncoming cars that must not react to the ego on their lane, which
+    # SUMO misreads as a same-direction leader (it brakes wrongly instead of not at all).
+    ignores_traffic: bool = False
+
+    @property
+    def vtype(self) -> str:
+        if self.type:
+            return self.type
+        return "oncoming" if self.direction is Direction.ONCOMING else "background"
+
+
+@dataclass(frozen=True)
+class FlowSection:
+    """Poisson traffic entering at the start of its edge."""
+
+    flow_veh_per_hour: float = 0.0  # [veh/h] 0 = no flow
+    speed_mean_mps: float = 15.0  # [m/s]
+    speed_std_mps: float = 2.0  # [m/s] normal spread, speeds clipped to >= 1 m/s
+    type: str = ""  # vType id; "" = "background" (same) or "oncoming"
+    # True: at t = 0 the lane already carries this flow's stationary traffic (as if it had
+    # been running); False: it starts empty and fills from the start of its edge.
+    prefill: bool = False
+
+
+@dataclass(frozen=True)
+class PerceptionSection:
+    range_m: float = 150.0  # [m] visibility: vehicles farther (centre distance) are unseen
+
+
+@dataclass(frozen=True)
+class FaultsSection:
+    """Injected faults (robustness tests). Each draws from its own random stream of the run
+    seed, so switching one on changes neither the traffic nor the other faults' draws."""
+
+    nmpc_failure_rate: float = 0.0  # [-] per step: the NMPC result is discarded as failed
+    position_noise_m: float = 0.0  # [m] std of Gaussian noise on perceived centres (x and y)
+    speed_noise_mps: float = 0.0  # [m/s] std of Gaussian noise on perceived speeds
+    dropout_rate: float = 0.0  # [-] per perceived vehicle and step: it goes unseen
+    actuation_delay_steps: int = 0  # [steps] the plant gets the control planned k steps ago
+
+    @property
+    def active(self) -> bool:
+        return self != FaultsSection()
+
+
+@dataclass(frozen=True)
+class PlannerSection:
+    abort: bool = True  # -> BehaviourParams.abort
+    intermediate_reference: bool = True  # -> PlannerConfig.intermediate_reference
+    # Other PlannerConfig fields as (sub-config, field, value), e.g. ("nmpc", "max_iter", 50).
+    fields: tuple[tuple[str, str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    scenario: ScenarioSection = field(default_factory=ScenarioSection)
+    ego: EgoSection = field(default_factory=EgoSection)
+    lead: LeadSection = field(default_factory=LeadSection)
+    vehicles: tuple[VehicleSpec, ...] = ()
+    oncoming: FlowSection = field(default_factory=FlowSection)
+    same_direction: FlowSection = field(default_factory=FlowSection)
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
+    planner: PlannerSection = field(default_factory=PlannerSection)
+    faults: FaultsSection = field(default_factory=FaultsSection)
+    source: Path | None = None  # the TOML file it came from (None: built in code)
+
+    def net_info(self) -> NetInfo:
+        return load_net_info(self.scenario.net_file, self.scenario.ego_edge)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The TOML-shaped dict of this scenario (absolute paths); ``from_dict`` inverts it."""
+        out: dict[str, Any] = {}
+        for name in _SECTIONS:
+            out[name] = _section_to_dict(getattr(self, name))
+        out["vehicles"] = [_section_to_dict(v) for v in self.vehicles]
+        planner = out["planner"]
+        planner.pop("fields")
+        for sub, name, value in self.planner.fields:
+            planner.setdefault(sub, {})[name] = _plain(value)
+        return out
+
+
+_SECTIONS: dict[str, type] = {
+    "scenario": ScenarioSection,
+    "ego": EgoSection,
+    "lead": LeadSection,
+    "oncoming": FlowSection,
+    "same_direction": FlowSection,
+    "perception": PerceptionSection,
+    "planner": PlannerSection,
+    "faults": FaultsSection,
+}
+_ALIASES: dict[str, dict[str, str]] = {
+    "ego": {"desired_speed": "desired_speed_mps"},
+    "lead": {"speed": "speed_mps"},
+    "planner": {"nmpc_backend": "backend"},  # the name issue 6 gives the switch
+}
+_PATH_FIELDS = ("net_file", "vtypes_file")
+# PlannerConfig sub-configs a [planner] key may address.
+_PLANNER_SUBS: dict[str, type] = {
+    "vehicle": VehicleParams,
+    "risk": RiskMapParams,
+    "behaviour": BehaviourParams,
+    "nmpc": NmpcParams,
+}
+# Planner fields set from other sections: using them under [planner] would be ambiguous.
+_PLANNER_OWNED = {
+    "length_m": "ego.length_m",
+    "width_m": "ego.width_m",
+    "desired_speed_mps": "ego.desired_speed_mps",
+}
+
+
+def _planner_field_index() -> dict[str, list[str]]:
+    index: dict[str, list[str]] = {}
+    for sub, cls in _PLANNER_SUBS.items():
+        for f in fields(cls):
+            index.setdefault(f.name, []).append(sub)
+    return index
+
+
+_PLANNER_FIELDS = _planner_field_index()
+
+
+# --- loading ---------------------------------------------------------------------------------
+
+
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """A TOML file as a dict; an unreadable or malformed file raises ``error`` with one line
+    naming the file (scenario files, sweep and campaign specs)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror})") from exc
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: malformed TOML: {exc}") from exc
+
+
+def suggest(name: str, candidates: Iterable[str]) -> str:
+    """" (did you mean 'x'?)" for the nearest candidate, or ""."""
+    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, parse and validate a scenario TOML file."""
+    path = Path(path)
+    raw = read_toml(path, "scenario file", ScenarioError)
+    return from_dict(raw, base_dir=path.resolve().parent, source=path.resolve())
+
+
+def from_dict(
+    raw: Mapping[str, Any], base_dir: Path | None = None, source: Path | None = None
+) -> Scenario:
+    """Build and validate a Scenario from a TOML-shaped dict."""
+    return _from_dict(raw, base_dir, source, str(source) if source else "<scenario>")
+
+
+def _from_dict(
+    raw: Mapping[str, Any], base_dir: Path | None, source: Path | None, where: str
+) -> Scenario:
+    base = base_dir if base_dir is not None else Path.cwd()
+    try:
+        scenario = _build(raw, base, source)
+        _validate(scenario)
+    except _KeyProblem as exc:
+        raise ScenarioError(f"{where}: {exc.key}: {exc.message}") from None
+    except NetError as exc:
+        raise ScenarioError(f"{where}: scenario.net_file: {exc}") from None
+    return scenario
+
+
+def apply_overrides(scenario: Scenario, overrides: Iterable[str]) -> Scenario:
+    """Apply ``section.key=value`` overrides; values are TOML literals, else strings.
+
+    ``vehicles.<id or index>.<key>=...`` addresses a scripted vehicle, ``planner.<field>``
+    (or ``planner.<sub>.<field>``) a planner field. The result is validated again.
+    """
+    overrides = list(overrides)
+    if not overrides:
+        return scenario
+    raw = scenario.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"override {item!r}: expected section.key=value")
+        dotted, text = (part.strip() for part in item.split("=", 1))
+        keys = dotted.split(".")
+        if len(keys) < 2 or not all(keys):
+            raise ScenarioError(f"override {item!r}: expected section.key=value")
+        value = _parse_literal(text)
+        section = keys[0]
+        if section == "vehicles":
+            if len(keys) != 3:
+                raise ScenarioError(f"override {item!r}: expected vehicles.<id or index>.<key>")
+            target = _find_vehicle(raw["vehicles"], keys[1], item)
+            target[keys[2]] = value
+            continue
+        if section not in raw:
+            raise ScenarioError(
+                f"override {item!r}: unknown section {section!r}{suggest(section, raw)}"
+            )
+        node = raw[section]
+        for key in keys[1:-1]:
+            node = node.setdefault(key, {})
+            if not isinstance(node, dict):
+                raise ScenarioError(f"override {item!r}: {key!r} is not a table")
+        leaf = _ALIASES.get(section, {}).get(keys[-1], keys[-1]) if len(keys) == 2 else keys[-1]
+        node[leaf] = value
+    base = scenario.source.parent if scenario.source is not None else None
+    return _from_dict(raw, base, scenario.source, "override")
+
+
+def planner_config(scenario: Scenario) -> PlannerConfig:
+    """The PlannerConfig this scenario asks for (validated)."""
+    try:
+        return _planner_config(scenario)
+    except _KeyProblem as exc:
+        where = str(scenario.source) if scenario.source is not None else "<scenario>"
+        raise ScenarioError(f"{where}: {exc.key}: {exc.message}") from None
+
+
+def _planner_config(scenario: Scenario) -> PlannerConfig:
+    subs: dict[str, dict[str, Any]] = {name: {} for name in _PLANNER_SUBS}
+    subs["vehicle"].update(length_m=scenario.ego.length_m, width_m=scenario.ego.width_m)
+    subs["behaviour"].update(
+        desired_speed_mps=scenario.ego.desired_speed_mps, abort=scenario.planner.abort
+    )
+    for sub, name, value in scenario.planner.fields:
+        subs[sub][name] = value
+    try:
+        config = PlannerConfig(
+            vehicle=VehicleParams(**subs["vehicle"]),
+            risk=RiskMapParams(**subs["risk"]),
+            behaviour=BehaviourParams(**subs["behaviour"]),
+            nmpc=NmpcParams(**subs["nmpc"]),
+            intermediate_reference=scenario.planner.intermediate_reference,
+        )
+        config.validate()
+    except (TypeError, ValueError) as exc:
+        # PlannerConfig.validate messages start with the field name: name the key after it.
+        message = str(exc)
+        first = message.split(" ", 1)[0]
+        key = f"planner.{first}" if first in _PLANNER_FIELDS else "planner"
+        raise _KeyProblem(key, message) from None
+    return config
+
+
+# --- building --------------------------------------------------------------------------------
+
+
+class _KeyProblem(Exception):
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+        self.message = message
+
+
+def _build(raw: Mapping[str, Any], base: Path, source: Path | None) -> Scenario:
+    valid_sections = [*_SECTIONS, "vehicles"]
+    for name in raw:
+        if name not in valid_sections:
+            raise _KeyProblem(name, f"unknown section{suggest(name, valid_sections)}")
+    kwargs: dict[str, Any] = {}
+    for name, cls in _SECTIONS.items():
+        table = raw.get(name, {})
+        if not isinstance(table, Mapping):
+            raise _KeyProblem(name, "expected a table")
+        if name == "planner":
+            kwargs[name] = _build_planner(table)
+        else:
+            kwargs[name] = _build_section(cls, table, name, base, _ALIASES.get(name, {}))
+    vehicles = raw.get("vehicles", [])
+    if not isinstance(vehicles, list):
+        raise _KeyProblem("vehicles", "expected an array of tables ([[vehicles]])")
+    specs = []
+    for i, table in enumerate(vehicles):
+        label = f"vehicles[{i}]"
+        if not isinstance(table, Mapping):
+            raise _KeyProblem(label, "expected a table")
+        specs.append(_build_section(VehicleSpec, table, label, base, {}))
+    return Scenario(**kwargs, vehicles=tuple(specs), source=source)
+
+
+def _build_section(
+    cls: type, table: Mapping[str, Any], where: str, base: Path, aliases: Mapping[str, str]
+) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        name = aliases.get(key, key)
+        if name not in names:
+            raise _KeyProblem(
+                f"{where}.{key}", f"unknown key{suggest(key, [*names, *aliases])}"
+            )
+        if name in values:
+            raise _KeyProblem(f"{where}.{key}", f"given twice (also as {name!r})")
+        values[name] = _convert(hints[name], value, f"{where}.{key}", base)
+    missing = [
+        f.name for f in fields(cls)
+        if f.name not in values
+        and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise _KeyProblem(f"{where}.{missing[0]}", "missing required key")
+    return cls(**values)
+
+
+def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
+    own = {f.name for f in fields(PlannerSection)} - {"fields"}
+    values: dict[str, Any] = {}
+    extra: dict[tuple[str, str], Any] = {}
+    aliases = _ALIASES["planner"]
+    for alias, name in aliases.items():
+        if alias in table and name in table:
+            raise _KeyProblem(f"planner.{alias}", f"given twice (also as {name!r})")
+    for key, value in table.items():
+        where = f"planner.{key}"
+        key = aliases.get(key, key)
+        if key in own:
+            values[key] = _convert(bool, value, where, Path())
+        elif key in _PLANNER_SUBS:
+            if not isinstance(value, Mapping):
+                raise _KeyProblem(where, "expected a table")
+            cls = _PLANNER_SUBS[key]
+            names = [f.name for f in fields(cls)]
+            for name, sub_value in value.items():
+                if name not in names:
+                    raise _KeyProblem(
+                        f"{where}.{name}", f"unknown key{suggest(name, names)}"
+                    )
+                extra[(key, name)] = _planner_value(key, name, sub_value, f"{where}.{name}")
+        elif key in _PLANNER_FIELDS:
+            subs = _PLANNER_FIELDS[key]
+            if len(subs) > 1:
+                raise _KeyProblem(
+                    where, f"ambiguous, write planner.<{'|'.join(subs)}>.{key}"
+                )
+            extra[(subs[0], key)] = _planner_value(subs[0], key, value, where)
+        else:
+            candidates = [*own, *_PLANNER_SUBS, *_PLANNER_FIELDS]
+            raise _KeyProblem(where, f"unknown key{suggest(key, candidates)}")
+    ordered = tuple(sorted((sub, name, v) for (sub, name), v in extra.items()))
+    return PlannerSection(**values, fields=ordered)
+
+
+def _planner_value(sub: str, name: str, value: Any, where: str) -> Any:
+    if name in _PLANNER_OWNED:
+        raise _KeyProblem(where, f"set it as {_PLANNER_OWNED[name]}")
+    if (sub, name) == ("behaviour", "abort"):
+        raise _KeyProblem(where, "set it as planner.abort")
+    # The type hints fix tuple shapes too (r_diag has 2 entries, each q_diag row 4).
+    return _convert(typing.get_type_hints(_PLANNER_SUBS[sub])[name], value, where, Path())
+
+
+def _convert(hint: Any, value: Any, where: str, base: Path) -> Any:
+    """Check and convert one TOML value to the field's declared type."""
+    origin = typing.get_origin(hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise _KeyProblem(where, f"expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _KeyProblem(where, f"expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _KeyProblem(where, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise _KeyProblem(where, f"expected a finite number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise _KeyProblem(where, f"expected a string, got {value!r}")
+        return value
+    if hint is Path:
+        if not isinstance(value, str):
+            raise _KeyProblem(where, f"expected a file path string, got {value!r}")
+        path = Path(value).expanduser()
+        return path if path.is_absolute() else (base / path).resolve()
+    if hint is Direction:
+        try:
+            return Direction(value)
+        except ValueError:
+            options = [d.value for d in Direction]
+            raise _KeyProblem(where, f"expected one of {options}, got {value!r}") from None
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            raise _KeyProblem(where, f"expected an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(
+                _convert(args[0], item, f"{where}[{i}]", base) for i, item in enumerate(value)
+            )
+        if len(args) != len(value):
+            raise _KeyProblem(where, f"expected {len(args)} values, got {len(value)}")
+        return tuple(
+            _convert(arg, item, f"{where}[{i}]", base)
+            for i, (arg, item) in enumerate(zip(args, value))
+        )
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        # optional field: TOML has no null, so a value given is of the other type
+        (other,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _convert(other, value, where, base)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, Mapping):
+            raise _KeyProblem(where, f"expected a table like {{t_s = 0.0, ...}}, got {value!r}")
+        return _build_section(hint, value, where, base, {})
+    raise _KeyProblem(where, f"unsupported field type {hint!r}")  # pragma: no cover
+
+
+def _parse_literal(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word: take it as a string
+
+
+def _find_vehicle(vehicles: list[dict[str, Any]], key: str, item: str) -> dict[str, Any]:
+    for v in vehicles:
+        if v.get("id") == key:
+            return v
+    if key.isdigit() and int(key) < len(vehicles):
+        return vehicles[int(key)]
+    ids = [str(v.get("id")) for v in vehicles]
+    raise ScenarioError(f"override {item!r}: no scripted vehicle {key!r}{suggest(key, ids)}")
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Direction):
+        return value.value
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if dataclasses.is_dataclass(value):
+        return _section_to_dict(value)
+    return value
+
+
+def _section_to_dict(section: Any) -> dict[str, Any]:
+    return {f.name: _plain(getattr(section, f.name)) for f in fields(section)}
+
+
+# --- validation ------------------------------------------------------------------------------
+
+
+def _require(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise _KeyProblem(key, message)
+
+
+def _positive(value: float, key: str) -> None:
+    _require(value > 0, key, f"must be > 0, got {value!r}")
+
+
+def _non_negative(value: float, key: str) -> None:
+    _require(value >= 0, key, f"must be >= 0, got {value!r}")
+
+
+def _validate(sc: Scenario) -> None:
+    s = sc.scenario
+    _positive(s.duration_s, "scenario.duration_s")
+    _positive(s.step_s, "scenario.step_s")
+    _require(s.seed >= 0, "scenario.seed", f"must be >= 0, got {s.seed!r}")
+    _non_negative(s.road_end_margin_m, "scenario.road_end_margin_m")
+    _require(s.net_file.is_file(), "scenario.net_file", f"no such file: {s.net_file}")
+    _require(s.vtypes_file.is_file(), "scenario.vtypes_file", f"no such file: {s.vtypes_file}")
+    vtypes = _vtype_ids(s.vtypes_file)
+    _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
+    road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
+
+    e = sc.ego
+    _require(e.driver in EGO_DRIVERS, "ego.driver",
+             f"expected one of {list(EGO_DRIVERS)}, got {e.driver!r}")
+    if e.driver == "sumo":
+        _require(e.sumo_type in vtypes, "ego.sumo_type",
+                 f"unknown vType {e.sumo_type!r}{suggest(e.sumo_type, vtypes)} in "
+                 f"{s.vtypes_file}")
+    _non_negative(e.sumo_lane_change_s, "ego.sumo_lane_change_s")
+    _non_negative(e.desired_speed_mps, "ego.desired_speed_mps")
+    _non_negative(e.start_speed_mps, "ego.start_speed_mps")
+    _positive(e.length_m, "ego.length_m")
+    _positive(e.width_m, "ego.width_m")
+    _station(e.start_s_m, "ego.start_s_m", road.length_m - s.road_end_margin_m)
+
+    ld = sc.lead
+    _non_negative(ld.speed_mps, "lead.speed_mps")
+    _non_negative(ld.start_gap_m, "lead.start_gap_m")
+    _positive(ld.length_m, "lead.length_m")
+    _positive(ld.width_m, "lead.width_m")
+    _require(ld.type in vtypes, "lead.type",
+             f"unknown vType {ld.type!r}{suggest(ld.type, vtypes)}")
+    _speed_changes(ld.speed_changes, "lead.speed_changes")
+    if ld.enabled:
+        lead_s = lead_start_s_m(sc)
+        _station(lead_s, "lead.start_gap_m", road.length_m)
+
+    seen = {"ego", "lead"}
+    for i, v in enumerate(sc.vehicles):
+        where = f"vehicles[{i}]"
+        _require(bool(v.id), f"{where}.id", "must not be empty")
+        _require(v.id not in seen, f"{where}.id", f"duplicate or reserved id {v.id!r}")
+        _require("." not in v.id, f"{where}.id", "must not contain '.' (used by flow ids)")
+        seen.add(v.id)
+        _non_negative(v.depart_s, f"{where}.depart_s")
+        _non_negative(v.speed_mps, f"{where}.speed_mps")
+        _station(v.start_s_m, f"{where}.start_s_m", road.length_m)
+        _require(v.vtype in vtypes, f"{where}.type",
+                 f"unknown vType {v.vtype!r}{suggest(v.vtype, vtypes)}")
+        _speed_changes(v.speed_changes, f"{where}.speed_changes")
+
+    for name in ("oncoming", "same_direction"):
+        flow: FlowSection = getattr(sc, name)
+        _non_negative(flow.flow_veh_per_hour, f"{name}.flow_veh_per_hour")
+        _non_negative(flow.speed_mean_mps, f"{name}.speed_mean_mps")
+        _non_negative(flow.speed_std_mps, f"{name}.speed_std_mps")
+        vtype = flow_vtype(flow, Direction.ONCOMING if name == "oncoming" else Direction.SAME)
+        _require(vtype in vtypes, f"{name}.type", f"unknown vType {vtype!r}")
+
+    _positive(sc.perception.range_m, "perception.range_m")
+    f = sc.faults
+    for name in ("nmpc_failure_rate", "dropout_rate"):
+        value = getattr(f, name)
+        _require(0.0 <= value <= 1.0, f"faults.{name}", f"must be in [0, 1], got {value!r}")
+    _non_negative(f.position_noise_m, "faults.position_noise_m")
+    _non_negative(f.speed_noise_mps, "faults.speed_noise_mps")
+    _non_negative(f.actuation_delay_steps, "faults.actuation_delay_steps")
+    if f.active and e.driver != "planner":
+        first = next(fl.name for fl in fields(f) if getattr(f, fl.name) != fl.default)
+        raise _KeyProblem(f"faults.{first}", "faults apply to the planner; ego.driver is "
+                          f"{e.driver!r}")
+    nmpc_step = _planner_config(sc).nmpc.step_s  # also checks the planner field ranges
+    if not math.isclose(nmpc_step, s.step_s):
+        logger.warning("scenario.step_s %.3f s differs from the NMPC step %.3f s", s.step_s,
+                       nmpc_step)
+
+
+def _station(value: float, key: str, upper_m: float) -> None:
+    _require(0.0 <= value <= upper_m, key,
+             f"station {value!r} m is outside the road [0, {upper_m:g}] m")
+
+
+def _speed_changes(changes: tuple[SpeedChange, ...], where: str) -> None:
+    for i, ch in enumerate(changes):
+        _non_negative(ch.t_s, f"{where}[{i}].t_s")
+        _non_negative(ch.speed_mps, f"{where}[{i}].speed_mps")
+
+
+def _vtype_ids(path: Path) -> frozenset[str]:
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError) as exc:
+        raise _KeyProblem("scenario.vtypes_file", f"cannot parse {path}: {exc}") from None
+    return frozenset(el.get("id", "") for el in root.iter("vType"))
+
+
+def lead_start_s_m(sc: Scenario) -> float:
+    """Road station of the lead's centre at t = 0 (start_gap_m is bumper to bumper)."""
+    return sc.ego.start_s_m + 0.5 * sc.ego.length_m + sc.lead.start_gap_m + 0.5 * sc.lead.length_m
+
+
+def flow_vtype(flow: FlowSection, direction: Direction) -> str:
+    if flow.type:
+        return flow.type
+    return "oncoming" if direction is Direction.ONCOMING else "background"
+
+
+def with_seed(scenario: Scenario, seed: int) -> Scenario:
+    """The same scenario with another seed."""
+    return replace(scenario, scenario=replace(scenario.scenario, seed=seed))

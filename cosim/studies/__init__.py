@@ -1,0 +1,1 @@
+"""Batch studies on top of the simulation: sweeps, campaigns, comparisons, statistics, bench."""

@@ -1,0 +1,331 @@
+"""``overtake campaign``: a seeded, randomized safety campaign that can fail.
+
+A campaign spec names a base scenario, the number of random samples, a seed, the variants
+to compare and the ranges to draw from::
+
+    base = "campaign_base.toml"
+    samples = 500
+    seed = 0
+    [variants]                 # name -> extra --set overrides
+    planner = []
+    no_abort = ["planner.abort=false"]
+    [sample]                   # --set key -> [low, high] drawn uniformly,
+    "lead.speed" = [4.0, 14.0] # or {offset_from = KEY, range = [low, high]}
+    "ego.desired_speed" = { offset_from = "lead.speed", range = [3.0, 8.0] }
+
+Every sample is written as a scenario file (``DIR/samples/sample_NNNN.toml``), and the whole
+campaign runs as one sweep over that batch, crossed with the variants, so it inherits the
+sweep's workers, Dask cluster, resume and failure handling. Sample i is simulated with seed
+i under every variant: the variants face the same traffic. The report
+(``DIR/campaign.csv`` and ``campaign.md``) has, per variant: runs, errors, runs with a
+collision, collisions, collisions that were the ego's fault (defined in ``cosim.sim.safety``),
+aborts, and the distributions (p5, p50, min) of the minimum footprint gap and of the
+minimum TTC to oncoming traffic.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from cosim.sim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml, suggest
+from cosim.studies.sweep import load_sweep_spec, run_sweep, toml_literal
+
+_SPEC_KEYS = ("base", "samples", "seed", "variants", "sample", "timeout_s")
+_SEP = "__"  # sample file names: <variant>__<index>
+
+
+class CampaignError(ScenarioError):
+    """A campaign spec is invalid; one line naming the key or file."""
+
+
+@dataclass(frozen=True)
+class SampleRange:
+    key: str
+    low: float
+    high: float
+    offset_from: str | None = None
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    path: Path
+    base: Path
+    samples: int
+    seed: int
+    variants: tuple[tuple[str, tuple[str, ...]], ...]
+    ranges: tuple[SampleRange, ...]
+    timeout_s: float | None
+
+
+@dataclass(frozen=True)
+class VariantReport:
+    variant: str
+    runs: int
+    errors: int
+    runs_with_collision: int
+    collisions: int
+    collisions_at_fault: int
+    aborts: int
+    overtakes_completed: int
+    min_gap_p5_m: float | None
+    min_gap_p50_m: float | None
+    min_gap_min_m: float | None
+    min_ttc_p5_s: float | None
+    min_ttc_p50_s: float | None
+    min_ttc_min_s: float | None
+
+
+def _fail(where: Path, key: str, message: str) -> CampaignError:
+    return CampaignError(f"{where}: {key}: {message}")
+
+
+def load_campaign_spec(path: str | Path) -> CampaignSpec:
+    path = Path(path)
+    raw = read_toml(path, "campaign spec", CampaignError)
+    for key in raw:
+        if key not in _SPEC_KEYS:
+            raise _fail(path, key, f"unknown key{suggest(key, _SPEC_KEYS)}")
+    if "base" not in raw:
+        raise _fail(path, "base", "missing")
+    base = Path(raw["base"])
+    base = base if base.is_absolute() else (path.parent / base)
+    if not base.is_file():
+        raise _fail(path, "base", f"no such file: {base}")
+    samples, seed = raw.get("samples", 100), raw.get("seed", 0)
+    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
+        raise _fail(path, "samples", f"must be an integer >= 1, got {samples!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise _fail(path, "seed", f"must be an integer >= 0, got {seed!r}")
+    variants_raw = raw.get("variants", {"planner": []})
+    if not isinstance(variants_raw, dict) or not variants_raw:
+        raise _fail(path, "variants", "must be a table of name = [overrides]")
+    variants = []
+    for name, overrides in variants_raw.items():
+        if _SEP in name or not name:
+            raise _fail(path, f"variants.{name}", f"names must be non-empty, without {_SEP!r}")
+        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+            raise _fail(path, f"variants.{name}", "must be a list of 'section.key=value'")
+        variants.append((name, tuple(overrides)))
+    ranges = []
+    for key, value in raw.get("sample", {}).items():
+        offset = None
+        if isinstance(value, dict):
+            offset, value = value.get("offset_from"), value.get("range")
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                           for v in value) or value[0] > value[1]):
+            raise _fail(path, f"sample.{key}", "must be [low, high] with low <= high")
+        ranges.append(SampleRange(key, float(value[0]), float(value[1]), offset))
+    keys = {r.key for r in ranges}
+    for r in ranges:
+        if r.offset_from is not None and r.offset_from not in keys:
+            raise _fail(path, f"sample.{r.key}.offset_from",
+                        f"{r.offset_from!r} is not a sampled key")
+    timeout = raw.get("timeout_s")
+    spec = CampaignSpec(path, base, samples, seed, tuple(variants), tuple(ranges), timeout)
+    _validate(spec)
+    return spec
+
+
+def _validate(spec: CampaignSpec) -> None:
+    """Every key must be a valid override: try the extremes on the base before running."""
+    base = load_scenario(spec.base)
+    for r in spec.ranges:
+        for value in (r.low, r.high):
+            v = value + (1000.0 if r.offset_from else 0.0)  # any in-range value will do
+            apply_overrides(base, [f"{r.key}={toml_literal(v)}"])
+    for _, overrides in spec.variants:
+        apply_overrides(base, list(overrides))
+
+
+def draw_samples(spec: CampaignSpec) -> list[dict[str, float]]:
+    """The random parameter sets, reproducible from the spec's seed."""
+    rng = np.random.default_rng(spec.seed)
+    out = []
+    for _ in range(spec.samples):
+        values: dict[str, float] = {}
+        for r in sorted(spec.ranges, key=lambda r: r.offset_from is not None):
+            draw = float(rng.uniform(r.low, r.high))
+            values[r.key] = draw + (values[r.offset_from] if r.offset_from else 0.0)
+        out.append(values)
+    return out
+
+
+def _set_nested(data: dict[str, Any], key: str, value: Any) -> None:
+    section, name = key.split(".", 1)
+    data.setdefault(section, {})[name] = value
+
+
+def write_samples(spec: CampaignSpec, out_dir: Path) -> list[Path]:
+    """One resolved scenario file per variant and sample; returns their paths. The file of
+    sample i is named ``<variant>__<i>`` and carries seed i under every variant."""
+    base = load_scenario(spec.base)
+    sample_dir = out_dir / "samples"
+    sample_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, values in enumerate(draw_samples(spec)):
+        sampled = [f"{k}={toml_literal(round(v, 6))}" for k, v in values.items()]
+        for variant, overrides in spec.variants:
+            data = apply_overrides(base, sampled + list(overrides)).to_dict()
+            data["scenario"]["name"] = f"{variant}{_SEP}{i:04d}"
+            data["scenario"]["seed"] = i
+            path = sample_dir / f"{variant}{_SEP}{i:04d}.toml"
+            _write_atomic(path, tomli_w.dumps(_toml_safe(data)))
+            paths.append(path)
+    return paths
+
+
+def _toml_safe(value: Any) -> Any:
+    """TOML has no null: drop None entries (they are the scenario's defaults anyway)."""
+    if isinstance(value, dict):
+        return {k: _toml_safe(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_toml_safe(v) for v in value]
+    return value
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_sweep_spec(spec: CampaignSpec, sample_paths: list[Path], out_dir: Path) -> Path:
+    """The campaign as a sweep over the batch of sample files, one seed each (their own)."""
+    lines = [
+        "# generated by overtake campaign from " + str(spec.path),
+        "base = [" + ", ".join(toml_literal(str(p)) for p in sample_paths) + "]",
+        "seeds = 1",
+        "seed_from_scenario = true",
+    ]
+    if spec.timeout_s is not None:
+        lines.append(f"timeout_s = {toml_literal(spec.timeout_s)}")
+    path = out_dir / "campaign_sweep.toml"
+    _write_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _num(row: dict[str, str], key: str) -> float | None:
+    text = row.get(key, "")
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return value if math.isfinite(value) else None
+
+
+def report(runs_csv: Path, variants: list[str]) -> list[VariantReport]:
+    with runs_csv.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for name in variants:
+        mine = [r for r in rows if r.get("scenario", "").split(_SEP)[0] == name]
+        ok = [r for r in mine if r.get("status") == "ok"]
+        gaps = [g for r in ok if (g := _num(r, "min_distance_m")) is not None]
+        ttcs = [t for r in ok if (t := _num(r, "min_ttc_oncoming_s")) is not None]
+
+        def total(key: str, rows: list[dict[str, str]] = ok) -> int:
+            return int(sum(_num(r, key) or 0 for r in rows))
+
+        out.append(VariantReport(
+            variant=name, runs=len(mine), errors=len(mine) - len(ok),
+            runs_with_collision=sum(1 for r in ok if (_num(r, "collisions") or 0) > 0),
+            collisions=total("collisions"), collisions_at_fault=total("collisions_at_fault"),
+            aborts=total("aborts"), overtakes_completed=total("overtakes_completed"),
+            min_gap_p5_m=_percentile(gaps, 5), min_gap_p50_m=_percentile(gaps, 50),
+            min_gap_min_m=min(gaps) if gaps else None,
+            min_ttc_p5_s=_percentile(ttcs, 5), min_ttc_p50_s=_percentile(ttcs, 50),
+            min_ttc_min_s=min(ttcs) if ttcs else None,
+        ))
+    return out
+
+
+_COLUMNS = ("variant", "runs", "errors", "runs_with_collision", "collisions",
+            "collisions_at_fault", "aborts", "overtakes_completed", "min_gap_p5_m",
+            "min_gap_p50_m", "min_gap_min_m", "min_ttc_p5_s", "min_ttc_p50_s", "min_ttc_min_s")
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+def write_report(reports: list[VariantReport], out_dir: Path) -> tuple[Path, Path]:
+    rows = [[_cell(getattr(r, c)) for c in _COLUMNS] for r in reports]
+    csv_path, md_path = out_dir / "campaign.csv", out_dir / "campaign.md"
+    fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".tmp")
+    with os.fdopen(fd, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(_COLUMNS)
+        w.writerows(rows)
+    os.replace(tmp, csv_path)
+    md = ["| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    _write_atomic(md_path, "\n".join(md) + "\n")
+    return csv_path, md_path
+
+
+def run_campaign(spec_path: str | Path, out_dir: str | Path, workers: int | None = None,
+                 scheduler: str | None = None, resume: bool = False, progress: bool = True
+                 ) -> tuple[list[VariantReport], Any]:
+    spec = load_campaign_spec(spec_path)  # validates everything before writing
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CampaignError(f"--out {out_dir}: exists and is not a directory")
+    sweep_spec_path = out_dir / "campaign_sweep.toml"
+    if resume and sweep_spec_path.exists():
+        load_sweep_spec(sweep_spec_path)
+    else:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        sweep_spec_path = write_sweep_spec(spec, write_samples(spec, out_dir), out_dir)
+    result = run_sweep(sweep_spec_path, out_dir, workers=workers, scheduler=scheduler,
+                       resume=resume, progress=progress)
+    reports = report(result.runs_csv, [name for name, _ in spec.variants])
+    write_report(reports, out_dir)
+    return reports, result
+
+
+def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, metavar="CAMPAIGN.toml",
+                   help="campaign spec: base scenario, samples, seed, [variants], [sample]")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--workers", type=int, default=None, metavar="K")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster, e.g. tcp://host:8786")
+    p.add_argument("--resume", action="store_true", help="continue the campaign in DIR")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    try:
+        reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
+                                       args.resume, args.progress)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"campaign    {result.n_planned} runs ({result.n_executed} executed) on "
+          f"{result.backend}")
+    for r in reports:
+        print(f"{r.variant:14s} runs {r.runs}, errors {r.errors}, collisions {r.collisions} "
+              f"(at fault {r.collisions_at_fault}) in {r.runs_with_collision} runs, "
+              f"aborts {r.aborts}, min gap p5 {_cell(r.min_gap_p5_m) or 'n/a'} m, "
+              f"min TTC p5 {_cell(r.min_ttc_p5_s) or 'n/a'} s")
+    print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
+    return 1 if result.n_errors else 0

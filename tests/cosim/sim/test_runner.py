@@ -1,0 +1,197 @@
+"""End-to-end runs with a tiny test-double planner (the real one is not needed here)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cosim.sim.runner import TRAJECTORY_COLUMNS, run_scenario
+from cosim.sim.scenario import Scenario, from_dict
+from overtake.config import PlannerConfig
+from overtake.fsm import Maneuver
+from overtake.snapshot import Snapshot
+
+SUMMARY_KEYS = {
+    "scenario", "seed", "sim_time_s", "wall_time_s", "realtime_factor", "end_reason",
+    "collisions", "sumo_collisions", "overtakes_started", "overtakes_completed", "aborts",
+    "maneuvers", "min_distance_m", "min_ttc_oncoming_s", "time_in_opposite_lane_s",
+    "max_intrusion_m", "intrusion_integral_m_s", "max_abs_accel_mps2", "max_abs_steer_rad",
+    "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
+    "faults", "collisions_at_fault",
+}
+
+
+@dataclass(frozen=True)
+class FakePlan:
+    """The Plan fields the runner uses."""
+
+    accel_mps2: float
+    steer_rad: float
+    maneuver: Maneuver
+    p_ref_xy: tuple[float, float]
+    p_interim_xy: tuple[float, float]
+    nmpc: Any
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    control_source: str = "nmpc"
+
+
+class LaneSpeedPlanner:
+    """P-controllers to a lane centre and a speed, on a fixed schedule of manoeuvres.
+
+    ``schedule``: (t_start_s, maneuver, lane) with lane "ego" or "opposite".
+    """
+
+    def __init__(self, config: PlannerConfig, speed_mps: float = 10.0,
+                 schedule: tuple[tuple[float, str, str], ...] = ((0.0, "L", "ego"),)) -> None:
+        self.config = config
+        self.speed_mps = speed_mps
+        self.schedule = schedule
+        self.snapshots: list[Snapshot] = []
+
+    def step(self, snap: Snapshot) -> FakePlan:
+        self.snapshots.append(snap)
+        road, ego = snap.road, snap.ego
+        _, maneuver, lane = [entry for entry in self.schedule if entry[0] <= snap.time_s][-1]
+        d_target = road.opposite_lane_center_d if lane == "opposite" else road.ego_lane_center_d
+        s, d = road.to_road(ego.x_m, ego.y_m)
+        heading_error = math.atan2(float(d_target - d), 15.0) - (ego.psi_rad - road.heading_rad)
+        vp = self.config.vehicle
+        steer = float(np.clip(2.0 * heading_error, -vp.delta_max_rad, vp.delta_max_rad))
+        accel = float(np.clip(1.0 * (self.speed_mps - ego.v_mps), vp.a_min_mps2, vp.a_max_mps2))
+        ref = road.to_world(float(s) + 30.0, d_target)
+        return FakePlan(
+            accel_mps2=accel, steer_rad=steer, maneuver=Maneuver(maneuver),
+            p_ref_xy=(float(ref[0]), float(ref[1])), p_interim_xy=(float(ref[0]), float(ref[1])),
+            nmpc=SimpleNamespace(ok=snap.time_s < 1.0, solve_time_ms=1.0 + snap.time_s),
+            timings_ms={"fsm": 0.01, "nmpc": 0.5},
+        )
+
+
+def _scenario(**sections: Any) -> Scenario:
+    raw: dict[str, Any] = {
+        "scenario": {"name": "tiny", "duration_s": 6.0},
+        "ego": {"start_speed_mps": 8.0},
+        "lead": {"enabled": False},
+    }
+    raw.update(sections)
+    return from_dict(raw)
+
+
+@pytest.mark.sumo
+def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
+    sc = _scenario(
+        lead={"enabled": True, "speed_mps": 5.0, "start_gap_m": 60.0},
+        vehicles=[{"id": "far", "direction": "oncoming", "start_s_m": 2000.0, "speed_mps": 10.0}],
+    )
+    planners: list[LaneSpeedPlanner] = []
+
+    def factory(config: PlannerConfig) -> LaneSpeedPlanner:
+        planners.append(LaneSpeedPlanner(config))
+        return planners[-1]
+
+    summary = run_scenario(sc, out_dir=tmp_path / "out", planner_factory=factory)
+    out = tmp_path / "out"
+    data = json.loads((out / "summary.json").read_text())
+    assert set(data) == SUMMARY_KEYS
+    assert data == json.loads(json.dumps(summary.to_dict()))
+    assert data["scenario"] == "tiny" and data["seed"] == 0
+    assert data["end_reason"] == "duration" and data["sim_time_s"] == pytest.approx(6.0)
+    assert data["collisions"] == 0 and data["sumo_collisions"] == {"ego": 0, "total": 0}
+    assert data["min_ttc_oncoming_s"] is None  # never an oncoming car in the ego's path
+    assert data["time_in_opposite_lane_s"] == 0.0
+    assert data["maneuvers"] == [{"state": "L", "t_start": 0.0, "t_end": pytest.approx(6.0)}]
+    assert data["overtakes_started"] == data["overtakes_completed"] == data["aborts"] == 0
+    assert 10.0 < data["min_distance_m"] < 60.0  # closing in on the 5 m/s lead
+    assert set(data["nmpc"]) == {"backend", "solves", "failures", "median_ms", "p95_ms",
+                                 "max_ms"}
+    assert data["nmpc"]["backend"] == PlannerConfig().nmpc.backend  # the fake has no solver
+    assert data["nmpc"]["solves"] == 60 and data["nmpc"]["failures"] == 50
+    assert data["nmpc"]["max_ms"] == pytest.approx(1.0 + 5.9)
+    stages = data["step_ms"]["stages"]
+    assert {"fsm", "nmpc", "snapshot", "sumo_step", "safety"} <= set(stages)
+    assert all(set(v) == {"median", "p95"} for v in stages.values())
+    assert data["step_ms"]["median"] > 0 and data["realtime_factor"] > 1
+
+    with (out / "trajectory.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == TRAJECTORY_COLUMNS
+    assert len(rows) == 60
+    assert float(rows[0]["time_s"]) == 0.0 and float(rows[-1]["time_s"]) == pytest.approx(5.9)
+    assert float(rows[0]["x_m"]) == 50.0 and float(rows[0]["y_m"]) == -1.75
+    assert float(rows[0]["gap_lead_m"]) == pytest.approx(60.0)
+    assert rows[0]["gap_oncoming_m"] != "" and rows[0]["maneuver"] == "L"
+
+    plans = np.load(out / "plans.npz")
+    assert plans["time_s"].shape == (60,) and plans["ego_state"].shape == (60, 4)
+    assert plans["p_ref_xy"].shape == (60, 2)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "plans.npz", "scenario.json", "summary.json", "trajectory.csv", "vehicles.csv"]
+
+    # The planner sees its own integrated state, the net's road and only visible vehicles.
+    snaps = planners[0].snapshots
+    assert snaps[0].road.lane_width_m == 3.5
+    assert [v.vehicle_id for v in snaps[0].vehicles] == ["lead"]  # "far" is out of range
+    assert float(rows[10]["x_m"]) == snaps[10].ego.x_m
+
+
+@pytest.mark.sumo
+def test_maneuver_bookkeeping_and_opposite_lane_metrics() -> None:
+    schedule = (
+        (0.0, "L", "ego"), (1.0, "F", "ego"), (2.0, "O", "opposite"), (3.5, "A", "ego"),
+        (5.0, "F", "ego"), (6.0, "O", "opposite"), (8.0, "L", "ego"),
+    )
+    sc = _scenario(scenario={"name": "moves", "duration_s": 11.0})
+    summary = run_scenario(sc, planner_factory=lambda c: LaneSpeedPlanner(c, schedule=schedule))
+    d = summary.to_dict()
+    assert [(m["state"], m["t_start"]) for m in d["maneuvers"]] == [
+        ("L", 0.0), ("F", 1.0), ("O", 2.0), ("A", 3.5), ("F", 5.0), ("O", 6.0), ("L", 8.0)]
+    assert [m["t_end"] for m in d["maneuvers"]] == pytest.approx(
+        [1.0, 2.0, 3.5, 5.0, 6.0, 8.0, 11.0])
+    assert (d["overtakes_started"], d["overtakes_completed"], d["aborts"]) == (2, 1, 1)
+    assert d["time_in_opposite_lane_s"] > 2.0
+    assert 0.9 < d["max_intrusion_m"] <= 3.5 + 0.95
+    assert d["intrusion_integral_m_s"] > 0
+    assert d["max_abs_steer_rad"] > 0.05
+    assert d["min_distance_m"] is None  # no other vehicle at all
+
+
+@pytest.mark.sumo
+def test_ends_near_the_road_end() -> None:
+    sc = _scenario(ego={"start_s_m": 2880.0, "start_speed_mps": 10.0},
+                   scenario={"duration_s": 30.0})
+    summary = run_scenario(sc, planner_factory=LaneSpeedPlanner)
+    assert summary.end_reason == "road_end"
+    assert summary.sim_time_s == pytest.approx(2.0, abs=0.15)
+
+
+@pytest.mark.sumo
+def test_runs_are_deterministic_for_a_seed(tmp_path: Path) -> None:
+    sc = _scenario(
+        scenario={"name": "flows", "duration_s": 8.0},
+        ego={"start_s_m": 300.0, "start_speed_mps": 10.0},
+        oncoming={"flow_veh_per_hour": 1800.0, "speed_mean_mps": 20.0},
+        same_direction={"flow_veh_per_hour": 900.0, "speed_mean_mps": 25.0},
+    )
+    schedule = ((0.0, "L", "ego"), (2.0, "O", "opposite"), (5.0, "L", "ego"))
+
+    def factory(config: PlannerConfig) -> LaneSpeedPlanner:
+        return LaneSpeedPlanner(config, schedule=schedule)
+
+    def run(seed: int, name: str) -> tuple[str, dict[str, Any]]:
+        summary = run_scenario(sc, seed=seed, out_dir=tmp_path / name, planner_factory=factory)
+        d = summary.to_dict()
+        for key in ("wall_time_s", "realtime_factor", "step_ms"):
+            d.pop(key)
+        return (tmp_path / name / "trajectory.csv").read_text(), d
+
+    first, second, other = run(5, "a"), run(5, "b"), run(6, "c")
+    assert first == second
+    assert first[1]["seed"] == 5 and other[1]["seed"] == 6

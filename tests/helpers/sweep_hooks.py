@@ -1,0 +1,115 @@
+"""Fake run functions for the sweep tests (no SUMO).
+
+They live in their own module so worker processes (spawned pool workers, Dask workers, the
+per-run processes) can import them by name: pickling a function pickles its module path.
+No tests here; pytest collects nothing from this file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from cosim.sim.scenario import Scenario
+
+# Set by the tests (inherited by spawned workers through the environment): every executed
+# run touches a file here, so a test can count what really ran.
+COUNT_DIR_ENV = "OVERTAKE_SWEEP_TEST_COUNT_DIR"
+
+
+def _mark(scenario: Scenario, seed: int) -> None:
+    d = os.environ.get(COUNT_DIR_ENV)
+    if d:
+        flow = scenario.oncoming.flow_veh_per_hour
+        name = f"{flow:g}_{seed}_{os.getpid()}_{time.monotonic_ns()}"
+        Path(d, name).touch()
+
+
+def fake_summary(scenario: Scenario, seed: int) -> dict[str, Any]:
+    """A summary.json-shaped dict that depends only on (scenario, seed)."""
+    flow = scenario.oncoming.flow_veh_per_hour
+    aborted = (seed + int(flow)) % 3 == 0
+    maneuvers = [{"state": "L", "t_start": 0.0, "t_end": 5.0},
+                 {"state": "F", "t_start": 5.0, "t_end": 9.0}]
+    if aborted:
+        maneuvers += [{"state": "O", "t_start": 9.0, "t_end": 11.0},
+                      {"state": "A", "t_start": 11.0, "t_end": 14.0},
+                      {"state": "F", "t_start": 14.0, "t_end": 20.0}]
+    maneuvers += [{"state": "O", "t_start": 20.0, "t_end": 26.5 + 0.1 * seed},
+                  {"state": "L", "t_start": 26.5 + 0.1 * seed, "t_end": None}]
+    return {
+        "scenario": scenario.scenario.name, "seed": seed,
+        "sim_time_s": scenario.scenario.duration_s, "wall_time_s": 0.01,
+        "realtime_factor": 100.0, "end_reason": "duration",
+        "collisions": 1 if (seed == 1 and flow >= 400) else 0, "sumo_collisions": 0,
+        "overtakes_started": 2 if aborted else 1, "overtakes_completed": 1,
+        "aborts": 1 if aborted else 0, "maneuvers": maneuvers,
+        "min_distance_m": 2.0 + seed, "min_ttc_oncoming_s": None if flow == 0 else 10.0 - seed,
+        "time_in_opposite_lane_s": 6.0 + (2.0 if aborted else 0.0), "max_intrusion_m": 3.0,
+        "intrusion_integral_m_s": 12.0, "max_abs_accel_mps2": 2.0, "max_abs_steer_rad": 0.1,
+        "nmpc": {"backend": "fake", "solves": 10, "failures": 0, "median_ms": 1.0,
+                 "p95_ms": 2.0, "max_ms": 3.0},
+        "step_ms": {"median": 1.0, "p95": 2.0, "stages": {"plan": 0.5}},
+    }
+
+
+def fake_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None) -> dict:
+    _mark(scenario, seed)
+    summary = fake_summary(scenario, seed)
+    logging.getLogger("fake.runner").warning("fake warning seed %d", seed)  # -> log_tail
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.json").write_text(json.dumps(summary))
+    return summary
+
+
+def worker_killing_run(scenario: Scenario, seed: int | None = None,
+                       out_dir: Path | None = None):
+    """Every run kills its process (with isolate=False: the pool worker)."""
+    os._exit(9)
+
+
+def raising_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
+    """Raises for flow 100, seed 1."""
+    _mark(scenario, seed)
+    if scenario.oncoming.flow_veh_per_hour == 100 and seed == 1:
+        raise RuntimeError("planner exploded on purpose")
+    return fake_summary(scenario, seed)
+
+
+def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
+    """Kills its process (a hard crash, as a segfault in libsumo would) for flow 100, seed 0.
+
+    It dies only once another process has started a run (or after 10 s), and the others take
+    1 s, so another run is in flight when it dies however loaded the machine is.
+    """
+    _mark(scenario, seed)
+    if scenario.oncoming.flow_veh_per_hour == 100 and seed == 0:
+        d = os.environ.get(COUNT_DIR_ENV)
+        deadline = time.monotonic() + 10.0
+        while d and time.monotonic() < deadline:
+            if any(f"_{os.getpid()}_" not in p.name for p in Path(d).iterdir()):
+                break
+            time.sleep(0.02)
+        os._exit(7)
+    time.sleep(1.0)
+    return fake_summary(scenario, seed)
+
+
+def slow_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
+    """Hangs for flow 100, seed 0 (for timeout_s)."""
+    _mark(scenario, seed)
+    if scenario.oncoming.flow_veh_per_hour == 100 and seed == 0:
+        time.sleep(60.0)
+    return fake_summary(scenario, seed)
+
+
+def slow_fake_run(scenario: Scenario, seed: int | None = None,
+                  out_dir: Path | None = None) -> dict:
+    """fake_run that takes a while, so a test can kill the sweep while runs are in flight."""
+    time.sleep(0.4)
+    return fake_run(scenario, seed, out_dir)

@@ -1,0 +1,158 @@
+"""sigma_2 and sigma_4 against an oncoming car the ego cannot see yet (beyond its visibility)
+and the choice between falling back and finishing. Tiny scenes in the road frame, no SUMO."""
+
+import math
+from dataclasses import replace
+
+from overtake.behaviour import (
+    EgoRoadState,
+    build_scene,
+    events,
+    fallback_time_s,
+    phantom_arrival_s,
+    remaining_pass_time_s,
+)
+from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
+from overtake.fsm import Event, Maneuver
+from overtake.geometry import RoadVehicle
+from overtake.snapshot import Direction, Road
+
+ROAD = Road(0.0, 0.0, 0.0, 3.5)
+VEH = VehicleParams()
+RISK = RiskMapParams()
+B = BehaviourParams()
+F, O = Maneuver.FOLLOW, Maneuver.OVERTAKE
+
+
+def _lead(s: float = 0.0, v: float = 5.0, length: float = 4.5) -> RoadVehicle:
+    return RoadVehicle("lead", s, -1.75, 0.0, v, length, 1.8, Direction.SAME)
+
+
+def _oncoming(s: float, v: float = 20.0) -> RoadVehicle:
+    return RoadVehicle("onc", s, 1.75, math.pi, v, 4.5, 1.8, Direction.ONCOMING)
+
+
+def _scene(state, ego, vehicles, visibility_m=math.inf):
+    return build_scene(state, "lead", ego, ROAD, tuple(vehicles), VEH, RISK,
+                       visibility_m=visibility_m)
+
+
+def _events(state, ego, vehicles, params=B, visibility_m=math.inf):
+    return events(_scene(state, ego, vehicles, visibility_m), VEH, params)
+
+
+def test_falling_back_takes_longer_the_further_the_ego_is_beside_the_lead():
+    lead = _lead(0.0, v=5.0)
+    behind = fallback_time_s(-12.0, 8.0, lead, VEH, B)
+    assert behind == B.return_time_s  # already behind: only the move back across
+    times = [fallback_time_s(s, 8.0, lead, VEH, B) for s in (-6.0, -3.0, 0.0, 3.0)]
+    assert times == sorted(times) and times[0] > behind
+    # a faster ego carries on further before it can drop back
+    assert fallback_time_s(0.0, 12.0, lead, VEH, B) > fallback_time_s(0.0, 8.0, lead, VEH, B)
+    # beside a stopped lead there is no falling back behind it
+    assert math.isinf(fallback_time_s(0.0, 3.0, _lead(0.0, v=0.0), VEH, B))
+
+
+def test_an_unseen_car_arrives_sooner_the_shorter_the_sight_and_the_faster_the_ego():
+    scene = _scene(O, EgoRoadState(0.0, 0.6, 0.0, 10.0), [_lead()], visibility_m=150.0)
+    near = replace(scene, visibility_m=90.0)
+    assert phantom_arrival_s(near, 10.0, VEH, B) < phantom_arrival_s(scene, 10.0, VEH, B)
+    assert phantom_arrival_s(scene, 15.0, VEH, B) < phantom_arrival_s(scene, 10.0, VEH, B)
+    assert math.isinf(phantom_arrival_s(replace(scene, visibility_m=math.inf), 10.0, VEH, B))
+
+
+def test_sigma_2_refuses_to_pass_a_truck_that_a_car_just_out_of_sight_could_cut_off():
+    # campaign sample 211: an 11.5 m truck at 12.5 m/s, an ego wanting 18 m/s, 93 m of sight
+    params = replace(B, desired_speed_mps=18.0)
+    truck = _lead(0.0, v=12.5, length=11.5)
+    following = EgoRoadState(-25.0, -1.75, 0.0, 12.5)
+    assert Event.OVERTAKE_FAVOURABLE not in _events(F, following, [truck], params, 93.0)
+    # the same pass with a long sight line, or with no limit declared, is favourable
+    assert Event.OVERTAKE_FAVOURABLE in _events(F, following, [truck], params, 800.0)
+    assert Event.OVERTAKE_FAVOURABLE in _events(F, following, [truck], params)
+
+
+def test_sigma_4_keeps_going_when_finishing_is_quicker_than_falling_back():
+    lead = _lead(0.0, v=5.0)
+    almost_past = EgoRoadState(5.0, 0.6, 0.0, 10.0)
+    scene = _scene(O, almost_past, [lead, _oncoming(60.0)])
+    t_c = remaining_pass_time_s(scene, VEH, B)
+    assert t_c < fallback_time_s(5.0, 10.0, lead, VEH, B)
+    assert Event.COLLISION_PREDICTED not in events(scene, VEH, B)
+    # the same oncoming car seen while the ego is still behind the lead: abort
+    early = EgoRoadState(-8.0, 0.0, 0.0, 7.0)
+    assert Event.COLLISION_PREDICTED in _events(O, early, [lead, _oncoming(60.0)])
+
+
+def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
+    lead = _lead(0.0, v=5.0)
+    visibility = 120.0
+    fired = []
+    for i in range(300):
+        ego = EgoRoadState(-12.0 + 0.1 * i, 0.6, 0.0, 9.0)
+        if ego.s_m >= _scene(O, ego, [lead]).lead_shape.front_vertex[0]:
+            break
+        if Event.COLLISION_PREDICTED in _events(O, ego, [lead], visibility_m=visibility):
+            fired.append(ego)
+    assert fired, "the point of no return was never detected"
+    first = fired[0]
+    scene = _scene(O, first, [lead], visibility)
+    assert first.s_m > -12.0  # it did not abort at once: falling back was possible at first
+    assert (fallback_time_s(first.s_m, first.v_mps, lead, VEH, B)
+            <= phantom_arrival_s(scene, first.v_mps, VEH, B))
+    # without a visibility limit nothing unseen can come: no abort anywhere along the pass
+    assert Event.COLLISION_PREDICTED not in _events(O, first, [lead])
+
+
+def test_a_pass_judged_abortable_meets_no_point_of_no_return_when_nothing_comes_into_view():
+    params = replace(B, desired_speed_mps=12.0)
+    checked = 0
+    for lead_v, length, visibility in [(5.0, 4.5, 160.0), (7.0, 8.0, 220.0), (4.0, 12.0, 250.0),
+                                       (8.0, 4.5, 200.0)]:
+        lead = _lead(0.0, v=lead_v, length=length)
+        start = EgoRoadState(-10.0 - length, -1.75, 0.0, lead_v)
+        if Event.OVERTAKE_FAVOURABLE not in _events(F, start, [lead], params, visibility):
+            continue
+        for accel in (1.0, 2.0, 3.5, 5.0):  # relative accelerations the NMPC may use
+            s, v, t = start.s_m, start.v_mps, 0.0
+            while True:
+                ego = EgoRoadState(s, 0.6, 0.0, v)
+                held = _events(O, ego, [replace(lead, s_m=lead_v * t)], params, visibility)
+                if Event.PASSED_LEAD in held:
+                    break
+                assert Event.COLLISION_PREDICTED not in held, (lead_v, length, accel, s)
+                v = min(v + accel * 0.1, max(params.desired_speed_mps, lead_v + 3.0))
+                s, t = s + v * 0.1, t + 0.1
+            checked += 1
+    assert checked >= 8  # at least two of the passes were judged favourable
+
+
+def test_sigma_2_waits_when_a_slower_car_ahead_of_the_lead_would_close_the_merge_gap():
+    lead = _lead(0.0, v=9.0)
+    following = EgoRoadState(-15.0, -1.75, 0.0, 9.0)
+    scene = _scene(F, following, [lead])
+    merge_end = scene.lead_shape.front_vertex[0] + B.d_safe_overtake_zone_m + B.merge_clear_gap_m
+    ahead_s = merge_end + 10.0  # clear of the merge zone now
+    same_speed = RoadVehicle("ahead", ahead_s, -1.75, 0.0, 9.0, 4.5, 1.8, Direction.SAME)
+    slower = replace(same_speed, v_mps=6.0)
+    assert Event.OVERTAKE_FAVOURABLE in _events(F, following, [lead, same_speed])
+    assert Event.OVERTAKE_FAVOURABLE not in _events(F, following, [lead, slower])
+
+
+def test_an_unseen_car_drives_at_the_roads_limit_unless_the_planner_is_told_otherwise():
+    ego = EgoRoadState(0.0, 0.6, 0.0, 10.0)
+    fast_road = replace(ROAD, speed_limit_mps=30.0)
+    slow = build_scene(O, "lead", ego, ROAD, (_lead(),), VEH, RISK, visibility_m=150.0)
+    fast = replace(slow, road=fast_road)
+    assert phantom_arrival_s(fast, 10.0, VEH, B) < phantom_arrival_s(slow, 10.0, VEH, B)
+    told = replace(B, unseen_oncoming_speed_mps=30.0)
+    assert phantom_arrival_s(slow, 10.0, VEH, told) == phantom_arrival_s(fast, 10.0, VEH, B)
+
+
+def test_the_shipped_net_gives_the_road_its_speed_limit():
+    from cosim.sim.netinfo import load_net_info
+    from cosim.sim.scenario import default_scenario_path, load_scenario
+
+    scenario = load_scenario(default_scenario_path())
+    road = load_net_info(scenario.scenario.net_file, scenario.scenario.ego_edge).road
+    assert road.speed_limit_mps == 25.0  # road.edg.xml: speed="25.0"
