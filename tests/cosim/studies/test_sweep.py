@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 
 from cosim.sim.scenario import default_scenario_path, load_scenario
-from cosim.studies import stats, sweep
+from cosim.studies import stats
 from cosim.studies.sweep import (
     JOURNAL,
     SweepError,
     add_sweep_arguments,
     cmd_sweep,
     config_hash,
+    executors,
     first_abort_t_s,
     first_overtake_duration_s,
     load_sweep_spec,
@@ -161,7 +162,7 @@ def test_cmd_sweep_unknown_grid_key_prints_error_returns_2(tmp_path: Path,
 
 def test_bad_scheduler_is_a_clean_error(tmp_path: Path,
                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(sweep, "_DASK_CONNECT_TIMEOUT_S", 2.0)  # Dask retries until then
+    monkeypatch.setattr(executors, "_DASK_CONNECT_TIMEOUT_S", 2.0)  # Dask retries until then
     out = tmp_path / "out"
     with pytest.raises(SweepError, match="scheduler tcp://127.0.0.1:1: cannot connect"):
         # nothing listens on port 1 of the loopback: connection refused

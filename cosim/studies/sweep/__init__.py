@@ -1,0 +1,98 @@
+"""Seeded batch runs over a grid of scenario overrides, on local processes or a Dask cluster.
+
+A sweep spec (TOML)::
+
+    base = "paper_overtake_abort.toml"   # scenario file(s), relative to this spec or absolute;
+                                         # a list runs each scenario crossed with the grid
+    seeds = 20                           # seeds 0..19 for every grid point
+    timeout_s = 600                      # optional per-run wall-time limit
+    save_runs = false                    # optional: keep each run's summary.json/trajectory
+    [grid]                               # any `overtake run --set` key -> list of values
+    "oncoming.flow_veh_per_hour" = [0, 100, 200, 400, 600, 800]
+
+Outputs in the --out directory:
+
+- ``runs.jsonl``: the journal, one JSON line appended (and fsync'd) as each run finishes;
+  ``--resume`` reads it and skips runs that finished "ok" (runs that errored are run again).
+  A run is keyed by ``run_id``, a hash of its fully resolved scenario (after overrides, with
+  the seed; net/vtype files by content, not path), so a changed spec reuses what still applies.
+- ``runs.csv``: one row per run, in plan order (scenario, grid point, seed), regenerated
+  atomically from the journal; ``stats.csv``, ``abort_rate.png``, ``success_collision.png``
+  (see ``cosim.studies.stats``); ``sweep_spec.toml`` (a copy of the spec), ``sweep.json``
+  (throughput).
+
+Execution: every run executes in a fresh Python process (``isolate=True``, the default),
+started by a supervisor task that runs on a worker of a concurrent.futures executor: a local
+``ProcessPoolExecutor`` (spawn context) or Dask's ``Client.get_executor()``. A fresh process
+per run means libsumo state can never leak between runs, a crash or ``os._exit`` in a run
+only kills that run, a run past ``timeout_s`` can be killed, and multi-threaded Dask workers
+are safe (libsumo is one simulation per process). Run processes are started with
+``subprocess``, not ``multiprocessing``, because Dask workers are daemonic and may not have
+multiprocessing children. The cost is the interpreter start and imports, ~0.5 s per run
+(measured: invisible next to 60 s runs on 2 workers). A supervisor that dies itself (broken
+local pool) is handled too: the pool is recreated and the runs that were in flight are re-run
+one at a time, so the one that breaks the pool alone is recorded as the culprit. Run output
+(warnings, SUMO messages) is not shown; its last lines are kept in the journal (``log_tail``).
+
+Seeds: seed k is the same at every grid point, so neighbouring densities see correlated
+traffic draws (common random numbers), which makes differences between points less noisy.
+
+Scripts calling ``run_sweep`` need the ``if __name__ == "__main__":`` guard: the local pool
+uses the spawn start method, which re-imports the main module in each worker.
+
+Determinism: a run's numbers depend only on its resolved scenario and seed (each run is its own
+process, with PYTHONHASHSEED=0 and one BLAS/OpenMP thread), not on the number of workers or
+the completion order; columns that measure wall time (``timing_column``) are excluded from
+that claim.
+"""
+
+
+from cosim.studies.sweep.executors import (
+    RunOutcome,
+    _child_main,
+    default_workers,
+    execute_inline,
+    execute_run,
+)
+from cosim.studies.sweep.journal import (
+    JOURNAL,
+    RUNS_CSV,
+    first_abort_t_s,
+    first_overtake_duration_s,
+    maneuver_string,
+    read_journal,
+    run_row,
+    timing_column,
+    write_csv_atomic,
+)
+from cosim.studies.sweep.run import (
+    SPEC_COPY,
+    STATS_CSV,
+    SWEEP_JSON,
+    SweepResult,
+    add_sweep_arguments,
+    cmd_sweep,
+    run_sweep,
+)
+from cosim.studies.sweep.spec import (
+    DENSITY_KEY,
+    SPEC_KEYS,
+    GridPoint,
+    RunFunction,
+    RunTask,
+    SweepError,
+    SweepSpec,
+    config_hash,
+    load_sweep_spec,
+    plan_runs,
+    toml_literal,
+)
+
+__all__ = [
+    "DENSITY_KEY", "JOURNAL", "RUNS_CSV", "SPEC_COPY", "SPEC_KEYS", "STATS_CSV", "SWEEP_JSON",
+    "GridPoint", "RunFunction", "RunOutcome", "RunTask", "SweepError", "SweepResult",
+    "SweepSpec", "_child_main", "add_sweep_arguments", "cmd_sweep", "config_hash",
+    "default_workers", "execute_inline", "execute_run", "first_abort_t_s",
+    "first_overtake_duration_s", "load_sweep_spec", "maneuver_string", "plan_runs",
+    "read_journal", "run_row", "run_sweep", "timing_column", "toml_literal", "write_csv_atomic",
+]

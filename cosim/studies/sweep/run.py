@@ -1,0 +1,260 @@
+"""``run_sweep``: plan, execute (or resume) and write a sweep's outputs."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cosim.sim.scenario import ScenarioError
+from cosim.studies import stats as sweep_stats
+from cosim.studies.sweep.executors import (
+    RunOutcome,
+    _DaskBackend,
+    _drive,
+    _LocalBackend,
+    default_workers,
+    execute_inline,
+    execute_run,
+)
+from cosim.studies.sweep.journal import (
+    JOURNAL,
+    RUNS_CSV,
+    _Journal,
+    read_journal,
+    run_row,
+    write_csv_atomic,
+)
+from cosim.studies.sweep.spec import (
+    DENSITY_KEY,
+    RunFunction,
+    RunTask,
+    SweepError,
+    SweepSpec,
+    load_sweep_spec,
+    plan_runs,
+)
+
+logger = logging.getLogger(__name__)
+
+STATS_CSV = "stats.csv"
+SPEC_COPY = "sweep_spec.toml"
+SWEEP_JSON = "sweep.json"
+_CSV_REWRITE_S = 1.0  # [s] at most this often runs.csv is regenerated while running
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    out_dir: Path
+    runs_csv: Path
+    stats_csv: Path
+    plots: tuple[Path, ...]
+    n_planned: int
+    n_skipped: int  # already done (--resume)
+    n_executed: int  # finished in this invocation
+    n_ok: int  # rows in runs.csv with status ok
+    n_errors: int  # rows in runs.csv with status error
+    wall_time_s: float  # [s] of this invocation's execution phase
+    runs_per_min: float  # executed runs per wall-clock minute
+    sim_s_per_wall_s: float  # simulated seconds (ok runs) per wall-clock second
+    backend: str
+    workers: int
+
+
+# --- the sweep -------------------------------------------------------------------------------
+
+
+def run_sweep(
+    spec_path: str | Path,
+    out_dir: str | Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    *,
+    run_fn: RunFunction | None = None,
+    isolate: bool = True,
+) -> SweepResult:
+    """Run (or resume) a sweep and write runs.csv, stats.csv and the plots to ``out_dir``.
+
+    ``workers``: local worker processes (default: the CPUs available); with ``scheduler``
+    (a Dask address such as tcp://host:8786) it caps the runs in flight on the cluster.
+    ``run_fn``: replaces ``cosim.sim.runner.run_scenario`` (same signature; must be importable by
+    the workers). ``isolate=False`` runs in the worker process itself: less start-up cost, but
+    no ``timeout_s`` and a crashing run takes its worker (recovered as a broken pool).
+    Raises ``SweepError`` (a ``ScenarioError``) before writing anything if the spec is invalid.
+    """
+    out_dir = Path(out_dir)
+    spec = load_sweep_spec(spec_path)
+    if workers is not None and (isinstance(workers, bool) or workers < 1):
+        raise SweepError(f"--workers: must be >= 1, got {workers!r}")
+    if spec.timeout_s is not None and not isolate:
+        raise SweepError(f"{spec.path}: timeout_s: needs isolated runs (isolate=True)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SweepError(f"--out {out_dir}: exists and is not a directory")
+    journal_path = out_dir / JOURNAL
+    if journal_path.exists() and not resume:
+        raise SweepError(f"--out {out_dir}: already holds a sweep ({JOURNAL}); "
+                         f"use --resume to continue it or choose another directory")
+    tasks = plan_runs(spec, out_dir, run_fn)
+    records = read_journal(journal_path) if resume else {}
+    todo = [t for t in tasks if records.get(t.run_id, {}).get("status") != "ok"]
+    n_skipped = len(tasks) - len(todo)
+    if resume:
+        logger.info("resume: %d of %d runs already done", n_skipped, len(tasks))
+
+    backend: _LocalBackend | _DaskBackend
+    if scheduler:
+        backend = _DaskBackend(scheduler, workers)  # connect before creating anything
+    else:
+        backend = _LocalBackend(max(1, min(workers or default_workers(), len(todo) or 1)))
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / SPEC_COPY).write_text(spec.path.read_text(encoding="utf-8"), encoding="utf-8")
+    grid_keys = spec.grid_keys
+    journal = _Journal(journal_path)
+    state = {"executed": 0, "failed": 0, "sim_s": 0.0, "csv_at": -math.inf}
+
+    def write_runs_csv() -> list[dict[str, Any]]:
+        rows = [run_row(t, records[t.run_id], grid_keys) for t in tasks if t.run_id in records]
+        write_csv_atomic(out_dir / RUNS_CSV, rows)
+        state["csv_at"] = time.monotonic()
+        return rows
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc="sweep", unit="run", file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+
+    def on_outcome(task: RunTask, outcome: RunOutcome) -> None:
+        if outcome.status == "interrupted":
+            return  # not a result: the run is simply not done
+        record = {
+            "run_id": task.run_id, "status": outcome.status, "error": outcome.error,
+            "scenario": task.label, "params": dict(task.params), "seed": task.seed,
+            "summary": outcome.summary, "traceback": outcome.traceback,
+            "run_wall_s": outcome.run_wall_s, "host": outcome.host,
+            "log_tail": outcome.log_tail,
+        }
+        journal.append(record)
+        records[task.run_id] = record
+        state["executed"] += 1
+        if outcome.status == "ok":
+            state["sim_s"] += float((outcome.summary or {}).get("sim_time_s") or 0.0)
+        else:
+            state["failed"] += 1
+            logger.warning("run %s (%s seed %d) failed: %s", task.run_id,
+                           ", ".join(f"{k}={v}" for k, v in task.params) or task.label,
+                           task.seed, outcome.error)
+        bar.set_postfix(failed=state["failed"], refresh=False)
+        bar.update(1)
+        if time.monotonic() - state["csv_at"] >= _CSV_REWRITE_S:
+            write_runs_csv()
+
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        if todo:
+            _drive(todo, backend, execute_run if isolate else execute_inline, on_outcome)
+    except BaseException:
+        interrupted = True
+        raise
+    finally:
+        wall_s = time.perf_counter() - t0
+        backend.close(wait=not interrupted, kill=interrupted)
+        bar.close()
+        journal.close()
+        rows = write_runs_csv()  # also after an interrupt: what finished is kept
+        group_keys = ["scenario", *grid_keys] if spec.is_batch else list(grid_keys)
+        stat_rows = sweep_stats.aggregate(rows, group_keys)
+        # no rows yet: still a header, so readers of stats.csv find the file well-formed
+        write_csv_atomic(out_dir / STATS_CSV, stat_rows, None if stat_rows else group_keys)
+        plots = _plot(spec, stat_rows, out_dir)
+    executed = state["executed"]
+    result = SweepResult(
+        out_dir=out_dir, runs_csv=out_dir / RUNS_CSV, stats_csv=out_dir / STATS_CSV,
+        plots=plots, n_planned=len(tasks), n_skipped=n_skipped, n_executed=executed,
+        n_ok=sum(1 for r in rows if r["status"] == "ok"),
+        n_errors=sum(1 for r in rows if r["status"] != "ok"),
+        wall_time_s=wall_s,
+        runs_per_min=60.0 * executed / wall_s if executed and wall_s > 0 else 0.0,
+        sim_s_per_wall_s=state["sim_s"] / wall_s if executed and wall_s > 0 else 0.0,
+        backend=backend.description, workers=backend.workers,
+    )
+    info = {k: (str(v) if isinstance(v, Path) else v)
+            for k, v in dataclasses.asdict(result).items() if k != "plots"}
+    info.update(spec=str(spec.path), bases=[str(b) for b in spec.bases], seeds=spec.seeds,
+                grid={k: list(v) for k, v in spec.grid}, python=sys.version.split()[0])
+    (out_dir / SWEEP_JSON).write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    return result
+
+
+def _plot(spec: SweepSpec, stat_rows: list[dict[str, Any]], out_dir: Path) -> tuple[Path, ...]:
+    keys = list(spec.grid_keys)
+    if spec.is_batch:
+        keys = ["scenario", *keys]
+    if spec.grid_keys:
+        x_key = DENSITY_KEY if DENSITY_KEY in keys else spec.grid_keys[0]
+        others = [k for k in keys if k != x_key]
+    else:
+        x_key, others = None, keys
+    try:
+        return sweep_stats.plot_rates(stat_rows, x_key, others, out_dir)
+    except Exception:  # a plot must never cost the user the CSVs
+        logger.exception("could not write the plots")
+        return ()
+
+
+# --- CLI layer -------------------------------------------------------------------------------
+
+
+def add_sweep_arguments(subparser: argparse.ArgumentParser) -> None:
+    """Arguments of ``overtake sweep``; ``cosim.cli`` calls this on its sub-parser."""
+    subparser.add_argument("spec", type=Path, metavar="SPEC.toml",
+                           help="sweep spec: base scenario(s), [grid] of --set keys, seeds")
+    subparser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                           help="output directory (runs.jsonl, runs.csv, stats.csv, plots)")
+    subparser.add_argument("--workers", type=int, default=None, metavar="K",
+                           help="local worker processes (default: the CPUs available); with "
+                                "--scheduler: at most K runs in flight on the cluster")
+    subparser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                           help="run on a Dask cluster, e.g. tcp://host:8786 "
+                                "(needs pip install 'overtake[distributed]')")
+    subparser.add_argument("--resume", action="store_true",
+                           help="continue the sweep in DIR: skip runs that finished ok")
+    subparser.add_argument("--no-progress", dest="progress", action="store_false",
+                           help="no progress bar on stderr")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``overtake sweep``: 0 = all runs ok, 1 = some runs failed (recorded), 2 = bad input."""
+    try:
+        result = run_sweep(args.spec, args.out, workers=args.workers,
+                           scheduler=args.scheduler, resume=args.resume,
+                           progress=getattr(args, "progress", True))
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    skipped = f", {result.n_skipped} already done" if result.n_skipped else ""
+    ran = f"ran {result.n_executed} on {result.backend}" if result.n_executed else "ran none"
+    print(f"sweep       {result.n_planned} runs{skipped}; {ran}")
+    if result.n_executed:
+        print(f"throughput  {result.runs_per_min:.1f} runs/min, "
+              f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
+              f"({result.wall_time_s:.1f} s wall)")
+    else:
+        print("throughput  n/a (nothing left to run)")
+    files = [result.runs_csv, result.stats_csv, *result.plots]
+    print(f"wrote       {', '.join(str(p) for p in files)}")
+    if result.n_errors:
+        print(f"warning: {result.n_errors} runs failed, see the error column of "
+              f"{result.runs_csv}", file=sys.stderr)
+        return 1
+    return 0

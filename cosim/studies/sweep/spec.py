@@ -1,0 +1,273 @@
+"""The sweep spec: reading and validating it, the grid points, the run plan and run ids."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import itertools
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cosim.sim.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    from_dict,
+    load_scenario,
+    read_toml,
+    suggest,
+    with_seed,
+)
+
+SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs", "seed_from_scenario")
+DENSITY_KEY = "oncoming.flow_veh_per_hour"  # the preferred x axis of the plots
+
+RunFunction = Callable[..., Any]  # run_scenario(scenario, seed=..., out_dir=...) -> RunSummary
+
+
+class SweepError(ScenarioError):
+    """A sweep spec or invocation is invalid. One line, naming the key or file."""
+
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    label: str  # the scenario's label (its name, or the base path if names clash)
+    params: tuple[tuple[str, Any], ...]  # (grid key, value) in spec order
+    scenario: Scenario  # the base scenario with this point's overrides applied
+
+    @property
+    def overrides(self) -> tuple[str, ...]:
+        return tuple(f"{k}={toml_literal(v)}" for k, v in self.params)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    path: Path
+    bases: tuple[Path, ...]
+    seeds: int
+    grid: tuple[tuple[str, tuple[Any, ...]], ...]  # (key, values) in spec order
+    timeout_s: float | None
+    save_runs: bool
+    points: tuple[GridPoint, ...]  # scenario-major, then the grid's product in spec order
+    # True: a base's seeds are its own [scenario] seed + 0..seeds-1 instead of 0..seeds-1, so
+    # the scenarios of a batch (e.g. a randomized campaign) see different traffic
+    seed_from_scenario: bool = False
+
+    @property
+    def grid_keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _ in self.grid)
+
+    @property
+    def is_batch(self) -> bool:
+        return len(self.bases) > 1
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.points) * self.seeds
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """Everything a worker needs for one run (pickled to the worker and the run process).
+
+    The scenario travels as its plain TOML-shaped dict and is rebuilt (and validated) where it
+    runs: a pickled ``Scenario`` would carry this process's class layout, and a run process
+    or Dask worker with a newer ``cosim.sim.scenario`` (a field added since) would then fail.
+    """
+
+    index: int  # position in the deterministic plan order
+    run_id: str
+    label: str
+    params: tuple[tuple[str, Any], ...]
+    seed: int
+    scenario_data: Mapping[str, Any]  # Scenario.to_dict() of the resolved scenario, seeded
+    source: str | None = None  # the base scenario file (error messages, relative paths)
+    timeout_s: float | None = None
+    out_dir: str | None = None  # per-run output directory (save_runs), else nothing written
+    run_fn: RunFunction | None = None  # None: cosim.sim.runner.run_scenario (tests inject others)
+
+    def build_scenario(self) -> Scenario:
+        source = Path(self.source) if self.source else None
+        return from_dict(self.scenario_data, base_dir=source.parent if source else None,
+                         source=source)
+
+
+
+def toml_literal(value: Any) -> str:
+    """``value`` as a TOML literal, for ``apply_overrides`` ("key=<literal>")."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # 'inf' / 'nan' / '1e+20' are valid TOML floats
+    if isinstance(value, str):
+        # JSON escapes are valid TOML basic-string escapes; ensure_ascii=False avoids the
+        # surrogate pairs TOML rejects.
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_literal(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_literal(v)}"
+                               for k, v in value.items()) + "}"
+    raise SweepError(f"cannot use {value!r} ({type(value).__name__}) as an override value")
+
+
+def load_sweep_spec(path: str | Path) -> SweepSpec:
+    """Read and fully validate a sweep spec: every grid point's overrides are applied to every
+    base scenario here, so a bad key or value fails before anything runs or is written."""
+    path = Path(path)
+    raw = read_toml(path, "sweep spec", SweepError)
+    for key in raw:
+        if key not in SPEC_KEYS:
+            raise SweepError(f"{path}: {key}: unknown key{suggest(key, SPEC_KEYS)}; expected "
+                             f"{', '.join(SPEC_KEYS)}")
+
+    base_raw = raw.get("base")
+    if base_raw is None:
+        raise SweepError(f"{path}: base: missing required key (a scenario file or a list)")
+    base_list = base_raw if isinstance(base_raw, list) else [base_raw]
+    if not base_list or not all(isinstance(b, str) and b for b in base_list):
+        raise SweepError(f"{path}: base: expected a file path string or a non-empty list of them")
+    spec_dir = path.resolve().parent
+    bases = []
+    for b in base_list:
+        p = Path(b).expanduser()
+        bases.append(p if p.is_absolute() else (spec_dir / p).resolve())
+    if len(set(bases)) != len(bases):
+        raise SweepError(f"{path}: base: lists the same scenario file twice")
+
+    seeds = raw.get("seeds")
+    if isinstance(seeds, bool) or not isinstance(seeds, int):
+        raise SweepError(f"{path}: seeds: expected an integer >= 1, got {seeds!r}")
+    if seeds < 1:
+        raise SweepError(f"{path}: seeds: must be >= 1, got {seeds}")
+
+    timeout_s = raw.get("timeout_s")
+    if timeout_s is not None:
+        if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) \
+                or not math.isfinite(timeout_s) or timeout_s <= 0:
+            raise SweepError(f"{path}: timeout_s: expected a number of seconds > 0, "
+                             f"got {timeout_s!r}")
+        timeout_s = float(timeout_s)
+    save_runs = raw.get("save_runs", False)
+    if not isinstance(save_runs, bool):
+        raise SweepError(f"{path}: save_runs: expected true or false, got {save_runs!r}")
+    seed_from_scenario = raw.get("seed_from_scenario", False)
+    if not isinstance(seed_from_scenario, bool):
+        raise SweepError(f"{path}: seed_from_scenario: expected true or false, "
+                         f"got {seed_from_scenario!r}")
+
+    grid_raw = raw.get("grid", {})
+    if not isinstance(grid_raw, dict):
+        raise SweepError(f"{path}: grid: expected a table of key = [values]")
+    grid: list[tuple[str, tuple[Any, ...]]] = []
+    for key, values in grid_raw.items():
+        where = f"{path}: grid.{json.dumps(key)}"
+        if isinstance(values, dict):
+            # An unquoted dotted key (oncoming.flow = [...]) parses as a nested table.
+            raise SweepError(f"{where}: expected a list of values; quote dotted keys: "
+                             f"\"{key}.<key>\" = [...]")
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{where}: expected a non-empty list of values, got {values!r}")
+        if key in ("scenario.seed", "seed"):
+            raise SweepError(f"{where}: seeds are set by the top-level 'seeds' key")
+        literals = [toml_literal(v) for v in values]
+        dupes = sorted({lit for lit in literals if literals.count(lit) > 1})
+        if dupes:
+            raise SweepError(f"{where}: duplicate value {dupes[0]}")
+        grid.append((key, tuple(values)))
+
+    scenarios = []
+    for b in bases:
+        try:
+            scenarios.append(load_scenario(b))
+        except ScenarioError as exc:
+            raise SweepError(f"{path}: base: {exc}") from None
+    names = [s.scenario.name for s in scenarios]
+    if len(set(names)) == len(names):
+        labels = names
+    else:  # clashing names: the path as written in the spec tells them apart
+        labels = [str(b) for b in base_list]
+
+    points: list[GridPoint] = []
+    for label, sc in zip(labels, scenarios):
+        combos = itertools.product(*(vals for _, vals in grid)) if grid else [()]
+        for combo in combos:
+            params = tuple((k, v) for (k, _), v in zip(grid, combo))
+            overrides = [f"{k}={toml_literal(v)}" for k, v in params]
+            try:
+                resolved = apply_overrides(sc, overrides)
+                # Keys addressing one field (an alias, a sub-table path) would let the last
+                # one win silently, and runs.csv would show a value that was not used.
+                if len(overrides) > 1 and config_hash(resolved) != config_hash(
+                        apply_overrides(sc, overrides[::-1])):
+                    raise SweepError(f"grid keys {', '.join(k for k, _ in grid)}: two of them "
+                                     f"set the same scenario field")
+            except ScenarioError as exc:
+                point = ", ".join(overrides)
+                raise SweepError(f"{path}: grid point {point} on {label}: {exc}") from None
+            points.append(GridPoint(label, params, resolved))
+    spec = SweepSpec(path=path.resolve(), bases=tuple(bases), seeds=seeds, grid=tuple(grid),
+                     timeout_s=timeout_s, save_runs=save_runs, points=tuple(points),
+                     seed_from_scenario=seed_from_scenario)
+    _check_distinct(spec)
+    return spec
+
+
+def _check_distinct(spec: SweepSpec) -> None:
+    """Two grid points resolving to one configuration (e.g. a key and its alias) would share
+    run ids; say so instead of silently merging them."""
+    seen: dict[str, GridPoint] = {}
+    for p in spec.points:
+        digest = config_hash(p.scenario)
+        if digest in seen:
+            a, b = seen[digest], p
+            raise SweepError(
+                f"{spec.path}: grid: points {', '.join(a.overrides) or '(none)'} on {a.label} "
+                f"and {', '.join(b.overrides) or '(none)'} on {b.label} resolve to the same "
+                f"scenario")
+        seen[digest] = p
+
+
+@functools.lru_cache(maxsize=64)
+def _file_digest(path: str) -> str:
+    try:
+        return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return path
+
+
+def config_hash(scenario: Scenario | Mapping[str, Any]) -> str:
+    """Hash of a resolved scenario (its seed included), stable across machines and checkouts:
+    the TOML-shaped dict serialised with sorted keys, data files named by content."""
+    d = json.loads(json.dumps(scenario if isinstance(scenario, Mapping) else scenario.to_dict()))
+    for key in ("net_file", "vtypes_file"):
+        if isinstance(d["scenario"].get(key), str):
+            d["scenario"][key] = _file_digest(d["scenario"][key])
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def plan_runs(
+    spec: SweepSpec, out_dir: Path | None = None, run_fn: RunFunction | None = None
+) -> tuple[RunTask, ...]:
+    """All runs of the spec in the deterministic order: scenario, grid point, seed."""
+    tasks = []
+    for point in spec.points:
+        first = point.scenario.scenario.seed if spec.seed_from_scenario else 0
+        for seed in range(first, first + spec.seeds):
+            data = with_seed(point.scenario, seed).to_dict()
+            run_id = config_hash(data)[:16]
+            run_out = str(out_dir / "runs" / run_id) if (spec.save_runs and out_dir) else None
+            source = point.scenario.source
+            tasks.append(RunTask(index=len(tasks), run_id=run_id, label=point.label,
+                                 params=point.params, seed=seed, scenario_data=data,
+                                 source=str(source) if source else None,
+                                 timeout_s=spec.timeout_s, out_dir=run_out, run_fn=run_fn))
+    return tuple(tasks)
