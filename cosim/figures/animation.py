@@ -20,15 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from cosim.figures.plots import (
+from cosim.figures.style import (
     LEAD_ID,
     MANEUVER_NAMES,
-    RunData,
     colour_of,
     lane_lines,
     new_figure,
     rectangle,
 )
+from cosim.sim.rundir import RunRecord
+from overtake.files import atomic_write
 
 logger = logging.getLogger(__name__)
 
@@ -40,7 +41,7 @@ class AnimationError(ValueError):
     """An animation option cannot be honoured (e.g. mp4 without ffmpeg)."""
 
 
-def _frame_rows(run: RunData, every: int | None, t_start_s: float | None,
+def _frame_rows(run: RunRecord, every: int | None, t_start_s: float | None,
                 t_end_s: float | None) -> np.ndarray:
     t = run.time_s
     keep = np.ones(len(t), dtype=bool)
@@ -56,7 +57,7 @@ def _frame_rows(run: RunData, every: int | None, t_start_s: float | None,
 
 
 def animate_run(
-    run: RunData,
+    run: RunRecord,
     out_dir: Path,
     every: int | None = None,
     t_start_s: float | None = None,
@@ -126,13 +127,14 @@ def animate_run(
     canvas.draw()
     background = canvas.copy_from_bbox(fig.bbox)
 
-    ego_s, ego_d = (np.asarray(a) for a in road.to_road(run.traj["x_m"], run.traj["y_m"]))
+    ego_s, ego_d = (np.asarray(a) for a in road.to_road(run.trajectory.x_m, run.trajectory.y_m))
     sets = run.sets
-    sets_t = sets["time_s"] if sets is not None else np.zeros(0)
-    plans_xy = run.plans.get("predicted_xy")
-    has_pred = plans_xy is not None and plans_xy.ndim == 3 and plans_xy.shape[1] > 0
-    refs = {key: run.traj.get(key) for key in ("p_ref_x_m", "p_ref_y_m", "p_interim_x_m",
-                                               "p_interim_y_m")}
+    sets_t = sets.time_s if sets is not None else np.zeros(0)
+    plans_xy = run.plans.predicted_xy
+    has_pred = plans_xy.ndim == 3 and plans_xy.shape[1] > 0
+    traj = run.trajectory
+    refs = {"p_ref": (traj.p_ref_x_m, traj.p_ref_y_m),
+            "p_interim": (traj.p_interim_x_m, traj.p_interim_y_m)}
 
     def rel(x: Any, y: Any, s0: float) -> np.ndarray:
         s, d = road.to_road(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
@@ -141,12 +143,12 @@ def animate_run(
     def footprints(i: int, s0: float) -> tuple[list[np.ndarray], list[str]]:
         now = float(t[i])
         verts, colours = [], []
-        for vid, v in run.vehicles.items():
-            j = int(np.searchsorted(v["time_s"], now - 1e-6))
-            if j >= len(v["time_s"]) or abs(v["time_s"][j] - now) > 1e-3:
+        for vid, v in run.tracks.items():
+            j = int(np.searchsorted(v.time_s, now - 1e-6))
+            if j >= len(v.time_s) or abs(v.time_s[j] - now) > 1e-3:
                 continue
-            corners = rectangle(v["x_m"][j], v["y_m"][j], v["psi_rad"][j], v["length_m"][j],
-                                v["width_m"][j])[:4]
+            corners = rectangle(v.x_m[j], v.y_m[j], v.psi_rad[j], v.length_m[j],
+                                v.width_m[j])[:4]
             local = rel(corners[:, 0], corners[:, 1], s0)
             if local[:, 0].max() < window_m[0] - 5.0 or local[:, 0].min() > window_m[1] + 5.0:
                 continue
@@ -155,7 +157,7 @@ def animate_run(
                 colours.append(colour_of(str(run.maneuver[i])))
             elif vid == LEAD_ID:
                 colours.append("0.55")
-            elif v["direction"][j] == "oncoming":
+            elif v.direction[j] == "oncoming":
                 colours.append("#a33")
             else:
                 colours.append("0.75")
@@ -165,18 +167,16 @@ def animate_run(
         now, s0 = float(t[i]), float(ego_s[i])
         verts, colours = footprints(i, s0)
         cars.set_verts(verts)
-        cars.set_facecolors(colours)
+        cars.set_facecolor(colours)
         lo = max(0, i - int(round(-window_m[0] / max(dt, 1e-3))) - 50)
         trail.set_data(ego_s[lo: i + 1] - s0, ego_d[lo: i + 1])
         k = int(np.searchsorted(sets_t, now - 1e-6)) if len(sets_t) else -1
         if sets is not None and 0 <= k < len(sets_t) and abs(sets_t[k] - now) < 1e-6:
-            a, b = sets["reach_offsets"][k], sets["reach_offsets"][k + 1]
-            ring = sets["reach_xy"][a:b]
+            ring = sets.reach_ring(k)
             reach.set_xy(rel(ring[:, 0], ring[:, 1], s0) if len(ring) >= 3
                          else np.zeros((3, 2)))
-            a, b = sets["safe_offsets"][k], sets["safe_offsets"][k + 1]
-            pts = sets["safe_xy"][a:b]
-            safe.set_offsets(rel(pts[:, 0], pts[:, 1], s0) if b > a else np.zeros((0, 2)))
+            pts = sets.safe_points(k)
+            safe.set_offsets(rel(pts[:, 0], pts[:, 1], s0) if len(pts) else np.zeros((0, 2)))
         else:
             reach.set_xy(np.zeros((3, 2)))
             safe.set_offsets(np.zeros((0, 2)))
@@ -185,17 +185,16 @@ def animate_run(
             ok = np.all(np.isfinite(p), axis=1)
             q = rel(p[ok, 0], p[ok, 1], s0) if np.any(ok) else np.zeros((0, 2))
             pred.set_data(q[:, 0], q[:, 1])
-        for marker, kx, ky in ((p_int, "p_interim_x_m", "p_interim_y_m"),
-                               (p_ref, "p_ref_x_m", "p_ref_y_m")):
-            xs, ys = refs[kx], refs[ky]
-            if xs is not None and ys is not None and np.isfinite(xs[i]):
+        for marker, key in ((p_int, "p_interim"), (p_ref, "p_ref")):
+            xs, ys = refs[key]
+            if np.isfinite(xs[i]):
                 q = rel(xs[i], ys[i], s0)
                 marker.set_data(q[:, 0], q[:, 1])
             else:
                 marker.set_data([], [])
         m = str(run.maneuver[i])
         name = MANEUVER_NAMES.get(m, "SUMO driver")
-        title.set_text(f"t = {now:5.1f} s   {m} ({name})   v = {run.traj['v_mps'][i]:4.1f} m/s"
+        title.set_text(f"t = {now:5.1f} s   {m} ({name})   v = {traj.v_mps[i]:4.1f} m/s"
                        f"   s = {s0:6.1f} m")
         canvas.restore_region(background)
         for artist in dynamic[:-1]:
@@ -204,7 +203,6 @@ def animate_run(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"animation.{fmt}"
-    tmp = path.with_name(f".{path.name}.tmp.{fmt}")
     if fmt == "gif":
         frames = []
         for i in rows:
@@ -213,16 +211,18 @@ def animate_run(
             # an adaptive 64-colour palette per frame keeps the file small
             frames.append(Image.fromarray(rgba[..., :3]).convert(
                 "P", palette=Image.Palette.ADAPTIVE, colors=64))
-        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
-                       duration=int(round(1000.0 / fps)), loop=0, optimize=False)
-    else:
+        atomic_write(path, lambda f: frames[0].save(
+            f, format="GIF", save_all=True, append_images=frames[1:],
+            duration=int(round(1000.0 / fps)), loop=0, optimize=False), binary=True)
+    else:  # ffmpeg writes to a path of its own: a temporary one beside, renamed into place
+        tmp = path.with_name(f".{path.name}.tmp.{fmt}")
         from matplotlib.animation import FFMpegWriter
 
-        writer = FFMpegWriter(fps=fps)
+        writer = FFMpegWriter(fps=fps)  # type: ignore[arg-type]  # a float rate works
         with writer.saving(fig, str(tmp), dpi=fig.dpi):
             for i in rows:
                 draw(int(i))
                 writer.grab_frame()
-    tmp.replace(path)
+        tmp.replace(path)
     logger.info("wrote %s (%d frames, %.1f fps)", path, len(rows), fps)
     return path

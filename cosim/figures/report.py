@@ -34,7 +34,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from cosim.figures.animation import animate_run
+from cosim.figures.plots import plot_run
+from cosim.figures.style import lane_lines, new_figure
+from cosim.sim.rundir import read_run
+from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
+from cosim.studies.compare import run_compare
+from cosim.studies.sweep import load_sweep_spec
 
 logger = logging.getLogger(__name__)
 
@@ -232,28 +241,20 @@ class LatPeak:
 
 
 def lat_peak(run_dir: Path) -> LatPeak:
-    import numpy as np
-
-    from cosim.figures.plots import load_run
-
-    run = load_run(run_dir)
-    psi, v = run.traj["psi_rad"], run.traj["v_mps"]
+    run = read_run(run_dir)
+    psi, v = run.trajectory.psi_rad, run.trajectory.v_mps
     dt = float(np.median(np.diff(run.time_s)))
     dpsi = (np.diff(psi) + math.pi) % (2.0 * math.pi) - math.pi
     lat = 0.5 * (v[1:] + v[:-1]) * dpsi / dt
     i = int(np.argmax(np.abs(lat)))
     return LatPeak(float(abs(lat[i])), float(run.time_s[i]), str(run.maneuver[i]),
-                   float(np.degrees(abs(run.traj["steer_rad"][i]))), float(v[i]))
+                   float(np.degrees(abs(run.trajectory.steer_rad[i]))), float(v[i]))
 
 
 def first_crossing_s(run_dir: Path) -> float | None:
     """First time the ego's centre is across the centre line."""
-    import numpy as np
-
-    from cosim.figures.plots import load_run
-
-    run = load_run(run_dir)
-    _, d = run.road.to_road(run.traj["x_m"], run.traj["y_m"])
+    run = read_run(run_dir)
+    _, d = run.road.to_road(run.trajectory.x_m, run.trajectory.y_m)
     idx = np.flatnonzero(np.asarray(d) > run.road.centre_line_d)
     return float(run.time_s[idx[0]]) if len(idx) else None
 
@@ -302,10 +303,8 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
 
     intr_planner = float(first_point("planner")["max_intrusion_mean_m"])
     intr_full = float(first_point("planner_full_lane_change")["max_intrusion_mean_m"])
-    from cosim.figures.plots import load_run
-
-    paper_run = load_run(paper_dir)
-    width_m, lane_m = paper_run.ego_width_m, paper_run.road.lane_width_m
+    paper_run = read_run(paper_dir)
+    width_m, lane_m = paper_run.limits.width_m, paper_run.road.lane_width_m
     peak = lat_peak(paper_dir)
     speed_peaks = [(r, lat_peak(r.run_dir)) for r in speed]
     worst_r, worst = max(speed_peaks, key=lambda rp: rp[1].value_mps2)
@@ -402,23 +401,19 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
 
 
 def _plot_speed_range(rows: Sequence[SpeedRow], path: Path) -> None:
-    import numpy as np
-
-    from cosim.figures.plots import lane_lines, load_run, new_figure
-
     fig = new_figure(10.0, 3.6)
     ax = fig.add_subplot()
     road = None
     for i, r in enumerate(rows):
-        run = load_run(r.run_dir)
+        run = read_run(r.run_dir)
         road = run.road
-        lead = run.vehicles.get("lead")
+        lead = run.tracks.get("lead")
         if lead is None:
             continue
         t = run.time_s
-        idx = np.clip(np.searchsorted(lead["time_s"], t), 0, len(lead["time_s"]) - 1)
-        s_e, d_e = road.to_road(run.traj["x_m"], run.traj["y_m"])
-        s_l, _ = road.to_road(lead["x_m"][idx], lead["y_m"][idx])
+        idx = np.clip(np.searchsorted(lead.time_s, t), 0, len(lead.time_s) - 1)
+        s_e, d_e = road.to_road(run.trajectory.x_m, run.trajectory.y_m)
+        s_l, _ = road.to_road(lead.x_m[idx], lead.y_m[idx])
         rel = np.asarray(s_e) - np.asarray(s_l)
         keep = (rel > -80) & (rel < 80)
         ax.plot(rel[keep], np.asarray(d_e)[keep], color=f"C{i}", lw=1.8,
@@ -439,12 +434,6 @@ def _plot_speed_range(rows: Sequence[SpeedRow], path: Path) -> None:
 def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = None,
                  workers: int | None = None, progress: bool = True) -> Path:
     """Run everything and write ``out_dir/results.md`` and ``out_dir/figures/``."""
-    from cosim.figures.animation import animate_run
-    from cosim.figures.plots import load_run, plot_run
-    from cosim.sim.runner import run_scenario
-    from cosim.studies.compare import run_compare
-    from cosim.studies.sweep import load_sweep_spec
-
     t0 = time.perf_counter()
     out = Path(out_dir)
     spec_dir = _scenarios_dir()
@@ -471,7 +460,7 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
         paper = run_scenario(paper_sc, out_dir=work / "paper", record_sets=True).to_dict()
         for p in plot_run(work / "paper"):
             shutil.copyfile(p, figures / f"paper_{p.name}")
-        gif = animate_run(load_run(work / "paper"), work / "paper", every=2, t_start_s=9.0,
+        gif = animate_run(read_run(work / "paper"), work / "paper", every=2, t_start_s=9.0,
                           t_end_s=17.0, dpi=70, width_in=7.0)
         shutil.copyfile(gif, figures / "paper_abort.gif")
         sumo = run_scenario(apply_overrides(paper_sc, ["ego.driver=sumo"]),

@@ -48,22 +48,29 @@ streams of the run seed; ``faults`` in summary.json counts what was injected.
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
 import math
-import os
-import tempfile
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
-from typing import IO, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
+from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
+    TRAJECTORY_COLUMNS,  # noqa: F401
+    VEHICLE_COLUMNS,  # noqa: F401
+    Plans,
+    RunRecord,
+    Sets,
+    VehicleLimits,
+    trajectory_from_rows,
+    vehicles_from_rows,
+    write_run,
+)
 from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
@@ -79,14 +86,6 @@ PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-kee
 SET_LATTICE_M = 0.5  # [m] recorded S_SR points are snapped to this lattice (small files)
 NO_MANEUVER = "-"  # the FSM columns of a SUMO-driven ego
 
-TRAJECTORY_COLUMNS = (
-    "time_s", "x_m", "y_m", "psi_rad", "v_mps", "accel_mps2", "steer_rad", "maneuver",
-    "p_ref_x_m", "p_ref_y_m", "p_interim_x_m", "p_interim_y_m",
-    "gap_nearest_m", "gap_lead_m", "gap_oncoming_m", "control_source", "v_ref_mps",
-)
-VEHICLE_COLUMNS = (
-    "time_s", "id", "x_m", "y_m", "psi_rad", "v_mps", "length_m", "width_m", "direction",
-)
 
 
 class PlannerLike(Protocol):
@@ -685,9 +684,8 @@ class _Recorder:
             out_dir=out_dir,
         )
 
-    def plans_arrays(self) -> dict[str, np.ndarray]:
-        """The per-step plans as arrays for plans.npz (predictions NaN-padded), plus the road
-        and the vehicle limits the plots need."""
+    def plans_record(self) -> Plans:
+        """The per-step plans as arrays (predictions NaN-padded)."""
         k = len(self.plans)
         n = max((len(p["predicted_xy"]) for p in self.plans
                  if p["predicted_xy"] is not None), default=0)
@@ -699,40 +697,39 @@ class _Recorder:
                              (v, "predicted_v_mps")):
                 if p[key] is not None:
                     arr[i, : len(p[key])] = p[key]
-        road = self.road
-        vp = self.vehicle
-        return {
-            "time_s": np.array([p["time_s"] for p in self.plans], dtype=float),
-            "ego_state": np.array([p["state"] for p in self.plans], dtype=float).reshape(k, 4),
-            "maneuver": np.array([p["maneuver"] for p in self.plans], dtype="U1"),
-            "p_ref_xy": np.array([p["p_ref_xy"] for p in self.plans], dtype=float).reshape(k, 2),
-            "p_interim_xy": np.array(
+        return Plans(
+            time_s=np.array([p["time_s"] for p in self.plans], dtype=float),
+            ego_state=np.array([p["state"] for p in self.plans], dtype=float).reshape(k, 4),
+            maneuver=np.array([p["maneuver"] for p in self.plans], dtype="U1"),
+            p_ref_xy=np.array([p["p_ref_xy"] for p in self.plans], dtype=float).reshape(k, 2),
+            p_interim_xy=np.array(
                 [p["p_interim_xy"] for p in self.plans], dtype=float).reshape(k, 2),
-            "v_ref_mps": np.array([p["v_ref_mps"] for p in self.plans], dtype=float),
-            "planned_u": np.array([p["planned_u"] for p in self.plans],
-                                  dtype=float).reshape(k, 2),
-            "predicted_xy": xy,
-            "predicted_psi_rad": psi,
-            "predicted_v_mps": v,
-            "nmpc_ok": np.array([p["nmpc_ok"] for p in self.plans], dtype=bool),
-            # origin x, y [m], heading [rad], lane width [m], length [m]
-            "road": np.array([road.origin_x_m, road.origin_y_m, road.heading_rad,
-                              road.lane_width_m, road.length_m] if road else [], dtype=float),
-            # a_min, a_max [m/s^2], delta_max [rad], v_max [m/s], ego length, width [m]
-            "limits": np.array([vp.a_min_mps2, vp.a_max_mps2, vp.delta_max_rad, vp.v_max_mps,
-                                vp.length_m, vp.width_m], dtype=float),
-        }
+            v_ref_mps=np.array([p["v_ref_mps"] for p in self.plans], dtype=float),
+            planned_u=np.array([p["planned_u"] for p in self.plans],
+                               dtype=float).reshape(k, 2),
+            predicted_xy=xy,
+            predicted_psi_rad=psi,
+            predicted_v_mps=v,
+            nmpc_ok=np.array([p["nmpc_ok"] for p in self.plans], dtype=bool),
+        )
 
-    def sets_arrays(self) -> dict[str, np.ndarray]:
-        """Ragged per-step sets: step i's R ring is reach_xy[reach_offsets[i]:...[i+1]]."""
-        return {
-            "time_s": np.array(self.sets_time_s, dtype=float),
-            "reach_offsets": _offsets(self.reach_rings),
-            "reach_xy": _stack(self.reach_rings),
-            "safe_offsets": _offsets(self.safe_points),
-            "safe_xy": _stack(self.safe_points),
-            "lattice_m": np.array(SET_LATTICE_M),
-        }
+    def limits(self) -> VehicleLimits:
+        vp = self.vehicle
+        return VehicleLimits(vp.a_min_mps2, vp.a_max_mps2, vp.delta_max_rad, vp.v_max_mps,
+                             vp.length_m, vp.width_m)
+
+    def sets_record(self) -> Sets | None:
+        """The recorded sets, ragged (None unless asked for)."""
+        if not self.want_sets:
+            return None
+        return Sets(
+            time_s=np.array(self.sets_time_s, dtype=float),
+            reach_offsets=_offsets(self.reach_rings),
+            reach_xy=_stack(self.reach_rings),
+            safe_offsets=_offsets(self.safe_points),
+            safe_xy=_stack(self.safe_points),
+            lattice_m=SET_LATTICE_M,
+        )
 
 
 def _offsets(parts: list[np.ndarray]) -> np.ndarray:
@@ -778,59 +775,17 @@ def _json_safe(value: Any) -> Any:
 
 def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder
                   ) -> None:
-    """summary.json, trajectory.csv, vehicles.csv, plans.npz, scenario.json (the resolved
-    scenario) and, when sets were recorded, sets.npz."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out_dir / "summary.json",
-                  lambda f: f.write(json.dumps(summary.to_dict(), indent=2, allow_nan=False)))
-    _atomic_write(out_dir / "scenario.json",
-                  lambda f: f.write(json.dumps(_json_safe(scenario.to_dict()), indent=2)))
-    _atomic_write(out_dir / "trajectory.csv", lambda f: _write_csv(f, recorder.rows))
-    _atomic_write(out_dir / "vehicles.csv",
-                  lambda f: _write_rows(f, VEHICLE_COLUMNS, recorder.vehicle_rows))
-    _atomic_write(out_dir / "plans.npz", lambda f: np.savez(f, **recorder.plans_arrays()),
-                  binary=True)
-    if recorder.want_sets:
-        _atomic_write(out_dir / "sets.npz",
-                      lambda f: np.savez_compressed(f, **recorder.sets_arrays()), binary=True)
-
-
-def _write_csv(f: IO[str], rows: Iterable[dict[str, Any]]) -> None:
-    writer = csv.writer(f, lineterminator="\n")
-    writer.writerow(TRAJECTORY_COLUMNS)
-    for row in rows:
-        writer.writerow([_csv_cell(row[c]) for c in TRAJECTORY_COLUMNS])
-
-
-def _write_rows(f: IO[str], columns: Sequence[str], rows: Iterable[tuple[Any, ...]]) -> None:
-    """vehicles.csv: 0.1 mm / 0.1 mrad is plenty for plots and keeps the file small."""
-    writer = csv.writer(f, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([f"{v:.4f}" if isinstance(v, (float, np.floating)) else v
-                         for v in row])
-
-
-def _csv_cell(value: Any) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, (float, np.floating)):
-        return repr(float(value)) if math.isfinite(value) else ""  # shortest exact form
-    return str(value)
-
-
-def _atomic_write(path: Path, write: Callable[[Any], Any], binary: bool = False) -> None:
-    """Write to a temporary file in the same directory, then os.replace it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    mode: dict[str, Any] = {"mode": "wb"} if binary else {
-        "mode": "w", "encoding": "utf-8", "newline": ""}
-    try:
-        with os.fdopen(fd, **mode) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """The run directory (``cosim.sim.rundir``): summary.json, scenario.json (the resolved
+    scenario), trajectory.csv, vehicles.csv, plans.npz, sets.npz when sets were recorded,
+    and the run.json manifest."""
+    assert recorder.road is not None  # set before the first step
+    write_run(out_dir, RunRecord(
+        summary=summary.to_dict(),
+        scenario=_json_safe(scenario.to_dict()),
+        trajectory=trajectory_from_rows(recorder.rows),
+        vehicles=vehicles_from_rows(recorder.vehicle_rows),
+        plans=recorder.plans_record(),
+        road=recorder.road,
+        limits=recorder.limits(),
+        sets=recorder.sets_record(),
+    ))

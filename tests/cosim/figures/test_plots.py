@@ -9,7 +9,8 @@ from PIL import Image
 
 from cosim.cli import main
 from cosim.figures.animation import AnimationError, animate_run
-from cosim.figures.plots import FIGURE_FILES, RunDirError, load_run, plot_run
+from cosim.figures.plots import FIGURE_FILES, plot_run
+from cosim.sim.rundir import RunDirError, read_run
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import apply_overrides, default_scenario_path, load_scenario
 
@@ -39,7 +40,7 @@ def test_figures_of_a_planner_run(planner_run: Path, tmp_path: Path) -> None:
 
 
 def test_animation_has_the_frames_and_sets(planner_run: Path, tmp_path: Path) -> None:
-    run = load_run(planner_run)
+    run = read_run(planner_run)
     assert run.sets is not None
     path = animate_run(run, tmp_path, every=10, t_start_s=9.0)
     with Image.open(path) as im:
@@ -65,7 +66,7 @@ def test_cli_plot_and_its_errors(planner_run: Path, tmp_path: Path, capsys) -> N
     assert err.startswith("error: ") and "not a run directory" in err and err.count("\n") == 1
     assert main(["plot", str(tmp_path / "missing")]) == 2
     with pytest.raises(RunDirError):
-        load_run(tmp_path)
+        read_run(tmp_path)
 
 
 def test_run_with_plot_writes_everything(tmp_path: Path) -> None:

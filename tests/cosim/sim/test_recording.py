@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from cosim.sim.runner import SET_LATTICE_M, VEHICLE_COLUMNS, _LanePassCounter, run_scenario
-from cosim.sim.scenario import apply_overrides, default_scenario_path, from_dict, load_scenario
+from cosim.sim.scenario import (
+    apply_overrides,
+    default_scenario_path,
+    from_dict,
+    load_scenario,
+    planner_config,
+)
 from overtake.config import PlannerConfig
 from overtake.snapshot import Direction, PerceivedVehicle, Road
 
@@ -41,7 +47,10 @@ def test_trajectory_has_v_ref_and_matches_the_plans(recorded: tuple[Path, dict])
     assert v_ref[0] == pytest.approx(10.0)  # L: the desired speed
     abort = [float(r["v_ref_mps"]) for r in rows if r["maneuver"] == "A"]
     assert abort and max(abort) < 5.0  # A: below the 5 m/s lead (paper: v_ref < v_LV)
-    assert plans["road"].shape == (5,) and plans["limits"].shape == (6,)
+    assert plans["road_origin_xy_m"].shape == (2,) and plans["road_lane_width_m"] == 3.5
+    vp = planner_config(load_scenario(default_scenario_path())).vehicle
+    assert list(plans["accel_limits_mps2"]) == [vp.a_min_mps2, vp.a_max_mps2]
+    assert plans["steer_limit_rad"] == vp.delta_max_rad and plans["ego_width_m"] == vp.width_m
     # With no faults the applied control is the planned one.
     applied = np.array([[float(r["accel_mps2"]), float(r["steer_rad"])] for r in rows])
     assert np.array_equal(applied, plans["planned_u"])

@@ -1,0 +1,432 @@
+"""A run directory: the files one closed-loop run writes, read and written with named fields.
+
+    summary.json     RunSummary.to_dict() (cosim.sim.runner), a contract of its own
+    scenario.json    the resolved scenario
+    trajectory.csv   one row per step, TRAJECTORY_COLUMNS (floats in their shortest exact form,
+                     undefined values empty)
+    vehicles.csv     every vehicle (the ego first) every step, VEHICLE_COLUMNS (0.1 mm)
+    plans.npz        the planner's per-step output (Plans), the road and the vehicle limits
+    sets.npz         optional: R and S_SR of every step (Sets), for the animation
+    run.json         the manifest: format version and the files above that were written
+
+``write_run`` writes the manifest last, after removing an old one first, so a directory with
+a manifest of this version holds every file it lists, complete (each file is written
+atomically). ``read_run`` refuses anything else with ``RunDirError``: a one-line message
+naming the directory. The manifest carries the format version so that trajectory.csv,
+vehicles.csv and summary.json keep exactly the bytes they have always had.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, fields
+from functools import cached_property
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from overtake.files import atomic_write, atomic_write_text
+from overtake.snapshot import Road
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1  # of the directory as a whole; bump when a file's layout changes
+MANIFEST_FILE = "run.json"
+SUMMARY_FILE = "summary.json"
+SCENARIO_FILE = "scenario.json"
+TRAJECTORY_FILE = "trajectory.csv"
+VEHICLES_FILE = "vehicles.csv"
+PLANS_FILE = "plans.npz"
+SETS_FILE = "sets.npz"
+REQUIRED_FILES = (SUMMARY_FILE, SCENARIO_FILE, TRAJECTORY_FILE, VEHICLES_FILE, PLANS_FILE)
+
+
+class RunDirError(ValueError):
+    """The directory is not a (complete, current) run directory. One line naming it."""
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """trajectory.csv, one array per column (one entry per step; NaN where undefined)."""
+
+    time_s: np.ndarray
+    x_m: np.ndarray  # the ego's integrated state at time_s
+    y_m: np.ndarray
+    psi_rad: np.ndarray
+    v_mps: np.ndarray
+    accel_mps2: np.ndarray  # the control applied from t to t + dt
+    steer_rad: np.ndarray
+    maneuver: np.ndarray  # str: "L" | "F" | "O" | "A", "-" for a SUMO-driven ego
+    p_ref_x_m: np.ndarray
+    p_ref_y_m: np.ndarray
+    p_interim_x_m: np.ndarray
+    p_interim_y_m: np.ndarray
+    gap_nearest_m: np.ndarray  # footprint gaps at time_s
+    gap_lead_m: np.ndarray
+    gap_oncoming_m: np.ndarray
+    control_source: np.ndarray  # str
+    v_ref_mps: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+
+TRAJECTORY_COLUMNS = tuple(f.name for f in fields(Trajectory))
+_TEXT_COLUMNS = frozenset({"maneuver", "control_source"})
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleTrack:
+    """One vehicle's rows of vehicles.csv."""
+
+    time_s: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    psi_rad: np.ndarray
+    v_mps: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    direction: np.ndarray  # str: "same" | "oncoming"
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleTable:
+    """vehicles.csv in row order (per step: the ego, then the others), one array per column."""
+
+    time_s: np.ndarray
+    vehicle_id: np.ndarray  # str; the "id" column
+    x_m: np.ndarray
+    y_m: np.ndarray
+    psi_rad: np.ndarray
+    v_mps: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    direction: np.ndarray  # str
+
+    def tracks(self) -> dict[str, VehicleTrack]:
+        """Per vehicle id (in order of first appearance), its rows in time order."""
+        order: dict[str, list[int]] = {}
+        for i, vid in enumerate(self.vehicle_id.tolist()):
+            order.setdefault(vid, []).append(i)
+        out = {}
+        for vid, rows in order.items():
+            idx = np.array(rows, dtype=np.int64)
+            out[vid] = VehicleTrack(*(getattr(self, f.name)[idx] for f in fields(VehicleTrack)))
+        return out
+
+
+# the file's column names; "id" is VehicleTable.vehicle_id
+VEHICLE_COLUMNS = tuple("id" if f.name == "vehicle_id" else f.name for f in fields(VehicleTable))
+_VEHICLE_TEXT_COLUMNS = frozenset({"id", "direction"})
+
+
+@dataclass(frozen=True, eq=False)
+class Plans:
+    """The planner's output per step (k steps, predictions over n points NaN-padded)."""
+
+    time_s: np.ndarray  # (k,)
+    ego_state: np.ndarray  # (k, 4): x [m], y [m], psi [rad], v [m/s] the plan started from
+    maneuver: np.ndarray  # (k,) str
+    p_ref_xy: np.ndarray  # (k, 2) [m], NaN without one
+    p_interim_xy: np.ndarray  # (k, 2) [m]
+    v_ref_mps: np.ndarray  # (k,)
+    planned_u: np.ndarray  # (k, 2): accel [m/s^2], steer [rad] as planned (before faults)
+    predicted_xy: np.ndarray  # (k, n, 2) [m]
+    predicted_psi_rad: np.ndarray  # (k, n)
+    predicted_v_mps: np.ndarray  # (k, n)
+    nmpc_ok: np.ndarray  # (k,) bool
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """The ego's limits and size, as the plots draw them."""
+
+    a_min_mps2: float
+    a_max_mps2: float
+    delta_max_rad: float  # |steer| bound
+    v_max_mps: float
+    length_m: float
+    width_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class Sets:
+    """Ragged per-step sets: step i's R ring is reach_xy[reach_offsets[i]:reach_offsets[i+1]]
+    (a closed world-frame polygon ring), its S_SR points safe_xy[safe_offsets[i]:...] (one
+    per occupied lattice cell)."""
+
+    time_s: np.ndarray  # (m,)
+    reach_offsets: np.ndarray  # (m + 1,) int64
+    reach_xy: np.ndarray  # (., 2) float32 [m]
+    safe_offsets: np.ndarray  # (m + 1,) int64
+    safe_xy: np.ndarray  # (., 2) float32 [m]
+    lattice_m: float  # [m] the S_SR points' lattice
+
+    def reach_ring(self, i: int) -> np.ndarray:
+        return self.reach_xy[self.reach_offsets[i]:self.reach_offsets[i + 1]]
+
+    def safe_points(self, i: int) -> np.ndarray:
+        return self.safe_xy[self.safe_offsets[i]:self.safe_offsets[i + 1]]
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """Everything a run directory holds."""
+
+    summary: dict[str, Any]  # summary.json
+    scenario: dict[str, Any]  # scenario.json
+    trajectory: Trajectory
+    vehicles: VehicleTable
+    plans: Plans
+    road: Road
+    limits: VehicleLimits
+    sets: Sets | None = None
+    path: Path | None = None  # the directory it was read from (None: not read)
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.trajectory.time_s
+
+    @property
+    def maneuver(self) -> np.ndarray:
+        return self.trajectory.maneuver
+
+    @property
+    def has_planner(self) -> bool:
+        return self.summary.get("driver", "planner") == "planner"
+
+    @cached_property
+    def tracks(self) -> dict[str, VehicleTrack]:
+        return self.vehicles.tracks()
+
+    def spans(self) -> list[tuple[str, int, int]]:
+        """Contiguous (manoeuvre, first row, last row + 1) runs of the trajectory."""
+        out: list[tuple[str, int, int]] = []
+        m = self.maneuver
+        start = 0
+        for i in range(1, len(m) + 1):
+            if i == len(m) or m[i] != m[start]:
+                out.append((str(m[start]), start, i))
+                start = i
+        return out
+
+    def vehicle_at(self, vehicle_id: str, time_s: float) -> dict[str, float] | None:
+        """A vehicle's row nearest to ``time_s`` (None if it was not there then)."""
+        v = self.tracks.get(vehicle_id)
+        if v is None:
+            return None
+        i = int(np.argmin(np.abs(v.time_s - time_s)))
+        if abs(v.time_s[i] - time_s) > 1e-6 + 0.5 * step_s(self.time_s):
+            return None
+        return {f.name: float(getattr(v, f.name)[i]) for f in fields(VehicleTrack)
+                if f.name != "direction"}
+
+
+def step_s(time_s: np.ndarray) -> float:
+    """The step of a time column (0.1 s for fewer than two rows)."""
+    return float(np.median(np.diff(time_s))) if len(time_s) > 1 else 0.1
+
+
+# --- building a record from rows ---------------------------------------------------------------
+
+
+def trajectory_from_rows(rows: Sequence[Mapping[str, Any]]) -> Trajectory:
+    """Rows keyed by TRAJECTORY_COLUMNS (None for undefined numbers)."""
+    cols = {c: (np.array([str(r[c]) for r in rows], dtype=str) if c in _TEXT_COLUMNS else
+                np.array([math.nan if r[c] is None else float(r[c]) for r in rows], dtype=float))
+            for c in TRAJECTORY_COLUMNS}
+    return Trajectory(**cols)
+
+
+def vehicles_from_rows(rows: Sequence[Sequence[Any]]) -> VehicleTable:
+    """Rows in VEHICLE_COLUMNS order."""
+    cols = list(zip(*rows)) if rows else [() for _ in VEHICLE_COLUMNS]
+    return VehicleTable(*(
+        np.array(col, dtype=str) if name in _VEHICLE_TEXT_COLUMNS else np.array(col, dtype=float)
+        for name, col in zip(VEHICLE_COLUMNS, cols)))
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+
+def write_run(out_dir: str | Path, record: RunRecord) -> Path:
+    """Write the run directory (created if needed); the manifest last. Returns its path."""
+    path = Path(out_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    # Until the new manifest is written the directory must not pass for the old run.
+    (path / MANIFEST_FILE).unlink(missing_ok=True)
+    atomic_write_text(path / SUMMARY_FILE,
+                      json.dumps(record.summary, indent=2, allow_nan=False))
+    atomic_write_text(path / SCENARIO_FILE, json.dumps(record.scenario, indent=2))
+    atomic_write(path / TRAJECTORY_FILE, lambda f: _write_trajectory(f, record.trajectory))
+    atomic_write(path / VEHICLES_FILE, lambda f: _write_vehicles(f, record.vehicles))
+    atomic_write(path / PLANS_FILE,
+                 lambda f: np.savez(f, **_plans_arrays(record.plans, record.road,
+                                                       record.limits)), binary=True)
+    files = list(REQUIRED_FILES)
+    if record.sets is not None:
+        sets = record.sets
+        set_arrays: dict[str, Any] = {k.name: np.asarray(getattr(sets, k.name))
+                                      for k in fields(Sets)}
+        atomic_write(path / SETS_FILE, lambda f: np.savez_compressed(f, **set_arrays),
+                     binary=True)
+        files.append(SETS_FILE)
+    manifest = {"format": "overtake run directory", "version": FORMAT_VERSION, "files": files}
+    atomic_write_text(path / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def _write_trajectory(f: IO[str], traj: Trajectory) -> None:
+    writer = csv.writer(f, lineterminator="\n")
+    writer.writerow(TRAJECTORY_COLUMNS)
+    columns = [getattr(traj, c).tolist() for c in TRAJECTORY_COLUMNS]
+    for row in zip(*columns):
+        writer.writerow([_csv_cell(v) for v in row])
+
+
+def _csv_cell(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ""  # shortest exact form
+    return str(value)
+
+
+def _write_vehicles(f: IO[str], table: VehicleTable) -> None:
+    """0.1 mm / 0.1 mrad is plenty for plots and keeps the file small."""
+    writer = csv.writer(f, lineterminator="\n")
+    writer.writerow(VEHICLE_COLUMNS)
+    columns = [getattr(table, fl.name).tolist() for fl in fields(VehicleTable)]
+    for row in zip(*columns):
+        writer.writerow([f"{v:.4f}" if isinstance(v, float) else v for v in row])
+
+
+def _plans_arrays(plans: Plans, road: Road, limits: VehicleLimits) -> dict[str, Any]:
+    out: dict[str, Any] = {f.name: getattr(plans, f.name) for f in fields(Plans)}
+    out.update({
+        "road_origin_xy_m": np.array([road.origin_x_m, road.origin_y_m], dtype=float),
+        "road_heading_rad": np.array(road.heading_rad, dtype=float),
+        "road_lane_width_m": np.array(road.lane_width_m, dtype=float),
+        "road_length_m": np.array(road.length_m, dtype=float),
+        "road_speed_limit_mps": np.array(road.speed_limit_mps, dtype=float),
+        "accel_limits_mps2": np.array([limits.a_min_mps2, limits.a_max_mps2], dtype=float),
+        "steer_limit_rad": np.array(limits.delta_max_rad, dtype=float),
+        "v_max_mps": np.array(limits.v_max_mps, dtype=float),
+        "ego_length_m": np.array(limits.length_m, dtype=float),
+        "ego_width_m": np.array(limits.width_m, dtype=float),
+    })
+    return out
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+
+def read_manifest(run_dir: str | Path) -> dict[str, Any]:
+    """The checked manifest: this format version, every listed file present."""
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise RunDirError(f"{path}: no such run directory")
+    manifest_path = path / MANIFEST_FILE
+    if not manifest_path.is_file():
+        raise RunDirError(f"{path}: not a run directory ({MANIFEST_FILE} missing; "
+                          f"write one with overtake run --out {path})")
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunDirError(f"{path}: {MANIFEST_FILE} unreadable ({_one_line(exc)})") from None
+    if not isinstance(manifest, dict):
+        raise RunDirError(f"{path}: {MANIFEST_FILE} is not a JSON object")
+    version = manifest.get("version")
+    if version != FORMAT_VERSION:
+        raise RunDirError(f"{path}: run directory format version {version!r}, this version "
+                          f"reads {FORMAT_VERSION} (run it again)")
+    files = manifest.get("files")
+    if not isinstance(files, list) or not all(isinstance(n, str) for n in files):
+        raise RunDirError(f"{path}: {MANIFEST_FILE} has no list of files")
+    for name in (*REQUIRED_FILES, *files):
+        if name not in files:
+            raise RunDirError(f"{path}: {MANIFEST_FILE} does not list {name}")
+        if not (path / name).is_file():
+            raise RunDirError(f"{path}: incomplete run directory ({name} missing)")
+    return manifest
+
+
+def read_run(run_dir: str | Path) -> RunRecord:
+    """Read a run directory written by ``write_run``; ``RunDirError`` (one line) otherwise."""
+    path = Path(run_dir)
+    manifest = read_manifest(path)
+    try:
+        summary = _read_json(path / SUMMARY_FILE)
+        scenario = _read_json(path / SCENARIO_FILE)
+        trajectory = _read_trajectory(path / TRAJECTORY_FILE)
+        vehicles = _read_vehicles(path / VEHICLES_FILE)
+        with np.load(path / PLANS_FILE) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        sets = None
+        if SETS_FILE in manifest["files"]:
+            with np.load(path / SETS_FILE) as npz:
+                set_arrays = {f.name: npz[f.name] for f in fields(Sets)}
+                set_arrays["lattice_m"] = float(set_arrays["lattice_m"])
+                sets = Sets(**set_arrays)
+        plans = Plans(**{f.name: arrays[f.name] for f in fields(Plans)})
+        ox, oy = (float(v) for v in arrays["road_origin_xy_m"])
+        road = Road(ox, oy, float(arrays["road_heading_rad"]), float(arrays["road_lane_width_m"]),
+                    float(arrays["road_length_m"]), float(arrays["road_speed_limit_mps"]))
+        a_min, a_max = (float(v) for v in arrays["accel_limits_mps2"])
+        limits = VehicleLimits(a_min, a_max, float(arrays["steer_limit_rad"]),
+                               float(arrays["v_max_mps"]), float(arrays["ego_length_m"]),
+                               float(arrays["ego_width_m"]))
+    except RunDirError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RunDirError(f"{path}: unreadable run directory ({_one_line(exc)})") from None
+    if len(trajectory) == 0:
+        raise RunDirError(f"{path}: {TRAJECTORY_FILE} has no steps")
+    return RunRecord(summary=summary, scenario=scenario, trajectory=trajectory,
+                     vehicles=vehicles, plans=plans, road=road, limits=limits, sets=sets,
+                     path=path)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(data, dict):
+        raise ValueError(f"{path.name} is not a JSON object")
+    return data
+
+
+def _read_table(path: Path, columns: Sequence[str]) -> list[list[str]]:
+    with path.open(encoding="utf-8", newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or tuple(rows[0]) != tuple(columns):
+        raise ValueError(f"{path.name} has other columns than {', '.join(columns)}")
+    return rows[1:]
+
+
+def _floats(values: Iterable[str]) -> np.ndarray:
+    return np.array([float(v) if v != "" else math.nan for v in values], dtype=float)
+
+
+def _read_trajectory(path: Path) -> Trajectory:
+    rows = _read_table(path, TRAJECTORY_COLUMNS)
+    cols = list(zip(*rows)) if rows else [() for _ in TRAJECTORY_COLUMNS]
+    return Trajectory(**{
+        name: np.array(col, dtype=str) if name in _TEXT_COLUMNS else _floats(col)
+        for name, col in zip(TRAJECTORY_COLUMNS, cols)})
+
+
+def _read_vehicles(path: Path) -> VehicleTable:
+    rows = _read_table(path, VEHICLE_COLUMNS)
+    cols = list(zip(*rows)) if rows else [() for _ in VEHICLE_COLUMNS]
+    return VehicleTable(*(
+        np.array(col, dtype=str) if name in _VEHICLE_TEXT_COLUMNS else _floats(col)
+        for name, col in zip(VEHICLE_COLUMNS, cols)))
