@@ -14,10 +14,6 @@ from overtake.fsm import Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
 from overtake.snapshot import Direction, Road
 
-_PASS_ACCEL_MPS2 = 2.0  # [m/s^2] relative acceleration assumed when predicting a pass
-_LANE_TOLERANCE_M = 0.1  # [m] footprint may touch the centre line by this and count as in lane
-_PREDICTION_STEP_S = 0.1  # [s] time step of the sigma_2 pass prediction
-
 
 @dataclass(frozen=True)
 class EgoRoadState:
@@ -87,7 +83,7 @@ def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
 
 
 def time_to_gain(distance_m: float, dv0_mps: float, dv_max_mps: float,
-                 accel_mps2: float = _PASS_ACCEL_MPS2) -> float:
+                 accel_mps2: float) -> float:
     """Time to gain ``distance_m`` on the lead starting at relative speed dv0, accelerating
     the relative speed at ``accel_mps2`` up to dv_max."""
     if distance_m <= 0.0:
@@ -110,7 +106,7 @@ def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     lead = scene.lead
     dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
     t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
-                     pass_speed_mps(lead, b) - lead.vs_mps)
+                     pass_speed_mps(lead, b) - lead.vs_mps, b.pass_accel_mps2)
     return t + b.merge_time_s
 
 
@@ -177,11 +173,13 @@ def meeting_time_s(scene: Scene, veh_p: VehicleParams) -> float:
     return t_min
 
 
-def ego_in_own_lane(ego: EgoRoadState, veh_p: VehicleParams, road: Road) -> bool:
-    """The whole footprint (approximated by its half width and heading) is right of the line."""
+def ego_in_own_lane(ego: EgoRoadState, veh_p: VehicleParams, road: Road,
+                    tolerance_m: float) -> bool:
+    """The whole footprint (approximated by its half width and heading) is right of the line,
+    or over it by at most ``tolerance_m``."""
     half_extent = 0.5 * veh_p.width_m * math.cos(ego.psi_rad) + 0.5 * veh_p.length_m * abs(
         math.sin(ego.psi_rad))
-    return ego.d_m + half_extent <= road.centre_line_d + _LANE_TOLERANCE_M
+    return ego.d_m + half_extent <= road.centre_line_d + tolerance_m
 
 
 def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[Event]:
@@ -212,7 +210,7 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
             scene, veh_p, b))):
         out.add(Event.COLLISION_PREDICTED)
 
-    if lead is not None and ego_in_own_lane(ego, veh_p, scene.road) and (
+    if lead is not None and ego_in_own_lane(ego, veh_p, scene.road, b.lane_tolerance_m) and (
             ego.s_m + 0.5 * veh_p.length_m < lead.rear_s_m):
         out.add(Event.MERGED_BEHIND)
     return frozenset(out)
@@ -220,7 +218,7 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
 
 def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
     lead = scene.lead
-    assert lead is not None
+    assert lead is not None and scene.lead_shape is not None  # a lead always has a shape
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
     if pass_speed_mps(lead, b) > b.max_pass_speed_mps:
@@ -261,11 +259,11 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
         return False
     front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
     t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
-    dt = _PREDICTION_STEP_S
+    dt = b.pass_prediction_step_s
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
         r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
         while r < front_rel:
-            t_c = time_to_gain(front_rel - r, u, dv_max) + b.merge_time_s
+            t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + b.merge_time_s
             if t_c > t_unseen and fallback_time_s(
                     lead.s_m + r, lead.vs_mps + u, lead, veh_p, b) > t_unseen:
                 return False
@@ -288,7 +286,7 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # No margin: the unseen car is already the worst case, and sigma_2 kept one.
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b)  # type: ignore[arg-type]
-    unseen_conflict = t_c > t_unseen and t_f + _PREDICTION_STEP_S > t_unseen
+    unseen_conflict = t_c > t_unseen and t_f + b.pass_prediction_step_s > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c

@@ -1,13 +1,25 @@
 """Planner parameters. Every physical value has a unit and, where it has one, a source.
 
-"authors" = the paper authors' public MATLAB/Simulink code as summarised in
-shared/reference/FACTS.md section 1; "paper" = Palatti et al., Section III/IV.
+"authors" = the paper authors' public MATLAB/Simulink code; "paper" = Palatti et al.,
+Section III/IV; "assumed" = chosen here, with the reason beside it.
+
+Every params class checks its values when it is constructed (``dataclasses.replace``
+included) and raises ``ParamError``, which names the offending field as data.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+
+class ParamError(ValueError):
+    """A parameter value is out of range; ``field`` is the name of the offending field."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+        self.message = message
 
 
 @dataclass(frozen=True)
@@ -28,14 +40,17 @@ class VehicleParams:
     def l_r_m(self) -> float:
         return self.wheelbase_m - self.l_f_m
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
         _positive(self, "wheelbase_m", "length_m", "width_m", "delta_max_rad", "v_max_mps")
         if not 0.0 < self.l_f_m < self.wheelbase_m:
-            raise ValueError("l_f_m must lie strictly between 0 and wheelbase_m")
+            raise ParamError("l_f_m", "l_f_m must lie strictly between 0 and wheelbase_m")
         if not self.a_min_mps2 < 0.0 < self.a_max_mps2:
-            raise ValueError("a_min_mps2 must be < 0 < a_max_mps2")
+            raise ParamError("a_min_mps2", "a_min_mps2 must be < 0 < a_max_mps2")
         if not 0.0 <= self.v_min_mps < self.v_max_mps:
-            raise ValueError("v_min_mps must be >= 0 and < v_max_mps")
+            raise ParamError("v_min_mps", "v_min_mps must be >= 0 and < v_max_mps")
 
 
 @dataclass(frozen=True)
@@ -56,6 +71,9 @@ class RiskMapParams:
     triangle_max_m: float = 50.0  # [m] cap on the triangle length, authors
     triangle_min_m: float = 1.0  # [m] floor so a stopped ego still keeps a margin (assumed)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
         _positive(
             self,
@@ -71,7 +89,7 @@ class RiskMapParams:
             "triangle_max_m",
         )
         if self.risk_threshold >= self.risk_max:
-            raise ValueError("risk_threshold must be below risk_max")
+            raise ParamError("risk_threshold", "risk_threshold must be below risk_max")
 
 
 @dataclass(frozen=True)
@@ -106,6 +124,15 @@ class BehaviourParams:
     # m/s^2 the NMPC reaches in O (measured), so that a pass judged abortable does not meet
     # sigma_4's point of no return when nothing comes into view
     abortable_check_accel_mps2: float = 1.0
+    # [m/s^2] relative acceleration of the pass-time prediction (sigma_2, sigma_4's remaining
+    # pass time); assumed: within what the NMPC reaches in O
+    pass_accel_mps2: float = 2.0
+    # [s] time step of sigma_2's abortability prediction along the pass, and sigma_4's "one
+    # step from now"; assumed: the NMPC step Ts
+    pass_prediction_step_s: float = 0.1
+    # [m] sigma_5: the footprint may cross the centre line by this and still count as in its
+    # lane; assumed: the NMPC keeps a residual lateral offset of a few cm after merging
+    lane_tolerance_m: float = 0.1
     # An unseen oncoming vehicle may be just beyond the visibility limit (Snapshot.visibility_m)
     # [m/s] its speed; None: the opposite lane's speed limit (Road.speed_limit_mps)
     unseen_oncoming_speed_mps: float | None = None
@@ -117,6 +144,9 @@ class BehaviourParams:
     full_lane_change: bool = False  # True: O targets the opposite lane centre (ablation)
     abort: bool = True  # False: sigma_4 never fires (ablation)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
         _positive(
             self,
@@ -127,6 +157,8 @@ class BehaviourParams:
             "max_pass_speed_mps",
             "fallback_decel_mps2",
             "abortable_check_accel_mps2",
+            "pass_accel_mps2",
+            "pass_prediction_step_s",
         )
         if self.unseen_oncoming_speed_mps is not None:
             _positive(self, "unseen_oncoming_speed_mps")
@@ -147,6 +179,7 @@ class BehaviourParams:
             "return_time_s",
             "unseen_margin_s",
             "unseen_oncoming_length_m",
+            "lane_tolerance_m",
         )
 
 
@@ -179,28 +212,48 @@ class NmpcParams:
     ellipse_inflation: float = 1.2  # [-] alpha, authors
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
-    backend: str = "fatrop_c"  # fastest backend that passes every test (issue 6 bench)
+    backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)
     max_iter: int = 100  # [-] solver iteration cap
     # [-] FATROP's initial barrier parameter. Every solve but the first starts from the shifted
     # last solution, already near the central path: 1e-5 instead of 1e-1 cuts the mean
     # iterations on the paper scenario's problems from 5.56 to 3.83 (`overtake bench
     # --backends fatrop [--set planner.nmpc.fatrop_mu_init=0.1]`; README, NMPC backends)
     fatrop_mu_init: float = 1e-5
+    # [-] IPOPT's and FATROP's convergence tolerance (assumed: 100x looser than their 1e-8
+    # default; the feasibility check below still guards every accepted solution)
+    solver_tol: float = 1e-6
+    # [-] (m, rad, m/s alike) largest constraint or bound violation of an accepted solution
+    # (assumed: 10x solver_tol)
+    feasibility_tol: float = 1e-5
+    # [-] added under the super-ellipse root: keeps it differentiable at the obstacle centre
+    # (0 * inf = NaN otherwise) and moves the boundary by ~1e-13 (assumed)
+    ellipse_root_eps: float = 1e-12
+    # [m] station and offset where unused obstacle slots are parked (assumed: beyond any road)
+    parked_obstacle_m: float = 1.0e4
+    # Last-resort brake when no plan is left: steer = -gain_per_m * d_err - gain * psi_err
+    brake_steer_gain_per_m: float = 0.3  # [rad/m] (assumed)
+    brake_steer_gain: float = 1.0  # [rad/rad] (assumed)
 
     @property
     def horizon_s(self) -> float:
         return self.horizon_steps * self.step_s
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
         if self.horizon_steps < 1:
-            raise ValueError("horizon_steps must be >= 1")
-        _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m", "fatrop_mu_init")
+            raise ParamError("horizon_steps", "horizon_steps must be >= 1")
+        _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m", "fatrop_mu_init",
+                  "solver_tol", "feasibility_tol", "parked_obstacle_m")
+        _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain")
         if self.ellipse_order < 2 or self.ellipse_order % 2:
-            raise ValueError("ellipse_order must be an even integer >= 2")
+            raise ParamError("ellipse_order", "ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:
-            raise ValueError("max_obstacles must be >= 1")
+            raise ParamError("max_obstacles", "max_obstacles must be >= 1")
         if self.backend not in NMPC_BACKENDS:
-            raise ValueError(f"backend must be one of {list(NMPC_BACKENDS)}, got {self.backend!r}")
+            raise ParamError("backend", f"backend must be one of {list(NMPC_BACKENDS)}, got "
+                             f"{self.backend!r}")
 
 
 @dataclass(frozen=True)
@@ -211,20 +264,25 @@ class PlannerConfig:
     nmpc: NmpcParams = field(default_factory=NmpcParams)
     intermediate_reference: bool = True  # False: NMPC tracks p_ref directly (ablation)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
-        self.vehicle.validate()
-        self.risk.validate()
-        self.behaviour.validate()
-        self.nmpc.validate()
+        """The sub-params validated themselves when they were made; only their kinds here."""
+        for name, cls in (("vehicle", VehicleParams), ("risk", RiskMapParams),
+                          ("behaviour", BehaviourParams), ("nmpc", NmpcParams)):
+            if not isinstance(getattr(self, name), cls):
+                raise ParamError(name, f"{name} must be a {cls.__name__}, got "
+                                 f"{type(getattr(self, name)).__name__}")
 
 
 def _positive(obj: object, *names: str) -> None:
     for name in names:
         if not getattr(obj, name) > 0:
-            raise ValueError(f"{name} must be > 0, got {getattr(obj, name)!r}")
+            raise ParamError(name, f"{name} must be > 0, got {getattr(obj, name)!r}")
 
 
 def _non_negative(obj: object, *names: str) -> None:
     for name in names:
         if not getattr(obj, name) >= 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(obj, name)!r}")
+            raise ParamError(name, f"{name} must be >= 0, got {getattr(obj, name)!r}")

@@ -131,11 +131,27 @@ def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> 
     """Euclidean distance from points to a convex CCW polygon; 0 inside."""
     ex = (np.concatenate([vertices[1:, 0], vertices[:1, 0]]) - vertices[:, 0])[:, None]
     ey = (np.concatenate([vertices[1:, 1], vertices[:1, 1]]) - vertices[:, 1])[:, None]
-    rx = px[None, :] - vertices[:, 0:1]
-    ry = py[None, :] - vertices[:, 1:2]
-    t = np.clip((rx * ex + ry * ey) / (ex * ex + ey * ey), 0.0, 1.0)
-    dx = rx - t * ex
-    dy = ry - t * ey
-    dist = np.sqrt((dx * dx + dy * dy).min(axis=0))
+    rx, ry, dist2 = edge_distances_sq(vertices[:, 0:1], vertices[:, 1:2], ex, ey,
+                                      ex * ex + ey * ey, px[None, :], py[None, :])
+    dist = np.sqrt(dist2.min(axis=0))
     inside = ((ex * ry - ey * rx) >= 0.0).all(axis=0)
     return np.where(inside, 0.0, dist)
+
+
+def edge_distances_sq(vx: np.ndarray, vy: np.ndarray, ex: np.ndarray, ey: np.ndarray,
+                      ee: np.ndarray, px: np.ndarray, py: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point-to-polygon kernel: (rx, ry, squared distance) from points (px, py) to
+    edges from vertex (vx, vy) along (ex, ey) to the next vertex, ee = ex^2 + ey^2 [m^2],
+    all broadcast together. (rx, ry) is the point relative to the vertex: a point is inside
+    a CCW polygon if ex * ry - ey * rx >= 0 on all its edges; outside, its distance is the
+    root of the least squared distance over the edges. Every distance to an obstacle in the
+    risk map is computed here, so the fast paths round exactly as ``distance_to_convex``."""
+    rx = px - vx
+    ry = py - vy
+    # minimum(maximum()) rather than clip: faster; they differ only in the sign of a zero t,
+    # which leaves dx * dx and dy * dy unchanged
+    t = np.minimum(np.maximum((rx * ex + ry * ey) / ee, 0.0), 1.0)
+    dx = rx - t * ex
+    dy = ry - t * ey
+    return rx, ry, dx * dx + dy * dy

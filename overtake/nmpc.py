@@ -7,7 +7,8 @@ s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
 
 Obstacles move at constant velocity over the horizon. The super-ellipse is used in its
 root form ((dx/a)^n + (dy/b)^n)^(1/n) - 1 >= 0: the same boundary as the paper's
-polynomial, but it grows linearly with distance instead of like distance^n (FACTS.md s.3).
+polynomial, but it grows linearly with distance instead of like distance^n, which keeps
+the solver's steps well scaled far from an obstacle.
 Decision variables are ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N.
 """
 
@@ -16,8 +17,9 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -32,9 +34,6 @@ from overtake.plan import NmpcResult, SolveStatus
 log = logging.getLogger(__name__)
 
 _OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
-_FAR_AWAY_M = 1.0e4  # where unused obstacle slots are parked
-_FEASIBILITY_TOL = 1e-5
-_ROOT_EPS = 1e-12
 _WARNED_COMPILE = False  # warn once per process when the compiled backend falls back
 # Solvers are built for these obstacle counts (and for max_obstacles); each step uses the
 # smallest that holds its obstacles. Unused slots are parked far away, but their
@@ -46,10 +45,19 @@ _SLOT_TIERS = (1, 2, 4)
 # Parameters that reach the solver only as call inputs (bounds, obstacle semi-axes) or not at
 # all: a change needs no new compiled solver. The safety campaign draws the ego's footprint
 # per sample; keying on it compiled four solvers for every run. Everything else is in the key.
-_RUNTIME_VEHICLE = {"length_m": 0.0, "width_m": 0.0, "a_min_mps2": 0.0, "a_max_mps2": 0.0,
-                    "delta_max_rad": 0.0, "v_min_mps": 0.0, "v_max_mps": 0.0}
-_RUNTIME_NMPC = {"ellipse_inflation": 0.0, "max_obstacles": 0, "obstacle_range_m": 0.0,
-                 "backend": ""}
+_RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
+                              "delta_max_rad", "v_min_mps", "v_max_mps"})
+_RUNTIME_NMPC = frozenset({"ellipse_inflation", "max_obstacles", "obstacle_range_m", "backend",
+                           "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
+                           "brake_steer_gain"})
+
+
+def _defining(params: VehicleParams | NmpcParams, runtime: frozenset[str]
+              ) -> tuple[str, tuple[tuple[str, object], ...]]:
+    """The fields of ``params`` that shape the compiled problem (a params object with the
+    runtime fields blanked would not pass its own validation)."""
+    return type(params).__name__, tuple(
+        (f.name, getattr(params, f.name)) for f in fields(params) if f.name not in runtime)
 
 
 @dataclass(frozen=True)
@@ -153,7 +161,7 @@ class Nmpc:
         q = [np.diag(p.q_diag[min(k, len(p.q_diag) - 1)]) for k in range(n + 1)]
         r = np.diag(p.r_diag)
 
-        cost = 0
+        cost: Any = 0  # a CasADi expression once the first term is added
         for k in range(n):
             e = x_ref - xs[k]
             cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
@@ -171,7 +179,7 @@ class Nmpc:
         for k in range(n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
+        nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
                "f": cost, "g": ca.vertcat(*g)}
         if nlp["g"].numel() != constraint_layout(n, m).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
@@ -187,15 +195,16 @@ class Nmpc:
         n = self.params.ellipse_order
         # + eps keeps the root differentiable at the obstacle centre (a guess there would
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
-        return ((dx / a) ** n + (dy / b) ** n + _ROOT_EPS) ** (1.0 / n) - 1.0
+        return ((dx / a) ** n + (dy / b) ** n + self.params.ellipse_root_eps) ** (1.0 / n) - 1.0
 
     def _make_slots(self, m: int) -> _Slots:
         is_eq = constraint_layout(self.n, m)
         solver, backend = self._make_solver(m)
         # the full layout's entries that this solver has: the gaps and its first m slots
         g_in_full = np.flatnonzero(constraint_slots(self.n, self.m) < m)
+        far = self.params.parked_obstacle_m
         par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([_FAR_AWAY_M, _FAR_AWAY_M, 0.0, 0.0, 1.0, 1.0], m)])
+            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m)])
         return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
                       np.flatnonzero(is_eq), np.flatnonzero(~is_eq), par_template, g_in_full)
 
@@ -211,7 +220,7 @@ class Nmpc:
         # What defines the compiled problem: the parameters that enter it, the slot count,
         # the solver options and the source that turns them into the NLP (this module, the
         # dynamics).
-        defining = (replace(self.vehicle, **_RUNTIME_VEHICLE), replace(p, **_RUNTIME_NMPC), m,
+        defining = (_defining(self.vehicle, _RUNTIME_VEHICLE), _defining(p, _RUNTIME_NMPC), m,
                     self._solver_options("fatrop", m))
         key = (repr(defining).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
@@ -234,7 +243,7 @@ class Nmpc:
                 "ipopt.print_level": 0,
                 "ipopt.sb": "yes",
                 "ipopt.max_iter": p.max_iter,
-                "ipopt.tol": 1e-6,
+                "ipopt.tol": p.solver_tol,
                 "ipopt.warm_start_init_point": "yes",
                 "ipopt.mu_strategy": "adaptive",
             }
@@ -244,7 +253,7 @@ class Nmpc:
             "equality": [bool(e) for e in constraint_layout(self.n, m)],
             "fatrop.print_level": 0,
             "fatrop.max_iter": p.max_iter,
-            "fatrop.tol": 1e-6,
+            "fatrop.tol": p.solver_tol,
             "fatrop.mu_init": p.fatrop_mu_init,
         }
 
@@ -303,8 +312,8 @@ class Nmpc:
             elapsed_ms = (time.perf_counter() - t0) * 1e3
             # A compiled solver reports no statistics beyond its flag: success is judged by
             # the flag and our own feasibility check below (dynamics, obstacles, bounds).
-            stats = {"success": flag == 0, "return_status": f"compiled, flag {flag}",
-                     "iter_count": -1}
+            stats: dict[str, Any] = {"success": flag == 0, "iter_count": -1,
+                                     "return_status": f"compiled, flag {flag}"}
         else:
             try:
                 sol = solver(**args)
@@ -320,12 +329,13 @@ class Nmpc:
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
+        tol = self.params.feasibility_tol
         feasible = bool(
             np.isfinite(w).all()
-            and np.abs(g[slots.eq_idx]).max() < _FEASIBILITY_TOL
-            and g[slots.ineq_idx].min() > -_FEASIBILITY_TOL
-            and not (w < lbx - _FEASIBILITY_TOL).any()
-            and not (w > ubx + _FEASIBILITY_TOL).any())
+            and np.abs(g[slots.eq_idx]).max() < tol
+            and g[slots.ineq_idx].min() > -tol
+            and not (w < lbx - tol).any()
+            and not (w > ubx + tol).any())
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
@@ -357,13 +367,14 @@ class Nmpc:
         return shifted[: w.size]
 
 
-def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams
-                  ) -> tuple[float, float]:
+def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
+                  params: NmpcParams) -> tuple[float, float]:
     """Last-resort control: full braking, steering back to the lane centre."""
     err_d = state[StateIndex.Y] - lane_d_m
     err_psi = state[StateIndex.PSI]
-    steer = float(np.clip(-0.3 * err_d - 1.0 * err_psi, -vehicle.delta_max_rad,
-                          vehicle.delta_max_rad))
+    steer = float(np.clip(
+        -params.brake_steer_gain_per_m * err_d - params.brake_steer_gain * err_psi,
+        -vehicle.delta_max_rad, vehicle.delta_max_rad))
     return vehicle.a_min_mps2, steer
 
 

@@ -22,12 +22,8 @@ from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
-from overtake.riskmap import (
-    SafeSetQuery,
-    may_be_near,
-    obstacle_clearance_m,
-    safe_reachable_area,
-)
+from overtake.risk.potential import obstacle_clearance_m, safe_reachable_area
+from overtake.risk.search import SafeSetQuery, may_be_near
 from overtake.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
@@ -35,8 +31,7 @@ log = logging.getLogger(__name__)
 
 class Planner:
     def __init__(self, config: PlannerConfig | None = None) -> None:
-        self.config = config or PlannerConfig()
-        self.config.validate()
+        self.config = config or PlannerConfig()  # validated when it was made
         self.nmpc = Nmpc(self.config.vehicle, self.config.nmpc)
         # like the compiled solver, the reachable-set table is made before the first step
         reachability.prepare(self.config.vehicle, self.config.nmpc.horizon_steps,
@@ -152,7 +147,7 @@ class Planner:
                 states, inputs = self._last.states[k:], self._last.inputs[k:]
             else:
                 source = ControlSource.BRAKE
-                u = brake_in_lane(x0, road.ego_lane_center_d, veh)
+                u = brake_in_lane(x0, road.ego_lane_center_d, veh, cfg.nmpc)
                 states, inputs = x0[None, :], np.array([u])
             log.log(logging.DEBUG if injected else logging.WARNING,
                     "t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,

@@ -32,7 +32,7 @@ import io
 import logging
 import math
 import zipfile
-from dataclasses import replace
+from dataclasses import fields
 from functools import lru_cache
 from pathlib import Path
 
@@ -102,7 +102,8 @@ def _ego_frame_ring(bin_index: int, p: VehicleParams, steps: int, dt_s: float) -
 def ring_table_path(p: VehicleParams, steps: int, dt_s: float) -> Path:
     """Cache file of the rings for this vehicle and horizon."""
     # the footprint does not enter R (the campaign draws it per sample)
-    motion = replace(p, length_m=0.0, width_m=0.0)
+    motion = tuple((f.name, getattr(p, f.name)) for f in fields(p)
+                   if f.name not in ("length_m", "width_m"))
     digest = hashlib.sha256(
         repr((motion, steps, dt_s, _MARGIN_M, _SPEED_BIN_MPS, np.__version__,
               shapely.__version__)).encode()

@@ -33,18 +33,17 @@ at t = 0. Relative paths are relative to the TOML file; ``net_file`` and ``vtype
 default to the shipped files (see ``shipped_data_dir``).
 
 Every problem (unknown key, wrong type, value out of range, malformed TOML, missing file)
-raises ``ScenarioError`` with a one-line message naming the file and the key, before
-anything is run or written.
+raises ``ScenarioError`` (a ``cosim.sim.schema.ConfigError``: ``file`` and ``key`` are data)
+with a one-line message naming the file and the key, before anything is run or written. The
+sections are built from the dataclasses' type hints by ``cosim.sim.schema``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import logging
 import math
 import sys
-import types
 import typing
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
@@ -55,6 +54,7 @@ from typing import Any
 from overtake.config import (
     BehaviourParams,
     NmpcParams,
+    ParamError,
     PlannerConfig,
     RiskMapParams,
     VehicleParams,
@@ -67,6 +67,9 @@ else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
 from cosim.sim.netinfo import NetError, NetInfo, load_net_info
+from cosim.sim.schema import ConfigError, build, convert, require
+from cosim.sim.schema import read_toml as read_toml  # re-exported: the study specs use them
+from cosim.sim.schema import suggest as suggest
 
 logger = logging.getLogger(__name__)
 
@@ -75,11 +78,8 @@ _REPO_DATA_DIR = Path(__file__).resolve().parents[2] / "sumo_scenarios"
 _PACKAGE_DATA_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(ConfigError):
     """A scenario file or override is invalid. The message is one line naming key or file."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(str(message).split()))  # guarantee a single line
 
 
 def shipped_data_dir() -> Path:
@@ -256,7 +256,7 @@ _SECTIONS: dict[str, type] = {
 _ALIASES: dict[str, dict[str, str]] = {
     "ego": {"desired_speed": "desired_speed_mps"},
     "lead": {"speed": "speed_mps"},
-    "planner": {"nmpc_backend": "backend"},  # the name issue 6 gives the switch
+    "planner": {"nmpc_backend": "backend"},  # the switch's name in the README
 }
 _PATH_FIELDS = ("net_file", "vtypes_file")
 # PlannerConfig sub-configs a [planner] key may address.
@@ -288,25 +288,6 @@ _PLANNER_FIELDS = _planner_field_index()
 # --- loading ---------------------------------------------------------------------------------
 
 
-def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
-    """A TOML file as a dict; an unreadable or malformed file raises ``error`` with one line
-    naming the file (scenario files, sweep and campaign specs)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise error(f"{path}: cannot read {what} ({exc.strerror})") from exc
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: malformed TOML: {exc}") from exc
-
-
-def suggest(name: str, candidates: Iterable[str]) -> str:
-    """" (did you mean 'x'?)" for the nearest candidate, or ""."""
-    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def load_scenario(path: str | Path) -> Scenario:
     """Read, parse and validate a scenario TOML file."""
     path = Path(path)
@@ -328,10 +309,10 @@ def _from_dict(
     try:
         scenario = _build(raw, base, source)
         _validate(scenario)
-    except _KeyProblem as exc:
-        raise ScenarioError(f"{where}: {exc.key}: {exc.message}") from None
+    except ConfigError as exc:
+        raise exc.located(where, ScenarioError) from None
     except NetError as exc:
-        raise ScenarioError(f"{where}: scenario.net_file: {exc}") from None
+        raise ScenarioError(str(exc), file=where, key="scenario.net_file") from None
     return scenario
 
 
@@ -379,9 +360,9 @@ def planner_config(scenario: Scenario) -> PlannerConfig:
     """The PlannerConfig this scenario asks for (validated)."""
     try:
         return _planner_config(scenario)
-    except _KeyProblem as exc:
+    except ConfigError as exc:
         where = str(scenario.source) if scenario.source is not None else "<scenario>"
-        raise ScenarioError(f"{where}: {exc.key}: {exc.message}") from None
+        raise exc.located(where, ScenarioError) from None
 
 
 def _planner_config(scenario: Scenario) -> PlannerConfig:
@@ -392,83 +373,42 @@ def _planner_config(scenario: Scenario) -> PlannerConfig:
     )
     for sub, name, value in scenario.planner.fields:
         subs[sub][name] = value
-    try:
-        config = PlannerConfig(
-            vehicle=VehicleParams(**subs["vehicle"]),
-            risk=RiskMapParams(**subs["risk"]),
-            behaviour=BehaviourParams(**subs["behaviour"]),
-            nmpc=NmpcParams(**subs["nmpc"]),
-            intermediate_reference=scenario.planner.intermediate_reference,
-        )
-        config.validate()
-    except (TypeError, ValueError) as exc:
-        # PlannerConfig.validate messages start with the field name: name the key after it.
-        message = str(exc)
-        first = message.split(" ", 1)[0]
-        key = f"planner.{first}" if first in _PLANNER_FIELDS else "planner"
-        raise _KeyProblem(key, message) from None
-    return config
+    made: dict[str, Any] = {}
+    for sub, cls in _PLANNER_SUBS.items():
+        try:
+            made[sub] = cls(**subs[sub])  # validates itself
+        except ParamError as exc:
+            raise ConfigError(exc.message, key=f"planner.{sub}.{exc.field}") from None
+    return PlannerConfig(**made, intermediate_reference=scenario.planner.intermediate_reference)
 
 
 # --- building --------------------------------------------------------------------------------
-
-
-class _KeyProblem(Exception):
-    def __init__(self, key: str, message: str) -> None:
-        super().__init__(f"{key}: {message}")
-        self.key = key
-        self.message = message
 
 
 def _build(raw: Mapping[str, Any], base: Path, source: Path | None) -> Scenario:
     valid_sections = [*_SECTIONS, "vehicles"]
     for name in raw:
         if name not in valid_sections:
-            raise _KeyProblem(name, f"unknown section{suggest(name, valid_sections)}")
+            raise ConfigError(f"unknown section{suggest(name, valid_sections)}", key=name)
     kwargs: dict[str, Any] = {}
     for name, cls in _SECTIONS.items():
         table = raw.get(name, {})
         if not isinstance(table, Mapping):
-            raise _KeyProblem(name, "expected a table")
+            raise ConfigError("expected a table", key=name)
         if name == "planner":
             kwargs[name] = _build_planner(table)
         else:
-            kwargs[name] = _build_section(cls, table, name, base, _ALIASES.get(name, {}))
+            kwargs[name] = build(cls, table, name, base, _ALIASES.get(name, {}))
     vehicles = raw.get("vehicles", [])
     if not isinstance(vehicles, list):
-        raise _KeyProblem("vehicles", "expected an array of tables ([[vehicles]])")
+        raise ConfigError("expected an array of tables ([[vehicles]])", key="vehicles")
     specs = []
     for i, table in enumerate(vehicles):
         label = f"vehicles[{i}]"
         if not isinstance(table, Mapping):
-            raise _KeyProblem(label, "expected a table")
-        specs.append(_build_section(VehicleSpec, table, label, base, {}))
+            raise ConfigError("expected a table", key=label)
+        specs.append(build(VehicleSpec, table, label, base))
     return Scenario(**kwargs, vehicles=tuple(specs), source=source)
-
-
-def _build_section(
-    cls: type, table: Mapping[str, Any], where: str, base: Path, aliases: Mapping[str, str]
-) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in fields(cls)]
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        name = aliases.get(key, key)
-        if name not in names:
-            raise _KeyProblem(
-                f"{where}.{key}", f"unknown key{suggest(key, [*names, *aliases])}"
-            )
-        if name in values:
-            raise _KeyProblem(f"{where}.{key}", f"given twice (also as {name!r})")
-        values[name] = _convert(hints[name], value, f"{where}.{key}", base)
-    missing = [
-        f.name for f in fields(cls)
-        if f.name not in values
-        and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise _KeyProblem(f"{where}.{missing[0]}", "missing required key")
-    return cls(**values)
 
 
 def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
@@ -478,101 +418,40 @@ def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
     aliases = _ALIASES["planner"]
     for alias, name in aliases.items():
         if alias in table and name in table:
-            raise _KeyProblem(f"planner.{alias}", f"given twice (also as {name!r})")
+            raise ConfigError(f"given twice (also as {name!r})", key=f"planner.{alias}")
     for key, value in table.items():
         where = f"planner.{key}"
         key = aliases.get(key, key)
         if key in own:
-            values[key] = _convert(bool, value, where, Path())
+            values[key] = convert(bool, value, where, Path())
         elif key in _PLANNER_SUBS:
             if not isinstance(value, Mapping):
-                raise _KeyProblem(where, "expected a table")
+                raise ConfigError("expected a table", key=where)
             cls = _PLANNER_SUBS[key]
             names = [f.name for f in fields(cls)]
             for name, sub_value in value.items():
                 if name not in names:
-                    raise _KeyProblem(
-                        f"{where}.{name}", f"unknown key{suggest(name, names)}"
-                    )
+                    raise ConfigError(f"unknown key{suggest(name, names)}", key=f"{where}.{name}")
                 extra[(key, name)] = _planner_value(key, name, sub_value, f"{where}.{name}")
         elif key in _PLANNER_FIELDS:
             subs = _PLANNER_FIELDS[key]
             if len(subs) > 1:
-                raise _KeyProblem(
-                    where, f"ambiguous, write planner.<{'|'.join(subs)}>.{key}"
-                )
+                raise ConfigError(f"ambiguous, write planner.<{'|'.join(subs)}>.{key}", key=where)
             extra[(subs[0], key)] = _planner_value(subs[0], key, value, where)
         else:
             candidates = [*own, *_PLANNER_SUBS, *_PLANNER_FIELDS]
-            raise _KeyProblem(where, f"unknown key{suggest(key, candidates)}")
+            raise ConfigError(f"unknown key{suggest(key, candidates)}", key=where)
     ordered = tuple(sorted((sub, name, v) for (sub, name), v in extra.items()))
     return PlannerSection(**values, fields=ordered)
 
 
 def _planner_value(sub: str, name: str, value: Any, where: str) -> Any:
     if name in _PLANNER_OWNED:
-        raise _KeyProblem(where, f"set it as {_PLANNER_OWNED[name]}")
+        raise ConfigError(f"set it as {_PLANNER_OWNED[name]}", key=where)
     if (sub, name) == ("behaviour", "abort"):
-        raise _KeyProblem(where, "set it as planner.abort")
+        raise ConfigError("set it as planner.abort", key=where)
     # The type hints fix tuple shapes too (r_diag has 2 entries, each q_diag row 4).
-    return _convert(typing.get_type_hints(_PLANNER_SUBS[sub])[name], value, where, Path())
-
-
-def _convert(hint: Any, value: Any, where: str, base: Path) -> Any:
-    """Check and convert one TOML value to the field's declared type."""
-    origin = typing.get_origin(hint)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise _KeyProblem(where, f"expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _KeyProblem(where, f"expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _KeyProblem(where, f"expected a number, got {value!r}")
-        if not math.isfinite(value):
-            raise _KeyProblem(where, f"expected a finite number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise _KeyProblem(where, f"expected a string, got {value!r}")
-        return value
-    if hint is Path:
-        if not isinstance(value, str):
-            raise _KeyProblem(where, f"expected a file path string, got {value!r}")
-        path = Path(value).expanduser()
-        return path if path.is_absolute() else (base / path).resolve()
-    if hint is Direction:
-        try:
-            return Direction(value)
-        except ValueError:
-            options = [d.value for d in Direction]
-            raise _KeyProblem(where, f"expected one of {options}, got {value!r}") from None
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if not isinstance(value, (list, tuple)):
-            raise _KeyProblem(where, f"expected an array, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(
-                _convert(args[0], item, f"{where}[{i}]", base) for i, item in enumerate(value)
-            )
-        if len(args) != len(value):
-            raise _KeyProblem(where, f"expected {len(args)} values, got {len(value)}")
-        return tuple(
-            _convert(arg, item, f"{where}[{i}]", base)
-            for i, (arg, item) in enumerate(zip(args, value))
-        )
-    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
-        # optional field: TOML has no null, so a value given is of the other type
-        (other,) = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _convert(other, value, where, base)
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, Mapping):
-            raise _KeyProblem(where, f"expected a table like {{t_s = 0.0, ...}}, got {value!r}")
-        return _build_section(hint, value, where, base, {})
-    raise _KeyProblem(where, f"unsupported field type {hint!r}")  # pragma: no cover
+    return convert(typing.get_type_hints(_PLANNER_SUBS[sub])[name], value, where, Path())
 
 
 def _parse_literal(text: str) -> Any:
@@ -611,9 +490,7 @@ def _section_to_dict(section: Any) -> dict[str, Any]:
 # --- validation ------------------------------------------------------------------------------
 
 
-def _require(ok: bool, key: str, message: str) -> None:
-    if not ok:
-        raise _KeyProblem(key, message)
+_require = require
 
 
 def _positive(value: float, key: str) -> None:
@@ -694,8 +571,8 @@ def _validate(sc: Scenario) -> None:
     _non_negative(f.actuation_delay_steps, "faults.actuation_delay_steps")
     if f.active and e.driver != "planner":
         first = next(fl.name for fl in fields(f) if getattr(f, fl.name) != fl.default)
-        raise _KeyProblem(f"faults.{first}", "faults apply to the planner; ego.driver is "
-                          f"{e.driver!r}")
+        raise ConfigError(f"faults apply to the planner; ego.driver is {e.driver!r}",
+                          key=f"faults.{first}")
     nmpc_step = _planner_config(sc).nmpc.step_s  # also checks the planner field ranges
     if not math.isclose(nmpc_step, s.step_s):
         logger.warning("scenario.step_s %.3f s differs from the NMPC step %.3f s", s.step_s,
@@ -717,7 +594,7 @@ def _vtype_ids(path: Path) -> frozenset[str]:
     try:
         root = ET.parse(path).getroot()
     except (ET.ParseError, OSError) as exc:
-        raise _KeyProblem("scenario.vtypes_file", f"cannot parse {path}: {exc}") from None
+        raise ConfigError(f"cannot parse {path}: {exc}", key="scenario.vtypes_file") from None
     return frozenset(el.get("id", "") for el in root.iter("vType"))
 
 

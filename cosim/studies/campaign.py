@@ -31,17 +31,18 @@ import math
 import os
 import sys
 import tempfile
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import tomli_w
 
-from cosim.sim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml, suggest
+from cosim.sim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml
+from cosim.sim.schema import ConfigError, build, convert, join_key, parse, quote_key, require
 from cosim.studies.sweep import load_sweep_spec, run_sweep, toml_literal
 
-_SPEC_KEYS = ("base", "samples", "seed", "variants", "sample", "timeout_s")
 _SEP = "__"  # sample file names: <variant>__<index>
 
 
@@ -86,67 +87,128 @@ class VariantReport:
     min_ttc_min_s: float | None
 
 
-def _fail(where: Path, key: str, message: str) -> CampaignError:
-    return CampaignError(f"{where}: {key}: {message}")
+@dataclass(frozen=True)
+class _OffsetRange:
+    offset_from: str  # the sampled key this one is drawn relative to
+    range: tuple[float, float]
+
+
+def _sample_table(value: Any, key: str, base: Path) -> dict[str, SampleRange]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"expected a table of KEY = [low, high], got {value!r}", key=key)
+    out: dict[str, SampleRange] = {}
+    for name, entry in value.items():
+        where = join_key(key, quote_key(name))
+        if isinstance(entry, Mapping):
+            offset = build(_OffsetRange, entry, where, base)
+            (low, high), offset_from = offset.range, offset.offset_from
+        elif isinstance(entry, list):
+            low, high = convert(tuple[float, float], entry, where, base)
+            offset_from = None
+        else:
+            raise ConfigError(f"expected [low, high] or {{offset_from = KEY, range = [low, "
+                              f"high]}}, got {entry!r}", key=where)
+        require(low <= high, where, f"must be [low, high] with low <= high, got {entry!r}")
+        out[name] = SampleRange(name, low, high, offset_from)
+    return out
+
+
+@dataclass(frozen=True)
+class CampaignSpecFile:
+    """A campaign spec's TOML as written (built by ``cosim.sim.schema``); every check that
+    needs no scenario is here, the rest in ``_validate``."""
+
+    base: Path  # the base scenario, relative to the spec
+    samples: int = 100
+    seed: int = 0
+    variants: Mapping[str, tuple[str, ...]] = field(
+        default_factory=lambda: {"planner": ()})  # name -> extra --set overrides
+    sample: Mapping[str, SampleRange] = field(default_factory=dict,
+                                              metadata=parse(_sample_table))
+    timeout_s: float | None = None  # [s] per run
+
+    def __post_init__(self) -> None:
+        require(self.base.is_file(), "base", f"no such file: {self.base}")
+        require(self.samples >= 1, "samples", f"must be >= 1, got {self.samples}")
+        require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        require(bool(self.variants), "variants", "must be a table of name = [overrides]")
+        for name in self.variants:
+            require(bool(name) and _SEP not in name, f"variants.{quote_key(name)}",
+                    f"names must be non-empty, without {_SEP!r}")
+        for r in self.sample.values():
+            if r.offset_from is None:
+                continue
+            where = f"sample.{quote_key(r.key)}.offset_from"
+            target = self.sample.get(r.offset_from)
+            require(r.offset_from != r.key, where, f"{r.key!r} cannot be offset from itself")
+            require(target is not None, where, f"{r.offset_from!r} is not a sampled key")
+            # draw_samples draws the plain keys first, then the offset ones: one level only
+            if target is not None and target.offset_from is not None:
+                raise ConfigError(f"{r.offset_from!r} is itself offset (from "
+                                  f"{target.offset_from!r}); offsets do not chain", key=where)
+        require(self.timeout_s is None or self.timeout_s > 0, "timeout_s",
+                f"expected a number of seconds > 0, got {self.timeout_s!r}")
 
 
 def load_campaign_spec(path: str | Path) -> CampaignSpec:
+    """Read and fully validate a campaign spec: every problem is one ``CampaignError`` naming
+    this file and the key, raised before anything is written."""
     path = Path(path)
     raw = read_toml(path, "campaign spec", CampaignError)
-    for key in raw:
-        if key not in _SPEC_KEYS:
-            raise _fail(path, key, f"unknown key{suggest(key, _SPEC_KEYS)}")
-    if "base" not in raw:
-        raise _fail(path, "base", "missing")
-    base = Path(raw["base"])
-    base = base if base.is_absolute() else (path.parent / base)
-    if not base.is_file():
-        raise _fail(path, "base", f"no such file: {base}")
-    samples, seed = raw.get("samples", 100), raw.get("seed", 0)
-    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
-        raise _fail(path, "samples", f"must be an integer >= 1, got {samples!r}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise _fail(path, "seed", f"must be an integer >= 0, got {seed!r}")
-    variants_raw = raw.get("variants", {"planner": []})
-    if not isinstance(variants_raw, dict) or not variants_raw:
-        raise _fail(path, "variants", "must be a table of name = [overrides]")
-    variants = []
-    for name, overrides in variants_raw.items():
-        if _SEP in name or not name:
-            raise _fail(path, f"variants.{name}", f"names must be non-empty, without {_SEP!r}")
-        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
-            raise _fail(path, f"variants.{name}", "must be a list of 'section.key=value'")
-        variants.append((name, tuple(overrides)))
-    ranges = []
-    for key, value in raw.get("sample", {}).items():
-        offset = None
-        if isinstance(value, dict):
-            offset, value = value.get("offset_from"), value.get("range")
-        if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                           for v in value) or value[0] > value[1]):
-            raise _fail(path, f"sample.{key}", "must be [low, high] with low <= high")
-        ranges.append(SampleRange(key, float(value[0]), float(value[1]), offset))
-    keys = {r.key for r in ranges}
-    for r in ranges:
-        if r.offset_from is not None and r.offset_from not in keys:
-            raise _fail(path, f"sample.{r.key}.offset_from",
-                        f"{r.offset_from!r} is not a sampled key")
-    timeout = raw.get("timeout_s")
-    spec = CampaignSpec(path, base, samples, seed, tuple(variants), tuple(ranges), timeout)
+    try:
+        written = build(CampaignSpecFile, raw, base=path.resolve().parent)
+    except ConfigError as exc:
+        raise exc.located(path, CampaignError) from None
+    spec = CampaignSpec(path, written.base, written.samples, written.seed,
+                        tuple(written.variants.items()), tuple(written.sample.values()),
+                        written.timeout_s)
     _validate(spec)
     return spec
 
 
+def _inner(exc: ConfigError) -> str:
+    """An override's problem without its "override" prefix: the key and the message."""
+    return f"{exc.key}: {exc.message}" if exc.key else exc.message
+
+
 def _validate(spec: CampaignSpec) -> None:
-    """Every key must be a valid override: try the extremes on the base before running."""
-    base = load_scenario(spec.base)
-    for r in spec.ranges:
-        for value in (r.low, r.high):
-            v = value + (1000.0 if r.offset_from else 0.0)  # any in-range value will do
-            apply_overrides(base, [f"{r.key}={toml_literal(v)}"])
-    for _, overrides in spec.variants:
-        apply_overrides(base, list(overrides))
+    """Every key must be a valid override: try the extremes on the base before running, each
+    key alone, then all at once under every variant."""
+    try:
+        base = load_scenario(spec.base)
+    except ScenarioError as exc:
+        raise CampaignError(str(exc), file=spec.path, key="base") from None
+    by_key = {r.key: r for r in spec.ranges}
+
+    def extreme(r: SampleRange, high: bool) -> float:
+        own = r.high if high else r.low
+        if r.offset_from is None:
+            return own
+        target = by_key[r.offset_from]
+        return own + (target.high if high else target.low)
+
+    for high in (False, True):
+        for r in spec.ranges:
+            item = f"{r.key}={toml_literal(extreme(r, high))}"
+            try:
+                apply_overrides(base, [item])
+            except ScenarioError as exc:
+                raise CampaignError(f"{item}: {_inner(exc)}", file=spec.path,
+                                    key=f"sample.{quote_key(r.key)}") from None
+    for name, overrides in spec.variants:
+        where = f"variants.{quote_key(name)}"
+        try:
+            apply_overrides(base, list(overrides))
+        except ScenarioError as exc:
+            raise CampaignError(_inner(exc), file=spec.path, key=where) from None
+        for high in (False, True):
+            sampled = [f"{r.key}={toml_literal(extreme(r, high))}" for r in spec.ranges]
+            try:
+                apply_overrides(base, sampled + list(overrides))
+            except ScenarioError as exc:
+                bound = "highs" if high else "lows"
+                raise CampaignError(f"with every sampled key at its range's {bound}: "
+                                    f"{_inner(exc)}", file=spec.path, key=where) from None
 
 
 def draw_samples(spec: CampaignSpec) -> list[dict[str, float]]:

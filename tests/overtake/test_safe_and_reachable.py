@@ -10,14 +10,14 @@ from overtake.config import RiskMapParams, VehicleParams
 from overtake.dynamics import step
 from overtake.geometry import RoadVehicle, footprint, obstacle_shape, triangle_length_m
 from overtake.reachability import reachable_set
-from overtake.riskmap import (
-    SafeSet,
-    SafeSetQuery,
+from overtake.risk.potential import (
+    brute_force_nearest,
     risk,
     road_risk,
     safe_reachable_area,
     safe_set,
 )
+from overtake.risk.search import SafeSetQuery
 from overtake.snapshot import Direction, Road
 
 EGO = VehicleParams()
@@ -110,13 +110,6 @@ def test_the_reachable_set_moves_and_turns_with_the_ego():
     assert c.y > 5.0 + 5.0 and abs(c.x - 100.0) < 1.0
 
 
-def _brute_force_argmin(safe: SafeSet, s_ref: float, d_ref: float):
-    if safe.empty:
-        return None
-    i = int(np.argmin((safe.s_m - s_ref) ** 2 + (safe.d_m - d_ref) ** 2))
-    return float(safe.s_m[i]), float(safe.d_m[i])
-
-
 @pytest.mark.parametrize("seed", range(8))
 def test_the_intermediate_point_is_the_brute_force_argmin_over_the_safe_reachable_set(seed):
     rng = np.random.default_rng(100 + seed)
@@ -130,7 +123,7 @@ def test_the_intermediate_point_is_the_brute_force_argmin_over_the_safe_reachabl
         for _ in range(5):
             s_ref, d_ref = rng.uniform(-20, 40), rng.uniform(-3, 3)
             got = query.nearest(s_ref, d_ref)
-            assert got == _brute_force_argmin(query.full, s_ref, d_ref)
+            assert got == brute_force_nearest(area, ROAD, list(shapes), EGO, RISK, s_ref, d_ref)
             if got is not None:
                 assert shapely.contains_xy(area, *got)
                 assert risk(np.array([got[0]]), np.array([got[1]]), ROAD, list(shapes), EGO,

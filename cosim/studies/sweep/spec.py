@@ -6,9 +6,8 @@ import functools
 import hashlib
 import itertools
 import json
-import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +18,9 @@ from cosim.sim.scenario import (
     from_dict,
     load_scenario,
     read_toml,
-    suggest,
     with_seed,
 )
+from cosim.sim.schema import ConfigError, build, join_key, parse, require
 
 SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs", "seed_from_scenario")
 DENSITY_KEY = "oncoming.flow_veh_per_hour"  # the preferred x axis of the plots
@@ -118,77 +117,82 @@ def toml_literal(value: Any) -> str:
     raise SweepError(f"cannot use {value!r} ({type(value).__name__}) as an override value")
 
 
+def _spec_bases(value: Any, key: str, base: Path) -> tuple[str, ...]:
+    items = value if isinstance(value, list) else [value]
+    if not items or not all(isinstance(b, str) and b for b in items):
+        raise ConfigError(f"expected a file path string or a non-empty list of them, got "
+                          f"{value!r}", key=key)
+    return tuple(items)
+
+
+def _spec_grid(value: Any, key: str, base: Path) -> dict[str, tuple[Any, ...]]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"expected a table of key = [values], got {value!r}", key=key)
+    grid: dict[str, tuple[Any, ...]] = {}
+    for name, values in value.items():
+        where = join_key(key, json.dumps(name))
+        if isinstance(values, Mapping):
+            # An unquoted dotted key (oncoming.flow = [...]) parses as a nested table.
+            raise ConfigError(f"expected a list of values; quote dotted keys: "
+                              f"\"{name}.<key>\" = [...]", key=where)
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"expected a non-empty list of values, got {values!r}", key=where)
+        if name in ("scenario.seed", "seed"):
+            raise ConfigError("seeds are set by the top-level 'seeds' key", key=where)
+        literals = [toml_literal(v) for v in values]
+        dupes = sorted({lit for lit in literals if literals.count(lit) > 1})
+        if dupes:
+            raise ConfigError(f"duplicate value {dupes[0]}", key=where)
+        grid[name] = tuple(values)
+    return grid
+
+
+@dataclass(frozen=True)
+class SweepSpecFile:
+    """A sweep spec's TOML as written (built by ``cosim.sim.schema``); ``load_sweep_spec``
+    resolves it into a ``SweepSpec``."""
+
+    base: tuple[str, ...] = field(metadata=parse(_spec_bases))  # paths as written
+    seeds: int
+    grid: Mapping[str, tuple[Any, ...]] = field(default_factory=dict,
+                                                metadata=parse(_spec_grid))
+    timeout_s: float | None = None  # [s]
+    save_runs: bool = False
+    seed_from_scenario: bool = False
+
+    def __post_init__(self) -> None:
+        require(self.seeds >= 1, "seeds", f"must be >= 1, got {self.seeds}")
+        require(self.timeout_s is None or self.timeout_s > 0, "timeout_s",
+                f"expected a number of seconds > 0, got {self.timeout_s!r}")
+
+
 def load_sweep_spec(path: str | Path) -> SweepSpec:
     """Read and fully validate a sweep spec: every grid point's overrides are applied to every
     base scenario here, so a bad key or value fails before anything runs or is written."""
     path = Path(path)
     raw = read_toml(path, "sweep spec", SweepError)
-    for key in raw:
-        if key not in SPEC_KEYS:
-            raise SweepError(f"{path}: {key}: unknown key{suggest(key, SPEC_KEYS)}; expected "
-                             f"{', '.join(SPEC_KEYS)}")
-
-    base_raw = raw.get("base")
-    if base_raw is None:
-        raise SweepError(f"{path}: base: missing required key (a scenario file or a list)")
-    base_list = base_raw if isinstance(base_raw, list) else [base_raw]
-    if not base_list or not all(isinstance(b, str) and b for b in base_list):
-        raise SweepError(f"{path}: base: expected a file path string or a non-empty list of them")
     spec_dir = path.resolve().parent
+    try:
+        written = build(SweepSpecFile, raw, base=spec_dir, list_keys=True)
+    except ConfigError as exc:
+        raise exc.located(path, SweepError) from None
+    base_list = list(written.base)
     bases = []
-    for b in base_list:
-        p = Path(b).expanduser()
+    for as_written in base_list:
+        p = Path(as_written).expanduser()
         bases.append(p if p.is_absolute() else (spec_dir / p).resolve())
     if len(set(bases)) != len(bases):
-        raise SweepError(f"{path}: base: lists the same scenario file twice")
-
-    seeds = raw.get("seeds")
-    if isinstance(seeds, bool) or not isinstance(seeds, int):
-        raise SweepError(f"{path}: seeds: expected an integer >= 1, got {seeds!r}")
-    if seeds < 1:
-        raise SweepError(f"{path}: seeds: must be >= 1, got {seeds}")
-
-    timeout_s = raw.get("timeout_s")
-    if timeout_s is not None:
-        if isinstance(timeout_s, bool) or not isinstance(timeout_s, (int, float)) \
-                or not math.isfinite(timeout_s) or timeout_s <= 0:
-            raise SweepError(f"{path}: timeout_s: expected a number of seconds > 0, "
-                             f"got {timeout_s!r}")
-        timeout_s = float(timeout_s)
-    save_runs = raw.get("save_runs", False)
-    if not isinstance(save_runs, bool):
-        raise SweepError(f"{path}: save_runs: expected true or false, got {save_runs!r}")
-    seed_from_scenario = raw.get("seed_from_scenario", False)
-    if not isinstance(seed_from_scenario, bool):
-        raise SweepError(f"{path}: seed_from_scenario: expected true or false, "
-                         f"got {seed_from_scenario!r}")
-
-    grid_raw = raw.get("grid", {})
-    if not isinstance(grid_raw, dict):
-        raise SweepError(f"{path}: grid: expected a table of key = [values]")
-    grid: list[tuple[str, tuple[Any, ...]]] = []
-    for key, values in grid_raw.items():
-        where = f"{path}: grid.{json.dumps(key)}"
-        if isinstance(values, dict):
-            # An unquoted dotted key (oncoming.flow = [...]) parses as a nested table.
-            raise SweepError(f"{where}: expected a list of values; quote dotted keys: "
-                             f"\"{key}.<key>\" = [...]")
-        if not isinstance(values, list) or not values:
-            raise SweepError(f"{where}: expected a non-empty list of values, got {values!r}")
-        if key in ("scenario.seed", "seed"):
-            raise SweepError(f"{where}: seeds are set by the top-level 'seeds' key")
-        literals = [toml_literal(v) for v in values]
-        dupes = sorted({lit for lit in literals if literals.count(lit) > 1})
-        if dupes:
-            raise SweepError(f"{where}: duplicate value {dupes[0]}")
-        grid.append((key, tuple(values)))
+        raise SweepError("lists the same scenario file twice", file=path, key="base")
+    seeds, timeout_s = written.seeds, written.timeout_s
+    save_runs, seed_from_scenario = written.save_runs, written.seed_from_scenario
+    grid: list[tuple[str, tuple[Any, ...]]] = list(written.grid.items())
 
     scenarios = []
     for b in bases:
         try:
             scenarios.append(load_scenario(b))
         except ScenarioError as exc:
-            raise SweepError(f"{path}: base: {exc}") from None
+            raise SweepError(str(exc), file=path, key="base") from None
     names = [s.scenario.name for s in scenarios]
     if len(set(names)) == len(names):
         labels = names
@@ -211,7 +215,7 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
                                      f"set the same scenario field")
             except ScenarioError as exc:
                 point = ", ".join(overrides)
-                raise SweepError(f"{path}: grid point {point} on {label}: {exc}") from None
+                raise SweepError(f"grid point {point} on {label}: {exc}", file=path) from None
             points.append(GridPoint(label, params, resolved))
     spec = SweepSpec(path=path.resolve(), bases=tuple(bases), seeds=seeds, grid=tuple(grid),
                      timeout_s=timeout_s, save_runs=save_runs, points=tuple(points),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ from cosim.sim.scenario import (
     load_scenario,
     planner_config,
 )
-from overtake.config import PlannerConfig
+from overtake.config import NmpcParams, ParamError, PlannerConfig
 from overtake.snapshot import Direction
 
 REPO = Path(__file__).resolve().parents[3]
@@ -215,7 +216,7 @@ def test_overrides_parse_toml_literals() -> None:
         ("perception.range_m=abc", "perception.range_m: expected a number"),
         ("planner.abort=1", "planner.abort: expected true or false"),
         ("scenario.seed=1.5", "scenario.seed: expected an integer"),
-        ("planner.horizon_steps=0", "planner.horizon_steps: horizon_steps must be >= 1"),
+        ("planner.horizon_steps=0", "planner.nmpc.horizon_steps: horizon_steps must be >= 1"),
         ("planner.length_m=4", "planner.length_m: set it as ego.length_m"),
         ("planner.q_diag=[[1, 2]]", "planner.q_diag[0]: expected 4 values"),
         ("vehicles.0.direction=up", "vehicles[0].direction: expected one of"),
@@ -292,3 +293,23 @@ def test_planner_nmpc_backend_is_another_name_for_planner_backend(tmp_path: Path
     assert planner_config(overridden).nmpc.backend == "fatrop"
     with pytest.raises(ScenarioError, match="given twice"):
         load_scenario(_write(tmp_path, '[planner]\nnmpc_backend = "ipopt"\nbackend = "ipopt"\n'))
+
+
+@pytest.mark.parametrize(("body", "key"), [
+    ("[planner.nmpc]\nhorizon_steps = 0\n", "planner.nmpc.horizon_steps"),
+    ("[planner]\nrisk_threshold = 500.0\n", "planner.risk.risk_threshold"),  # >= risk_max
+    ("[planner.vehicle]\nl_f_m = 9.0\n", "planner.vehicle.l_f_m"),  # beyond the wheelbase
+])
+def test_a_planner_range_error_carries_the_file_and_the_full_key(tmp_path: Path, body: str,
+                                                                 key: str) -> None:
+    path = _write(tmp_path, body)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert (info.value.file, info.value.key) == (str(path.resolve()), key)
+    assert str(info.value).startswith(f"{path.resolve()}: {key}: ")
+
+
+def test_planner_params_validate_on_construction_and_name_the_field() -> None:
+    with pytest.raises(ParamError) as info:
+        replace(NmpcParams(), feasibility_tol=0.0)
+    assert info.value.field == "feasibility_tol" and isinstance(info.value, ValueError)
