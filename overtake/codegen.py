@@ -86,7 +86,8 @@ class NativeFunction:
 
     def _symbols(self, entry: str, c_int: type) -> dict[str, Any]:
         """The C API CasADi generates for a function ``entry``, with its types."""
-        lib, int_ptr = self._lib, ctypes.POINTER(c_int)
+        lib = self._lib
+        int_ptr: Any = ctypes.POINTER(c_int)  # c_int is chosen at run time (int32 or int64)
         spec: dict[str, tuple[str, Any, list]] = {
             "entry": (entry, ctypes.c_int, []),
             "incref": (f"{entry}_incref", None, []),
@@ -148,7 +149,9 @@ def load_or_compile(name: str, entry: str, key_material: bytes,
     cc = _compiler()
     key = hashlib.sha256(
         key_material + Path(__file__).read_bytes()
-        + " ".join([cc, *flags, ca.__version__]).encode()).hexdigest()[:16]
+        # casadi's stubs omit __version__, which the module has
+        + " ".join([cc, *flags, ca.__version__]).encode()  # type: ignore[attr-defined]
+    ).hexdigest()[:16]
     target = cache_dir() / f"{name}-{key}.so"
     if not target.exists():
         fn = build()

@@ -117,9 +117,11 @@ class _Footprints:
         self._offsets = np.zeros((n, 4, 2))  # the matmul's result: corners about the centre
         # closed rings (the first corner again); a memoryview needs one even if m is 0
         self._rings = np.zeros((5 * max(m, 1), 2))
-        self._inputs_mv = memoryview(self._inputs).cast("B").cast("d")
-        self._offsets_mv = memoryview(self._offsets).cast("B").cast("d")
-        self._rings_mv = memoryview(self._rings).cast("B").cast("d")
+        # ndarray.data is memoryview(array); numpy's stubs give ndarray no buffer protocol
+        # before Python 3.12, so mypy rejects memoryview(ndarray) for 3.10
+        self._inputs_mv = self._inputs.data.cast("B").cast("d")
+        self._offsets_mv = self._offsets.data.cast("B").cast("d")
+        self._rings_mv = self._rings.data.cast("B").cast("d")
         # polygons with the footprints' five-point rings, for set_coordinates to replace
         self._pool = shapely.polygons(np.broadcast_to(_UNIT_SQUARE, (max(m, 1), 4, 2)))
         self.polygons = self._pool  # of the last compute: the first m footprints
@@ -178,7 +180,7 @@ class SafetyMonitor:
         self._open: dict[str, tuple[float, bool]] = {}  # vehicle id -> (start, at fault)
         self._last_t_s = 0.0
         self._contacts: list[Contact] = []
-        self._sumo_open: set[tuple[str, str]] = set()
+        self._sumo_open: set[tuple[str, ...]] = set()  # sorted (collider, victim) pairs
         self._sumo_ego = 0
         self._sumo_total = 0
         self._min_distance: float | None = None

@@ -395,7 +395,8 @@ class SumoWorld:
                            "%s inserted %.1f s late", vehicle_id, self.time_s - planned.depart_s)
         if self._pushed_front is not None:
             r = self._sim.vehicle.getSubscriptionResults(EGO_ID)
-            self._check_ego(*r[tc.VAR_POSITION], r[tc.VAR_ROAD_ID])
+            front_x_m, front_y_m = r[tc.VAR_POSITION]
+            self._check_ego(front_x_m, front_y_m, r[tc.VAR_ROAD_ID])
             self._pushed_front = None
         now = self.time_s
         for planned in self._pending.values():
