@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cosim.sim.runner import PLANT_SUBSTEPS
 from overtake import dynamics
 from overtake.config import VehicleParams
 
 
+@pytest.mark.slow
 def test_plant_step_matches_dynamics_step_bit_for_bit() -> None:
     p = VehicleParams()
     rng = np.random.default_rng(11)

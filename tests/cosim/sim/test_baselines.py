@@ -3,41 +3,45 @@
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from cosim.sim.runner import NO_MANEUVER, run_scenario
 from cosim.sim.scenario import (
+    Scenario,
     ScenarioError,
     apply_overrides,
-    default_scenario_path,
     from_dict,
-    load_scenario,
     planner_config,
 )
 
-
-def _paper(*overrides: str):
-    return apply_overrides(load_scenario(default_scenario_path()), list(overrides))
+Overridden = Callable[..., Scenario]
 
 
-def test_ablations_map_onto_the_planner_config() -> None:
-    assert planner_config(_paper()).behaviour.abort is True
-    assert planner_config(_paper("planner.abort=false")).behaviour.abort is False
-    assert planner_config(_paper()).intermediate_reference is True
+@pytest.fixture
+def paper(paper_scenario: Scenario) -> Overridden:
+    """``paper("section.key=value", ...)``: the paper scenario with those overrides."""
+    return lambda *overrides: apply_overrides(paper_scenario, list(overrides))
+
+
+def test_ablations_map_onto_the_planner_config(paper: Overridden) -> None:
+    assert planner_config(paper()).behaviour.abort is True
+    assert planner_config(paper("planner.abort=false")).behaviour.abort is False
+    assert planner_config(paper()).intermediate_reference is True
     assert planner_config(
-        _paper("planner.intermediate_reference=false")).intermediate_reference is False
-    assert planner_config(_paper()).behaviour.full_lane_change is False
-    assert planner_config(_paper("planner.full_lane_change=true")).behaviour.full_lane_change
+        paper("planner.intermediate_reference=false")).intermediate_reference is False
+    assert planner_config(paper()).behaviour.full_lane_change is False
+    assert planner_config(paper("planner.full_lane_change=true")).behaviour.full_lane_change
 
 
-def test_sumo_driver_validation() -> None:
+def test_sumo_driver_validation(paper: Overridden) -> None:
     with pytest.raises(ScenarioError, match=r"ego\.driver: expected one of"):
-        _paper("ego.driver=human")
+        paper("ego.driver=human")
     with pytest.raises(ScenarioError, match=r"ego\.sumo_type: unknown vType 'nope'"):
-        _paper("ego.driver=sumo", "ego.sumo_type=nope")
-    assert _paper("ego.driver=sumo").ego.sumo_type == "ego_sumo"
+        paper("ego.driver=sumo", "ego.sumo_type=nope")
+    assert paper("ego.driver=sumo").ego.sumo_type == "ego_sumo"
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -74,8 +78,9 @@ def test_sumo_driver_overtakes_a_slow_lead_and_is_measured_like_the_planner(
 
 
 @pytest.mark.sumo
-def test_without_the_intermediate_reference_the_nmpc_gets_p_ref(tmp_path: Path) -> None:
-    sc = _paper("planner.intermediate_reference=false", "scenario.duration_s=12")
+def test_without_the_intermediate_reference_the_nmpc_gets_p_ref(tmp_path: Path,
+                                                                paper: Overridden) -> None:
+    sc = paper("planner.intermediate_reference=false", "scenario.duration_s=12")
     d = run_scenario(sc, out_dir=tmp_path).to_dict()
     assert d["nmpc"]["failures"] == 0
     rows = _rows(tmp_path / "trajectory.csv")

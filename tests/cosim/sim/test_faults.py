@@ -18,9 +18,7 @@ from cosim.sim.scenario import (
     Scenario,
     ScenarioError,
     apply_overrides,
-    default_scenario_path,
     from_dict,
-    load_scenario,
 )
 from overtake.config import PlannerConfig
 from overtake.fsm import Maneuver
@@ -130,8 +128,8 @@ def test_faults_do_not_change_the_traffic_and_are_reproducible(tmp_path: Path) -
 
 
 @pytest.mark.sumo
-def test_the_real_planner_keeps_running_under_every_fault(tmp_path: Path) -> None:
-    sc = apply_overrides(load_scenario(default_scenario_path()), [
+def test_the_real_planner_keeps_running_under_every_fault(paper_scenario: Scenario) -> None:
+    sc = apply_overrides(paper_scenario, [
         "scenario.duration_s=20", "faults.nmpc_failure_rate=0.1", "faults.position_noise_m=0.2",
         "faults.speed_noise_mps=0.2", "faults.dropout_rate=0.05",
         "faults.actuation_delay_steps=1",
@@ -152,15 +150,15 @@ def test_the_real_planner_keeps_running_under_every_fault(tmp_path: Path) -> Non
     ("faults.actuation_delay_steps=1.5", "faults.actuation_delay_steps"),
     ("faults.jitter=1", "faults.jitter"),
 ])
-def test_bad_fault_values_name_the_key(override: str, key: str) -> None:
+def test_bad_fault_values_name_the_key(override: str, key: str,
+                                       paper_scenario: Scenario) -> None:
     with pytest.raises(ScenarioError, match=key.replace(".", r"\.")):
-        apply_overrides(load_scenario(default_scenario_path()), [override])
+        apply_overrides(paper_scenario, [override])
 
 
-def test_faults_need_the_planner_driver() -> None:
+def test_faults_need_the_planner_driver(paper_scenario: Scenario) -> None:
     with pytest.raises(ScenarioError, match=r"faults\.dropout_rate: .*ego\.driver"):
-        apply_overrides(load_scenario(default_scenario_path()),
-                        ["ego.driver=sumo", "faults.dropout_rate=0.1"])
+        apply_overrides(paper_scenario, ["ego.driver=sumo", "faults.dropout_rate=0.1"])
 
 
 def test_cli_bad_fault_is_exit_2_and_writes_nothing(tmp_path: Path, capsys) -> None:

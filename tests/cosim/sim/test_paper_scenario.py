@@ -3,16 +3,16 @@
 import pytest
 
 from cosim.sim.runner import run_scenario
-from cosim.sim.scenario import apply_overrides, default_scenario_path, load_scenario
+from cosim.sim.scenario import apply_overrides
 from overtake.config import VehicleParams
 
 pytestmark = pytest.mark.sumo
 
 
 @pytest.fixture(scope="module")
-def paper_run(tmp_path_factory):
+def paper_run(tmp_path_factory, paper_scenario):
     out = tmp_path_factory.mktemp("paper")
-    return run_scenario(load_scenario(default_scenario_path()), out_dir=out).to_dict()
+    return run_scenario(paper_scenario, out_dir=out).to_dict()
 
 
 def test_the_ego_follows_overtakes_aborts_follows_overtakes_again_and_keeps_its_lane(paper_run):
@@ -41,9 +41,8 @@ def test_the_pass_only_partly_intrudes_into_the_opposite_lane(paper_run):
     assert paper_run["time_in_opposite_lane_s"] > 0.0
 
 
-def test_without_abort_the_ego_never_aborts_in_the_paper_scenario():
-    scenario = apply_overrides(load_scenario(default_scenario_path()),
-                               ["planner.abort=false", "scenario.duration_s=16"])
+def test_without_abort_the_ego_never_aborts_in_the_paper_scenario(paper_scenario):
+    scenario = apply_overrides(paper_scenario, ["planner.abort=false", "scenario.duration_s=16"])
     summary = run_scenario(scenario).to_dict()
     assert summary["aborts"] == 0
     assert "A" not in [m["state"] for m in summary["maneuvers"]]

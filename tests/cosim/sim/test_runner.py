@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
-import math
-from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -16,8 +13,7 @@ import pytest
 from cosim.sim.runner import TRAJECTORY_COLUMNS, run_scenario
 from cosim.sim.scenario import Scenario, from_dict
 from overtake.config import PlannerConfig
-from overtake.fsm import Maneuver
-from overtake.snapshot import Snapshot
+from tests.helpers.lane_speed import LaneSpeedPlanner
 
 SUMMARY_KEYS = {
     "scenario", "seed", "sim_time_s", "wall_time_s", "realtime_factor", "end_reason",
@@ -27,52 +23,6 @@ SUMMARY_KEYS = {
     "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
     "faults", "collisions_at_fault",
 }
-
-
-@dataclass(frozen=True)
-class FakePlan:
-    """The Plan fields the runner uses."""
-
-    accel_mps2: float
-    steer_rad: float
-    maneuver: Maneuver
-    p_ref_xy: tuple[float, float]
-    p_interim_xy: tuple[float, float]
-    nmpc: Any
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    control_source: str = "nmpc"
-
-
-class LaneSpeedPlanner:
-    """P-controllers to a lane centre and a speed, on a fixed schedule of manoeuvres.
-
-    ``schedule``: (t_start_s, maneuver, lane) with lane "ego" or "opposite".
-    """
-
-    def __init__(self, config: PlannerConfig, speed_mps: float = 10.0,
-                 schedule: tuple[tuple[float, str, str], ...] = ((0.0, "L", "ego"),)) -> None:
-        self.config = config
-        self.speed_mps = speed_mps
-        self.schedule = schedule
-        self.snapshots: list[Snapshot] = []
-
-    def step(self, snap: Snapshot) -> FakePlan:
-        self.snapshots.append(snap)
-        road, ego = snap.road, snap.ego
-        _, maneuver, lane = [entry for entry in self.schedule if entry[0] <= snap.time_s][-1]
-        d_target = road.opposite_lane_center_d if lane == "opposite" else road.ego_lane_center_d
-        s, d = road.to_road(ego.x_m, ego.y_m)
-        heading_error = math.atan2(float(d_target - d), 15.0) - (ego.psi_rad - road.heading_rad)
-        vp = self.config.vehicle
-        steer = float(np.clip(2.0 * heading_error, -vp.delta_max_rad, vp.delta_max_rad))
-        accel = float(np.clip(1.0 * (self.speed_mps - ego.v_mps), vp.a_min_mps2, vp.a_max_mps2))
-        ref = road.to_world(float(s) + 30.0, d_target)
-        return FakePlan(
-            accel_mps2=accel, steer_rad=steer, maneuver=Maneuver(maneuver),
-            p_ref_xy=(float(ref[0]), float(ref[1])), p_interim_xy=(float(ref[0]), float(ref[1])),
-            nmpc=SimpleNamespace(ok=snap.time_s < 1.0, solve_time_ms=1.0 + snap.time_s),
-            timings_ms={"fsm": 0.01, "nmpc": 0.5},
-        )
 
 
 def _scenario(**sections: Any) -> Scenario:
@@ -133,7 +83,8 @@ def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
     assert plans["time_s"].shape == (60,) and plans["ego_state"].shape == (60, 4)
     assert plans["p_ref_xy"].shape == (60, 2)
     assert sorted(p.name for p in out.iterdir()) == [
-        "plans.npz", "scenario.json", "summary.json", "trajectory.csv", "vehicles.csv"]
+        "plans.npz", "run.json", "scenario.json", "summary.json", "trajectory.csv",
+        "vehicles.csv"]
 
     # The planner sees its own integrated state, the net's road and only visible vehicles.
     snaps = planners[0].snapshots

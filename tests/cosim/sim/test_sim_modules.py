@@ -13,7 +13,7 @@ from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import Scenario, from_dict
 from cosim.sim.sumo_world import REPLAY_FILES, SumoWorld, load_sim_module
 from overtake.config import VehicleParams
-from tests.cosim.sim.test_runner import LaneSpeedPlanner
+from tests.helpers.lane_speed import LaneSpeedPlanner
 
 
 def _scenario() -> Scenario:

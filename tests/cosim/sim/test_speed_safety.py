@@ -79,6 +79,7 @@ def _assert_exact(monitor: SafetyMonitor, road: Road, step: int, ego: EgoState,
     assert got.in_contact == tuple(sorted(touching))
 
 
+@pytest.mark.slow
 def test_bounded_checks_match_exact_checks_bit_for_bit() -> None:
     rng = np.random.default_rng(2026)
     for heading in (0.0, 0.7, -2.9):

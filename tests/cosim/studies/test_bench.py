@@ -1,36 +1,85 @@
-"""overtake bench: structure of its figures (no timing is asserted here)."""
+"""overtake bench: what it records and replays, and the JSON it writes (no timing target is
+asserted here: the machine may be loaded)."""
+
+from __future__ import annotations
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cosim.cli import main
+from cosim.sim.scenario import apply_overrides, load_scenario, planner_config
+from cosim.studies.bench import record_problems
+from overtake.nmpc import Nmpc
 
 pytestmark = pytest.mark.sumo
 
+SHORT = "scenario.duration_s=3"  # the paper scenario's first 3 s: 30 loop steps
+STEPS = 30
+# the JSON keys the README lists, and the loop stages it names
+FIGURE_KEYS = {"median_ms", "p95_ms", "p99_ms", "max_ms", "failures", "mean_iterations"}
+STAGES = {"snapshot", "perception", "reachable", "safe_set_interim", "fsm", "nmpc", "safety",
+          "sumo_step"}
 
-def test_bench_replays_the_same_problems_through_each_backend_and_writes_json(tmp_path, capsys):
+
+def test_bench_replays_every_recorded_problem_through_each_backend_and_writes_json(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench.json"
-    code = main(["bench", "--backends", "ipopt,fatrop_c", "--set", "scenario.duration_s=6",
-                 "--out", str(out)])
+    code = main(["bench", "--backends", "ipopt,fatrop_c", "--set", SHORT, "--out", str(out)])
     assert code == 0
     data = json.loads(out.read_text())
-    assert set(data["backends"]) == {"ipopt", "fatrop_c"}
-    for fig in data["backends"].values():
-        assert {"median_ms", "p95_ms", "p99_ms", "max_ms", "failures"} <= set(fig)
-        assert fig["solves"] == data["problems"] == 60
-        assert fig["failures"] == 0
-        assert fig["median_ms"] <= fig["p95_ms"] <= fig["p99_ms"] <= fig["max_ms"]
+    assert {"problems", "backends", "speedup_vs_ipopt", "stages_ms", "realtime_factor"} <= set(
+        data)
+    assert data["problems"] == STEPS  # the planner solves the NMPC once per loop step
+    assert list(data["backends"]) == ["ipopt", "fatrop_c"]  # in the order asked for
+    for name, fig in data["backends"].items():
+        assert FIGURE_KEYS <= set(fig)
+        assert fig["backend_used"] == name  # no fallback: a C compiler is there
+        assert fig["solves"] == data["problems"]
+        assert fig["failures"] == 0  # the paper problems are all solvable
+        assert 0.0 < fig["median_ms"] <= fig["p95_ms"] <= fig["p99_ms"] <= fig["max_ms"]
     assert data["backends"]["ipopt"]["mean_iterations"] >= 1.0  # IPOPT reports its count
     assert data["backends"]["fatrop_c"]["mean_iterations"] is None  # the compiled one none
-    assert data["speedup_vs_ipopt"]["ipopt"] == pytest.approx(1.0)
-    for stage in ("snapshot", "perception", "reachable", "safe_set_interim", "fsm", "nmpc",
-                  "sumo_step"):
-        assert data["stages_ms"][stage]["median"] >= 0.0
-    assert "fatrop_c" in capsys.readouterr().out
+    ipopt, fatrop_c = (data["backends"][n]["median_ms"] for n in ("ipopt", "fatrop_c"))
+    assert data["speedup_vs_ipopt"]["fatrop_c"] == pytest.approx(ipopt / fatrop_c)
+
+    stages = data["stages_ms"]
+    assert STAGES | {"step"} <= set(stages)
+    for name in STAGES:
+        assert 0.0 < stages[name]["median"] <= stages[name]["p95"], name
+        # each stage runs inside every step, so no stage's median can exceed the step's
+        assert stages[name]["median"] <= stages["step"]["median"], name
+    assert data["realtime_factor"] > 1.0
+
+    printed = capsys.readouterr().out
+    assert f"NMPC: {STEPS} problems recorded" in printed
+    assert any(line.startswith("fatrop_c ") for line in printed.splitlines())
 
 
-def test_bench_rejects_an_unknown_backend(capsys):
+def test_the_compiled_solver_gives_ipopts_first_input_on_the_recorded_problems(
+        paper_scenario_path: Path) -> None:
+    problems, summary = record_problems(paper_scenario_path, [SHORT])
+    assert len(problems) == summary["nmpc"]["solves"] == STEPS
+    config = planner_config(apply_overrides(load_scenario(paper_scenario_path), [SHORT]))
+    first_inputs = {}
+    for backend in ("ipopt", "fatrop_c"):
+        nmpc = Nmpc(config.vehicle, replace(config.nmpc, backend=backend))
+        assert nmpc.backend == backend
+        rows = []
+        for prob in problems:  # in order: each warm-starts from its own previous solution
+            res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds)
+            assert res.ok, (backend, res.solver_message)
+            rows.append(res.inputs[0])
+        first_inputs[backend] = np.array(rows)
+    # (accel [m/s^2], steer [rad]): the command the loop applies
+    np.testing.assert_allclose(first_inputs["fatrop_c"], first_inputs["ipopt"], atol=1e-3)
+    assert np.ptp(first_inputs["ipopt"][:, 0]) > 0.1  # the problems are not all alike
+
+
+def test_bench_rejects_an_unknown_backend(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--backends", "ipopt,acados"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "acados" in err and err.count("\n") == 1
