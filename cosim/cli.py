@@ -1,24 +1,45 @@
-"""The ``overtake`` command line: a thin layer over ``cosim.sim.scenario`` and ``cosim.sim.runner``.
+"""The ``overtake`` command line: every parser and command, over the plain functions of
+``cosim.sim``, ``cosim.studies`` and ``cosim.figures``.
 
 Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, ``--gui``
 live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
 grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
 ``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
-(randomized safety campaign).
-Bad input: one ``error:`` line on stderr, exit code 2, nothing written.
+(randomized safety campaign). Global options (``-v``) go before or after the command.
+Exit codes: 0 done, 1 some runs of a batch failed (recorded), 2 bad input (one ``error:``
+line on stderr, nothing written), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cosim.figures.animation import AnimationError
+from cosim.figures.plots import RunDirError, plot_run
+from cosim.figures.report import FIGURES, build_report
+from cosim.figures.study_plots import plot_compare, plot_sweep
+from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
+from cosim.sim.sumo_world import has_display
+from cosim.studies.bench import run_bench, write_bench_json
+from cosim.studies.campaign import format_cell as campaign_cell
+from cosim.studies.campaign import run_campaign
+from cosim.studies.compare import VARIANT_NAMES, VARIANTS_DIR, format_cell, run_compare
+from cosim.studies.sweep import run_sweep
+from overtake.config import NMPC_BACKENDS
 
 log = logging.getLogger(__name__)
+
+Command = Callable[[argparse.Namespace], int]
+
+
+# --- parsers ---------------------------------------------------------------------------------
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,8 +48,37 @@ def _parser() -> argparse.ArgumentParser:
         description="Safe, abortable overtaking on a two-lane road, co-simulated with SUMO.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log FSM transitions")
+    # The same options on every sub-parser, so they also work after the command. SUPPRESS:
+    # a sub-parser that did not see the option leaves the main parser's value alone.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="log FSM transitions")
     sub = p.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run one scenario (default: the paper scenario)")
+
+    def command(name: str, func: Command, help: str) -> argparse.ArgumentParser:
+        parser = sub.add_parser(name, help=help, parents=[common])
+        parser.set_defaults(func=func)
+        return parser
+
+    _add_run_arguments(command("run", _cmd_run,
+                               "run one scenario (default: the paper scenario)"))
+    _add_plot_arguments(command("plot", _cmd_plot,
+                                "the paper's figures (PNG) and an animation of a run"))
+    _add_compare_arguments(command(
+        "compare", _cmd_compare,
+        "planner, ablations and SUMO's driver on every point of a sweep spec"))
+    _add_report_arguments(command(
+        "report", _cmd_report, "regenerate docs/results.md and its figures (takes minutes)"))
+    _add_sweep_arguments(command(
+        "sweep", _cmd_sweep, "seeded batch of runs over a parameter grid, with statistics"))
+    _add_bench_arguments(command(
+        "bench", _cmd_bench, "NMPC backends on the same recorded problems; loop cost per stage"))
+    _add_campaign_arguments(command(
+        "campaign", _cmd_campaign, "randomized safety campaign: variants over random scenarios"))
+    return p
+
+
+def _add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("scenario", nargs="?", type=Path, default=None,
                      help="scenario TOML file (default: the embedded paper scenario)")
     run.add_argument("--out", type=Path, default=None,
@@ -43,33 +93,10 @@ def _parser() -> argparse.ArgumentParser:
                           "(replay it: sumo-gui -c OUT/replay.sumocfg)")
     run.add_argument("--gui", action="store_true",
                      help="run live in sumo-gui through TraCI (needs a display)")
-    plot = sub.add_parser("plot", help="the paper's figures (PNG) and an animation of a run")
-    plot.add_argument("run_dir", type=Path, metavar="DIR", help="a run directory (overtake run)")
-    _add_animation_arguments(plot)
-    from cosim.studies.compare import add_compare_arguments
-
-    add_compare_arguments(sub.add_parser(
-        "compare", help="planner, ablations and SUMO's driver on every point of a sweep spec"))
-    from cosim.figures.report import add_report_arguments
-
-    add_report_arguments(sub.add_parser(
-        "report", help="regenerate docs/results.md and its figures (takes minutes)"))
-    from cosim.studies.sweep import add_sweep_arguments
-
-    add_sweep_arguments(sub.add_parser(
-        "sweep", help="seeded batch of runs over a parameter grid, with statistics"))
-    from cosim.studies.bench import add_bench_arguments
-
-    add_bench_arguments(sub.add_parser(
-        "bench", help="NMPC backends on the same recorded problems; loop cost per stage"))
-    from cosim.studies.campaign import add_campaign_arguments
-
-    add_campaign_arguments(sub.add_parser(
-        "campaign", help="randomized safety campaign: variants over random scenarios"))
-    return p
 
 
-def _add_animation_arguments(p: argparse.ArgumentParser) -> None:
+def _add_plot_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, metavar="DIR", help="a run directory (overtake run)")
     p.add_argument("--no-animation", dest="animation", action="store_false",
                    help="only the PNG figures")
     p.add_argument("--every", type=int, default=None, metavar="N",
@@ -121,9 +148,6 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from cosim.sim.runner import run_scenario  # imports libsumo: only when a run is asked for
-    from cosim.sim.sumo_world import has_display
-
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
     if args.gui and not has_display():
@@ -139,19 +163,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"fcd         {out_dir / 'fcd.xml'}; replay: sumo-gui -c "
               f"{out_dir / 'replay.sumocfg'}")
     if args.plot:
-        from cosim.figures.plots import plot_run
-
         paths = plot_run(out_dir, animation=True)
         print(f"figures     {', '.join(str(p) for p in paths)}")
     return 0
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    import shutil
-
-    from cosim.figures.animation import AnimationError
-    from cosim.figures.plots import RunDirError, plot_run
-
     if args.every is not None and args.every < 1:
         raise ScenarioError(f"--every: must be >= 1, got {args.every}")
     if args.animation and args.fmt == "mp4" and shutil.which("ffmpeg") is None:
@@ -164,43 +181,188 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     print(f"wrote       {', '.join(str(p) for p in paths)}")
     return 0
 
+def _add_sweep_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, metavar="SPEC.toml",
+                   help="sweep spec: base scenario(s), [grid] of --set keys, seeds")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="output directory (runs.jsonl, runs.csv, stats.csv, plots)")
+    p.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="local worker processes (default: the CPUs available); with "
+                        "--scheduler: at most K runs in flight on the cluster")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster, e.g. tcp://host:8786 "
+                        "(needs pip install 'overtake[distributed]')")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the sweep in DIR: skip runs that finished ok")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bar on stderr")
+
+
+def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, metavar="SPEC.toml",
+                   help="a sweep spec (base scenario(s), [grid], seeds), e.g. "
+                        "sumo_scenarios/compare_density.toml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="output directory (compare.csv, compare.md, compare_*.png, "
+                        "variants/)")
+    p.add_argument("--variants", default=None, metavar="A,B,...",
+                   help=f"only these variants (default: all of {', '.join(VARIANT_NAMES)})")
+    p.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="local worker processes (default: the CPUs available)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster (see overtake sweep)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the comparison in DIR: skip runs that finished ok")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bars on stderr")
+
+
+def _add_report_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("docs"), metavar="DIR",
+                   help="where results.md and figures/ go (default: docs)")
+    p.add_argument("--work", type=Path, default=None, metavar="DIR",
+                   help="keep the run directories here (default: a temporary directory)")
+    p.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="worker processes for the comparison (default: the CPUs available)")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress output on stderr")
+
+
+def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", type=Path, default=None,
+                   help="scenario TOML whose NMPC problems are replayed (default: the paper's)")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
+                   help="also write the figures as JSON")
+    p.add_argument("--backends", default=",".join(NMPC_BACKENDS),
+                   help=f"comma-separated, from {', '.join(NMPC_BACKENDS)}")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
+
+
+def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, metavar="CAMPAIGN.toml",
+                   help="campaign spec: base scenario, samples, seed, [variants], [sample]")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--workers", type=int, default=None, metavar="K")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on a Dask cluster, e.g. tcp://host:8786")
+    p.add_argument("--resume", action="store_true", help="continue the campaign in DIR")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+# --- the batch commands ----------------------------------------------------------------------
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
+    result = run_sweep(args.spec, args.out, workers=args.workers, scheduler=args.scheduler,
+                       resume=args.resume, progress=args.progress, plot=plot_sweep)
+    skipped = f", {result.n_skipped} already done" if result.n_skipped else ""
+    ran = f"ran {result.n_executed} on {result.backend}" if result.n_executed else "ran none"
+    print(f"sweep       {result.n_planned} runs{skipped}; {ran}")
+    if result.n_executed:
+        print(f"throughput  {result.runs_per_min:.1f} runs/min, "
+              f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
+              f"({result.wall_time_s:.1f} s wall)")
+    else:
+        print("throughput  n/a (nothing left to run)")
+    files = [result.runs_csv, result.stats_csv, *result.plots]
+    print(f"wrote       {', '.join(str(p) for p in files)}")
+    if result.n_errors:
+        print(f"warning: {result.n_errors} runs failed, see the error column of "
+              f"{result.runs_csv}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
+    names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants \
+        else None
+    result = run_compare(args.spec, args.out, variants=names, workers=args.workers,
+                         scheduler=args.scheduler, resume=args.resume, progress=args.progress,
+                         plot=plot_compare, sweep_plot=plot_sweep)
+    runs = sum(r.n_planned for _, r in result.sweeps)
+    print(f"compare     {len(result.sweeps)} variants, {runs} runs in {result.wall_time_s:.0f} s")
+    for row in result.rows:
+        cols = list(row)
+        keys = cols[1:cols.index("n")]  # the grid keys sit between variant and n
+        point = ", ".join(f"{k}={row[k]}" for k in keys[:3]) or "all runs"
+        print(f"  {row['variant']:<26} {point:<32} success {format_cell(row['success_rate'])}, "
+              f"aborts {row['aborts']}/{row['overtakes_started']}, "
+              f"collisions {row['n_collision']}/{row['n_ok']}")
+    print(f"wrote       {result.compare_csv}, {result.compare_md}, {len(result.plots)} plots")
+    if result.n_errors:
+        print(f"warning: {result.n_errors} runs failed, see {result.out_dir / VARIANTS_DIR}/*/"
+              f"runs.csv", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    path = build_report(args.out, args.work, args.workers, args.progress)
+    print(f"wrote       {path} and {path.parent / FIGURES}/")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    unknown = [b for b in backends if b not in NMPC_BACKENDS]
+    if unknown or not backends:
+        raise ScenarioError(f"--backends: unknown backend {unknown[0] if unknown else '(none)'!r}"
+                            f"; choose from {', '.join(NMPC_BACKENDS)}")
+    if args.out is not None and not args.out.parent.exists():
+        raise ScenarioError(f"--out: directory {args.out.parent} does not exist")
+    result = run_bench(args.scenario, args.overrides, backends)
+    print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
+          "per backend in this process")
+    print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s} "
+          f"{'failures':>8s} {'iters':>6s} {'vs ipopt':>8s}")
+    for name, f in result.backends.items():
+        used = "" if f.backend == name else f"  (fell back to {f.backend})"
+        speed = result.speedup_vs_ipopt.get(name)
+        iters = "-" if f.mean_iterations is None else format(f.mean_iterations, ".2f")
+        print(f"{name:10s} {f.median_ms:7.3f}ms {f.p95_ms:7.3f}ms {f.p99_ms:7.3f}ms "
+              f"{f.max_ms:7.2f}ms {f.failures:8d} {iters:>6s} "
+              f"{'' if speed is None else format(speed, '7.1f') + 'x'}{used}")
+    print("loop step by stage (the recording run, default backend), median / p95 ms:")
+    for name, v in result.stages_ms.items():
+        print(f"  {name:18s} {v['median']:7.3f} / {v['p95']:7.3f}")
+    print(f"realtime factor of the recording run: {result.realtime_factor:.1f}x")
+    if args.out is not None:
+        write_bench_json(result, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
+    reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
+                                   args.resume, args.progress, plot=plot_sweep)
+    print(f"campaign    {result.n_planned} runs ({result.n_executed} executed) on "
+          f"{result.backend}")
+    for r in reports:
+        print(f"{r.variant:14s} runs {r.runs}, errors {r.errors}, collisions {r.collisions} "
+              f"(at fault {r.collisions_at_fault}) in {r.runs_with_collision} runs, "
+              f"aborts {r.aborts}, min gap p5 {campaign_cell(r.min_gap_p5_m) or 'n/a'} m, "
+              f"min TTC p5 {campaign_cell(r.min_ttc_p5_s) or 'n/a'} s")
+    print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
+    return 1 if result.n_errors else 0
+
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    command: Command = args.func
     try:
-        if args.command == "run":
-            return _cmd_run(args)
-        if args.command == "plot":
-            return _cmd_plot(args)
-        if args.command == "sweep":
-            from cosim.studies.sweep import cmd_sweep
-
-            return cmd_sweep(args)
-        if args.command == "compare":
-            from cosim.studies.compare import cmd_compare
-
-            return cmd_compare(args)
-        if args.command == "report":
-            from cosim.figures.report import cmd_report
-
-            return cmd_report(args)
-        if args.command == "bench":
-            from cosim.studies.bench import cmd_bench
-
-            return cmd_bench(args)
-        if args.command == "campaign":
-            from cosim.studies.campaign import cmd_campaign
-
-            return cmd_campaign(args)
-    except ScenarioError as exc:
+        return command(args)
+    except ScenarioError as exc:  # bad input, from any layer: one line, nothing written
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    return 2
 
 
 if __name__ == "__main__":

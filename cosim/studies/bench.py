@@ -16,12 +16,8 @@ Figures are printed and optionally written as JSON:
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import os
-import sys
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -30,14 +26,14 @@ import numpy as np
 
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import (
-    ScenarioError,
     apply_overrides,
     default_scenario_path,
     load_scenario,
     planner_config,
 )
 from overtake.config import NMPC_BACKENDS, PlannerConfig
-from overtake.nmpc import Nmpc, Obstacle
+from overtake.files import atomic_write
+from overtake.nmpc import Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
 
 log = logging.getLogger(__name__)
@@ -96,9 +92,10 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
         planner = Planner(config)
         solve = planner.nmpc.solve
 
-        def recording_solve(x0, x_ref, obstacles, d_bounds):  # type: ignore[no-untyped-def]
+        def recording_solve(x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
+                            d_bounds: tuple[float, float]) -> NmpcResult:
             problems.append(NmpcProblem(np.array(x0, dtype=float), np.array(x_ref, dtype=float),
-                                        tuple(obstacles), tuple(d_bounds)))
+                                        tuple(obstacles), (d_bounds[0], d_bounds[1])))
             return solve(x0, x_ref, obstacles, d_bounds)
 
         planner.nmpc.solve = recording_solve  # type: ignore[method-assign]
@@ -140,51 +137,6 @@ def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = N
     return BenchResult(len(problems), figures, speedup, stages, summary["realtime_factor"])
 
 
-def add_bench_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", nargs="?", type=Path, default=None,
-                   help="scenario TOML whose NMPC problems are replayed (default: the paper's)")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
-                   help="also write the figures as JSON")
-    p.add_argument("--backends", default=",".join(NMPC_BACKENDS),
-                   help=f"comma-separated, from {', '.join(NMPC_BACKENDS)}")
-    p.add_argument("--set", dest="overrides", action="append", default=[],
-                   metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
-    unknown = [b for b in backends if b not in NMPC_BACKENDS]
-    if unknown or not backends:
-        print(f"error: --backends: unknown backend {unknown[0] if unknown else '(none)'!r}; "
-              f"choose from {', '.join(NMPC_BACKENDS)}", file=sys.stderr)
-        return 2
-    if args.out is not None and not args.out.parent.exists():
-        print(f"error: --out: directory {args.out.parent} does not exist", file=sys.stderr)
-        return 2
-    try:
-        result = run_bench(args.scenario, args.overrides, backends)
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
-          "per backend in this process")
-    print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s} "
-          f"{'failures':>8s} {'iters':>6s} {'vs ipopt':>8s}")
-    for name, f in result.backends.items():
-        used = "" if f.backend == name else f"  (fell back to {f.backend})"
-        speed = result.speedup_vs_ipopt.get(name)
-        iters = "-" if f.mean_iterations is None else format(f.mean_iterations, ".2f")
-        print(f"{name:10s} {f.median_ms:7.3f}ms {f.p95_ms:7.3f}ms {f.p99_ms:7.3f}ms "
-              f"{f.max_ms:7.2f}ms {f.failures:8d} {iters:>6s} "
-              f"{'' if speed is None else format(speed, '7.1f') + 'x'}{used}")
-    print("loop step by stage (the recording run, default backend), median / p95 ms:")
-    for name, v in result.stages_ms.items():
-        print(f"  {name:18s} {v['median']:7.3f} / {v['p95']:7.3f}")
-    print(f"realtime factor of the recording run: {result.realtime_factor:.1f}x")
-    if args.out is not None:
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(result.to_dict(), f, indent=2)
-        os.replace(tmp, args.out)
-        print(f"wrote {args.out}")
-    return 0
+def write_bench_json(result: BenchResult, path: Path) -> None:
+    """The figures as JSON (``overtake bench --out``), written atomically."""
+    atomic_write(path, lambda f: json.dump(result.to_dict(), f, indent=2))

@@ -25,23 +25,20 @@ minimum TTC to oncoming traffic.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
-import os
-import sys
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import tomli_w
 
 from cosim.sim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml
 from cosim.sim.schema import ConfigError, build, convert, join_key, parse, quote_key, require
-from cosim.studies.sweep import load_sweep_spec, run_sweep, toml_literal
+from cosim.studies.sweep import SweepPlot, SweepResult, load_sweep_spec, run_sweep, toml_literal
+from overtake.files import atomic_write, atomic_write_text
 
 _SEP = "__"  # sample file names: <variant>__<index>
 
@@ -243,7 +240,7 @@ def write_samples(spec: CampaignSpec, out_dir: Path) -> list[Path]:
             data["scenario"]["name"] = f"{variant}{_SEP}{i:04d}"
             data["scenario"]["seed"] = i
             path = sample_dir / f"{variant}{_SEP}{i:04d}.toml"
-            _write_atomic(path, tomli_w.dumps(_toml_safe(data)))
+            atomic_write_text(path, tomli_w.dumps(_toml_safe(data)))
             paths.append(path)
     return paths
 
@@ -257,13 +254,6 @@ def _toml_safe(value: Any) -> Any:
     return value
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_sweep_spec(spec: CampaignSpec, sample_paths: list[Path], out_dir: Path) -> Path:
     """The campaign as a sweep over the batch of sample files, one seed each (their own)."""
     lines = [
@@ -275,7 +265,7 @@ def write_sweep_spec(spec: CampaignSpec, sample_paths: list[Path], out_dir: Path
     if spec.timeout_s is not None:
         lines.append(f"timeout_s = {toml_literal(spec.timeout_s)}")
     path = out_dir / "campaign_sweep.toml"
-    _write_atomic(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -323,30 +313,34 @@ _COLUMNS = ("variant", "runs", "errors", "runs_with_collision", "collisions",
             "min_gap_p50_m", "min_gap_min_m", "min_ttc_p5_s", "min_ttc_p50_s", "min_ttc_min_s")
 
 
-def _cell(value: Any) -> str:
+def format_cell(value: Any) -> str:
+    """A campaign.csv / campaign.md cell: floats with 3 decimals, None empty."""
     if value is None:
         return ""
     return f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
 def write_report(reports: list[VariantReport], out_dir: Path) -> tuple[Path, Path]:
-    rows = [[_cell(getattr(r, c)) for c in _COLUMNS] for r in reports]
+    rows = [[format_cell(getattr(r, c)) for c in _COLUMNS] for r in reports]
     csv_path, md_path = out_dir / "campaign.csv", out_dir / "campaign.md"
-    fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
+
+    def write_csv(f: IO[str]) -> None:
+        w = csv.writer(f)  # its own "\r\n" line ends, as campaign.csv always had
         w.writerow(_COLUMNS)
         w.writerows(rows)
-    os.replace(tmp, csv_path)
+
+    atomic_write(csv_path, write_csv)
     md = ["| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
     md += ["| " + " | ".join(r) + " |" for r in rows]
-    _write_atomic(md_path, "\n".join(md) + "\n")
+    atomic_write_text(md_path, "\n".join(md) + "\n")
     return csv_path, md_path
 
 
 def run_campaign(spec_path: str | Path, out_dir: str | Path, workers: int | None = None,
-                 scheduler: str | None = None, resume: bool = False, progress: bool = True
-                 ) -> tuple[list[VariantReport], Any]:
+                 scheduler: str | None = None, resume: bool = False, progress: bool = True,
+                 plot: SweepPlot | None = None) -> tuple[list[VariantReport], SweepResult]:
+    """Draw the samples, run them as one sweep (``plot``: its plots, see ``run_sweep``) and
+    write campaign.csv and campaign.md."""
     spec = load_campaign_spec(spec_path)  # validates everything before writing
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -358,36 +352,7 @@ def run_campaign(spec_path: str | Path, out_dir: str | Path, workers: int | None
         out_dir.mkdir(parents=True, exist_ok=True)
         sweep_spec_path = write_sweep_spec(spec, write_samples(spec, out_dir), out_dir)
     result = run_sweep(sweep_spec_path, out_dir, workers=workers, scheduler=scheduler,
-                       resume=resume, progress=progress)
+                       resume=resume, progress=progress, plot=plot)
     reports = report(result.runs_csv, [name for name, _ in spec.variants])
     write_report(reports, out_dir)
     return reports, result
-
-
-def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("spec", type=Path, metavar="CAMPAIGN.toml",
-                   help="campaign spec: base scenario, samples, seed, [variants], [sample]")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--workers", type=int, default=None, metavar="K")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on a Dask cluster, e.g. tcp://host:8786")
-    p.add_argument("--resume", action="store_true", help="continue the campaign in DIR")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-
-
-def cmd_campaign(args: argparse.Namespace) -> int:
-    try:
-        reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
-                                       args.resume, args.progress)
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"campaign    {result.n_planned} runs ({result.n_executed} executed) on "
-          f"{result.backend}")
-    for r in reports:
-        print(f"{r.variant:14s} runs {r.runs}, errors {r.errors}, collisions {r.collisions} "
-              f"(at fault {r.collisions_at_fault}) in {r.runs_with_collision} runs, "
-              f"aborts {r.aborts}, min gap p5 {_cell(r.min_gap_p5_m) or 'n/a'} m, "
-              f"min TTC p5 {_cell(r.min_ttc_p5_s) or 'n/a'} s")
-    print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
-    return 1 if result.n_errors else 0

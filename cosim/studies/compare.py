@@ -35,14 +35,13 @@ max lateral acceleration.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
 import sys
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,9 +49,9 @@ from typing import Any
 from cosim.sim.scenario import ScenarioError
 from cosim.studies import stats as sweep_stats
 from cosim.studies.sweep import (
-    DENSITY_KEY,
     JOURNAL,
     SweepError,
+    SweepPlot,
     SweepResult,
     SweepSpec,
     load_sweep_spec,
@@ -63,8 +62,13 @@ from cosim.studies.sweep import (
     toml_literal,
     write_csv_atomic,
 )
+from overtake.files import atomic_write_text
 
 logger = logging.getLogger(__name__)
+
+# Draws the comparison table (compare.csv rows) for the grid keys into a directory; returns
+# the files.
+ComparePlot = Callable[[Sequence[Mapping[str, Any]], Sequence[str], Path], tuple[Path, ...]]
 
 
 @dataclass(frozen=True)
@@ -174,7 +178,7 @@ def _prepare(spec_path: Path, out_dir: Path, variants: tuple[Variant, ...], resu
     with tempfile.TemporaryDirectory(prefix="overtake-compare-") as tmp:
         for name, text in texts.items():
             path = Path(tmp) / f"{name}.toml"
-            path.write_text(text, encoding="utf-8")
+            atomic_write_text(path, text)
             try:
                 load_sweep_spec(path)
             except ScenarioError as exc:
@@ -196,10 +200,15 @@ def run_compare(
     scheduler: str | None = None,
     resume: bool = False,
     progress: bool = True,
+    plot: ComparePlot | None = None,
+    sweep_plot: SweepPlot | None = None,
     **sweep_options: Any,
 ) -> CompareResult:
     """Run every variant on the spec's grid and seeds; write compare.csv/.md and the plots.
 
+    ``plot``: draws the comparison table into ``out_dir``
+    (``cosim.figures.study_plots.plot_compare``: compare_<metric>.png); ``sweep_plot``: the
+    ``plot`` of each variant's sweep; None: no plots.
     ``sweep_options`` go to ``run_sweep`` (``run_fn``, ``isolate``: tests inject runs).
     Raises ``CompareError`` / ``SweepError`` (``ScenarioError``s) before writing anything if
     the input is invalid.
@@ -214,13 +223,13 @@ def run_compare(
     rows: list[dict[str, Any]] = []
     for variant in chosen:
         derived = variants_dir / f"{variant.name}.toml"
-        derived.write_text(texts[variant.name], encoding="utf-8")
+        atomic_write_text(derived, texts[variant.name])
         logger.info("variant %s: %s", variant.name, variant.description)
         if progress:
             print(f"variant     {variant.name} ({variant.description})", file=sys.stderr)
         result = run_sweep(derived, variants_dir / variant.name, workers=workers,
                            scheduler=scheduler, resume=resume, progress=progress,
-                           **sweep_options)
+                           plot=sweep_plot, **sweep_options)
         sweeps.append((variant.name, result))
         rows.extend(variant_rows(variant.name, derived, variants_dir / variant.name,
                                  spec.grid_keys))
@@ -230,12 +239,13 @@ def run_compare(
     compare_csv = out_dir / COMPARE_CSV
     write_csv_atomic(compare_csv, table)
     compare_md = out_dir / COMPARE_MD
-    compare_md.write_text(markdown_table(table, spec.grid_keys, spec.is_batch), encoding="utf-8")
-    try:
-        plots = plot_compare(table, spec.grid_keys, out_dir)
-    except Exception:  # a plot must never cost the user the tables
-        logger.exception("could not write the comparison plots")
-        plots = ()
+    atomic_write_text(compare_md, markdown_table(table, spec.grid_keys, spec.is_batch))
+    plots: tuple[Path, ...] = ()
+    if plot is not None:
+        try:
+            plots = plot(table, spec.grid_keys, out_dir)
+        except Exception:  # a plot must never cost the user the tables
+            logger.exception("could not write the comparison plots")
     wall = time.perf_counter() - t0
     info = {
         "spec": str(spec.path), "variants": [v.name for v in chosen],
@@ -244,7 +254,7 @@ def run_compare(
         "runs": sum(r.n_planned for _, r in sweeps),
         "errors": sum(r.n_errors for _, r in sweeps), "wall_time_s": wall,
     }
-    (out_dir / COMPARE_JSON).write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    atomic_write_text(out_dir / COMPARE_JSON, json.dumps(info, indent=2) + "\n")
     return CompareResult(out_dir, compare_csv, compare_md, plots, tuple(table), tuple(sweeps),
                          wall)
 
@@ -291,9 +301,9 @@ def compare_rows(rows: Sequence[Mapping[str, Any]], group_keys: Sequence[str]
     """One row per variant and grid point, in run order."""
     stats = sweep_stats.aggregate(rows, ["variant", *group_keys])
     groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
-    for row in rows:
-        key = tuple(repr(row.get(k)) for k in ["variant", *group_keys])
-        groups.setdefault(key, []).append(row)
+    for member in rows:
+        key = tuple(repr(member.get(k)) for k in ["variant", *group_keys])
+        groups.setdefault(key, []).append(member)
     out = []
     for st in stats:
         key = tuple(repr(st.get(k)) for k in ["variant", *group_keys])
@@ -327,7 +337,8 @@ def compare_rows(rows: Sequence[Mapping[str, Any]], group_keys: Sequence[str]
 # --- rendering -----------------------------------------------------------------------------
 
 
-def _fmt(value: Any, digits: int = 2) -> str:
+def format_cell(value: Any, digits: int = 2) -> str:
+    """A table cell: floats with ``digits`` decimals, None and NaN as a dash."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
     if isinstance(value, float):
@@ -353,18 +364,20 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str],
     for r in rows:
         abort = _rate_cell(r, "abort_rate")
         cells = [
-            str(r["variant"]), *(_fmt(r.get(k)) for k in keys),
+            str(r["variant"]), *(format_cell(r.get(k)) for k in keys),
             f"{r['n_ok']}" + (f" ({r['n_errors']} failed)" if r["n_errors"] else ""),
             _rate_cell(r, "success_rate"),
             f"{abort} ({r['aborts']}/{r['overtakes_started']})",
             _rate_cell(r, "collision_rate"),
-            _fmt(r["time_in_opposite_lane_mean_s"], 1),
-            f"{_fmt(r['max_intrusion_mean_m'])} (max {_fmt(r['max_intrusion_max_m'])})",
-            _fmt(r["intrusion_integral_mean_m_s"]),
-            _fmt(r["min_ttc_oncoming_p5_s"]),
-            f"{_fmt(r['max_abs_jerk_mean_mps3'], 0)} (max {_fmt(r['max_abs_jerk_max_mps3'], 0)})",
-            f"{_fmt(r['max_lat_accel_mean_mps2'], 1)} "
-            f"(max {_fmt(r['max_lat_accel_max_mps2'], 1)})",
+            format_cell(r["time_in_opposite_lane_mean_s"], 1),
+            f"{format_cell(r['max_intrusion_mean_m'])} "
+            f"(max {format_cell(r['max_intrusion_max_m'])})",
+            format_cell(r["intrusion_integral_mean_m_s"]),
+            format_cell(r["min_ttc_oncoming_p5_s"]),
+            f"{format_cell(r['max_abs_jerk_mean_mps3'], 0)} "
+            f"(max {format_cell(r['max_abs_jerk_max_mps3'], 0)})",
+            f"{format_cell(r['max_lat_accel_mean_mps2'], 1)} "
+            f"(max {format_cell(r['max_lat_accel_max_mps2'], 1)})",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     notes = (
@@ -375,125 +388,3 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str],
         "sumo_driver overtakes are counted from its lane (cosim.sim.runner).\n"
     )
     return "\n".join(lines) + "\n" + notes
-
-
-def plot_compare(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str], out_dir: Path
-                 ) -> tuple[Path, ...]:
-    """One PNG per metric: x = the density (or first grid key), one line per variant."""
-    from cosim.figures.plots import new_figure
-
-    if not rows:
-        return ()
-    x_key = DENSITY_KEY if DENSITY_KEY in grid_keys else (grid_keys[0] if grid_keys else None)
-    others = [k for k in grid_keys if k != x_key]
-    numeric = x_key is not None and all(
-        isinstance(r.get(x_key), (int, float)) and not isinstance(r.get(x_key), bool)
-        for r in rows)
-    categories: list[str] = []
-    if x_key is not None and not numeric:
-        for r in rows:
-            if str(r.get(x_key)) not in categories:
-                categories.append(str(r.get(x_key)))
-    series: dict[str, list[Mapping[str, Any]]] = {}
-    for r in rows:
-        name = ", ".join([str(r["variant"]), *(f"{k}={r.get(k)}" for k in others)])
-        series.setdefault(name, []).append(r)
-    paths = []
-    for column, label, unit, has_ci in METRICS:
-        fig = new_figure(7.5, 4.5)
-        ax = fig.add_subplot()
-        if x_key is None:  # no grid: one bar per variant
-            names = list(series)
-            ys = [float(series[n][0][column]) for n in names]
-            ax.bar(range(len(names)), ys, color=[f"C{i}" for i in range(len(names))])
-            if has_ci:
-                lo = [max(0.0, y - float(series[n][0][f"{column}_lo"])) for y, n in
-                      zip(ys, names)]
-                hi = [max(0.0, float(series[n][0][f"{column}_hi"]) - y) for y, n in
-                      zip(ys, names)]
-                ax.errorbar(range(len(names)), ys, yerr=[lo, hi], fmt="none", ecolor="k",
-                            capsize=3)
-            ax.set_xticks(range(len(names)), names, rotation=20, fontsize="small")
-        else:
-            n_series = len(series)
-            xs_all = [float(r[x_key]) for r in rows] if numeric else \
-                list(range(len(categories)))
-            nudge = 0.01 * ((max(xs_all) - min(xs_all)) or 1.0)
-            for i, (name, members) in enumerate(series.items()):
-                xs = [(float(r[x_key]) if numeric else categories.index(str(r[x_key])))
-                      + (i - (n_series - 1) / 2.0) * nudge for r in members]
-                ys = [float(r[column]) for r in members]
-                if has_ci:
-                    lo = [0.0 if math.isnan(y) else max(0.0, y - float(r[f"{column}_lo"]))
-                          for y, r in zip(ys, members)]
-                    hi = [0.0 if math.isnan(y) else max(0.0, float(r[f"{column}_hi"]) - y)
-                          for y, r in zip(ys, members)]
-                    ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
-                else:
-                    ax.plot(xs, ys, marker="o", label=name)
-            ax.set_xlabel(x_key)
-            if not numeric:
-                ax.set_xticks(range(len(categories)), categories)
-            ax.legend(fontsize="small")
-        if has_ci:
-            ax.set_ylim(-0.03, 1.03)
-        if column == "min_ttc_oncoming_p5_s":  # field studies: a pass ending below is unsafe
-            ax.axhline(3.0, ls="--", color="0.5", lw=1.0)
-        ax.set_ylabel(f"{label} [{unit}]" if unit else label)
-        ax.set_title(label + (" (95 % Wilson intervals)" if has_ci else ""))
-        ax.grid(True, alpha=0.3)
-        path = out_dir / f"compare_{column}.png"
-        fig.savefig(path, dpi=110)
-        paths.append(path)
-    return tuple(paths)
-
-
-# --- CLI layer -----------------------------------------------------------------------------
-
-
-def add_compare_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("spec", type=Path, metavar="SPEC.toml",
-                   help="a sweep spec (base scenario(s), [grid], seeds), e.g. "
-                        "sumo_scenarios/compare_density.toml")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="output directory (compare.csv, compare.md, compare_*.png, "
-                        "variants/)")
-    p.add_argument("--variants", default=None, metavar="A,B,...",
-                   help=f"only these variants (default: all of {', '.join(VARIANT_NAMES)})")
-    p.add_argument("--workers", type=int, default=None, metavar="K",
-                   help="local worker processes (default: the CPUs available)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on a Dask cluster (see overtake sweep)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the comparison in DIR: skip runs that finished ok")
-    p.add_argument("--no-progress", dest="progress", action="store_false",
-                   help="no progress bars on stderr")
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    """0 = all runs ok, 1 = some runs failed (recorded), 2 = bad input."""
-    names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants \
-        else None
-    try:
-        result = run_compare(args.spec, args.out, variants=names, workers=args.workers,
-                             scheduler=args.scheduler, resume=args.resume,
-                             progress=args.progress)
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    runs = sum(r.n_planned for _, r in result.sweeps)
-    print(f"compare     {len(result.sweeps)} variants, {runs} runs in {result.wall_time_s:.0f} s")
-    for row in result.rows:
-        cols = list(row)
-        keys = cols[1:cols.index("n")]  # the grid keys sit between variant and n
-        point = ", ".join(f"{k}={row[k]}" for k in keys[:3]) or "all runs"
-        print(f"  {row['variant']:<26} {point:<32} success {_fmt(row['success_rate'])}, "
-              f"aborts {row['aborts']}/{row['overtakes_started']}, "
-              f"collisions {row['n_collision']}/{row['n_ok']}")
-    print(f"wrote       {result.compare_csv}, {result.compare_md}, {len(result.plots)} plots")
-    if result.n_errors:
-        print(f"warning: {result.n_errors} runs failed, see {result.out_dir / VARIANTS_DIR}/*/"
-              f"runs.csv", file=sys.stderr)
-        return 1
-    return 0
-

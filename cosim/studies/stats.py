@@ -1,8 +1,7 @@
-"""Statistics of a sweep: per-grid-point rates with Wilson intervals, and their plots.
+"""Statistics of a sweep: per-grid-point rates with Wilson intervals.
 
 Pure functions over run rows (the dicts ``cosim.studies.sweep`` writes to runs.csv, with typed
-values); plotting uses matplotlib's object API on an Agg canvas, so it never needs a display
-and never changes the caller's pyplot backend.
+values); their plots are ``cosim.figures.study_plots``.
 
 Definitions (rates are over the runs that finished without an error, ``n_ok``):
 
@@ -23,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 Z_95 = 1.959963984540054  # two-sided 95 % standard normal quantile
@@ -131,104 +129,3 @@ def _group_stats(members: list[Mapping[str, Any]], head: dict[str, Any]) -> dict
     out["min_ttc_oncoming_p5_s"] = percentile(ttcs, 5.0)
     out["runs_with_oncoming_ttc"] = len(ttcs)
     return out
-
-
-# --- plots -----------------------------------------------------------------------------------
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _label(key: str, value: Any) -> str:
-    if isinstance(value, bool):  # as the user wrote it in the spec (TOML)
-        value = "true" if value else "false"
-    return f"{key}={value}"
-
-
-def _series(
-    stats: Sequence[Mapping[str, Any]], x_key: str | None, other_keys: Sequence[str]
-) -> dict[str, list[Mapping[str, Any]]]:
-    out: dict[str, list[Mapping[str, Any]]] = {}
-    for row in stats:
-        name = ", ".join(_label(k, row.get(k)) for k in other_keys) or "all runs"
-        out.setdefault(name, []).append(row)
-    if x_key is not None and all(_is_number(r.get(x_key)) for r in stats):
-        for rows in out.values():
-            rows.sort(key=lambda r: r[x_key])
-    return out
-
-
-def plot_rates(
-    stats: Sequence[Mapping[str, Any]],
-    x_key: str | None,
-    other_keys: Sequence[str],
-    out_dir: Path,
-) -> tuple[Path, ...]:
-    """Write abort_rate.png and success_collision.png; one line per combination of
-    ``other_keys``, error bars = Wilson 95 % intervals. ``x_key`` None: x = other keys."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    if not stats:
-        return ()
-    if x_key is None:  # no grid: one point per scenario, categorical
-        x_key, other_keys = other_keys[0] if other_keys else "scenario", []
-    series = _series(stats, x_key, other_keys)
-    numeric = all(_is_number(r.get(x_key)) for r in stats)
-    categories: list[str] = []
-    if not numeric:
-        for r in stats:
-            if str(r.get(x_key)) not in categories:
-                categories.append(str(r.get(x_key)))
-    xs_all = [float(r[x_key]) for r in stats] if numeric else list(range(len(categories)))
-    span = (max(xs_all) - min(xs_all)) or 1.0
-    # Nudge the series apart sideways so overlapping error bars stay readable.
-    nudge = 0.008 * span
-
-    def xs_of(rows: list[Mapping[str, Any]], i: int) -> list[float]:
-        base = [float(r[x_key]) if numeric else categories.index(str(r.get(x_key)))
-                for r in rows]
-        return [x + (i - (len(series) - 1) / 2.0) * nudge for x in base]
-
-    def draw(ax: Any, rate: str, marker: str, extra_label: str = "") -> None:
-        for i, (name, rows) in enumerate(series.items()):
-            ys = [float(r[rate]) for r in rows]
-            lo = [max(0.0, y - float(r[f"{rate}_lo"])) if not math.isnan(y) else 0.0
-                  for y, r in zip(ys, rows)]
-            hi = [max(0.0, float(r[f"{rate}_hi"]) - y) if not math.isnan(y) else 0.0
-                  for y, r in zip(ys, rows)]
-            label = f"{extra_label}{name}" if len(series) > 1 or extra_label else None
-            ax.errorbar(xs_of(rows, i), ys, yerr=[lo, hi], marker=marker, capsize=3,
-                        label=label)
-        ax.set_xlabel(x_key)
-        ax.set_ylim(-0.03, 1.03)
-        ax.grid(True, alpha=0.3)
-        if not numeric:
-            ax.set_xticks(range(len(categories)), categories, rotation=20)
-        if len(series) > 1:
-            ax.legend(fontsize="small")
-
-    paths = []
-    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    draw(ax, "abort_rate", "o")
-    ax.set_ylabel("aborts per overtake started")
-    ax.set_title("Abort rate (95 % Wilson intervals)")
-    paths.append(out_dir / "abort_rate.png")
-    fig.savefig(paths[-1], dpi=120)
-
-    fig = Figure(figsize=(11.0, 4.5), layout="constrained")
-    FigureCanvasAgg(fig)
-    left, right = fig.subplots(1, 2, sharex=True)
-    draw(left, "success_rate", "o")
-    left.set_ylabel("fraction of runs")
-    left.set_title("Success: overtake completed, no collision")
-    draw(right, "collision_rate", "s")
-    right.set_ylabel("fraction of runs")
-    right.set_title("Runs with a collision")
-    fig.suptitle("95 % Wilson intervals")
-    paths.append(out_dir / "success_collision.png")
-    fig.savefig(paths[-1], dpi=120)
-    return tuple(paths)

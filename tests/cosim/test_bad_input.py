@@ -85,3 +85,14 @@ def test_the_command_line_itself_prints_no_traceback(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.startswith("error:") and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_global_options_work_before_and_after_the_command(tmp_path, where):
+    run = ["run", "--set", "scenario.duration_s=0.5", "--out", str(tmp_path / "out")]
+    argv = ["-v", *run] if where == "before" else [*run[:1], "-v", *run[1:]]
+    proc = subprocess.run([sys.executable, "-m", "cosim", *argv], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "INFO cosim.sim.runner: paper_overtake_abort seed 0" in proc.stderr  # -v: INFO logs
+    quiet = subprocess.run([sys.executable, "-m", "cosim", *run], capture_output=True, text=True)
+    assert quiet.returncode == 0 and "INFO" not in quiet.stderr

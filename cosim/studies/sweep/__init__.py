@@ -17,9 +17,14 @@ Outputs in the --out directory:
   A run is keyed by ``run_id``, a hash of its fully resolved scenario (after overrides, with
   the seed; net/vtype files by content, not path), so a changed spec reuses what still applies.
 - ``runs.csv``: one row per run, in plan order (scenario, grid point, seed), regenerated
-  atomically from the journal; ``stats.csv``, ``abort_rate.png``, ``success_collision.png``
-  (see ``cosim.studies.stats``); ``sweep_spec.toml`` (a copy of the spec), ``sweep.json``
+  atomically from the journal; ``stats.csv`` (see ``cosim.studies.stats``) and the plots
+  that ``run_sweep``'s ``plot`` callback draws (``overtake sweep``: ``abort_rate.png``,
+  ``success_collision.png``); ``sweep_spec.toml`` (a copy of the spec), ``sweep.json``
   (throughput).
+
+Modules: ``spec`` (the spec, grid points, run plan and run ids), ``journal`` (runs.jsonl and
+the runs.csv rows), ``executors`` (the run process, the local pool and Dask), ``run``
+(``run_sweep``). Everything public is importable from ``cosim.studies.sweep``.
 
 Execution: every run executes in a fresh Python process (``isolate=True``, the default),
 started by a supervisor task that runs on a worker of a concurrent.futures executor: a local
@@ -46,7 +51,6 @@ the completion order; columns that measure wall time (``timing_column``) are exc
 that claim.
 """
 
-
 from cosim.studies.sweep.executors import (
     RunOutcome,
     _child_main,
@@ -69,9 +73,8 @@ from cosim.studies.sweep.run import (
     SPEC_COPY,
     STATS_CSV,
     SWEEP_JSON,
+    SweepPlot,
     SweepResult,
-    add_sweep_arguments,
-    cmd_sweep,
     run_sweep,
 )
 from cosim.studies.sweep.spec import (
@@ -90,8 +93,8 @@ from cosim.studies.sweep.spec import (
 
 __all__ = [
     "DENSITY_KEY", "JOURNAL", "RUNS_CSV", "SPEC_COPY", "SPEC_KEYS", "STATS_CSV", "SWEEP_JSON",
-    "GridPoint", "RunFunction", "RunOutcome", "RunTask", "SweepError", "SweepResult",
-    "SweepSpec", "_child_main", "add_sweep_arguments", "cmd_sweep", "config_hash",
+    "GridPoint", "RunFunction", "RunOutcome", "RunTask", "SweepError", "SweepPlot",
+    "SweepResult", "SweepSpec", "_child_main", "config_hash",
     "default_workers", "execute_inline", "execute_run", "first_abort_t_s",
     "first_overtake_duration_s", "load_sweep_spec", "maneuver_string", "plan_runs",
     "read_journal", "run_row", "run_sweep", "timing_column", "toml_literal", "write_csv_atomic",

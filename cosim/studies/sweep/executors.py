@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.studies.sweep.spec import RunTask, SweepError
+from overtake.files import atomic_write_text
 
 logger = logging.getLogger(__name__)
 
@@ -64,7 +65,8 @@ def _summary_dict(summary: Any) -> dict[str, Any]:
 def _call_run(task: RunTask) -> dict[str, Any]:
     fn = task.run_fn
     if fn is None:
-        from cosim.sim.runner import run_scenario  # imports libsumo: only inside the run process
+        # the simulation stack (SUMO bindings, solvers): loaded only where a run executes
+        from cosim.sim.runner import run_scenario
 
         fn = run_scenario
     out_dir = Path(task.out_dir) if task.out_dir else None
@@ -178,9 +180,7 @@ def _child_main() -> None:
     except Exception as exc:
         result = {"error": _one_line(f"{type(exc).__name__}: {exc}"),
                   "traceback": traceback.format_exc()}
-    tmp = result_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, allow_nan=True), encoding="utf-8")
-    os.replace(tmp, result_path)
+    atomic_write_text(result_path, json.dumps(result, allow_nan=True))
 
 
 # --- executors -------------------------------------------------------------------------------
@@ -237,7 +237,8 @@ class _DaskBackend:
             self._client = Client(address, timeout=_DASK_CONNECT_TIMEOUT_S,
                                   set_as_default=False)
         except (OSError, TimeoutError, ValueError) as exc:
-            raise SweepError(f"--scheduler {address}: cannot connect ({_one_line(exc)})") from exc
+            raise SweepError(f"--scheduler {address}: cannot connect "
+                             f"({_one_line(str(exc))})") from exc
         self._limit = max_in_flight
         self._capacity = 1
         self._checked = -math.inf

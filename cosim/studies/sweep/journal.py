@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.studies.sweep.spec import RunTask
+from overtake.files import atomic_write_text
 
 logger = logging.getLogger(__name__)
 
@@ -101,16 +102,14 @@ def _columns(rows: Iterable[Mapping[str, Any]]) -> list[str]:
 
 def write_csv_atomic(path: Path, rows: Sequence[Mapping[str, Any]],
                      columns: Sequence[str] | None = None) -> None:
-    """Write to a temp file in the same directory, then os.replace: readers never see half."""
+    """Written atomically: a reader (or a killed sweep) never leaves half a file."""
     columns = list(columns) if columns is not None else _columns(rows)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(columns)
     for row in rows:
         writer.writerow([_cell(row.get(c)) for c in columns])
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(buf.getvalue(), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, buf.getvalue())
 
 
 def read_journal(path: Path) -> dict[str, dict[str, Any]]:

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import math
 import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cosim.sim.scenario import ScenarioError
 from cosim.studies import stats as sweep_stats
 from cosim.studies.sweep.executors import (
     RunOutcome,
@@ -33,7 +32,6 @@ from cosim.studies.sweep.journal import (
     write_csv_atomic,
 )
 from cosim.studies.sweep.spec import (
-    DENSITY_KEY,
     RunFunction,
     RunTask,
     SweepError,
@@ -41,8 +39,12 @@ from cosim.studies.sweep.spec import (
     load_sweep_spec,
     plan_runs,
 )
+from overtake.files import atomic_write_text
 
 logger = logging.getLogger(__name__)
+
+# Draws a sweep's statistics (stats.csv rows) into its output directory; returns the files.
+SweepPlot = Callable[[SweepSpec, Sequence[Mapping[str, Any]], Path], tuple[Path, ...]]
 
 STATS_CSV = "stats.csv"
 SPEC_COPY = "sweep_spec.toml"
@@ -68,6 +70,16 @@ class SweepResult:
     workers: int
 
 
+@dataclass
+class _Progress:
+    """What this invocation has done so far (updated as outcomes arrive)."""
+
+    executed: int = 0  # runs finished, of any status
+    failed: int = 0
+    sim_s: float = 0.0  # [s] simulated by the ok runs
+    csv_at: float = -math.inf  # [s] time.monotonic() of the last runs.csv write
+
+
 # --- the sweep -------------------------------------------------------------------------------
 
 
@@ -81,6 +93,7 @@ def run_sweep(
     *,
     run_fn: RunFunction | None = None,
     isolate: bool = True,
+    plot: SweepPlot | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep and write runs.csv, stats.csv and the plots to ``out_dir``.
 
@@ -89,6 +102,8 @@ def run_sweep(
     ``run_fn``: replaces ``cosim.sim.runner.run_scenario`` (same signature; must be importable by
     the workers). ``isolate=False`` runs in the worker process itself: less start-up cost, but
     no ``timeout_s`` and a crashing run takes its worker (recovered as a broken pool).
+    ``plot``: draws the statistics into ``out_dir`` (``cosim.figures.study_plots.plot_sweep``
+    for abort_rate.png and success_collision.png); None: no plots.
     Raises ``SweepError`` (a ``ScenarioError``) before writing anything if the spec is invalid.
     """
     out_dir = Path(out_dir)
@@ -117,15 +132,15 @@ def run_sweep(
         backend = _LocalBackend(max(1, min(workers or default_workers(), len(todo) or 1)))
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / SPEC_COPY).write_text(spec.path.read_text(encoding="utf-8"), encoding="utf-8")
+    atomic_write_text(out_dir / SPEC_COPY, spec.path.read_text(encoding="utf-8"))
     grid_keys = spec.grid_keys
     journal = _Journal(journal_path)
-    state = {"executed": 0, "failed": 0, "sim_s": 0.0, "csv_at": -math.inf}
+    state = _Progress()
 
     def write_runs_csv() -> list[dict[str, Any]]:
         rows = [run_row(t, records[t.run_id], grid_keys) for t in tasks if t.run_id in records]
         write_csv_atomic(out_dir / RUNS_CSV, rows)
-        state["csv_at"] = time.monotonic()
+        state.csv_at = time.monotonic()
         return rows
 
     from tqdm import tqdm
@@ -145,17 +160,17 @@ def run_sweep(
         }
         journal.append(record)
         records[task.run_id] = record
-        state["executed"] += 1
+        state.executed += 1
         if outcome.status == "ok":
-            state["sim_s"] += float((outcome.summary or {}).get("sim_time_s") or 0.0)
+            state.sim_s += float((outcome.summary or {}).get("sim_time_s") or 0.0)
         else:
-            state["failed"] += 1
+            state.failed += 1
             logger.warning("run %s (%s seed %d) failed: %s", task.run_id,
                            ", ".join(f"{k}={v}" for k, v in task.params) or task.label,
                            task.seed, outcome.error)
-        bar.set_postfix(failed=state["failed"], refresh=False)
+        bar.set_postfix(failed=state.failed, refresh=False)
         bar.update(1)
-        if time.monotonic() - state["csv_at"] >= _CSV_REWRITE_S:
+        if time.monotonic() - state.csv_at >= _CSV_REWRITE_S:
             write_runs_csv()
 
     t0 = time.perf_counter()
@@ -176,8 +191,8 @@ def run_sweep(
         stat_rows = sweep_stats.aggregate(rows, group_keys)
         # no rows yet: still a header, so readers of stats.csv find the file well-formed
         write_csv_atomic(out_dir / STATS_CSV, stat_rows, None if stat_rows else group_keys)
-        plots = _plot(spec, stat_rows, out_dir)
-    executed = state["executed"]
+        plots = _draw(plot, spec, stat_rows, out_dir)
+    executed = state.executed
     result = SweepResult(
         out_dir=out_dir, runs_csv=out_dir / RUNS_CSV, stats_csv=out_dir / STATS_CSV,
         plots=plots, n_planned=len(tasks), n_skipped=n_skipped, n_executed=executed,
@@ -185,76 +200,23 @@ def run_sweep(
         n_errors=sum(1 for r in rows if r["status"] != "ok"),
         wall_time_s=wall_s,
         runs_per_min=60.0 * executed / wall_s if executed and wall_s > 0 else 0.0,
-        sim_s_per_wall_s=state["sim_s"] / wall_s if executed and wall_s > 0 else 0.0,
+        sim_s_per_wall_s=state.sim_s / wall_s if executed and wall_s > 0 else 0.0,
         backend=backend.description, workers=backend.workers,
     )
     info = {k: (str(v) if isinstance(v, Path) else v)
             for k, v in dataclasses.asdict(result).items() if k != "plots"}
     info.update(spec=str(spec.path), bases=[str(b) for b in spec.bases], seeds=spec.seeds,
                 grid={k: list(v) for k, v in spec.grid}, python=sys.version.split()[0])
-    (out_dir / SWEEP_JSON).write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    atomic_write_text(out_dir / SWEEP_JSON, json.dumps(info, indent=2) + "\n")
     return result
 
 
-def _plot(spec: SweepSpec, stat_rows: list[dict[str, Any]], out_dir: Path) -> tuple[Path, ...]:
-    keys = list(spec.grid_keys)
-    if spec.is_batch:
-        keys = ["scenario", *keys]
-    if spec.grid_keys:
-        x_key = DENSITY_KEY if DENSITY_KEY in keys else spec.grid_keys[0]
-        others = [k for k in keys if k != x_key]
-    else:
-        x_key, others = None, keys
+def _draw(plot: SweepPlot | None, spec: SweepSpec, stat_rows: Sequence[Mapping[str, Any]],
+          out_dir: Path) -> tuple[Path, ...]:
+    if plot is None:
+        return ()
     try:
-        return sweep_stats.plot_rates(stat_rows, x_key, others, out_dir)
+        return plot(spec, stat_rows, out_dir)
     except Exception:  # a plot must never cost the user the CSVs
         logger.exception("could not write the plots")
         return ()
-
-
-# --- CLI layer -------------------------------------------------------------------------------
-
-
-def add_sweep_arguments(subparser: argparse.ArgumentParser) -> None:
-    """Arguments of ``overtake sweep``; ``cosim.cli`` calls this on its sub-parser."""
-    subparser.add_argument("spec", type=Path, metavar="SPEC.toml",
-                           help="sweep spec: base scenario(s), [grid] of --set keys, seeds")
-    subparser.add_argument("--out", type=Path, required=True, metavar="DIR",
-                           help="output directory (runs.jsonl, runs.csv, stats.csv, plots)")
-    subparser.add_argument("--workers", type=int, default=None, metavar="K",
-                           help="local worker processes (default: the CPUs available); with "
-                                "--scheduler: at most K runs in flight on the cluster")
-    subparser.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                           help="run on a Dask cluster, e.g. tcp://host:8786 "
-                                "(needs pip install 'overtake[distributed]')")
-    subparser.add_argument("--resume", action="store_true",
-                           help="continue the sweep in DIR: skip runs that finished ok")
-    subparser.add_argument("--no-progress", dest="progress", action="store_false",
-                           help="no progress bar on stderr")
-
-
-def cmd_sweep(args: argparse.Namespace) -> int:
-    """``overtake sweep``: 0 = all runs ok, 1 = some runs failed (recorded), 2 = bad input."""
-    try:
-        result = run_sweep(args.spec, args.out, workers=args.workers,
-                           scheduler=args.scheduler, resume=args.resume,
-                           progress=getattr(args, "progress", True))
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    skipped = f", {result.n_skipped} already done" if result.n_skipped else ""
-    ran = f"ran {result.n_executed} on {result.backend}" if result.n_executed else "ran none"
-    print(f"sweep       {result.n_planned} runs{skipped}; {ran}")
-    if result.n_executed:
-        print(f"throughput  {result.runs_per_min:.1f} runs/min, "
-              f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
-              f"({result.wall_time_s:.1f} s wall)")
-    else:
-        print("throughput  n/a (nothing left to run)")
-    files = [result.runs_csv, result.stats_csv, *result.plots]
-    print(f"wrote       {', '.join(str(p) for p in files)}")
-    if result.n_errors:
-        print(f"warning: {result.n_errors} runs failed, see the error column of "
-              f"{result.runs_csv}", file=sys.stderr)
-        return 1
-    return 0

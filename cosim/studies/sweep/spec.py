@@ -262,7 +262,7 @@ def plan_runs(
     spec: SweepSpec, out_dir: Path | None = None, run_fn: RunFunction | None = None
 ) -> tuple[RunTask, ...]:
     """All runs of the spec in the deterministic order: scenario, grid point, seed."""
-    tasks = []
+    tasks: list[RunTask] = []
     for point in spec.points:
         first = point.scenario.scenario.seed if spec.seed_from_scenario else 0
         for seed in range(first, first + spec.seeds):

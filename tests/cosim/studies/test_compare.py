@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from cosim.cli import main
+from cosim.figures.study_plots import plot_compare
 from cosim.studies.compare import (
     METRICS,
     VARIANT_NAMES,
@@ -52,7 +53,7 @@ def test_compare_table_with_a_variant_column(tmp_path: Path) -> None:
     out = tmp_path / "out"
     chosen = ["planner", "planner_no_abort", "sumo_driver"]
     result = run_compare(_spec(tmp_path), out, variants=chosen, workers=1, progress=False,
-                         run_fn=hooks.fake_variant_run, isolate=False)
+                         run_fn=hooks.fake_variant_run, isolate=False, plot=plot_compare)
     assert result.n_errors == 0
     with (out / "compare.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -4,24 +4,24 @@ from ``tests.helpers.sweep_hooks``."""
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import logging
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cosim.cli import main
+from cosim.figures.study_plots import plot_sweep
 from cosim.sim.scenario import default_scenario_path, load_scenario
 from cosim.studies import stats
 from cosim.studies.sweep import (
     JOURNAL,
     SweepError,
-    add_sweep_arguments,
-    cmd_sweep,
     config_hash,
     executors,
     first_abort_t_s,
@@ -140,20 +140,13 @@ def test_bad_specs_fail_before_anything_is_written(tmp_path: Path, body: str,
     assert not out.exists()
 
 
-def _cli(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_sweep_arguments(parser)
-    return parser.parse_args(argv)
-
-
-def test_cmd_sweep_unknown_grid_key_prints_error_returns_2(tmp_path: Path,
+def test_cli_sweep_unknown_grid_key_prints_error_returns_2(tmp_path: Path,
                                                             capsys: pytest.CaptureFixture) -> None:
     spec_path = write_spec(tmp_path, f'base = "{PAPER}"\nseeds = 2\n[grid]\n'
                                      '"oncoming.flow_vehs" = [0, 1]\n')
     out = tmp_path / "out"
-    args = _cli([str(spec_path), "--out", str(out), "--workers", "2", "--no-progress"])
-    assert (args.workers, args.scheduler, args.resume) == (2, None, False)
-    assert cmd_sweep(args) == 2
+    assert main(["sweep", str(spec_path), "--out", str(out), "--workers", "2",
+                 "--no-progress", "-v"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "oncoming.flow_vehs" in err
     assert len(err.strip().splitlines()) == 1
@@ -307,7 +300,7 @@ def test_run_row_flattens_and_derives(tmp_path: Path) -> None:
 def test_fake_sweep_writes_everything(tmp_path: Path, count_dir: Path) -> None:
     out = tmp_path / "out"
     result = run_sweep(basic_spec(tmp_path, seeds=3, flows="[0, 100, 400]"), out, workers=2,
-                       progress=False, run_fn=hooks.fake_run)
+                       progress=False, run_fn=hooks.fake_run, plot=plot_sweep)
     assert (result.n_planned, result.n_executed, result.n_ok, result.n_errors) == (9, 9, 9, 0)
     assert result.runs_per_min > 0 and result.sim_s_per_wall_s > 0
     rows = read_rows(out / "runs.csv")
@@ -319,7 +312,23 @@ def test_fake_sweep_writes_everything(tmp_path: Path, count_dir: Path) -> None:
     assert {"success_rate_lo", "abort_rate_hi", "collision_rate_lo"} <= set(stat_rows[0])
     for name in ("abort_rate.png", "success_collision.png", "sweep.json", "sweep_spec.toml"):
         assert (out / name).stat().st_size > 0
+    assert [p.name for p in result.plots] == ["abort_rate.png", "success_collision.png"]
     assert len(executed(count_dir)) == 9
+
+
+def broken_plot(spec: object, stat_rows: object, out_dir: Path) -> tuple[Path, ...]:
+    raise RuntimeError("no display, no fonts, whatever")
+
+
+@pytest.mark.parametrize("plot", [None, broken_plot], ids=["no-plot", "failing-plot"])
+def test_sweep_without_working_plots_still_writes_its_tables(
+        tmp_path: Path, plot: Callable[..., tuple[Path, ...]] | None) -> None:
+    out = tmp_path / "out"
+    result = run_sweep(basic_spec(tmp_path), out, workers=1, progress=False,
+                       run_fn=hooks.fake_run, isolate=False, plot=plot)
+    assert result.plots == () and result.n_ok == 4
+    assert len(read_rows(out / "stats.csv")) == 2
+    assert not list(out.glob("*.png"))
 
 
 def test_raising_run_is_recorded_and_others_finish(tmp_path: Path) -> None:
@@ -433,7 +442,7 @@ def test_batch_sweep_has_scenario_columns(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, f'base = ["{PAPER}", "other.toml"]\nseeds = 2\n'
                                 '[grid]\n"oncoming.flow_veh_per_hour" = [0, 400]\n')
     out = tmp_path / "out"
-    run_sweep(spec, out, workers=2, progress=False, run_fn=hooks.fake_run)
+    run_sweep(spec, out, workers=2, progress=False, run_fn=hooks.fake_run, plot=plot_sweep)
     rows = read_rows(out / "runs.csv")
     assert [r["scenario"] for r in rows] == ["paper_overtake_abort"] * 4 + ["other"] * 4
     stat_rows = read_rows(out / "stats.csv")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from cosim.figures.study_plots import plot_sweep
 from cosim.sim.scenario import shipped_data_dir
 from cosim.studies.sweep import SweepResult, load_sweep_spec, run_sweep, timing_column
 
@@ -46,7 +47,7 @@ def tiny_spec(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def two_workers(tiny_spec: Path, tmp_path_factory: pytest.TempPathFactory) -> SweepResult:
     out = tmp_path_factory.mktemp("two") / "out"
-    return run_sweep(tiny_spec, out, workers=2, progress=False)
+    return run_sweep(tiny_spec, out, workers=2, progress=False, plot=plot_sweep)
 
 
 def test_shipped_density_sweep_validates() -> None:
