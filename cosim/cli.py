@@ -20,21 +20,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from cosim.figures.animation import AnimationError
-from cosim.figures.plots import RunDirError, plot_run
-from cosim.figures.report import FIGURES, build_report
-from cosim.figures.study_plots import plot_compare, plot_sweep
-from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
-from cosim.sim.sumo_world import has_display
-from cosim.studies.bench import run_bench, write_bench_json
-from cosim.studies.campaign import format_cell as campaign_cell
-from cosim.studies.campaign import run_campaign
-from cosim.studies.compare import VARIANT_NAMES, VARIANTS_DIR, format_cell, run_compare
-from cosim.studies.sweep import run_sweep
 from overtake.config import NMPC_BACKENDS
 
 log = logging.getLogger(__name__)
+
+# Each command imports its own modules (the runner, the studies, matplotlib through the
+# figures) when it runs: `overtake run` then starts without loading what only a sweep or a
+# report needs (importing every command's modules doubled the start-up, 0.4 -> 0.85 s).
 
 Command = Callable[[argparse.Namespace], int]
 
@@ -148,6 +141,10 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from cosim.figures.plots import plot_run
+    from cosim.sim.runner import run_scenario
+    from cosim.sim.sumo_world import has_display
+
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
     if args.gui and not has_display():
@@ -169,6 +166,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    from cosim.figures.animation import AnimationError
+    from cosim.figures.plots import RunDirError, plot_run
+
     if args.every is not None and args.every < 1:
         raise ScenarioError(f"--every: must be >= 1, got {args.every}")
     if args.animation and args.fmt == "mp4" and shutil.which("ffmpeg") is None:
@@ -199,6 +199,8 @@ def _add_sweep_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
+    from cosim.studies.compare import VARIANT_NAMES  # light: no SUMO, no matplotlib
+
     p.add_argument("spec", type=Path, metavar="SPEC.toml",
                    help="a sweep spec (base scenario(s), [grid], seeds), e.g. "
                         "sumo_scenarios/compare_density.toml")
@@ -254,6 +256,9 @@ def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from cosim.figures.study_plots import plot_sweep
+    from cosim.studies.sweep import run_sweep
+
     """0 = all runs ok, 1 = some runs failed (recorded)."""
     result = run_sweep(args.spec, args.out, workers=args.workers, scheduler=args.scheduler,
                        resume=args.resume, progress=args.progress, plot=plot_sweep)
@@ -276,6 +281,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    from cosim.figures.study_plots import plot_compare, plot_sweep
+    from cosim.studies.compare import VARIANTS_DIR, format_cell, run_compare
+
     """0 = all runs ok, 1 = some runs failed (recorded)."""
     names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants \
         else None
@@ -300,12 +308,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    from cosim.figures.report import FIGURES, build_report
+
     path = build_report(args.out, args.work, args.workers, args.progress)
     print(f"wrote       {path} and {path.parent / FIGURES}/")
     return 0
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    from cosim.studies.bench import run_bench, write_bench_json
+
     backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
     unknown = [b for b in backends if b not in NMPC_BACKENDS]
     if unknown or not backends:
@@ -336,6 +348,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
+    from cosim.figures.study_plots import plot_sweep
+    from cosim.studies.campaign import format_cell as campaign_cell
+    from cosim.studies.campaign import run_campaign
+
     """0 = all runs ok, 1 = some runs failed (recorded)."""
     reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
                                    args.resume, args.progress, plot=plot_sweep)

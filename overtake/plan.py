@@ -10,7 +10,7 @@ import shapely
 import shapely.affinity
 
 from overtake.fsm import Maneuver
-from overtake.riskmap import SafeSetQuery
+from overtake.risk.search import SafeSetQuery
 
 
 class SolveStatus(str, Enum):
