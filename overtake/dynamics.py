@@ -97,7 +97,7 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
                substeps: int) -> np.ndarray:
     """``step`` for one vehicle on Python floats, for the co-simulation's plant: the same
     operations in the same order (numpy ufuncs for the transcendental functions), so the
-    result is bit-identical (tests/test_speed_plant.py), at a tenth of the cost of numpy's
+    result is bit-identical (tests/overtake/test_speed_plant.py), at a tenth of the cost of numpy's
     4-element arrays. It repeats ``continuous``'s equations in scalar form; the test pins the
     two together, so a change to the model that misses this copy fails."""
     x, y, psi, v = (float(c) for c in state)

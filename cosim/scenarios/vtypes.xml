@@ -3,7 +3,7 @@
 
      lcOpposite="0" switches off SUMO's own opposite-direction overtaking (LC2013). It must
      be this XML attribute: setting it through TraCI vehicletype.setParameter has no effect
-     (shared/reference/FACTS.md section 2). sigma="0": no random dawdling, so scripted
+     (checked with SUMO 1.28, see docs/design.md). sigma="0": no random dawdling, so scripted
      vehicles keep exactly the speeds the scenario gives them.
 
      The ego's length and width are overwritten at run time from the planner's
@@ -11,7 +11,7 @@
 
      "ego_sumo" is the baseline ego that SUMO drives itself (ego.driver = "sumo"): LC2013 with
      opposite-direction overtaking on. lcOpposite="1" is the eagerness measured to pass
-     without collision (FACTS.md section 2: 5 aborted and retried with a 3.5 m head-on gap).
+     without collision (lcOpposite="5" aborted and retried with a 3.5 m head-on gap).
      speedDev="0": no random speed factor, the run's desired speed is set as its maximum speed
      (speedFactor 1.2 lets it exceed the 25 m/s lane limit up to 30 m/s). -->
 <additional>
