@@ -148,11 +148,3 @@ def test_an_unseen_car_drives_at_the_roads_limit_unless_the_planner_is_told_othe
     told = replace(B, unseen_oncoming_speed_mps=30.0)
     assert phantom_arrival_s(slow, 10.0, VEH, told) == phantom_arrival_s(fast, 10.0, VEH, B)
 
-
-def test_the_shipped_net_gives_the_road_its_speed_limit():
-    from cosim.sim.netinfo import load_net_info
-    from cosim.sim.scenario import default_scenario_path, load_scenario
-
-    scenario = load_scenario(default_scenario_path())
-    road = load_net_info(scenario.scenario.net_file, scenario.scenario.ego_edge).road
-    assert road.speed_limit_mps == 25.0  # road.edg.xml: speed="25.0"

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cosim.sim.runner import PLANT_SUBSTEPS
 from overtake import dynamics
 from overtake.config import VehicleParams
+
+PLANT_SUBSTEPS = 4  # what the co-simulation's plant uses (cosim.sim.runner.PLANT_SUBSTEPS)
 
 
 @pytest.mark.slow
