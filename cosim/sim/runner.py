@@ -4,7 +4,9 @@ Each step (``scenario.step_s``, 0.1 s by default)::
 
     world state at t -> perceive (visibility range) [-> injected perception faults]
     -> Snapshot(t, ego, road, vehicles) -> planner.step [-> actuation delay]
-    -> integrate the ego (overtake.dynamics.step's RK4, 4 substeps, on floats)
+    -> integrate the ego (``ego.plant``: the kinematic bicycle, overtake.dynamics.step's RK4
+       with 4 substeps on floats; or overtake.plant's dynamic single-track model, RK4 at
+       200 Hz)
     -> world.move_ego -> world.step -> safety monitor (footprints at t + dt) -> record row t
 
 The ego's state is the integrated one; it is never read back from SUMO (SUMO only mirrors it
@@ -39,8 +41,16 @@ started.
 
 Ride figures: ``max_abs_jerk_mps3`` = max |a_k - a_(k-1)| / dt over the applied
 accelerations; ``max_lat_accel_mps2`` = max |v * psi_dot| with psi_dot = the wrapped heading
-difference between consecutive steps / dt and v their mean speed (for the planner this is
-v^2 * curvature of the integrated bicycle path).
+difference between consecutive steps / dt and v their mean speed (for the kinematic plant
+this is v^2 * curvature of the integrated bicycle path; for the dynamic plant v * yaw rate,
+which exceeds the path's v^2 * curvature while the car slides); ``max_steer_rate_radps`` =
+max |delta_k - delta_(k-1)| / dt over the applied steering (for a SUMO-driven ego, over the
+steering column above). ``plant`` is ``ego.plant`` (null for a SUMO-driven ego). With the
+dynamic plant (``overtake.plant``) ``max_side_slip_rad`` = max |beta| (side slip at the
+centre of gravity; below the blend speed the kinematic bicycle's own atan(l_r / L
+tan(delta))) and ``peak_tyre_utilisation`` = max over the 200 Hz substeps and both axles of
+|F_y| / (mu F_z) where the tyre model is active (1.0 = at the friction limit); both null for
+the kinematic plant.
 
 Faults (``[faults]``, see ``cosim.sim.scenario.FaultsSection``) are drawn from their own random
 streams of the run seed; ``faults`` in summary.json counts what was injected.
@@ -75,13 +85,13 @@ from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
 from cosim.sim.world import EGO_ID, WorldState, perceive
-from overtake import dynamics
 from overtake.config import PlannerConfig, VehicleParams
+from overtake.plant import DynamicPlant, KinematicPlant, Plant
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
 
 logger = logging.getLogger(__name__)
 
-PLANT_SUBSTEPS = 4  # RK4 substeps per co-simulation step for the ego plant
+PLANT_SUBSTEPS = 4  # RK4 substeps per co-simulation step for the kinematic ego plant
 PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-keeping wobble)
 SET_LATTICE_M = 0.5  # [m] recorded S_SR points are snapped to this lattice (small files)
 NO_MANEUVER = "-"  # the FSM columns of a SUMO-driven ego
@@ -166,6 +176,10 @@ class RunSummary:
     max_abs_steer_rad: float
     max_abs_jerk_mps3: float | None
     max_lat_accel_mps2: float | None
+    max_steer_rate_radps: float | None
+    plant: str | None  # "kinematic" | "dynamic"; None: SUMO drove the ego
+    max_side_slip_rad: float | None  # dynamic plant only
+    peak_tyre_utilisation: float | None  # dynamic plant only
     nmpc: NmpcStats
     step_ms: StepTimings
     faults: FaultCounts
@@ -205,6 +219,10 @@ class RunSummary:
             "max_abs_steer_rad": self.max_abs_steer_rad,
             "max_abs_jerk_mps3": self.max_abs_jerk_mps3,
             "max_lat_accel_mps2": self.max_lat_accel_mps2,
+            "max_steer_rate_radps": self.max_steer_rate_radps,
+            "plant": self.plant,
+            "max_side_slip_rad": self.max_side_slip_rad,
+            "peak_tyre_utilisation": self.peak_tyre_utilisation,
             "nmpc": {
                 "backend": self.nmpc.backend,
                 "solves": self.nmpc.solves,
@@ -264,6 +282,8 @@ def run_scenario(
         raise ValueError("fcd=True needs an out_dir for fcd.xml")
     sumo_driven = scenario.ego.driver == "sumo"
     planner = None if sumo_driven else (planner_factory or default_planner_factory)(config)
+    plant: Plant = (DynamicPlant(config.vehicle) if scenario.ego.plant == "dynamic"
+                    else KinematicPlant(config.vehicle, PLANT_SUBSTEPS))
     faults = _FaultInjector(scenario.faults, seed)
     recorder = _Recorder(config.vehicle, record_sets and not sumo_driven)
 
@@ -322,8 +342,7 @@ def run_scenario(
                 t_planned = time.perf_counter()
 
                 applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
-                next_state = dynamics.step_floats(state, applied, config.vehicle, step_s,
-                                                  PLANT_SUBSTEPS)
+                next_state = plant.step(state, applied, step_s)
                 world.move_ego(*(float(v) for v in next_state))
                 world.step()
                 next_ws = world.read()
@@ -352,7 +371,8 @@ def run_scenario(
     backend = None if planner is None else str(
         getattr(getattr(planner, "nmpc", None), "backend", config.nmpc.backend))
     summary = recorder.summary(scenario, seed, backend, sim_time_s, wall_s, end_reason,
-                               monitor.summary(), faults.counts(), out_path)
+                               monitor.summary(), faults.counts(), out_path,
+                               None if sumo_driven else plant)
     logger.info("%s seed %d: %s after %.1f s, %d collisions, %d overtakes, %d aborts",
                 sc.name, seed, end_reason, sim_time_s, summary.collisions,
                 summary.overtakes_completed, summary.aborts)
@@ -609,22 +629,25 @@ class _Recorder:
         for name, value in {**planner, **own}.items():
             self.stage_ms.setdefault(name, []).append(float(value))
 
-    def ride(self, step_s: float) -> tuple[float | None, float | None]:
-        """(max |jerk|, max |lateral acceleration|) of the recorded steps."""
+    def ride(self, step_s: float) -> tuple[float | None, float | None, float | None]:
+        """(max |jerk|, max |lateral acceleration|, max |steering rate|) of the recorded
+        steps."""
         if len(self.rows) < 2:
-            return None, None
+            return None, None, None
         a = np.array([r["accel_mps2"] for r in self.rows], dtype=float)
         jerk = float(np.max(np.abs(np.diff(a)))) / step_s
+        delta = np.array([r["steer_rad"] for r in self.rows], dtype=float)
+        steer_rate = float(np.max(np.abs(np.diff(delta)))) / step_s
         psi = np.array([r["psi_rad"] for r in self.rows], dtype=float)
         v = np.array([r["v_mps"] for r in self.rows], dtype=float)
         dpsi = (np.diff(psi) + math.pi) % (2.0 * math.pi) - math.pi
         lat = float(np.max(np.abs(0.5 * (v[1:] + v[:-1]) * dpsi / step_s)))
-        return jerk, lat
+        return jerk, lat, steer_rate
 
     def summary(
         self, scenario: Scenario, seed: int, backend: str | None, sim_time_s: float,
         wall_s: float, end_reason: str, safety: SafetySummary, faults: FaultCounts,
-        out_dir: Path | None,
+        out_dir: Path | None, plant: Plant | None = None,
     ) -> RunSummary:
         spans = tuple(
             ManeuverSpan(state, t0, sim_time_s if i == len(self.spans) - 1 else t1)
@@ -637,7 +660,7 @@ class _Recorder:
             started = sum(1 for _, new in self.transitions if new == "O")
             completed = self.transitions.count(("O", "L"))
             aborts = self.transitions.count(("O", "A"))
-        jerk, lat = self.ride(scenario.scenario.step_s)
+        jerk, lat, steer_rate = self.ride(scenario.scenario.step_s)
         return RunSummary(
             scenario=scenario.scenario.name,
             seed=seed,
@@ -663,6 +686,10 @@ class _Recorder:
             max_abs_steer_rad=safety.max_abs_steer_rad,
             max_abs_jerk_mps3=jerk,
             max_lat_accel_mps2=lat,
+            max_steer_rate_radps=steer_rate,
+            plant=None if plant is None else plant.kind,
+            max_side_slip_rad=None if plant is None else plant.max_side_slip_rad,
+            peak_tyre_utilisation=None if plant is None else plant.peak_tyre_utilisation,
             nmpc=NmpcStats(
                 backend=backend,
                 solves=self.nmpc_steps,

@@ -6,7 +6,7 @@ Sections and keys (defaults in the dataclasses below)::
                       road_end_margin_m
     [ego]             desired_speed_mps (alias desired_speed), start_s_m, start_speed_mps,
                       length_m, width_m, driver ("planner" | "sumo"), sumo_type,
-                      sumo_lane_change_s
+                      sumo_lane_change_s, plant ("kinematic" | "dynamic")
     [lead]            enabled, speed_mps (alias speed), start_gap_m, length_m, width_m,
                       type, speed_changes
     [[vehicles]]      id, direction ("same" | "oncoming"), depart_s, start_s_m, speed_mps,
@@ -59,6 +59,7 @@ from overtake.config import (
     RiskMapParams,
     VehicleParams,
 )
+from overtake.plant import PLANTS
 from overtake.snapshot import Direction
 
 if sys.version_info >= (3, 11):
@@ -133,6 +134,9 @@ class EgoSection:
     # [s] SUMO's lane-change duration for a SUMO-driven ego; SUMO's default (0) moves a car
     # sideways by a whole lane in one step, which has no lateral motion to measure.
     sumo_lane_change_s: float = 3.0
+    # "kinematic": the NMPC's own bicycle moves the ego; "dynamic": a single-track model with
+    # tyres (overtake.plant), so that the plans meet model mismatch. Planner-driven ego only.
+    plant: str = "kinematic"
 
 
 EGO_DRIVERS = ("planner", "sumo")
@@ -520,6 +524,10 @@ def _validate(sc: Scenario) -> None:
         _require(e.sumo_type in vtypes, "ego.sumo_type",
                  f"unknown vType {e.sumo_type!r}{suggest(e.sumo_type, vtypes)} in "
                  f"{s.vtypes_file}")
+    _require(e.plant in PLANTS, "ego.plant", f"expected one of {list(PLANTS)}, got {e.plant!r}")
+    if e.plant != "kinematic" and e.driver != "planner":
+        raise ConfigError(f"ego.plant applies to the planner; ego.driver is {e.driver!r}",
+                          key="ego.plant")
     _non_negative(e.sumo_lane_change_s, "ego.sumo_lane_change_s")
     _non_negative(e.desired_speed_mps, "ego.desired_speed_mps")
     _non_negative(e.start_speed_mps, "ego.start_speed_mps")

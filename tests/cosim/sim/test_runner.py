@@ -21,7 +21,8 @@ SUMMARY_KEYS = {
     "maneuvers", "min_distance_m", "min_ttc_oncoming_s", "time_in_opposite_lane_s",
     "max_intrusion_m", "intrusion_integral_m_s", "max_abs_accel_mps2", "max_abs_steer_rad",
     "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
-    "faults", "collisions_at_fault",
+    "faults", "collisions_at_fault", "max_steer_rate_radps", "plant", "max_side_slip_rad",
+    "peak_tyre_utilisation", "emergency_brake_steps", "emergency_plan_steps",
 }
 
 
@@ -91,6 +92,54 @@ def test_end_to_end_writes_contract_files(tmp_path: Path) -> None:
     assert snaps[0].road.lane_width_m == 3.5
     assert [v.vehicle_id for v in snaps[0].vehicles] == ["lead"]  # "far" is out of range
     assert float(rows[10]["x_m"]) == snaps[10].ego.x_m
+
+    # Ride figures of the applied commands; the kinematic plant has no tyre figures.
+    steer = np.array([float(r["steer_rad"]) for r in rows])
+    assert data["max_steer_rate_radps"] == pytest.approx(np.max(np.abs(np.diff(steer))) / 0.1)
+    assert data["plant"] == "kinematic"
+    assert data["max_side_slip_rad"] is None and data["peak_tyre_utilisation"] is None
+
+
+@pytest.mark.sumo
+def test_a_lane_change_on_the_dynamic_plant_records_slip_and_tyre_figures(
+        tmp_path: Path) -> None:
+    """``ego.plant = "dynamic"``: the same planner double changes lanes on both plants. Its
+    proportional steering (up to 0.47 rad at 10 m/s) asks for ~13 m/s^2 on the kinematic
+    bicycle; on the single-track plant the front tyre reaches the friction limit and the
+    car turns less. The planner's snapshots carry the dynamic plant's (x, y, psi, v)."""
+    schedule = ((0.0, "L", "ego"), (1.0, "O", "opposite"), (4.0, "L", "ego"))
+    planners: list[LaneSpeedPlanner] = []
+
+    def factory(config: PlannerConfig) -> LaneSpeedPlanner:
+        planners.append(LaneSpeedPlanner(config, schedule=schedule))
+        return planners[-1]
+
+    runs = {}
+    for plant in ("kinematic", "dynamic"):
+        sc = _scenario(scenario={"name": "dyn", "duration_s": 7.0},
+                       ego={"start_speed_mps": 10.0, "plant": plant})
+        runs[plant] = run_scenario(sc, out_dir=tmp_path / plant, planner_factory=factory)
+    d = json.loads((tmp_path / "dynamic" / "summary.json").read_text())
+    assert set(d) == SUMMARY_KEYS and d["plant"] == "dynamic"
+    assert d["end_reason"] == "duration" and d["collisions"] == 0
+    assert d["time_in_opposite_lane_s"] > 1.0  # it did change lanes
+    assert 0.0 < d["max_side_slip_rad"] < 0.2
+    assert d["peak_tyre_utilisation"] == 1.0  # clipped at the limit, never above
+    assert d["max_steer_rate_radps"] > 0.0
+    kin_summary = runs["kinematic"].to_dict()
+    g = 9.81
+    assert kin_summary["max_lat_accel_mps2"] > g  # the kinematic bicycle has no limit
+    assert d["max_lat_accel_mps2"] < g
+    with (tmp_path / "dynamic" / "trajectory.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    snaps = planners[-1].snapshots
+    assert [float(r["y_m"]) for r in rows] == [s.ego.y_m for s in snaps]
+    with (tmp_path / "kinematic" / "trajectory.csv").open() as f:
+        kin = list(csv.DictReader(f))
+    for a, b in zip(rows[:10], kin[:10]):  # straight at 10 m/s: the same up to rounding
+        assert float(a["x_m"]) == pytest.approx(float(b["x_m"]), abs=1e-9)
+        assert float(a["y_m"]) == float(b["y_m"])
+    assert rows != kin
 
 
 @pytest.mark.sumo
