@@ -99,6 +99,40 @@ def time_to_gain(distance_m: float, dv0_mps: float, dv_max_mps: float,
     return t_ramp + (distance_m - d_ramp) / dv_max_mps
 
 
+def lane_change_time_s(width_m: float, v_mps: float, lat_accel_max_mps2: float,
+                       veh_p: VehicleParams) -> float:
+    """Shortest time to move ``width_m`` sideways at speed ``v_mps`` and end straight again,
+    as the limited NMPC can drive it: lateral acceleration at most ``lat_accel_max_mps2`` and
+    v^2 tan(delta_max) / L, lateral jerk at most v^2 * steer_rate_max / L (small angles: the
+    lateral acceleration is v^2 tan(delta) / L, its rate v^2 delta_dot / L). The lateral
+    acceleration runs the jerk-limited rest-to-rest profile: up, (hold,) down, mirrored;
+    inf at standstill."""
+    if width_m <= 0.0:
+        return 0.0
+    if v_mps <= 0.0:
+        return math.inf
+    curv = v_mps * v_mps / veh_p.wheelbase_m
+    acc = min(lat_accel_max_mps2, curv * math.tan(veh_p.delta_max_rad))  # [m/s^2]
+    jerk = curv * veh_p.steer_rate_max_radps  # [m/s^3]
+    # half the move speeds up to a peak lateral speed w_peak; with acc reached, each half
+    # lasts w_peak / acc + acc / jerk and covers w_peak times half of that
+    w_peak = 0.5 * acc * (-acc / jerk + math.sqrt((acc / jerk) ** 2 + 4.0 * width_m / acc))
+    if w_peak >= acc * acc / jerk:
+        return 2.0 * (w_peak / acc + acc / jerk)
+    # acc never reached: triangular lateral acceleration, each half 2 sqrt(w_peak / jerk)
+    return 4.0 * (width_m / (2.0 * jerk)) ** (1.0 / 3.0)
+
+
+def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
+                 b: BehaviourParams) -> float:
+    """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else a
+    lane change (one lane width, O's lateral acceleration limit) at the pass speed."""
+    if b.merge_time_s is not None:
+        return b.merge_time_s
+    return lane_change_time_s(road.lane_width_m, pass_speed_mps(lead, b),
+                              veh_p.lat_accel_max_mps2, veh_p)
+
+
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego's centre passes the lead's configuration-space front
     vertex (sigma_3) plus the merge back into the lane."""
@@ -107,22 +141,39 @@ def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
     t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
                      pass_speed_mps(lead, b) - lead.vs_mps, b.pass_accel_mps2)
-    return t + b.merge_time_s
+    return t + merge_time_s(lead, scene.road, veh_p, b)
 
 
 def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: VehicleParams,
-                    b: BehaviourParams) -> float:
-    """Predicted time for A to bring the ego back into its lane behind the lead: brake at
-    ``fallback_decel_mps2`` towards v_LV - fallback_speed_drop until the ego's front is
-    ``fallback_gap_m`` behind the lead's rear, then ``return_time_s`` to move back across.
-    Constant lead speed; inf if the ego cannot drop behind (a stopped lead beside it)."""
+                    b: BehaviourParams, lane_width_m: float) -> float:
+    """Predicted time for A to bring the ego back into its lane behind the lead, as the
+    limited NMPC drives it: the acceleration falls from ``pass_accel_mps2`` to
+    -``fallback_decel_mps2`` at the abort's braking jerk (VehicleParams.jerk_brake_abort_mps3),
+    then brakes towards v_LV - fallback_speed_drop until the ego's front is ``fallback_gap_m``
+    behind the lead's rear; then it moves back across one lane width (``return_time_s`` if
+    set, else ``lane_change_time_s`` with A's lateral limit, at the lead's speed, the speed
+    it has fallen back to). Constant lead speed; inf if the ego cannot drop behind (a stopped
+    lead beside it)."""
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
     if to_lose <= 0.0:
-        return b.return_time_s
+        return _return_time_s(ego_v_mps, lane_width_m, veh_p, b)
+    # the braking ramp: a(t) linear from a0 to -decel
+    a0, decel = b.pass_accel_mps2, b.fallback_decel_mps2
+    t_ramp = (a0 + decel) / veh_p.jerk_brake_abort_mps3
+    u0 = ego_v_mps - lead.vs_mps  # relative speed
+    gained = u0 * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
+    u1 = u0 + 0.5 * t_ramp * (a0 - decel)
+    drop = min(b.fallback_speed_drop_mps, lead.vs_mps)
     # losing ground on the lead = gaining it in the mirrored relative frame
-    t = time_to_gain(to_lose, lead.vs_mps - ego_v_mps, min(b.fallback_speed_drop_mps, lead.vs_mps),
-                     b.fallback_decel_mps2)
-    return t + b.return_time_s
+    t = t_ramp + time_to_gain(to_lose + gained, -u1, drop, decel)
+    return t + _return_time_s(lead.vs_mps, lane_width_m, veh_p, b)
+
+
+def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
+                   b: BehaviourParams) -> float:
+    if b.return_time_s is not None:
+        return b.return_time_s
+    return lane_change_time_s(lane_width_m, v_mps, veh_p.lat_accel_max_abort_mps2, veh_p)
 
 
 def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
@@ -260,12 +311,14 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
     t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
     dt = b.pass_prediction_step_s
+    t_merge = merge_time_s(lead, scene.road, veh_p, b)
+    width = scene.road.lane_width_m
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
         r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
         while r < front_rel:
-            t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + b.merge_time_s
+            t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
             if t_c > t_unseen and fallback_time_s(
-                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b) > t_unseen:
+                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width) > t_unseen:
                 return False
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
@@ -285,7 +338,8 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # long one step from now; before that, falling back is still possible and the pass goes on.
     # No margin: the unseen car is already the worst case, and sigma_2 kept one.
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b)  # type: ignore[arg-type]
+    t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b,  # type: ignore[arg-type]
+                          scene.road.lane_width_m)
     unseen_conflict = t_c > t_unseen and t_f + b.pass_prediction_step_s > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False

@@ -35,6 +35,28 @@ class VehicleParams:
     delta_max_rad: float = 3.0 * math.pi / 18.0  # [rad] +-30 deg, authors
     v_min_mps: float = 0.0  # [m/s] no reversing
     v_max_mps: float = 30.0  # [m/s] (assumed)
+    # Drivable motion: limits the NMPC plans within and the behaviour layer's predictions
+    # assume (docs/design.md, "Drivable motion"). Lateral acceleration v^2 tan(delta) / L
+    # (assumed: passengers accept about 2-3 m/s^2 in a planned manoeuvre, a tyre gives about
+    # 8 m/s^2 at most on dry asphalt; 3, the top of the comfortable range, in L, F and O)
+    lat_accel_max_mps2: float = 3.0  # [m/s^2]
+    # [m/s^2] in A, the abort: a safety manoeuvre, still well inside the tyre's ~8 (assumed)
+    lat_accel_max_abort_mps2: float = 5.0
+    # [rad/s] road-wheel steering rate (assumed: the lateral jerk it allows, v^2 * rate / L,
+    # is ~5 m/s^3 at the paper's 8 m/s pass speed, the comfort jerk below; about 260 deg/s at
+    # the steering wheel with a 15:1 ratio, brisk but within a driver's range)
+    steer_rate_max_radps: float = 0.3
+    # [m/s^3] longitudinal jerk of the applied acceleration in planned manoeuvres (assumed:
+    # comfortable driving stays below ~2-5 m/s^3; 5 is the top of that range)
+    jerk_max_mps3: float = 5.0
+    # [m/s^3] jerk towards braking in A: an abort should not be slowed by a comfort limit
+    # (assumed: 10, the NMPC's full 10 m/s^2 of braking within 1 s, its horizon). The in-lane
+    # braking fallback has no jerk limit.
+    jerk_brake_abort_mps3: float = 10.0
+    # [m/s^2] when no plan within the manoeuvre's limits exists, the NMPC is solved once more
+    # with only this lateral bound (a tyre's ~0.8 g on dry asphalt) and no jerk or steering-
+    # rate limit, before the previous plan or the braking fallback is used (assumed)
+    lat_accel_max_emergency_mps2: float = 8.0
 
     @property
     def l_r_m(self) -> float:
@@ -44,7 +66,9 @@ class VehicleParams:
         self.validate()
 
     def validate(self) -> None:
-        _positive(self, "wheelbase_m", "length_m", "width_m", "delta_max_rad", "v_max_mps")
+        _positive(self, "wheelbase_m", "length_m", "width_m", "delta_max_rad", "v_max_mps",
+                  "lat_accel_max_mps2", "lat_accel_max_abort_mps2", "steer_rate_max_radps",
+                  "jerk_max_mps3", "jerk_brake_abort_mps3", "lat_accel_max_emergency_mps2")
         if not 0.0 < self.l_f_m < self.wheelbase_m:
             raise ParamError("l_f_m", "l_f_m must lie strictly between 0 and wheelbase_m")
         if not self.a_min_mps2 < 0.0 < self.a_max_mps2:
@@ -111,21 +135,27 @@ class BehaviourParams:
     abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
     overtake_margin_s: float = 2.0  # [s] sigma_2 margin on the predicted pass time (assumed)
     abort_margin_s: float = 1.0  # [s] sigma_4 margin on the remaining pass time (assumed)
-    merge_time_s: float = 2.0  # [s] allowance to merge back after sigma_3 (assumed)
+    # [s] time to merge back after sigma_3; None: a lane change the limited NMPC can drive
+    # (behaviour.lane_change_time_s: one lane width at the pass speed, lat_accel_max_mps2)
+    merge_time_s: float | None = None
     # Abort feasibility, sigma_2 and sigma_4 (not in the paper, which does not say when an abort
-    # is still possible): the fall back brakes at this, stops this far behind the lead's rear,
-    # then needs return_time_s to move back across the centre line (all assumed).
+    # is still possible): the fall back brakes at this (reached at the abort's braking jerk),
+    # stops this far behind the lead's rear, then needs return_time_s to move back across the
+    # centre line (all assumed).
     fallback_decel_mps2: float = 6.0  # [m/s^2] 60 % of the NMPC's braking bound
     fallback_speed_drop_mps: float = 5.0  # [m/s] the fall back slows to v_LV - this, at most
     fallback_gap_m: float = 2.0  # [m] ego front to lead rear when the fall back is done
-    return_time_s: float = 1.5  # [s] lateral move back into the own lane
+    # [s] lateral move back into the own lane; None: behaviour.lane_change_time_s (one lane
+    # width at the lead's speed, lat_accel_max_abort_mps2)
+    return_time_s: float | None = None
     unseen_margin_s: float = 0.5  # [s] sigma_2's margin on the unseen car's arrival (hysteresis)
     # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.4-2.4
     # m/s^2 the NMPC reaches in O (measured), so that a pass judged abortable does not meet
     # sigma_4's point of no return when nothing comes into view
     abortable_check_accel_mps2: float = 1.0
     # [m/s^2] relative acceleration of the pass-time prediction (sigma_2, sigma_4's remaining
-    # pass time); assumed: within what the NMPC reaches in O
+    # pass time), and the acceleration the fall back's braking ramp starts from; assumed:
+    # within what the NMPC reaches in O
     pass_accel_mps2: float = 2.0
     # [s] time step of sigma_2's abortability prediction along the pass, and sigma_4's "one
     # step from now"; assumed: the NMPC step Ts
@@ -162,12 +192,14 @@ class BehaviourParams:
         )
         if self.unseen_oncoming_speed_mps is not None:
             _positive(self, "unseen_oncoming_speed_mps")
+        for name in ("merge_time_s", "return_time_s"):
+            if getattr(self, name) is not None:
+                _non_negative(self, name)
         _non_negative(
             self,
             "desired_speed_mps",
             "follow_trigger_headway_s",
             "follow_gap_gain_per_s",
-            "merge_time_s",
             "lane_band_m",
             "d_safe_overtake_zone_m",
             "abort_speed_drop_mps",
@@ -176,7 +208,6 @@ class BehaviourParams:
             "merge_clear_gap_m",
             "fallback_gap_m",
             "fallback_speed_drop_mps",
-            "return_time_s",
             "unseen_margin_s",
             "unseen_oncoming_length_m",
             "lane_tolerance_m",
@@ -219,6 +250,11 @@ class NmpcParams:
     # iterations on the paper scenario's problems from 5.56 to 3.83 (`overtake bench
     # --backends fatrop [--set planner.nmpc.fatrop_mu_init=0.1]`; README, NMPC backends)
     fatrop_mu_init: float = 1e-5
+    # [-] FATROP's bound_push and bound_frac (how far its start is pushed inside the bounds;
+    # default 1e-2). The start is the shifted last solution, often on an active rate limit:
+    # 1e-4 cut the p99 iterations on the paper scenario's problems from 20 to 15, the mean
+    # from 5.4 to 5.1 (replayed with the interpreted FATROP)
+    fatrop_bound_push: float = 1e-4
     # [-] IPOPT's and FATROP's convergence tolerance (assumed: 100x looser than their 1e-8
     # default; the feasibility check below still guards every accepted solution)
     solver_tol: float = 1e-6
@@ -245,6 +281,7 @@ class NmpcParams:
         if self.horizon_steps < 1:
             raise ParamError("horizon_steps", "horizon_steps must be >= 1")
         _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m", "fatrop_mu_init",
+                  "fatrop_bound_push",
                   "solver_tol", "feasibility_tol", "parked_obstacle_m")
         _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain")
         if self.ellipse_order < 2 or self.ellipse_order % 2:

@@ -4,6 +4,14 @@ min  sum_k (x_ref - x_k)' Q_k (x_ref - x_k) + u_k' R_k u_k  +  terminal term wit
 s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
      g_i(x_k) >= 0                   (super-ellipse around each obstacle, k = 1..N)
      state and input bounds, x_0 = measured state
+     drivable motion (not in the paper): |a_k - a_{k-1}| / Ts, |delta_k - delta_{k-1}| / Ts
+     and the lateral acceleration v^2 tan(delta_k) / L at both ends of stage k are bounded
+     (``MotionLimits``, a per-solve choice: the abort gets more)
+
+The rate limits couple consecutive inputs. To keep every constraint on one stage's
+(x_k, u_k), the structure FATROP needs, the state is augmented with the previous input:
+x = (x, y, psi, v, a_prev, delta_prev) (``AugIndex``), x_{k+1}'s last two entries are u_k,
+and x_0's are the input applied last step (a parameter of the solve, through the bounds).
 
 Obstacles move at constant velocity over the horizon. The super-ellipse is used in its
 root form ((dx/a)^n + (dy/b)^n)^(1/n) - 1 >= 0: the same boundary as the paper's
@@ -18,6 +26,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, fields
+from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +55,131 @@ _SLOT_TIERS = (1, 2, 4)
 # all: a change needs no new compiled solver. The safety campaign draws the ego's footprint
 # per sample; keying on it compiled four solvers for every run. Everything else is in the key.
 _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
-                              "delta_max_rad", "v_min_mps", "v_max_mps"})
+                              "delta_max_rad", "v_min_mps", "v_max_mps", "lat_accel_max_mps2",
+                              "lat_accel_max_abort_mps2", "steer_rate_max_radps",
+                              "jerk_max_mps3", "jerk_brake_abort_mps3",
+                              "lat_accel_max_emergency_mps2"})
+# g entries of the path constraints in constraint_slots (gaps are -1, obstacles 0..m-1)
+_PATH_SLOT = -2
+
+
+class AugIndex(IntEnum):
+    """The NMPC's state: the bicycle's, then the input applied in the stage before."""
+
+    X = StateIndex.X  # [m]
+    Y = StateIndex.Y  # [m]
+    PSI = StateIndex.PSI  # [rad]
+    V = StateIndex.V  # [m/s]
+    A_PREV = N_STATES + InputIndex.A  # [m/s^2]
+    DELTA_PREV = N_STATES + InputIndex.DELTA  # [rad]
+
+
+N_AUG = len(AugIndex)
+
+
+class PathRow(IntEnum):
+    """Stage k's path constraints on (x_k, u_k), in this order after gap k."""
+
+    JERK = 0  # [m/s^3] (a_k - a_prev) / Ts
+    STEER_RATE = 1  # [rad/s] (delta_k - delta_prev) / Ts
+    LAT_START = 2  # [m/s^2] v_k^2 tan(delta_k) / L
+    LAT_END = 3  # [m/s^2] (v_k + a_k Ts)^2 tan(delta_k) / L = at v_{k+1}
+
+
+N_PATH = len(PathRow)
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Bounds on the planned motion of one solve (``motion_limits``)."""
+
+    lat_accel_mps2: float  # [m/s^2] |v^2 tan(delta) / L|
+    jerk_up_mps3: float  # [m/s^3] largest increase of a per second
+    jerk_down_mps3: float  # [m/s^3] largest decrease of a per second (towards braking)
+    steer_rate_radps: float  # [rad/s] |d delta / dt|
+
+
+def motion_limits(vehicle: VehicleParams, abort: bool = False,
+                  emergency: bool = False) -> MotionLimits:
+    """The limits of a manoeuvre: L, F and O the comfort ones; A (``abort``) more lateral
+    acceleration and a faster build-up of braking; ``emergency`` (the retry when nothing
+    within those is feasible) the tyre's lateral bound only (VehicleParams, docs/design.md)."""
+    if emergency:
+        return MotionLimits(vehicle.lat_accel_max_emergency_mps2, math.inf, math.inf, math.inf)
+    return MotionLimits(
+        vehicle.lat_accel_max_abort_mps2 if abort else vehicle.lat_accel_max_mps2,
+        vehicle.jerk_max_mps3,
+        vehicle.jerk_brake_abort_mps3 if abort else vehicle.jerk_max_mps3,
+        vehicle.steer_rate_max_radps)
+
+
+def lat_accel_mps2(v_mps: Any, delta_rad: Any, vehicle: VehicleParams) -> Any:
+    """Lateral acceleration v^2 tan(delta) / L of the kinematic bicycle (numpy); it bounds
+    v * psi_dot = v^2 cos(beta) tan(delta) / L."""
+    return np.asarray(v_mps) ** 2 * np.tan(delta_rad) / vehicle.wheelbase_m
+
+
+def path_bounds(x0: np.ndarray, u_prev: np.ndarray, limits: MotionLimits,
+                vehicle: VehicleParams, n: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper), each (n, N_PATH): the bounds of every stage's path constraints.
+
+    The limits as they are, unless the measured state and the last applied input make them
+    infeasible; then relaxed just enough that a feasible plan exists (no slack variables):
+    - lateral acceleration: at v = v_0 + k Ts a_max (no faster speed is reachable) and the
+      smallest |delta_k| the steering rate allows from delta_prev; a state that is already
+      over the limit (after the braking fallback, or the abort's 5 m/s^2 in F) steers out of
+      it at the rate limit;
+    - jerk: when releasing the brakes at the jerk limit would still take v below v_min
+      (braking near a stop), or releasing the throttle v above v_max, the release rate is
+      raised to what keeps v in bounds (a car that stops sheds its deceleration at once).
+    """
+    veh = vehicle
+    r = limits.steer_rate_radps * dt_s  # [rad] per step
+    k = np.arange(n)
+    v0 = float(x0[StateIndex.V])
+    v_ub = np.minimum(veh.v_max_mps, v0 + np.arange(n + 1) * dt_s * veh.a_max_mps2)
+    tan_min = np.tan(np.maximum(abs(float(u_prev[InputIndex.DELTA])) - (k + 1) * r, 0.0))
+    # 1e-9 relative: the feasible point itself must not sit outside by a rounding error
+    lat_start = np.maximum(limits.lat_accel_mps2,
+                           v_ub[:-1] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
+    lat_end = np.maximum(limits.lat_accel_mps2,
+                         v_ub[1:] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
+    a_prev = float(u_prev[InputIndex.A])
+    up = _release_rate(v0, a_prev, limits.jerk_up_mps3, veh, n, dt_s, +1.0)
+    down = _release_rate(v0, a_prev, limits.jerk_down_mps3, veh, n, dt_s, -1.0)
+    lo = np.empty((n, N_PATH))
+    hi = np.empty((n, N_PATH))
+    lo[:, PathRow.JERK], hi[:, PathRow.JERK] = -down, up
+    lo[:, PathRow.STEER_RATE], hi[:, PathRow.STEER_RATE] = (-limits.steer_rate_radps,
+                                                            limits.steer_rate_radps)
+    lo[:, PathRow.LAT_START], hi[:, PathRow.LAT_START] = -lat_start, lat_start
+    lo[:, PathRow.LAT_END], hi[:, PathRow.LAT_END] = -lat_end, lat_end
+    return lo, hi
+
+
+def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: int,
+                  dt_s: float, sign: float) -> float:
+    """The jerk limit [m/s^3], raised if needed: ``sign`` +1 releases braking (a rises
+    towards a_max) and must keep v >= v_min, -1 releases acceleration and must keep
+    v <= v_max."""
+
+    def keeps_bounds(j: float) -> bool:
+        v, a = v0, a_prev
+        for _ in range(n):
+            a = min(a + j * dt_s, veh.a_max_mps2) if sign > 0 else max(a - j * dt_s,
+                                                                     veh.a_min_mps2)
+            v += a * dt_s
+            if (sign > 0 and v < veh.v_min_mps) or (sign < 0 and v > veh.v_max_mps):
+                return False
+        return True
+
+    if sign * a_prev >= 0.0 or keeps_bounds(jerk):
+        return jerk
+    lo, hi = jerk, (veh.a_max_mps2 - veh.a_min_mps2) / dt_s  # hi: one step to the far bound
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if keeps_bounds(mid) else (mid, hi)
+    return hi
 _RUNTIME_NMPC = frozenset({"ellipse_inflation", "max_obstacles", "obstacle_range_m", "backend",
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
                            "brake_steer_gain"})
@@ -100,25 +233,28 @@ class _Slots:
     m: int
     solver: ca.Function | NativeFunction
     backend: str
-    lbg: np.ndarray
+    lbg: np.ndarray  # templates; the path rows are filled per solve
     ubg: np.ndarray
     eq_idx: np.ndarray
     ineq_idx: np.ndarray
+    path_idx: np.ndarray  # (n, N_PATH) where stage k's path constraints sit in g
     par_template: np.ndarray
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
 
 
 def constraint_slots(n: int, m: int) -> np.ndarray:
-    """For each entry of g, its obstacle slot, -1 for the dynamics gaps; stage by stage: gap
-    k, then stage k's m obstacles (x_0 is fixed, so stage 0 has none), the layout FATROP's
-    structure detection needs; IPOPT does not mind."""
-    stage = [-1] * N_STATES + list(range(m))
-    return np.array([-1] * N_STATES + stage * (n - 1) + list(range(m)))
+    """For each entry of g, its obstacle slot, -1 for the dynamics gaps, -2 for the path
+    constraints (``PathRow``); stage by stage: gap k, stage k's path constraints, then its m
+    obstacles (x_0 is fixed, so stage 0 has none), the layout FATROP's structure detection
+    needs; IPOPT does not mind."""
+    path = [_PATH_SLOT] * N_PATH
+    stage = [-1] * N_AUG + path + list(range(m))
+    return np.array([-1] * N_AUG + path + stage * (n - 1) + list(range(m)))
 
 
 def constraint_layout(n: int, m: int) -> np.ndarray:
     """Equality flags of g."""
-    return constraint_slots(n, m) < 0
+    return constraint_slots(n, m) == -1
 
 
 class Nmpc:
@@ -129,6 +265,7 @@ class Nmpc:
         self.m = params.max_obstacles
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
+        self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
 
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
@@ -138,12 +275,13 @@ class Nmpc:
         backends = {sl.backend for sl in self._slots}
         # the backend in use; "fatrop" if any solver had to fall back to it
         self.backend = backends.pop() if len(backends) == 1 else "fatrop"
-        self._stride = N_STATES + N_INPUTS
+        self._stride = N_AUG + N_INPUTS
         self._g_full_size = constraint_layout(n, m).size
         # Per-call inputs are copies of these templates with a few slots overwritten: the
         # Python around a 0.4 ms solve was ~0.1 ms of array building.
-        lo_x = np.array([-np.inf, -np.inf, -np.inf, veh.v_min_mps])
-        hi_x = np.array([np.inf, np.inf, np.inf, veh.v_max_mps])
+        # a_prev, delta_prev of stages >= 1 equal the bounded u_(k-1): no bound of their own
+        lo_x = np.array([-np.inf, -np.inf, -np.inf, veh.v_min_mps, -np.inf, -np.inf])
+        hi_x = np.array([np.inf, np.inf, np.inf, veh.v_max_mps, np.inf, np.inf])
         lo_u = np.array([veh.a_min_mps2, -veh.delta_max_rad])
         hi_u = np.array([veh.a_max_mps2, veh.delta_max_rad])
         self._lbx_template = np.concatenate([np.concatenate([lo_x, lo_u])] * n + [lo_x])
@@ -154,7 +292,7 @@ class Nmpc:
         """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N."""
         p, veh, n = self.params, self.vehicle, self.n
         f = casadi_discrete(veh, p.step_s)
-        xs = [ca.SX.sym(f"x{k}", N_STATES) for k in range(n + 1)]
+        xs = [ca.SX.sym(f"x{k}", N_AUG) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
         x_ref = ca.SX.sym("x_ref", N_STATES)
         obs = ca.SX.sym("obs", _OBSTACLE_FIELDS, m)
@@ -163,14 +301,15 @@ class Nmpc:
 
         cost: Any = 0  # a CasADi expression once the first term is added
         for k in range(n):
-            e = x_ref - xs[k]
+            e = x_ref - xs[k][:N_STATES]
             cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-        e = x_ref - xs[n]
+        e = x_ref - xs[n][:N_STATES]
         cost += ca.mtimes([e.T, q[n], e])
 
         g: list[ca.SX] = []  # in the order of constraint_layout
         for k in range(n):
-            g.append(xs[k + 1] - f(xs[k], us[k]))
+            g.append(xs[k + 1] - ca.vertcat(f(xs[k][:N_STATES], us[k]), us[k]))
+            g.append(self._path(xs[k], us[k]))
             if k > 0:
                 g += [self._ellipse(xs[k], obs[:, j], k * p.step_s) for j in range(m)]
         g += [self._ellipse(xs[n], obs[:, j], n * p.step_s) for j in range(m)]
@@ -184,6 +323,21 @@ class Nmpc:
         if nlp["g"].numel() != constraint_layout(n, m).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
+
+    def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
+        """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``)."""
+        a, delta = u[InputIndex.A], u[InputIndex.DELTA]
+        v = x[AugIndex.V]
+        curv = ca.tan(delta) / self.vehicle.wheelbase_m
+        v_end = v + a * self.params.step_s  # = v_{k+1}: dv/dt = a is integrated exactly
+        rows: list[Any] = [None] * N_PATH
+        # per second, not per step: FATROP pushes its start into the interior by an amount
+        # that is not small against a 0.03 rad range
+        rows[PathRow.JERK] = (a - x[AugIndex.A_PREV]) / self.params.step_s
+        rows[PathRow.STEER_RATE] = (delta - x[AugIndex.DELTA_PREV]) / self.params.step_s
+        rows[PathRow.LAT_START] = v * v * curv
+        rows[PathRow.LAT_END] = v_end * v_end * curv
+        return ca.vertcat(*rows)
 
     def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
@@ -205,8 +359,11 @@ class Nmpc:
         far = self.params.parked_obstacle_m
         par_template = np.concatenate(
             [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m)])
+        path_idx = np.flatnonzero(constraint_slots(self.n, m) == _PATH_SLOT).reshape(
+            self.n, N_PATH)
         return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
-                      np.flatnonzero(is_eq), np.flatnonzero(~is_eq), par_template, g_in_full)
+                      np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, par_template,
+                      g_in_full)
 
     def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function for m obstacles and the backend actually in use."""
@@ -255,15 +412,18 @@ class Nmpc:
             "fatrop.max_iter": p.max_iter,
             "fatrop.tol": p.solver_tol,
             "fatrop.mu_init": p.fatrop_mu_init,
+            "fatrop.bound_push": p.fatrop_bound_push,
+            "fatrop.bound_frac": p.fatrop_bound_push,
         }
 
     def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:
+        """x0: the augmented initial state (measured state, last applied input)."""
         lbx = self._lbx_template.copy()
         ubx = self._ubx_template.copy()
         lbx[self._y_idx] = d_bounds[0]
         ubx[self._y_idx] = d_bounds[1]
-        lbx[:N_STATES] = x0
-        ubx[:N_STATES] = x0
+        lbx[:N_AUG] = x0
+        ubx[:N_AUG] = x0
         return lbx, ubx
 
     def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle]
@@ -276,34 +436,46 @@ class Nmpc:
         return par
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Coasting straight from the augmented x0 (zero inputs)."""
         w = []
-        x = x0.copy()
+        x, prev = x0[:N_STATES].copy(), x0[N_STATES:]
         for _ in range(self.n):
-            w += [x, np.zeros(N_INPUTS)]
+            w += [x, prev, np.zeros(N_INPUTS)]
             x = dynamics.step(x, np.zeros(N_INPUTS), self.vehicle, self.params.step_s)
-        w.append(x)
+            prev = np.zeros(N_INPUTS)
+        w += [x, prev]
         return np.concatenate(w)
 
     def reset(self) -> None:
         self._warm = None
+        self._u_last = np.zeros(N_INPUTS)
 
     # -- solve -------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
-              d_bounds: tuple[float, float]) -> NmpcResult:
-        """Plan from the measured state x0 (road frame) towards x_ref."""
+              d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
+              limits: MotionLimits | None = None) -> NmpcResult:
+        """Plan from the measured state x0 (road frame) towards x_ref. ``u_prev`` is the input
+        applied over the last step (default: u_0 of the last successful solve, zero after a
+        reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O)."""
         x0 = np.asarray(x0, dtype=float)
+        u_prev = self._u_last if u_prev is None else np.asarray(u_prev, dtype=float)
+        limits = limits or motion_limits(self.vehicle)
         count = min(len(obstacles), self.m)
         slots = next(sl for sl in self._slots if sl.m >= count)
-        lbx, ubx = self._bounds(x0, d_bounds)
+        x0_aug = np.concatenate([x0, u_prev])
+        lbx, ubx = self._bounds(x0_aug, d_bounds)
+        lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
+        lbg[slots.path_idx], ubg[slots.path_idx] = path_bounds(
+            x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
         par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
-        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": slots.lbg, "ubg": slots.ubg}
+        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._warm is not None:
             args["x0"] = self._warm["x0"]
-            args["x0"][:N_STATES] = x0
+            args["x0"][:N_AUG] = x0_aug
             args["lam_x0"] = self._warm["lam_x0"]
             args["lam_g0"] = self._warm["lam_g_full"][slots.g_in_full]
         else:
-            args["x0"] = self._initial_guess(x0)
+            args["x0"] = self._initial_guess(x0_aug)
         solver = slots.solver
         t0 = time.perf_counter()
         failure = None
@@ -330,10 +502,12 @@ class Nmpc:
         g = np.asarray(sol["g"]).ravel()
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
         tol = self.params.feasibility_tol
+        ineq = slots.ineq_idx
         feasible = bool(
             np.isfinite(w).all()
             and np.abs(g[slots.eq_idx]).max() < tol
-            and g[slots.ineq_idx].min() > -tol
+            and not (g[ineq] < lbg[ineq] - tol).any()
+            and not (g[ineq] > ubg[ineq] + tol).any()
             and not (w < lbx - tol).any()
             and not (w > ubx + tol).any())
         if not stats.get("success", False) or not feasible:
@@ -341,6 +515,7 @@ class Nmpc:
             self._warm = None
             return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
+        self._u_last = inputs[0].copy()
         # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
         lam_g_full = np.zeros(self._g_full_size)
         lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
@@ -354,17 +529,24 @@ class Nmpc:
                           np.empty((0, N_INPUTS)), math.nan, elapsed_ms, iters)
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N+1, 4) bicycle states (the previous-input entries dropped), (N, 2) inputs."""
         body = w[: self.n * self._stride].reshape(self.n, self._stride)
         states = np.empty((self.n + 1, N_STATES))
         states[: self.n] = body[:, :N_STATES]
-        states[self.n] = w[-N_STATES:]
-        inputs = body[:, N_STATES:].copy()
+        states[self.n] = w[-N_AUG:][:N_STATES]
+        inputs = body[:, N_AUG:].copy()
         return states, inputs
 
     def _shift(self, w: np.ndarray) -> np.ndarray:
-        """Previous solution moved one stage earlier, last stage repeated."""
-        shifted = np.concatenate([w[self._stride:], w[-self._stride:]])
-        return shifted[: w.size]
+        """Previous solution moved one stage earlier, last input repeated."""
+        shifted = np.concatenate([w[self._stride:], w[-self._stride:]])[: w.size]
+        # the new last state: the old one driven one more step with the last input, so the
+        # guess closes every dynamics gap (repeating it cut FATROP's mean iterations on the
+        # paper scenario's problems only to 5.6, this to 5.4)
+        u_last = w[-self._stride:-N_AUG]
+        shifted[-N_AUG:-N_INPUTS] = dynamics.step(w[-N_AUG:][:N_STATES], u_last, self.vehicle,
+                                                  self.params.step_s)
+        return shifted
 
 
 def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
@@ -378,4 +560,6 @@ def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
     return vehicle.a_min_mps2, steer
 
 
-__all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex"]
+__all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex",
+           "AugIndex", "PathRow", "MotionLimits", "motion_limits", "path_bounds",
+           "lat_accel_mps2"]

@@ -24,6 +24,9 @@ class ControlSource(str, Enum):
     NMPC = "nmpc"  # this step's successful solve
     SHIFTED = "shifted"  # previous plan shifted by one step (this solve failed)
     BRAKE = "brake"  # maximal braking in lane (no usable plan)
+    # this step's solve within the vehicle's bounds only: none within the manoeuvre's
+    # motion limits was feasible (an emergency, like BRAKE)
+    EMERGENCY = "nmpc_emergency"
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from overtake.behaviour import EgoRoadState
 from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
-from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for
+from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for, motion_limits
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.risk.potential import obstacle_clearance_m, safe_reachable_area
@@ -41,12 +41,16 @@ class Planner:
         self._lead_id: str | None = None
         self._last: NmpcResult | None = None  # last successful solve
         self._steps_since_solve = 0
+        # [m/s^2, rad] the input this planner commanded last step: the NMPC's rate limits
+        # start from it (after a reset: at rest, straight)
+        self._u_applied = np.zeros(2)
 
     def reset(self) -> None:
         self.state = fsm.INITIAL_STATE
         self._lead_id = None
         self._last = None
         self._steps_since_solve = 0
+        self._u_applied = np.zeros(2)
         self.nmpc.reset()
 
     def step(self, snap: Snapshot, discard_solve: bool = False) -> Plan:
@@ -126,8 +130,21 @@ class Planner:
         near = sorted(r for r in ranged if r[0] <= cfg.nmpc.obstacle_range_m)  # stable
         obstacles = [ellipse_for(v, veh, cfg.nmpc) for _, _, v in near]
         half_w = 0.5 * veh.width_m
-        result = self.nmpc.solve(x0, x_ref, obstacles,
-                                 (road.right_edge_d + half_w, road.left_edge_d - half_w))
+        d_bounds = (road.right_edge_d + half_w, road.left_edge_d - half_w)
+        limits = motion_limits(veh, abort=new_state is fsm.Maneuver.ABORT)
+        result = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
+                                 limits=limits)
+        emergency = False
+        if not result.ok and not discard_solve:
+            # A comfort limit must not be what makes the plan infeasible (braking harder or
+            # steering faster may still avoid a collision): solve once more within the
+            # vehicle's bounds and the tyre's lateral limit only.
+            retry = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
+                                    limits=motion_limits(veh, emergency=True))
+            if retry.ok:
+                log.info("t=%.1f s: no plan within the motion limits (%s); emergency plan",
+                         snap.time_s, result.solver_message)
+                result, emergency = retry, True
         timings["nmpc"] = _ms(t)
         injected = discard_solve and result.ok
         if injected:
@@ -137,7 +154,7 @@ class Planner:
 
         if result.ok:
             self._last, self._steps_since_solve = result, 0
-            source = ControlSource.NMPC
+            source = ControlSource.EMERGENCY if emergency else ControlSource.NMPC
             states, inputs = result.states, result.inputs
         else:
             self._steps_since_solve += 1
@@ -146,12 +163,14 @@ class Planner:
                 source = ControlSource.SHIFTED
                 states, inputs = self._last.states[k:], self._last.inputs[k:]
             else:
+                # emergency: no limit on jerk, steering rate or lateral acceleration
                 source = ControlSource.BRAKE
                 u = brake_in_lane(x0, road.ego_lane_center_d, veh, cfg.nmpc)
                 states, inputs = x0[None, :], np.array([u])
             log.log(logging.DEBUG if injected else logging.WARNING,
                     "t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,
                     result.solver_message, source.value)
+        self._u_applied = inputs[0].copy()
         timings["total"] = _ms(t_start)
 
         px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])

@@ -27,7 +27,10 @@ collisions, a second opinion); ``realtime_factor`` = simulated time / wall time 
 (> 1: faster than real time); ``nmpc.backend`` is the backend the planner actually used
 (the compiled one may fall back; null without a planner), ``nmpc.solves`` counts planner
 steps and ``nmpc.failures`` those whose ``plan.nmpc`` is None or not ok (injected failures
-included).
+included). ``emergency_brake_steps`` counts the steps whose control was the in-lane braking
+fallback (``control_source`` "brake"), ``emergency_plan_steps`` those planned without the
+motion limits because no plan within them was feasible ("nmpc_emergency"); the comfort
+limits do not apply to either.
 
 Counting overtakes. With the planner, from the FSM: ``overtakes_started`` = entries into O,
 ``overtakes_completed`` = O -> L, ``aborts`` = O -> A. ``lane_passes`` counts them from the
@@ -183,6 +186,8 @@ class RunSummary:
     nmpc: NmpcStats
     step_ms: StepTimings
     faults: FaultCounts
+    emergency_brake_steps: int  # control_source "brake"
+    emergency_plan_steps: int  # control_source "nmpc_emergency"
     safety: SafetySummary = field(repr=False)  # details (contacts), not in summary.json
     out_dir: Path | None = None
 
@@ -244,6 +249,8 @@ class RunSummary:
                 "dropouts": self.faults.dropouts,
                 "actuation_delay_steps": self.faults.actuation_delay_steps,
             },
+            "emergency_brake_steps": self.emergency_brake_steps,
+            "emergency_plan_steps": self.emergency_plan_steps,
         }
         return _json_safe(out)
 
@@ -541,6 +548,7 @@ class _Recorder:
         self.nmpc_steps = 0
         self.nmpc_failures = 0
         self.nmpc_ms: list[float] = []
+        self.sources: dict[str, int] = {}  # control_source value -> steps
         self.lane = _LanePassCounter()
         self.want_sets = record_sets
         self.sets_time_s: list[float] = []
@@ -576,6 +584,8 @@ class _Recorder:
         p_interim = _pair(getattr(plan, "p_interim_xy", None))
         v_ref = getattr(plan, "v_ref_mps", None)
         source = getattr(plan, "control_source", "")
+        name = str(getattr(source, "value", source))
+        self.sources[name] = self.sources.get(name, 0) + 1
         self.rows.append({
             "time_s": time_s,
             "x_m": state[0], "y_m": state[1], "psi_rad": state[2], "v_mps": state[3],
@@ -707,6 +717,8 @@ class _Recorder:
                 ),
             ),
             faults=faults,
+            emergency_brake_steps=self.sources.get("brake", 0),
+            emergency_plan_steps=self.sources.get("nmpc_emergency", 0),
             safety=safety,
             out_dir=out_dir,
         )

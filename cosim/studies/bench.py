@@ -33,7 +33,7 @@ from cosim.sim.scenario import (
 )
 from overtake.config import NMPC_BACKENDS, PlannerConfig
 from overtake.files import atomic_write
-from overtake.nmpc import Nmpc, NmpcResult, Obstacle
+from overtake.nmpc import MotionLimits, Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
 
 log = logging.getLogger(__name__)
@@ -45,6 +45,8 @@ class NmpcProblem:
     x_ref: np.ndarray
     obstacles: tuple[Obstacle, ...]
     d_bounds: tuple[float, float]
+    u_prev: np.ndarray | None  # the input applied the step before (rate limits start there)
+    limits: MotionLimits | None  # the manoeuvre's motion limits
 
 
 @dataclass(frozen=True)
@@ -93,10 +95,13 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
         solve = planner.nmpc.solve
 
         def recording_solve(x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
-                            d_bounds: tuple[float, float]) -> NmpcResult:
-            problems.append(NmpcProblem(np.array(x0, dtype=float), np.array(x_ref, dtype=float),
-                                        tuple(obstacles), (d_bounds[0], d_bounds[1])))
-            return solve(x0, x_ref, obstacles, d_bounds)
+                            d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
+                            limits: MotionLimits | None = None) -> NmpcResult:
+            problems.append(NmpcProblem(
+                np.array(x0, dtype=float), np.array(x_ref, dtype=float), tuple(obstacles),
+                (d_bounds[0], d_bounds[1]), None if u_prev is None else np.array(u_prev),
+                limits))
+            return solve(x0, x_ref, obstacles, d_bounds, u_prev, limits)
 
         planner.nmpc.solve = recording_solve  # type: ignore[method-assign]
         return planner
@@ -109,7 +114,8 @@ def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> 
     nmpc = Nmpc(config.vehicle, replace(config.nmpc, backend=backend))
     times, iterations, failures = [], [], 0
     for prob in problems:
-        res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds)
+        res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds,
+                         prob.u_prev, prob.limits)
         times.append(res.solve_time_ms)
         iterations.append(res.iterations)
         failures += not res.ok

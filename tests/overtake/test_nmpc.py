@@ -190,7 +190,7 @@ def test_the_compiled_solvers_key_changes_with_what_shapes_the_nlp_and_only_with
 
 def _traffic(count: int) -> list:
     """A slower lead car close ahead in the ego lane, then oncoming cars further away."""
-    cars = [RoadVehicle("lead", 12.0, -1.75, 0.0, 6.0, 4.5, 1.8, Direction.SAME)]
+    cars = [RoadVehicle("lead", 16.0, -1.75, 0.0, 6.0, 4.5, 1.8, Direction.SAME)]
     cars += [RoadVehicle(f"on{i}", 50.0 + 12.0 * i, 1.75, math.pi, 12.0, 4.5, 1.8,
                          Direction.ONCOMING) for i in range(5)]
     return [ellipse_for(v, VEH, PAR) for v in cars[:count]]

@@ -70,7 +70,8 @@ def test_the_compiled_solver_gives_ipopts_first_input_on_the_recorded_problems(
         assert nmpc.backend == backend
         rows = []
         for prob in problems:  # in order: each warm-starts from its own previous solution
-            res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds)
+            res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds,
+                             prob.u_prev, prob.limits)
             assert res.ok, (backend, res.solver_message)
             rows.append(res.inputs[0])
         first_inputs[backend] = np.array(rows)
