@@ -6,9 +6,10 @@ What it runs (about 3-4 minutes on 2 cores):
 
 1. the paper scenario (``paper_overtake_abort.toml``) with the planner, recording the sets:
    its timeline beside the paper's, the three figures and a short GIF of the abort;
-   the same scenario with SUMO's own driver for contrast;
+   the same scenario with SUMO's own driver for contrast, and with the dynamic single-track
+   plant (``ego.plant = "dynamic"``) under the same planner;
 2. the speed range (``speed_range.toml``): lead at 5, 10, 15, 20 m/s;
-3. the comparison (``compare_density.toml``, ``overtake compare``): five variants x three
+3. the comparison (``compare_density.toml``, ``overtake compare``): six variants x three
    oncoming densities x five seeds.
 
 Everything measured is written from this run's numbers; the explanations of where and why the
@@ -95,7 +96,8 @@ def _timeline(summary: dict[str, Any]) -> list[tuple[str, float]]:
     return [(m["state"], float(m["t_start"])) for m in summary["maneuvers"]]
 
 
-def _paper_section(paper: dict[str, Any], sumo: dict[str, Any]) -> list[str]:
+def _paper_section(paper: dict[str, Any], sumo: dict[str, Any], dyn: dict[str, Any]
+                   ) -> list[str]:
     ours = [(s, t) for s, t in _timeline(paper) if t > 0.0]
     lines = [
         "## 1. The paper scenario",
@@ -124,16 +126,32 @@ def _paper_section(paper: dict[str, Any], sumo: dict[str, Any]) -> list[str]:
         f"3.5 m opposite lane); max |a| {_f(paper['max_abs_accel_mps2'])} m/s², max |δ| "
         f"{_f(math.degrees(paper['max_abs_steer_rad']), '.1f')}°, max |jerk| "
         f"{_f(paper['max_abs_jerk_mps3'], '.0f')} m/s³, max lateral acceleration "
-        f"{_f(paper['max_lat_accel_mps2'], '.1f')} m/s²; NMPC "
+        f"{_f(paper['max_lat_accel_mps2'], '.1f')} m/s², max steering rate "
+        f"{_f(paper.get('max_steer_rate_radps'))} rad/s; NMPC "
         f"{paper['nmpc']['backend']}, {paper['nmpc']['failures']} failures in "
         f"{paper['nmpc']['solves']} solves.",
+        "",
+        "The same planner with the dynamic single-track plant (`--set ego.plant=dynamic`: "
+        "tyres linear up to mu = 1.0 times the axle load, CommonRoad's BMW 320i mass, "
+        "inertia and cornering stiffness on the authors' wheelbase; the NMPC still plans "
+        f"with the kinematic bicycle): sequence {' '.join(s for s, _ in _timeline(dyn))}, "
+        f"footprint collisions {dyn['collisions']}, closest footprint gap "
+        f"{_f(dyn['min_distance_m'])} m, minimum TTC to oncoming traffic "
+        f"{_f(dyn['min_ttc_oncoming_s'])} s, max side slip "
+        f"{_f(math.degrees(dyn['max_side_slip_rad'] or math.nan), '.1f')}°, peak tyre "
+        f"utilisation {_f(dyn['peak_tyre_utilisation'])} (1.00 = at the friction limit), "
+        f"max lateral acceleration {_f(dyn['max_lat_accel_mps2'], '.1f')} m/s², max "
+        f"steering rate {_f(dyn.get('max_steer_rate_radps'))} rad/s; NMPC "
+        f"{dyn['nmpc']['failures']} failures in {dyn['nmpc']['solves']} solves.",
         "",
         f"The same scenario with SUMO's own driver (`--set ego.driver=sumo`): "
         f"{sumo['lane_passes']['started']} pass started, {sumo['lane_passes']['completed']} "
         f"completed, {sumo['lane_passes']['aborted']} aborted (counted from its lane); "
         f"{sumo['time_in_opposite_lane_s']:.1f} s across the centre line, max intrusion "
         f"{_f(sumo['max_intrusion_m'])} m, collisions {sumo['collisions']}, max lateral "
-        f"acceleration {_f(sumo['max_lat_accel_mps2'], '.1f')} m/s² (section 4).",
+        f"acceleration {_f(sumo['max_lat_accel_mps2'], '.1f')} m/s², max steering rate "
+        f"{_f(sumo.get('max_steer_rate_radps'))} rad/s (that of the bicycle steering angle "
+        "of its measured yaw rate; section 4).",
         "",
         "Figures (`overtake plot DIR`, paper Figs. 5-7):",
         "",
@@ -162,8 +180,9 @@ def _speed_section(rows: Sequence[SpeedRow]) -> list[str]:
         "oncoming traffic, default planner parameters.",
         "",
         "| lead [m/s] | ego wants [m/s] | timeline | pass (O) [s] | collisions | min gap [m] "
-        "| max intrusion [m] | max \\|δ\\| [°] | max a_lat [m/s²] | max \\|jerk\\| [m/s³] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| max intrusion [m] | max \\|δ\\| [°] | max a_lat [m/s²] | max \\|jerk\\| [m/s³] "
+        "| max \\|δ'\\| [rad/s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         d = r.summary
@@ -175,7 +194,8 @@ def _speed_section(rows: Sequence[SpeedRow]) -> list[str]:
             f"| {r.lead_mps:g} | {r.desired_mps:g} | {tl} | {_f(pass_s, '.1f')} | "
             f"{d['collisions']} | {_f(d['min_distance_m'])} | {_f(d['max_intrusion_m'])} | "
             f"{_f(math.degrees(d['max_abs_steer_rad']), '.1f')} | "
-            f"{_f(d['max_lat_accel_mps2'], '.1f')} | {_f(d['max_abs_jerk_mps3'], '.0f')} |")
+            f"{_f(d['max_lat_accel_mps2'], '.1f')} | {_f(d['max_abs_jerk_mps3'], '.0f')} | "
+            f"{_f(d.get('max_steer_rate_radps'))} |")
     ok = all(r.summary["overtakes_completed"] >= 1 and r.summary["collisions"] == 0
              for r in rows)
     lines += [
@@ -201,8 +221,9 @@ def _compare_section(table_md: str, compare_rows: Sequence[dict[str, Any]],
         f"{n_runs} runs in {wall_s / 60:.1f} min. Variants: `planner` (as configured), "
         f"`planner_no_abort` (`planner.abort = false`), `planner_no_interim` "
         f"(`planner.intermediate_reference = false`), `planner_full_lane_change` "
-        f"(`planner.full_lane_change = true`), `sumo_driver` (`ego.driver = \"sumo\"`, "
-        f"LC2013 with lcOpposite 1).",
+        f"(`planner.full_lane_change = true`), `planner_dynamic_plant` (`ego.plant = "
+        f"\"dynamic\"`: the planner's commands drive the single-track plant with tyres), "
+        f"`sumo_driver` (`ego.driver = \"sumo\"`, LC2013 with lcOpposite 1).",
         "",
         table_md.strip(),
         "",
@@ -213,6 +234,7 @@ def _compare_section(table_md: str, compare_rows: Sequence[dict[str, Any]],
         "![time in the opposite lane](figures/compare_time_in_opposite_lane_mean_s.png)",
         "![TTC](figures/compare_min_ttc_oncoming_p5_s.png)",
         "![lateral acceleration](figures/compare_max_lat_accel_mean_mps2.png)",
+        "![steering rate](figures/compare_max_steer_rate_mean_radps.png)",
         "",
     ]
 
@@ -260,10 +282,10 @@ def first_crossing_s(run_dir: Path) -> float | None:
 
 
 def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
-                         speed: Sequence[SpeedRow], compare_rows: Sequence[dict[str, Any]]
-                         ) -> list[str]:
+                         speed: Sequence[SpeedRow], compare_rows: Sequence[dict[str, Any]],
+                         dyn: dict[str, Any]) -> list[str]:
     variants = ("planner", "planner_no_abort", "planner_no_interim",
-                "planner_full_lane_change", "sumo_driver")
+                "planner_full_lane_change", "planner_dynamic_plant", "sumo_driver")
 
     def count(variant: str, key: str) -> str:
         rows = _rows_by(compare_rows, variant)
@@ -325,17 +347,23 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         "sigma_4 fires from perception only.",
         "- **\"The commands stay within the limits\".** True for the stated bounds "
         f"(max |a| {_f(paper['max_abs_accel_mps2'])} m/s² of 10, max |δ| "
-        f"{_f(math.degrees(paper['max_abs_steer_rad']), '.1f')}° of 30°). But a kinematic "
-        "bicycle has no tyres, and nothing in the NMPC limits lateral acceleration, steering "
-        f"rate or jerk: the paper scenario peaks at {peak.value_mps2:.1f} m/s² lateral "
+        f"{_f(math.degrees(paper['max_abs_steer_rad']), '.1f')}° of 30°). The ride of the "
+        f"paper scenario: {peak.value_mps2:.1f} m/s² lateral at its peak "
         f"(t = {peak.time_s:.1f} s, in {peak.maneuver}, δ = {peak.steer_deg:.0f}° at "
-        f"{peak.v_mps:.1f} m/s) and {_f(paper['max_abs_jerk_mps3'], '.0f')} m/s³ of jerk. "
+        f"{peak.v_mps:.1f} m/s), {_f(paper['max_abs_jerk_mps3'], '.0f')} m/s³ of jerk, "
+        f"{_f(paper.get('max_steer_rate_radps'))} rad/s of steering rate. "
         "Dry asphalt gives about 8-9 m/s²; comfortable driving stays below 2-3 m/s² (SUMO's "
         f"own driver: {_f(first_point('sumo_driver')['max_lat_accel_mean_mps2'], '.1f')} "
-        "m/s²). The paper's 14-DOF vehicle with its tracking controller would not have "
-        "followed such commands exactly; here the plant follows them by construction. A "
-        "speed-dependent steering bound or a lateral-acceleration constraint in the NMPC is "
-        "what is missing (a planner change).",
+        f"m/s², {_f(first_point('sumo_driver').get('max_steer_rate_mean_radps'))} rad/s). "
+        "The paper's 14-DOF vehicle with its tracking controller would not have followed "
+        "the commands exactly, and the kinematic plant follows them by construction. On the "
+        "single-track plant with tyres (section 1) the same commands use at most "
+        f"{_f(dyn['peak_tyre_utilisation'])} of the grip, with "
+        f"{_f(math.degrees(dyn['max_side_slip_rad'] or math.nan), '.1f')}° of side slip "
+        f"and {dyn['collisions']} footprint collisions"
+        + (": at the friction limit, the commands ask for more grip than the car has."
+           if (dyn['peak_tyre_utilisation'] or 0.0) >= 0.999 else
+           ": below the friction limit."),
         "- **\"Works up to 20 m/s without changing parameters\".** Reproduced as stated: "
         "every speed completes its pass without a collision (section 2). But the lateral "
         "accelerations grow with speed, "
@@ -365,12 +393,13 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         f"footprint collision: planner {collisions['planner']}, no abort "
         f"{collisions['planner_no_abort']}, no intermediate reference "
         f"{collisions['planner_no_interim']}, full lane change "
-        f"{collisions['planner_full_lane_change']}, SUMO's driver "
+        f"{collisions['planner_full_lane_change']}, dynamic plant "
+        f"{collisions['planner_dynamic_plant']}, SUMO's driver "
         f"{collisions['sumo_driver']}. Runs with a completed pass and no collision, same "
         f"order: {success['planner']}, {success['planner_no_abort']}, "
         f"{success['planner_no_interim']}, {success['planner_full_lane_change']}, "
-        f"{success['sumo_driver']}. Five seeds per density are few: read the Wilson "
-        "intervals in the table before ranking variants.",
+        f"{success['planner_dynamic_plant']}, {success['sumo_driver']}. Five seeds per "
+        "density are few: read the Wilson intervals in the table before ranking variants.",
         f"- **What the abort buys.** The planner aborted {aborts('planner')} overtakes it "
         "started: oncoming cars come into view at the 150 m visibility limit during a pass. "
         "Without the abort every started pass is completed (runs with a collision: "
@@ -393,8 +422,10 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         "- **Simulation differences.** The oncoming cars are scripted cars that hold their "
         "speed, or Poisson traffic whose only reaction to an ego on their lane is SUMO's car "
         "following, which takes it for a same-direction leader (it may brake, late); the "
-        "ego is the project's kinematic bicycle (RK4), not the "
-        "paper's 14-DOF vehicle; safety figures come from footprints, not from SUMO.",
+        "ego is the project's kinematic bicycle (RK4) or, with `ego.plant = \"dynamic\"`, "
+        "a single-track model with linear tyres clipped at the friction limit (static axle "
+        "loads, no longitudinal slip), not the paper's 14-DOF vehicle; safety figures come "
+        "from footprints, not from SUMO.",
         "",
     ]
     return lines
@@ -465,6 +496,8 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
         shutil.copyfile(gif, figures / "paper_abort.gif")
         sumo = run_scenario(apply_overrides(paper_sc, ["ego.driver=sumo"]),
                             out_dir=work / "paper_sumo").to_dict()
+        dyn = run_scenario(apply_overrides(paper_sc, ["ego.plant=dynamic"]),
+                           out_dir=work / "paper_dynamic").to_dict()
 
         _say(progress, "speed range")
         speed_rows = []
@@ -493,16 +526,16 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
             f"{wall / 60:.1f} min on this machine.",
             "",
         ]
-        lines = (header + _paper_section(paper, sumo) + _speed_section(speed_rows)
+        lines = (header + _paper_section(paper, sumo, dyn) + _speed_section(speed_rows)
                  + _compare_section(table_md, result.rows, compare_spec, result.wall_time_s,
                                     n_runs)
                  + _differences_section(paper, work / "paper", work / "paper_sumo",
-                                        speed_rows, result.rows)
+                                        speed_rows, result.rows, dyn)
                  + _reproduce_section())
         path = out / "results.md"
         path.write_text("\n".join(lines), encoding="utf-8")
         (out / "results.json").write_text(json.dumps({
-            "paper": paper, "paper_sumo_driver": sumo,
+            "paper": paper, "paper_sumo_driver": sumo, "paper_dynamic_plant": dyn,
             "speed_range": [r.summary for r in speed_rows],
             "compare": list(result.rows)}, indent=1, default=str) + "\n", encoding="utf-8")
         size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
@@ -522,6 +555,7 @@ def _reproduce_section() -> list[str]:
         "```bash",
         "overtake run --plot --out runs/paper           # section 1 (+ animation.gif)",
         "overtake run --set ego.driver=sumo --out runs/paper_sumo",
+        "overtake run --set ego.plant=dynamic --out runs/paper_dynamic",
         "overtake sweep sumo_scenarios/speed_range.toml --out runs/speed_range   # section 2",
         "overtake compare sumo_scenarios/compare_density.toml --out runs/compare  # section 3",
         "overtake report --out docs                     # all of it, this file",

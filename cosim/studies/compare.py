@@ -10,6 +10,7 @@ planner                     (none)                                    the method
 planner_no_abort            planner.abort = false                     sigma_4 never fires
 planner_no_interim          planner.intermediate_reference = false    NMPC tracks p_ref directly
 planner_full_lane_change    planner.full_lane_change = true           O targets the lane centre
+planner_dynamic_plant       ego.plant = "dynamic"                     plans on a car with tyres
 sumo_driver                 ego.driver = "sumo"                       SUMO LC2013, lcOpposite 1
 ==========================  ========================================  ===========================
 
@@ -29,8 +30,10 @@ Metrics per variant and grid point (over the runs without an error):
 success / abort / collision rate with 95 % Wilson intervals (``cosim.studies.stats``; for the SUMO
 driver the overtakes are counted from its lane, see ``cosim.sim.runner``), mean time in the
 opposite lane, mean and max of the runs' max intrusion, mean intrusion integral, 5th
-percentile of the runs' min TTC to oncoming traffic, mean and max of the runs' max |jerk| and
-max lateral acceleration.
+percentile of the runs' min TTC to oncoming traffic, mean and max of the runs' max |jerk|,
+max lateral acceleration and max steering rate (for the SUMO driver from the steering angle
+of its measured yaw rate, see ``cosim.sim.runner``); with the dynamic plant also the max over
+the runs of the peak tyre utilisation and of the max side slip (csv only; empty otherwise).
 """
 
 from __future__ import annotations
@@ -85,6 +88,8 @@ VARIANTS: tuple[Variant, ...] = (
             "NMPC gets p_ref directly"),
     Variant("planner_full_lane_change", (("planner.full_lane_change", True),),
             "overtakes on the opposite lane centre"),
+    Variant("planner_dynamic_plant", (("ego.plant", "dynamic"),),
+            "the planner's commands drive a single-track model with tyres"),
     Variant("sumo_driver", (("ego.driver", "sumo"),), "SUMO's LC2013 driver, lcOpposite 1"),
 )
 VARIANT_NAMES = tuple(v.name for v in VARIANTS)
@@ -104,6 +109,7 @@ METRICS: tuple[tuple[str, str, str, bool], ...] = (
     ("min_ttc_oncoming_p5_s", "min TTC to oncoming traffic, p5", "s", False),
     ("max_abs_jerk_mean_mps3", "max |jerk|, mean", "m/s³", False),
     ("max_lat_accel_mean_mps2", "max lateral acceleration, mean", "m/s²", False),
+    ("max_steer_rate_mean_radps", "max steering rate, mean", "rad/s", False),
 )
 
 
@@ -330,6 +336,13 @@ def compare_rows(rows: Sequence[Mapping[str, Any]], group_keys: Sequence[str]
         lat = _values(members, "max_lat_accel_mps2")
         row["max_lat_accel_mean_mps2"] = _mean(lat)
         row["max_lat_accel_max_mps2"] = max(lat, default=math.nan)
+        steer_rate = _values(members, "max_steer_rate_radps")
+        row["max_steer_rate_mean_radps"] = _mean(steer_rate)
+        row["max_steer_rate_max_radps"] = max(steer_rate, default=math.nan)
+        row["peak_tyre_utilisation_max"] = max(_values(members, "peak_tyre_utilisation"),
+                                               default=math.nan)
+        row["max_side_slip_max_rad"] = max(_values(members, "max_side_slip_rad"),
+                                           default=math.nan)
         out.append(row)
     return out
 
@@ -359,7 +372,7 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str],
     keys = (["scenario"] if is_batch else []) + list(grid_keys)
     head = ["variant", *keys, "runs", "success", "aborts / started", "collision",
             "opp. lane [s]", "max intrusion [m]", "intrusion ∫ [m·s]", "TTC p5 [s]",
-            "max \\|jerk\\| [m/s³]", "max a_lat [m/s²]"]
+            "max \\|jerk\\| [m/s³]", "max a_lat [m/s²]", "max \\|δ'\\| [rad/s]"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         abort = _rate_cell(r, "abort_rate")
@@ -378,6 +391,8 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str],
             f"(max {format_cell(r['max_abs_jerk_max_mps3'], 0)})",
             f"{format_cell(r['max_lat_accel_mean_mps2'], 1)} "
             f"(max {format_cell(r['max_lat_accel_max_mps2'], 1)})",
+            f"{format_cell(r['max_steer_rate_mean_radps'], 2)} "
+            f"(max {format_cell(r['max_steer_rate_max_radps'], 2)})",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     notes = (

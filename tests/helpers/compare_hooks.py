@@ -21,6 +21,7 @@ def fake_variant_run(scenario: Scenario, seed: int | None = None,
     collided = no_abort and flow > 0 and seed == 0
     full = any(name == "full_lane_change" and value for _, name, value in
                scenario.planner.fields)
+    dynamic = scenario.ego.plant == "dynamic"
     return {
         "scenario": scenario.scenario.name, "seed": seed, "driver": scenario.ego.driver,
         "sim_time_s": 10.0, "wall_time_s": 0.01, "realtime_factor": 1000.0,
@@ -35,6 +36,10 @@ def fake_variant_run(scenario: Scenario, seed: int | None = None,
         "max_intrusion_m": 2.7 if (sumo or full) else 2.0 + 0.1 * seed,
         "intrusion_integral_m_s": 10.0, "max_abs_accel_mps2": 2.0, "max_abs_steer_rad": 0.1,
         "max_abs_jerk_mps3": 20.0 + seed, "max_lat_accel_mps2": 2.0 if sumo else 9.0,
+        "max_steer_rate_radps": 0.2 if sumo else 1.0 + 0.5 * seed,
+        "plant": None if sumo else scenario.ego.plant,
+        "max_side_slip_rad": 0.05 + 0.01 * seed if dynamic else None,
+        "peak_tyre_utilisation": 0.8 + 0.1 * seed if dynamic else None,
         "nmpc": {"backend": None if sumo else "fake", "solves": 0, "failures": 0,
                  "median_ms": None, "p95_ms": None, "max_ms": None},
         "step_ms": {"median": 1.0, "p95": 2.0, "stages": {}},

@@ -28,6 +28,7 @@ def _compare_rows() -> list[dict]:
     for variant, overrides in zip(VARIANT_NAMES, ([], ["planner.abort=false"],
                                                   ["planner.intermediate_reference=false"],
                                                   ["planner.full_lane_change=true"],
+                                                  ["ego.plant=dynamic"],
                                                   ["ego.driver=sumo"])):
         for flow in (0, 400):
             sc = apply_overrides(from_dict({"oncoming": {"flow_veh_per_hour": flow}}),
@@ -53,16 +54,21 @@ def test_sections_quote_the_measured_numbers(tmp_path: Path) -> None:
     paper = run_scenario(paper_sc, out_dir=tmp_path / "paper").to_dict()
     sumo = run_scenario(apply_overrides(paper_sc, ["ego.driver=sumo"]),
                         out_dir=tmp_path / "sumo").to_dict()
+    dyn = run_scenario(apply_overrides(paper_sc, ["ego.plant=dynamic"]),
+                       out_dir=tmp_path / "dynamic").to_dict()
     speed = [report.SpeedRow(5.0, 10.0, paper, tmp_path / "paper")]
-    text = "\n".join(report._paper_section(paper, sumo) + report._speed_section(speed)
+    text = "\n".join(report._paper_section(paper, sumo, dyn) + report._speed_section(speed)
                      + report._differences_section(paper, tmp_path / "paper",
-                                                   tmp_path / "sumo", speed, _compare_rows()))
+                                                   tmp_path / "sumo", speed, _compare_rows(),
+                                                   dyn))
     _table_ok("\n".join(line for line in text.splitlines() if "manoeuvre starts" in line
                         or line.startswith("| F") or line.startswith("| O")))
     _table_ok("\n".join(line for line in text.splitlines() if line.startswith("| 5")
                         or "lead [m/s]" in line))
     assert "| O | 9.9 s | 10.1 s |" in text
     assert f"{paper['max_lat_accel_mps2']:.1f} m/s² lateral" in text
+    assert f"max steering rate {paper['max_steer_rate_radps']:.2f} rad/s" in text
+    assert f"peak tyre utilisation {dyn['peak_tyre_utilisation']:.2f}" in text
     assert "nan" not in text and "None" not in text
 
 

@@ -32,7 +32,8 @@ def _spec(tmp_path: Path, grid: str = '"oncoming.flow_veh_per_hour" = [0, 400]',
 
 def test_variants_and_derived_specs(tmp_path: Path) -> None:
     assert VARIANT_NAMES == ("planner", "planner_no_abort", "planner_no_interim",
-                             "planner_full_lane_change", "sumo_driver")
+                             "planner_full_lane_change", "planner_dynamic_plant",
+                             "sumo_driver")
     spec = load_sweep_spec(_spec(tmp_path))
     (variant,) = select_variants(["sumo_driver"])
     text = derived_spec_text(spec, variant)
@@ -51,7 +52,7 @@ def test_variants_and_derived_specs(tmp_path: Path) -> None:
 
 def test_compare_table_with_a_variant_column(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    chosen = ["planner", "planner_no_abort", "sumo_driver"]
+    chosen = ["planner", "planner_no_abort", "planner_dynamic_plant", "sumo_driver"]
     result = run_compare(_spec(tmp_path), out, variants=chosen, workers=1, progress=False,
                          run_fn=hooks.fake_variant_run, isolate=False, plot=plot_compare)
     assert result.n_errors == 0
@@ -73,8 +74,20 @@ def test_compare_table_with_a_variant_column(tmp_path: Path) -> None:
     assert by[("planner", "0")]["min_ttc_oncoming_p5_s"] == ""
     assert float(by[("planner", "0")]["max_intrusion_max_m"]) == pytest.approx(2.1)
     assert float(by[("planner", "0")]["max_abs_jerk_mean_mps3"]) == pytest.approx(20.5)
+    # steering rate for every variant, SUMO's driver included; tyre figures only where the
+    # dynamic plant ran (empty cells elsewhere)
+    assert float(by[("planner", "0")]["max_steer_rate_mean_radps"]) == pytest.approx(1.25)
+    assert float(by[("planner", "0")]["max_steer_rate_max_radps"]) == pytest.approx(1.5)
+    assert float(by[("sumo_driver", "400")]["max_steer_rate_mean_radps"]) == 0.2
+    assert float(by[("planner_dynamic_plant", "0")]["peak_tyre_utilisation_max"]) \
+        == pytest.approx(0.9)
+    assert float(by[("planner_dynamic_plant", "0")]["max_side_slip_max_rad"]) \
+        == pytest.approx(0.06)
+    assert by[("planner", "0")]["peak_tyre_utilisation_max"] == ""
+    assert by[("sumo_driver", "0")]["max_side_slip_max_rad"] == ""
     md = (out / "compare.md").read_text()
     assert md.count("\n| sumo_driver |") == 2 and "Wilson" in md
+    assert "| 0.20 (max 0.20) |" in md  # SUMO's steering rate, the last column
     for name in chosen:  # each variant is a resumable sweep of its own
         assert (out / "variants" / f"{name}.toml").is_file()
         assert (out / "variants" / name / "runs.jsonl").is_file()
