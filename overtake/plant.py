@@ -147,6 +147,16 @@ def kinematic_slip(v_mps: float, delta_rad: float, vp: VehicleParams) -> tuple[f
 def tyres(v_mps: float, beta_rad: float, r_radps: float, delta_rad: float,
           vp: VehicleParams, pp: DynamicPlantParams) -> TyreState:
     """Slip angles and saturated lateral forces (needs v > 0)."""
+    alpha_f, alpha_r, fy_f, fy_r, lim_f, lim_r = _tyre_forces(v_mps, beta_rad, r_radps,
+                                                              delta_rad, vp, pp)
+    return TyreState(alpha_f, alpha_r, fy_f, fy_r, abs(fy_f) / lim_f, abs(fy_r) / lim_r)
+
+
+def _tyre_forces(v_mps: float, beta_rad: float, r_radps: float, delta_rad: float,
+                 vp: VehicleParams, pp: DynamicPlantParams
+                 ) -> tuple[float, float, float, float, float, float]:
+    """(alpha_f, alpha_r, F_yf, F_yr, mu F_zf, mu F_zr): ``tyres`` without the dataclass,
+    for the integrator's inner loop."""
     vx = v_mps * math.cos(beta_rad)
     vy = v_mps * math.sin(beta_rad)
     alpha_f = delta_rad - math.atan2(vy + vp.l_f_m * r_radps, vx)
@@ -156,7 +166,7 @@ def tyres(v_mps: float, beta_rad: float, r_radps: float, delta_rad: float,
     lim_f, lim_r = mu * fz_f, mu * fz_r
     fy_f = min(max(pp.cornering_stiffness_front_per_rad * fz_f * alpha_f, -lim_f), lim_f)
     fy_r = min(max(pp.cornering_stiffness_rear_per_rad * fz_r * alpha_r, -lim_r), lim_r)
-    return TyreState(alpha_f, alpha_r, fy_f, fy_r, abs(fy_f) / lim_f, abs(fy_r) / lim_r)
+    return alpha_f, alpha_r, fy_f, fy_r, lim_f, lim_r
 
 
 def rates(state: tuple[float, ...], a_mps2: float, delta_rad: float, vp: VehicleParams,
@@ -166,11 +176,10 @@ def rates(state: tuple[float, ...], a_mps2: float, delta_rad: float, vp: Vehicle
     w = blend_weight(v, pp)
     beta_dot = r_dot = 0.0
     if w > 0.0:
-        t = tyres(v, beta, r, delta_rad, vp, pp)
-        beta_dot = (t.force_front_n * math.cos(delta_rad - beta)
-                    + t.force_rear_n * math.cos(beta)) / (pp.mass_kg * v) - r
-        r_dot = (vp.l_f_m * t.force_front_n * math.cos(delta_rad)
-                 - vp.l_r_m * t.force_rear_n) / pp.yaw_inertia_kgm2
+        _, _, fy_f, fy_r, _, _ = _tyre_forces(v, beta, r, delta_rad, vp, pp)
+        beta_dot = (fy_f * math.cos(delta_rad - beta) + fy_r * math.cos(beta)) \
+            / (pp.mass_kg * v) - r
+        r_dot = (vp.l_f_m * fy_f * math.cos(delta_rad) - vp.l_r_m * fy_r) / pp.yaw_inertia_kgm2
     if w < 1.0:
         beta_k, r_k = kinematic_slip(v, delta_rad, vp)
         k = (1.0 - w) / pp.kinematic_relax_s
@@ -230,8 +239,8 @@ def step(state: tuple[float, ...], control: tuple[float, float], vp: VehiclePara
         x = (*x[:3], v_new, *x[4:])
         max_slip = max(max_slip, abs(x[4]))
         if blend_weight(v_new, pp) > 0.0:
-            t = tyres(v_new, x[4], x[5], d1, vp, pp)
-            max_util = max(max_util, t.utilisation_front, t.utilisation_rear)
+            _, _, fy_f, fy_r, lim_f, lim_r = _tyre_forces(v_new, x[4], x[5], d1, vp, pp)
+            max_util = max(max_util, abs(fy_f) / lim_f, abs(fy_r) / lim_r)
     return x, StepStats(max_slip, max_util)
 
 
