@@ -7,7 +7,7 @@ and is a pure function of the perceived scene; the FSM itself is ``overtake.fsm`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
@@ -21,6 +21,7 @@ class EgoRoadState:
     d_m: float
     psi_rad: float  # relative to the road
     v_mps: float
+    a_mps2: float = 0.0  # [m/s^2] the acceleration commanded last step
 
 
 @dataclass(frozen=True)
@@ -145,20 +146,21 @@ def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
 
 
 def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: VehicleParams,
-                    b: BehaviourParams, lane_width_m: float) -> float:
+                    b: BehaviourParams, lane_width_m: float, ego_a_mps2: float = 0.0) -> float:
     """Predicted time for A to bring the ego back into its lane behind the lead, as the
-    limited NMPC drives it: the acceleration falls from ``pass_accel_mps2`` to
+    limited NMPC drives it: the acceleration falls from ``ego_a_mps2`` (now) to
     -``fallback_decel_mps2`` at the abort's braking jerk (VehicleParams.jerk_brake_abort_mps3),
     then brakes towards v_LV - fallback_speed_drop until the ego's front is ``fallback_gap_m``
     behind the lead's rear; then it moves back across one lane width (``return_time_s`` if
     set, else ``lane_change_time_s`` with A's lateral limit, at the lead's speed, the speed
-    it has fallen back to). Constant lead speed; inf if the ego cannot drop behind (a stopped
-    lead beside it)."""
+    it has fallen back to, or the ego's if slower). Constant lead speed; inf if the ego
+    cannot drop behind (a stopped lead beside it)."""
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
+    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b)
     if to_lose <= 0.0:
-        return _return_time_s(ego_v_mps, lane_width_m, veh_p, b)
+        return t_return
     # the braking ramp: a(t) linear from a0 to -decel
-    a0, decel = b.pass_accel_mps2, b.fallback_decel_mps2
+    a0, decel = max(ego_a_mps2, -b.fallback_decel_mps2), b.fallback_decel_mps2
     t_ramp = (a0 + decel) / veh_p.jerk_brake_abort_mps3
     u0 = ego_v_mps - lead.vs_mps  # relative speed
     gained = u0 * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
@@ -166,7 +168,7 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
     drop = min(b.fallback_speed_drop_mps, lead.vs_mps)
     # losing ground on the lead = gaining it in the mirrored relative frame
     t = t_ramp + time_to_gain(to_lose + gained, -u1, drop, decel)
-    return t + _return_time_s(lead.vs_mps, lane_width_m, veh_p, b)
+    return t + t_return
 
 
 def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
@@ -317,8 +319,9 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
         r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
         while r < front_rel:
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
+            a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
             if t_c > t_unseen and fallback_time_s(
-                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width) > t_unseen:
+                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width, a_now) > t_unseen:
                 return False
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
@@ -335,12 +338,18 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
     # Unseen: abort only at the point of no return, i.e. when the fall back would take too
-    # long one step from now; before that, falling back is still possible and the pass goes on.
-    # No margin: the unseen car is already the worst case, and sigma_2 kept one.
+    # long one step from now (the ego and the lead moved on: the fall back's time jumps once
+    # the ego has ground to lose); before that, falling back is still possible and the pass
+    # goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one.
+    lead = scene.lead
+    assert lead is not None
+    dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, scene.lead, veh_p, b,  # type: ignore[arg-type]
-                          scene.road.lane_width_m)
-    unseen_conflict = t_c > t_unseen and t_f + b.pass_prediction_step_s > t_unseen
+    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2)
+    t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
+                                    replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
+                                    width, ego.a_mps2)
+    unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c

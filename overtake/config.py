@@ -154,8 +154,7 @@ class BehaviourParams:
     # sigma_4's point of no return when nothing comes into view
     abortable_check_accel_mps2: float = 1.0
     # [m/s^2] relative acceleration of the pass-time prediction (sigma_2, sigma_4's remaining
-    # pass time), and the acceleration the fall back's braking ramp starts from; assumed:
-    # within what the NMPC reaches in O
+    # pass time); assumed: within what the NMPC reaches in O
     pass_accel_mps2: float = 2.0
     # [s] time step of sigma_2's abortability prediction along the pass, and sigma_4's "one
     # step from now"; assumed: the NMPC step Ts

@@ -65,7 +65,7 @@ class Planner:
         # -- perception in the road frame ---------------------------------------------
         s, d = road.to_road_point(snap.ego.x_m, snap.ego.y_m)
         ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_rad),
-                           snap.ego.v_mps)
+                           snap.ego.v_mps, float(self._u_applied[0]))
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
         timings["perception"] = _ms(t_start)
 

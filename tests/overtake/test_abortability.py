@@ -9,6 +9,7 @@ from overtake.behaviour import (
     build_scene,
     events,
     fallback_time_s,
+    lane_change_time_s,
     phantom_arrival_s,
     remaining_pass_time_s,
 )
@@ -41,16 +42,34 @@ def _events(state, ego, vehicles, params=B, visibility_m=math.inf):
     return events(_scene(state, ego, vehicles, visibility_m), VEH, params)
 
 
+W = ROAD.lane_width_m
+
+
+def _fallback(s: float, v: float, lead: RoadVehicle, params: BehaviourParams = B) -> float:
+    return fallback_time_s(s, v, lead, VEH, params, W)
+
+
 def test_falling_back_takes_longer_the_further_the_ego_is_beside_the_lead():
     lead = _lead(0.0, v=5.0)
-    behind = fallback_time_s(-12.0, 8.0, lead, VEH, B)
-    assert behind == B.return_time_s  # already behind: only the move back across
-    times = [fallback_time_s(s, 8.0, lead, VEH, B) for s in (-6.0, -3.0, 0.0, 3.0)]
+    behind = _fallback(-12.0, 8.0, lead)
+    # already behind: only the move back across, a lane change within A's limits at the
+    # speed it falls back to (the lead's)
+    assert behind == lane_change_time_s(W, 5.0, VEH.lat_accel_max_abort_mps2, VEH)
+    times = [_fallback(s, 8.0, lead) for s in (-6.0, -3.0, 0.0, 3.0)]
     assert times == sorted(times) and times[0] > behind
     # a faster ego carries on further before it can drop back
-    assert fallback_time_s(0.0, 12.0, lead, VEH, B) > fallback_time_s(0.0, 8.0, lead, VEH, B)
+    assert _fallback(0.0, 12.0, lead) > _fallback(0.0, 8.0, lead)
     # beside a stopped lead there is no falling back behind it
-    assert math.isinf(fallback_time_s(0.0, 3.0, _lead(0.0, v=0.0), VEH, B))
+    assert math.isinf(_fallback(0.0, 3.0, _lead(0.0, v=0.0)))
+    # a set return time replaces the derived lane change
+    assert _fallback(-12.0, 8.0, lead, replace(B, return_time_s=1.5)) == 1.5
+
+
+def test_the_fall_back_brakes_no_faster_than_the_aborts_jerk_allows():
+    lead = _lead(0.0, v=5.0)
+    slow_jerk = replace(VEH, jerk_brake_abort_mps3=2.0)
+    assert (fallback_time_s(0.0, 8.0, lead, slow_jerk, B, W)
+            > fallback_time_s(0.0, 8.0, lead, VEH, B, W))
 
 
 def test_an_unseen_car_arrives_sooner_the_shorter_the_sight_and_the_faster_the_ego():
@@ -77,7 +96,7 @@ def test_sigma_4_keeps_going_when_finishing_is_quicker_than_falling_back():
     almost_past = EgoRoadState(5.0, 0.6, 0.0, 10.0)
     scene = _scene(O, almost_past, [lead, _oncoming(60.0)])
     t_c = remaining_pass_time_s(scene, VEH, B)
-    assert t_c < fallback_time_s(5.0, 10.0, lead, VEH, B)
+    assert t_c < _fallback(5.0, 10.0, lead)
     assert Event.COLLISION_PREDICTED not in events(scene, VEH, B)
     # the same oncoming car seen while the ego is still behind the lead: abort
     early = EgoRoadState(-8.0, 0.0, 0.0, 7.0)
@@ -86,7 +105,7 @@ def test_sigma_4_keeps_going_when_finishing_is_quicker_than_falling_back():
 
 def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
     lead = _lead(0.0, v=5.0)
-    visibility = 120.0
+    visibility = 160.0
     fired = []
     for i in range(300):
         ego = EgoRoadState(-12.0 + 0.1 * i, 0.6, 0.0, 9.0)
@@ -98,7 +117,7 @@ def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
     first = fired[0]
     scene = _scene(O, first, [lead], visibility)
     assert first.s_m > -12.0  # it did not abort at once: falling back was possible at first
-    assert (fallback_time_s(first.s_m, first.v_mps, lead, VEH, B)
+    assert (_fallback(first.s_m, first.v_mps, lead)
             <= phantom_arrival_s(scene, first.v_mps, VEH, B))
     # without a visibility limit nothing unseen can come: no abort anywhere along the pass
     assert Event.COLLISION_PREDICTED not in _events(O, first, [lead])
@@ -107,21 +126,23 @@ def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
 def test_a_pass_judged_abortable_meets_no_point_of_no_return_when_nothing_comes_into_view():
     params = replace(B, desired_speed_mps=12.0)
     checked = 0
-    for lead_v, length, visibility in [(5.0, 4.5, 160.0), (7.0, 8.0, 220.0), (4.0, 12.0, 250.0),
-                                       (8.0, 4.5, 200.0)]:
+    for lead_v, length, visibility in [(5.0, 4.5, 220.0), (7.0, 8.0, 280.0), (4.0, 12.0, 330.0),
+                                       (8.0, 4.5, 260.0)]:
         lead = _lead(0.0, v=lead_v, length=length)
         start = EgoRoadState(-10.0 - length, -1.75, 0.0, lead_v)
         if Event.OVERTAKE_FAVOURABLE not in _events(F, start, [lead], params, visibility):
             continue
         for accel in (1.0, 2.0, 3.5, 5.0):  # relative accelerations the NMPC may use
             s, v, t = start.s_m, start.v_mps, 0.0
+            v_pass = max(params.desired_speed_mps, lead_v + 3.0)
             while True:
-                ego = EgoRoadState(s, 0.6, 0.0, v)
+                # the acceleration it drives at enters the fall back's braking ramp
+                ego = EgoRoadState(s, 0.6, 0.0, v, accel if v < v_pass else 0.0)
                 held = _events(O, ego, [replace(lead, s_m=lead_v * t)], params, visibility)
                 if Event.PASSED_LEAD in held:
                     break
                 assert Event.COLLISION_PREDICTED not in held, (lead_v, length, accel, s)
-                v = min(v + accel * 0.1, max(params.desired_speed_mps, lead_v + 3.0))
+                v = min(v + accel * 0.1, v_pass)
                 s, t = s + v * 0.1, t + 0.1
             checked += 1
     assert checked >= 8  # at least two of the passes were judged favourable
