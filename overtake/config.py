@@ -149,9 +149,10 @@ class BehaviourParams:
     # width at the lead's speed, lat_accel_max_abort_mps2)
     return_time_s: float | None = None
     unseen_margin_s: float = 0.5  # [s] sigma_2's margin on the unseen car's arrival (hysteresis)
-    # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.4-2.4
-    # m/s^2 the NMPC reaches in O (measured), so that a pass judged abortable does not meet
-    # sigma_4's point of no return when nothing comes into view
+    # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.5-1.8
+    # m/s^2 mean the jerk-limited NMPC reaches over its first 2 s in O (measured, paper
+    # scenario), so that a pass judged abortable does not meet sigma_4's point of no return
+    # when nothing comes into view
     abortable_check_accel_mps2: float = 1.0
     # [m/s^2] relative acceleration of the pass-time prediction (sigma_2, sigma_4's remaining
     # pass time); assumed: within what the NMPC reaches in O

@@ -105,7 +105,14 @@ def motion_limits(vehicle: VehicleParams, abort: bool = False,
     acceleration and a faster build-up of braking; ``emergency`` (the retry when nothing
     within those is feasible) the tyre's lateral bound only (VehicleParams, docs/design.md)."""
     if emergency:
-        return MotionLimits(vehicle.lat_accel_max_emergency_mps2, math.inf, math.inf, math.inf)
+        # no jerk or steering-rate limit: a change across the whole range within 0.1 s.
+        # Finite: an infinite bound, once passed to the compiled FATROP, changes its later
+        # solves (by ~1e-8, measured)
+        jump_s = 0.1  # [s]
+        return MotionLimits(vehicle.lat_accel_max_emergency_mps2,
+                            (vehicle.a_max_mps2 - vehicle.a_min_mps2) / jump_s,
+                            (vehicle.a_max_mps2 - vehicle.a_min_mps2) / jump_s,
+                            2.0 * vehicle.delta_max_rad / jump_s)
     return MotionLimits(
         vehicle.lat_accel_max_abort_mps2 if abort else vehicle.lat_accel_max_mps2,
         vehicle.jerk_max_mps3,

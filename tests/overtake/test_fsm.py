@@ -124,7 +124,9 @@ def test_sigma_3_fires_once_the_ego_has_passed_the_leads_front_triangle_vertex()
 
 
 def test_sigma_4_fires_when_an_oncoming_vehicle_would_meet_the_ego_before_the_pass_ends():
-    passing = EgoRoadState(-4.0, 0.6, 0.0, 8.0)
+    # still behind the lead, where falling back is quicker than finishing (beside it, at
+    # -4 m, the limited lane change makes finishing the quicker way out: no abort)
+    passing = EgoRoadState(-8.0, 0.6, 0.0, 8.0)
     assert Event.COLLISION_PREDICTED in _events(O, passing, [_lead(0.0), _oncoming(80.0)])
     assert Event.COLLISION_PREDICTED not in _events(O, passing, [_lead(0.0), _oncoming(400.0)])
     assert Event.COLLISION_PREDICTED not in _events(O, passing, [_lead(0.0)])

@@ -1,6 +1,7 @@
 """The NMPC: bounds, obstacle constraints, lane return, and failures that are never used."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -83,10 +84,23 @@ def test_a_failed_solve_is_reported_and_never_applied():
     for k in range(12):
         snap = Snapshot(k * 0.1, EgoState(k * 1.0, -1.4, 0.1, 10.0), road, (lead,))
         plan = planner.step(snap)
-        assert plan.nmpc is not None and plan.nmpc.status is SolveStatus.FAILED
+        assert plan.nmpc is not None
         sources.append(plan.control_source)
-    # no successful solve ever: the fallback is braking in lane, not a stale or failed plan
-    assert set(sources) == {ControlSource.BRAKE}
+        # a plan comes from an accepted solve (the emergency retry within the vehicle's
+        # bounds may succeed where the starved limited one failed), else from a fallback
+        if plan.nmpc.ok:
+            assert plan.control_source is ControlSource.EMERGENCY
+            assert plan.accel_mps2 == plan.nmpc.inputs[0, 0]
+        else:
+            assert plan.control_source in (ControlSource.SHIFTED, ControlSource.BRAKE)
+    # the limited solve never succeeds: no step is planned within the motion limits
+    assert ControlSource.NMPC not in sources
+    # with the retry starved too, the fallback is braking in lane, not a stale or failed plan
+    starved_all = Planner(starved)
+    starved_all.nmpc.solve = lambda *a, **k: replace(  # type: ignore[method-assign]
+        Nmpc.solve(starved_all.nmpc, *a, **k), status=SolveStatus.FAILED)
+    plan = starved_all.step(Snapshot(0.0, EgoState(0.0, -1.4, 0.1, 10.0), road, (lead,)))
+    assert plan.control_source is ControlSource.BRAKE
     assert plan.accel_mps2 == VEH.a_min_mps2
 
 
@@ -232,9 +246,10 @@ def test_several_compiled_solvers_live_side_by_side_in_one_process(caplog):
     assert [s.backend for s in solvers] == ["fatrop_c"] * 3
     assert not any("compiled NMPC unavailable" in r.message for r in caplog.records)
     x0 = np.array([0.0, -1.75, 0.0, 10.0])
-    first = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS)
-    other = solvers[1].solve(x0, np.array([10.0, 0.5, 0.0, 12.0]), [], D_BOUNDS)
-    again = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS)
+    u0 = np.zeros(2)  # explicit: by default a solve starts from its own last u_0
+    first = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS, u0)
+    other = solvers[1].solve(x0, np.array([10.0, 0.5, 0.0, 12.0]), [], D_BOUNDS, u0)
+    again = solvers[0].solve(x0, np.array([10.0, -1.0, 0.0, 10.0]), [], D_BOUNDS, u0)
     assert first.ok and other.ok and again.ok
     np.testing.assert_allclose(first.states, again.states, atol=1e-6)  # no shared state
     assert not np.allclose(first.states, other.states)

@@ -90,4 +90,6 @@ def test_the_full_lane_change_ablation_drives_to_the_opposite_lane_centre(plain_
     full_d = max(x[1] for x in rec.states)
     minimal_d = max(x[1] for x in minimal.states)
     assert abs(full_d - 1.75) < 0.2  # opposite lane centre
-    assert minimal_d < full_d - 0.7  # the paper's pass intrudes far less
+    # the paper's pass intrudes less (measured with the motion limits: max d 1.32 m against
+    # 1.86 m; 0.7 m less before the limits, whose slower lateral moves overshoot more)
+    assert minimal_d < full_d - 0.4

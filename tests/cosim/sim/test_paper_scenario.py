@@ -1,5 +1,8 @@
 """The paper scenario end to end in SUMO, with the real planner (about 3 s)."""
 
+import csv
+
+import numpy as np
 import pytest
 
 from cosim.sim.runner import run_scenario
@@ -10,13 +13,24 @@ pytestmark = pytest.mark.sumo
 
 
 @pytest.fixture(scope="module")
-def paper_run(tmp_path_factory, paper_scenario):
+def paper_out(tmp_path_factory, paper_scenario):
     out = tmp_path_factory.mktemp("paper")
-    return run_scenario(paper_scenario, out_dir=out).to_dict()
+    return out, run_scenario(paper_scenario, out_dir=out).to_dict()
+
+
+@pytest.fixture(scope="module")
+def paper_run(paper_out):
+    return paper_out[1]
 
 
 def test_the_ego_follows_overtakes_aborts_follows_overtakes_again_and_keeps_its_lane(paper_run):
     assert [m["state"] for m in paper_run["maneuvers"]] == ["L", "F", "O", "A", "F", "O", "L"]
+    # the scripted timeline (sumo_scenarios/paper_overtake_abort.toml): the abort comes while
+    # the ego is still mostly in its lane, the second pass after onc_hold has gone by
+    starts = {(m["state"], i): m["t_start"] for i, m in enumerate(paper_run["maneuvers"])}
+    assert starts[("O", 2)] == pytest.approx(10.9, abs=0.5)
+    assert 0.3 <= starts[("A", 3)] - starts[("O", 2)] <= 1.5
+    assert starts[("O", 5)] == pytest.approx(23.3, abs=1.0)
     assert paper_run["overtakes_started"] == 2
     assert paper_run["overtakes_completed"] == 1
     assert paper_run["aborts"] == 1
@@ -47,3 +61,32 @@ def test_without_abort_the_ego_never_aborts_in_the_paper_scenario(paper_scenario
     assert summary["aborts"] == 0
     assert "A" not in [m["state"] for m in summary["maneuvers"]]
     assert summary["overtakes_started"] >= 1  # it did attempt the pass the abort would stop
+
+
+def test_the_planned_motion_stays_within_the_drivable_limits(paper_out):
+    """Per FSM state, from trajectory.csv: lateral acceleration v^2 tan(delta) / L and
+    v * psi_dot at most 3 m/s^2 in L, F and O and 5 in A; jerk of the applied acceleration
+    at most 5 m/s^3 in L, F and O and the abort's braking jerk in A; no emergency step."""
+    out, summary = paper_out
+    v = VehicleParams()
+    with open(out / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    speed = np.array([float(r["v_mps"]) for r in rows])
+    steer = np.array([float(r["steer_rad"]) for r in rows])
+    accel = np.array([float(r["accel_mps2"]) for r in rows])
+    psi = np.array([float(r["psi_rad"]) for r in rows])
+    state = [r["maneuver"] for r in rows]
+    dt = float(rows[1]["time_s"]) - float(rows[0]["time_s"])
+    lat = np.abs(speed**2 * np.tan(steer) / v.wheelbase_m)
+    dpsi = (np.diff(psi) + np.pi) % (2.0 * np.pi) - np.pi
+    lat_yaw = np.abs(0.5 * (speed[1:] + speed[:-1]) * dpsi / dt)
+    jerk = np.abs(np.diff(accel)) / dt
+    tol = 1e-3
+    for i in range(1, len(rows) - 1):
+        limit = v.lat_accel_max_abort_mps2 if state[i] == "A" else v.lat_accel_max_mps2
+        assert lat[i] <= limit + tol and lat_yaw[i] <= limit + tol, (i, state[i])
+        jerk_limit = v.jerk_brake_abort_mps3 if "A" in (state[i], state[i - 1]) \
+            else v.jerk_max_mps3
+        assert jerk[i - 1] <= jerk_limit + tol, (i, state[i])
+    assert {r["control_source"] for r in rows} == {"nmpc"}
+    assert summary["emergency_brake_steps"] == 0 and summary["emergency_plan_steps"] == 0

@@ -9,6 +9,7 @@ import pytest
 
 from cosim.sim.runner import run_scenario
 from cosim.studies.sweep import load_sweep_spec
+from overtake.config import VehicleParams
 
 SPEC = Path(__file__).resolve().parents[3] / "sumo_scenarios" / "speed_range.toml"
 
@@ -35,3 +36,9 @@ def test_the_ego_completes_the_overtake_at_every_speed(index: int) -> None:
     assert d["collisions"] == 0 and d["sumo_collisions"]["ego"] == 0
     assert d["min_distance_m"] > 0.2 and d["nmpc"]["failures"] == 0
     assert d["maneuvers"][-1]["t_start"] < d["sim_time_s"] - 3.0  # back in lane in time
+    # drivable motion (no abort here): the comfort limits throughout, no emergency step
+    v = VehicleParams()
+    assert d["max_lat_accel_mps2"] <= v.lat_accel_max_mps2 + 1e-3
+    assert d["max_abs_jerk_mps3"] <= v.jerk_max_mps3 + 1e-3
+    assert d["max_steer_rate_radps"] <= v.steer_rate_max_radps + 1e-3
+    assert d["emergency_brake_steps"] == 0 and d["emergency_plan_steps"] == 0
