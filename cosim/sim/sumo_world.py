@@ -24,6 +24,7 @@ What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosi
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import math
@@ -42,11 +43,11 @@ from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetInfo
 from cosim.sim.scenario import Scenario, flow_vtype, lead_start_s_m
 from cosim.sim.traffic import (
-    FlowVehicle,
+    ArrivalFeed,
     Occupant,
     PrefillVehicle,
     flow_rngs,
-    poisson_arrivals,
+    iter_poisson_arrivals,
     prefill,
     prefill_rngs,
 )
@@ -73,6 +74,13 @@ _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was push
 # speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
 _SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
 _INSERT_LATE_S = 1.0  # [s] warn when SUMO delays an insertion longer (blocked departPos)
+# Flow arrivals are handed to SUMO this long before they depart (more than one step, so none
+# is ever added with a departure in SUMO's past); only these are drawn ahead of time.
+_FLOW_LOOKAHEAD_S = 1.0  # [s]
+# A flow is reported as above the lane's capacity when, at the end of the run, at least this
+# many of its vehicles (and this share of those due) are still waiting to be inserted.
+_SATURATED_BACKLOG = 10
+_SATURATED_SHARE = 0.1
 
 SIM_MODULES = ("libsumo", "traci")
 _GUI_DELAY_MS = 100  # sumo-gui waits this long per step: about real time at 0.1 s steps
@@ -92,6 +100,17 @@ def load_sim_module(sim: str | ModuleType) -> ModuleType:
     if sim not in SIM_MODULES:
         raise ValueError(f"sim must be one of {list(SIM_MODULES)}, got {sim!r}")
     return importlib.import_module(sim)
+
+
+@dataclass
+class _Flow:
+    """A random flow during the run (mutable: counts what SUMO has inserted)."""
+
+    feed: ArrivalFeed
+    vtype: str
+    prefix: str  # vehicle ids: prefix.<arrival index> (prefix.pre<i> when prefilled)
+    flow_veh_per_hour: float
+    inserted: int = 0  # its vehicles SUMO inserted, prefilled ones included
 
 
 @dataclass(frozen=True)
@@ -135,7 +154,8 @@ class SumoWorld:
         self._sizes: dict[str, tuple[float, float]] = {}  # vehicle id -> (length, width) [m]
         self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
         self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
-        self.flows: dict[Direction, tuple[FlowVehicle, ...]] = {}
+        # Random flows: arrivals drawn as the run reaches them; counts for the capacity check.
+        self._flows: dict[Direction, _Flow] = {}
         self.prefilled: dict[Direction, tuple[PrefillVehicle, ...]] = {}
         # Vehicles on each lane at t = 0, which prefilled traffic keeps clear of.
         self._occupants: dict[Direction, list[Occupant]] = {d: [] for d in Direction}
@@ -207,6 +227,8 @@ class SumoWorld:
     def close(self) -> None:
         global _active
         if self._started:
+            with contextlib.suppress(Exception):  # e.g. SUMO died: nothing to report then
+                self._warn_saturated_flows()
             self._started = False
             _active = False
             self._sim.close()
@@ -273,12 +295,12 @@ class SumoWorld:
             vtype = flow_vtype(flow, direction)
             if flow.prefill:
                 self._prefill(direction, flow, vtype, pre_rng, prefix)
-            arrivals = poisson_arrivals(flow.flow_veh_per_hour, flow.speed_mean_mps,
-                                        flow.speed_std_mps, sc.scenario.duration_s, rng)
-            self.flows[direction] = arrivals
-            for i, arrival in enumerate(arrivals):
-                self._add(f"{prefix}.{i}", vtype, direction, arrival.depart_s, None,
-                          arrival.speed_mps, 0.0)
+            self._flows[direction] = _Flow(
+                ArrivalFeed(iter_poisson_arrivals(
+                    flow.flow_veh_per_hour, flow.speed_mean_mps, flow.speed_std_mps,
+                    sc.scenario.duration_s, rng)),
+                vtype, prefix, flow.flow_veh_per_hour)
+            self._feed_flow(direction, self._sim.simulation.getTime())
         self._speed_changes.sort()
 
         # A vehicle added with depart d is inserted during the SUMO step starting at d and
@@ -302,6 +324,32 @@ class SumoWorld:
         for i, v in enumerate(vehicles):
             self._add(f"{prefix}.pre{i}", vtype, direction, 0.0, None, v.speed_mps, 0.0,
                       front_pos_m=v.front_pos_m)
+
+    def _feed_flow(self, direction: Direction, sumo_now_s: float) -> None:
+        """Add the flow's arrivals departing within the look-ahead (SUMO time ``sumo_now_s``:
+        before the step that starts then)."""
+        flow = self._flows[direction]
+        first = flow.feed.handed_out
+        for i, arrival in enumerate(flow.feed.until(sumo_now_s + _FLOW_LOOKAHEAD_S), first):
+            self._add(f"{flow.prefix}.{i}", flow.vtype, direction, arrival.depart_s, None,
+                      arrival.speed_mps, 0.0)
+
+    def _warn_saturated_flows(self) -> None:
+        """A flow above what its lane can take is capped by SUMO, which keeps the rest
+        waiting at the lane start: say so, with the numbers."""
+        now = self.time_s
+        for direction, flow in self._flows.items():
+            waiting = sum(1 for p in self._pending.values()
+                          if not p.scripted and p.direction is direction and p.depart_s <= now)
+            requested = flow.inserted + waiting
+            if waiting >= _SATURATED_BACKLOG and waiting >= _SATURATED_SHARE * requested:
+                rate = 3600.0 * flow.inserted / now if now > 0 else 0.0
+                logger.warning(
+                    "%s flow of %g veh/h is more than its lane can take: of %d vehicles due "
+                    "by t = %.1f s, SUMO inserted %d (~%.0f veh/h); %d were still waiting at "
+                    "the start of the lane",
+                    "same-direction" if direction is Direction.SAME else "oncoming",
+                    flow.flow_veh_per_hour, requested, now, flow.inserted, rate, waiting)
 
     def _add(
         self, vehicle_id: str, vtype: str, direction: Direction, depart_s: float,
@@ -357,6 +405,8 @@ class SumoWorld:
     def step(self) -> None:
         """Advance SUMO by one step (scripted speed changes due now are applied first)."""
         now = self.time_s
+        for direction in self._flows:
+            self._feed_flow(direction, now + self._t0_s)
         while self._speed_changes and self._speed_changes[0][0] <= now + 1e-9:
             _, vehicle_id, speed = self._speed_changes.pop(0)
             self._targets[vehicle_id] = speed
@@ -378,6 +428,8 @@ class SumoWorld:
             self._sizes[vehicle_id] = (self._sim.vehicle.getLength(vehicle_id),
                                        self._sim.vehicle.getWidth(vehicle_id))
             planned = self._pending.pop(vehicle_id, None)
+            if planned is not None and not planned.scripted:
+                self._flows[planned.direction].inserted += 1
             if vehicle_id == EGO_ID:
                 if self.sumo_driven:  # SUMO's driver, at most the scenario's desired speed
                     self._sim.vehicle.setMaxSpeed(EGO_ID, self.scenario.ego.desired_speed_mps)

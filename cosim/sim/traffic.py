@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,26 @@ class FlowVehicle:
     speed_mps: float  # [m/s]
 
 
+def iter_poisson_arrivals(
+    flow_veh_per_hour: float,
+    speed_mean_mps: float,
+    speed_std_mps: float,
+    duration_s: float,
+    rng: np.random.Generator,
+) -> Iterator[FlowVehicle]:
+    """Arrivals in [0, duration_s) in time order, each drawn when it is asked for:
+    exponential inter-arrival times, normal speeds. Taking them all draws exactly what
+    ``poisson_arrivals`` draws, in the same order."""
+    if flow_veh_per_hour <= 0.0:
+        return
+    mean_gap_s = 3600.0 / flow_veh_per_hour
+    t = float(rng.exponential(mean_gap_s))
+    while t < duration_s:
+        speed = max(MIN_FLOW_SPEED_MPS, float(rng.normal(speed_mean_mps, speed_std_mps)))
+        yield FlowVehicle(depart_s=t, speed_mps=speed)
+        t += float(rng.exponential(mean_gap_s))
+
+
 def poisson_arrivals(
     flow_veh_per_hour: float,
     speed_mean_mps: float,
@@ -22,17 +43,36 @@ def poisson_arrivals(
     duration_s: float,
     rng: np.random.Generator,
 ) -> tuple[FlowVehicle, ...]:
-    """Arrivals in [0, duration_s): exponential inter-arrival times, normal speeds."""
-    if flow_veh_per_hour <= 0.0:
-        return ()
-    mean_gap_s = 3600.0 / flow_veh_per_hour
-    out = []
-    t = float(rng.exponential(mean_gap_s))
-    while t < duration_s:
-        speed = max(MIN_FLOW_SPEED_MPS, float(rng.normal(speed_mean_mps, speed_std_mps)))
-        out.append(FlowVehicle(depart_s=t, speed_mps=speed))
-        t += float(rng.exponential(mean_gap_s))
-    return tuple(out)
+    """All arrivals in [0, duration_s) at once (memory grows with duration_s: only for
+    bounded spans; a simulation takes them from an ``ArrivalFeed``)."""
+    return tuple(iter_poisson_arrivals(flow_veh_per_hour, speed_mean_mps, speed_std_mps,
+                                       duration_s, rng))
+
+
+class ArrivalFeed:
+    """Hands out a flow's arrivals in time order as the simulation reaches them.
+
+    It holds one drawn arrival ahead, so its memory does not depend on the duration, and the
+    draws come out of the stream in the same order as ``poisson_arrivals`` makes them.
+    """
+
+    def __init__(self, arrivals: Iterator[FlowVehicle]) -> None:
+        self._arrivals = arrivals
+        self._next: FlowVehicle | None = next(arrivals, None)
+        self.handed_out = 0  # arrivals returned so far (the next one's index)
+
+    def until(self, t_s: float) -> list[FlowVehicle]:
+        """The arrivals not handed out yet with ``depart_s <= t_s`` [s]."""
+        out = []
+        while self._next is not None and self._next.depart_s <= t_s:
+            out.append(self._next)
+            self._next = next(self._arrivals, None)
+        self.handed_out += len(out)
+        return out
+
+    @property
+    def exhausted(self) -> bool:
+        return self._next is None
 
 
 def flow_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:

@@ -61,3 +61,38 @@ def test_prefill_is_stationary_traffic_with_safe_gaps() -> None:
     # density q / v = 300 veh/h / 15 m/s = 5.6 veh/km: ~16.7 on 3 km (a few lost near the ego)
     assert 14.0 < np.mean(counts) < 18.0
     assert prefill(0.0, 15.0, 2.0, lane_m, length_m, prefill_rngs(0)[1]) == ()
+
+
+def test_feed_hands_out_the_eager_arrivals_in_order_whatever_the_chunks() -> None:
+    from cosim.sim.traffic import ArrivalFeed, iter_poisson_arrivals
+
+    eager = poisson_arrivals(900, 15, 3, 600, flow_rngs(7)[1])
+    # a feed over a practically endless flow: its first 600 s are the same vehicles
+    feed = ArrivalFeed(iter_poisson_arrivals(900, 15, 3, 1e12, flow_rngs(7)[1]))
+    got = []
+    for t_s in (0.0, 0.05, 3.7, 3.7, 60.0, 61.2, 300.0, 599.999):
+        chunk = feed.until(t_s)
+        assert all(a.depart_s <= t_s for a in chunk)
+        got += chunk
+    assert tuple(got) == eager[:len(got)] and len(got) == len(eager)
+    assert feed.handed_out == len(eager) and not feed.exhausted
+    # a bounded flow runs dry at its duration
+    short = ArrivalFeed(iter_poisson_arrivals(900, 15, 3, 600, flow_rngs(7)[1]))
+    assert tuple(short.until(1e9)) == eager and short.exhausted
+    assert ArrivalFeed(iter_poisson_arrivals(0, 15, 3, 600, flow_rngs(7)[1])).exhausted
+
+
+def test_the_feed_draws_only_what_it_hands_out() -> None:
+    from cosim.sim.traffic import ArrivalFeed, iter_poisson_arrivals
+
+    rng = np.random.default_rng(3)
+    feed = ArrivalFeed(iter_poisson_arrivals(3600, 15, 2, 1e12, rng))
+    assert len(feed.until(100.0)) > 50
+    # the stream has given exactly the draws of the arrivals so far plus one ahead: a fresh
+    # stream drawing them in the same order lands in the same state
+    ref = np.random.default_rng(3)
+    n = feed.handed_out + 1
+    for _ in range(n):
+        ref.exponential(1.0)
+        ref.normal(15, 2)
+    assert rng.bit_generator.state == ref.bit_generator.state
