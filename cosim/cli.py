@@ -6,21 +6,26 @@ live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batc
 grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
 ``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
 (randomized safety campaign). Global options (``-v``) go before or after the command.
-Exit codes: 0 done, 1 some runs of a batch failed (recorded), 2 bad input (one ``error:``
-line on stderr, nothing written), 130 interrupted.
+Exit codes: 0 done, 1 some runs of a batch failed (recorded) or the results could not be
+written (an OS error such as a full disk; one ``error:`` line naming the file), 2 bad input
+(one ``error:`` line on stderr, nothing written; an --out that cannot be written is bad
+input, found before anything runs), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
+from overtake import files
 from overtake.config import NMPC_BACKENDS
 
 log = logging.getLogger(__name__)
@@ -30,6 +35,71 @@ log = logging.getLogger(__name__)
 # report needs (importing every command's modules doubled the start-up, 0.4 -> 0.85 s).
 
 Command = Callable[[argparse.Namespace], int]
+
+
+# --- output checks ---------------------------------------------------------------------------
+
+_PROBE_BYTES = 4096  # one block: a full disk refuses it
+
+
+@contextmanager
+def _output_dir(path: Path, option: str = "--out") -> Iterator[Path]:
+    """Check that ``path`` can take a command's files before the command runs: create it
+    (and its parents), write and remove a probe file, so that an --out that cannot be written
+    fails in one line before a simulation instead of losing it afterwards. If the command
+    then fails, the directories made here are removed again if still empty."""
+    if path.exists() and not path.is_dir():
+        raise ScenarioError(f"{option} {path}: exists and is not a directory")
+    made = [d for d in (path, *path.parents) if not d.exists()]  # deepest first
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        _probe(path)
+    except OSError as exc:
+        _remove_empty(made)
+        raise ScenarioError(f"{option} {path}: cannot write there ({_reason(exc)})") from None
+    try:
+        yield path
+    except BaseException:
+        _remove_empty(made)
+        raise
+
+
+def _check_output_file(path: Path, option: str = "--out") -> None:
+    """A file to be written at the end: not a directory, in a writable directory."""
+    if path.is_dir():
+        raise ScenarioError(f"{option} {path}: is a directory; give a file name, e.g. "
+                            f"{path / 'bench.json'}")
+    if not path.parent.is_dir():
+        raise ScenarioError(f"{option}: directory {path.parent} does not exist")
+    try:
+        _probe(path.parent)
+    except OSError as exc:
+        raise ScenarioError(f"{option} {path}: cannot write there ({_reason(exc)})") from None
+
+
+def _probe(directory: Path) -> None:
+    probe = directory / f".overtake-probe-{os.getpid()}"
+    files.atomic_write_bytes(probe, bytes(_PROBE_BYTES))
+    probe.unlink()
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    for d in dirs:
+        try:
+            d.rmdir()
+        except OSError:
+            return  # not empty (or gone): neither are its parents
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _os_error_line(exc: OSError, out: Any) -> str:
+    """One line for an OS error during or after a command: the file, or the output directory."""
+    if exc.filename is not None:
+        return f"{exc.filename}: {_reason(exc)}"
+    return f"{_reason(exc)} (output {out})" if out is not None else _reason(exc)
 
 
 # --- parsers ---------------------------------------------------------------------------------
@@ -151,10 +221,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
                             "replay it where there is one: sumo-gui -c OUT/replay.sumocfg")
     out_dir = args.out or Path("runs") / scenario.scenario.name
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ScenarioError(f"--out {out_dir}: exists and is not a directory")
-    summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir, record_sets=args.plot,
-                           fcd=args.fcd, gui=args.gui)
+    with _output_dir(out_dir):
+        summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir,
+                               record_sets=args.plot, fcd=args.fcd, gui=args.gui)
     print(_format_summary(summary.to_dict(), out_dir))
     if args.fcd:
         print(f"fcd         {out_dir / 'fcd.xml'}; replay: sumo-gui -c "
@@ -260,8 +329,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from cosim.studies.sweep import run_sweep
 
     """0 = all runs ok, 1 = some runs failed (recorded)."""
-    result = run_sweep(args.spec, args.out, workers=args.workers, scheduler=args.scheduler,
-                       resume=args.resume, progress=args.progress, plot=plot_sweep)
+    with _output_dir(args.out):
+        result = run_sweep(args.spec, args.out, workers=args.workers, scheduler=args.scheduler,
+                           resume=args.resume, progress=args.progress, plot=plot_sweep)
     skipped = f", {result.n_skipped} already done" if result.n_skipped else ""
     ran = f"ran {result.n_executed} on {result.backend}" if result.n_executed else "ran none"
     print(f"sweep       {result.n_planned} runs{skipped}; {ran}")
@@ -287,9 +357,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     """0 = all runs ok, 1 = some runs failed (recorded)."""
     names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants \
         else None
-    result = run_compare(args.spec, args.out, variants=names, workers=args.workers,
-                         scheduler=args.scheduler, resume=args.resume, progress=args.progress,
-                         plot=plot_compare, sweep_plot=plot_sweep)
+    with _output_dir(args.out):
+        result = run_compare(args.spec, args.out, variants=names, workers=args.workers,
+                             scheduler=args.scheduler, resume=args.resume,
+                             progress=args.progress, plot=plot_compare, sweep_plot=plot_sweep)
     runs = sum(r.n_planned for _, r in result.sweeps)
     print(f"compare     {len(result.sweeps)} variants, {runs} runs in {result.wall_time_s:.0f} s")
     for row in result.rows:
@@ -310,7 +381,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from cosim.figures.report import FIGURES, build_report
 
-    path = build_report(args.out, args.work, args.workers, args.progress)
+    work = nullcontext() if args.work is None else _output_dir(args.work, "--work")
+    with _output_dir(args.out), work:
+        path = build_report(args.out, args.work, args.workers, args.progress)
     print(f"wrote       {path} and {path.parent / FIGURES}/")
     return 0
 
@@ -323,8 +396,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if unknown or not backends:
         raise ScenarioError(f"--backends: unknown backend {unknown[0] if unknown else '(none)'!r}"
                             f"; choose from {', '.join(NMPC_BACKENDS)}")
-    if args.out is not None and not args.out.parent.exists():
-        raise ScenarioError(f"--out: directory {args.out.parent} does not exist")
+    if args.out is not None:
+        _check_output_file(args.out)
     result = run_bench(args.scenario, args.overrides, backends)
     print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
           "per backend in this process")
@@ -353,8 +426,9 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from cosim.studies.campaign import run_campaign
 
     """0 = all runs ok, 1 = some runs failed (recorded)."""
-    reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
-                                   args.resume, args.progress, plot=plot_sweep)
+    with _output_dir(args.out):
+        reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
+                                       args.resume, args.progress, plot=plot_sweep)
     print(f"campaign    {result.n_planned} runs ({result.n_executed} executed) on "
           f"{result.backend}")
     for r in reports:
@@ -376,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:  # bad input, from any layer: one line, nothing written
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the environment failed (disk full, ...): the input was fine
+        print(f"error: {_os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130

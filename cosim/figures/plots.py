@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from cosim.figures.animation import animate_run
+# _frame_rows: the animation's own frame selection, checked before any figure is written
+from cosim.figures.animation import _frame_rows, animate_run
 from cosim.figures.style import (
     LEAD_ID,
     MANEUVER_COLOURS,
@@ -266,8 +267,15 @@ def _title(run: RunRecord) -> str:
 
 def plot_run(run_dir: str | Path, animation: bool = False, out_dir: str | Path | None = None,
              **animation_options: Any) -> list[Path]:
-    """Write the figures of a run directory (into it, or ``out_dir``); return their paths."""
+    """Write the figures of a run directory (into it, or ``out_dir``); return their paths.
+
+    The animation's options are checked first (``AnimationError``, e.g. no steps between
+    ``t_start_s`` and ``t_end_s``), so that a bad option writes no figure at all.
+    """
     run = read_run(run_dir)
+    if animation:
+        _frame_rows(run, animation_options.get("every"), animation_options.get("t_start_s"),
+                    animation_options.get("t_end_s"))
     out = Path(out_dir if out_dir is not None else run_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [plot_topview(run, out), plot_commands(run, out)]

@@ -7,13 +7,16 @@
     vehicles.csv     every vehicle (the ego first) every step, VEHICLE_COLUMNS (0.1 mm)
     plans.npz        the planner's per-step output (Plans), the road and the vehicle limits
     sets.npz         optional: R and S_SR of every step (Sets), for the animation
+    fcd.xml, ...     optional: SUMO's FCD output and its replay files (``overtake run --fcd``)
     run.json         the manifest: format version and the files above that were written
 
 ``write_run`` writes the manifest last, after removing an old one first, so a directory with
 a manifest of this version holds every file it lists, complete (each file is written
-atomically). ``read_run`` refuses anything else with ``RunDirError``: a one-line message
-naming the directory. The manifest carries the format version so that trajectory.csv,
-vehicles.csv and summary.json keep exactly the bytes they have always had.
+atomically), and the files of one run only (the old run's files that the new one does not
+write are removed). ``read_run`` refuses anything else, a damaged file included, with
+``RunDirError``: a one-line message naming the directory and the file. The manifest carries
+the format version so that trajectory.csv, vehicles.csv and summary.json keep exactly the
+bytes they have always had.
 """
 
 from __future__ import annotations
@@ -22,18 +25,20 @@ import csv
 import json
 import logging
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 import numpy as np
 
-from overtake.files import atomic_write, atomic_write_text
+from overtake.files import atomic_write
 from overtake.snapshot import Road
 
 logger = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
 
 FORMAT_VERSION = 1  # of the directory as a whole; bump when a file's layout changes
 MANIFEST_FILE = "run.json"
@@ -257,31 +262,69 @@ def vehicles_from_rows(rows: Sequence[Sequence[Any]]) -> VehicleTable:
 # --- writing -----------------------------------------------------------------------------------
 
 
-def write_run(out_dir: str | Path, record: RunRecord) -> Path:
-    """Write the run directory (created if needed); the manifest last. Returns its path."""
+def write_run(out_dir: str | Path, record: RunRecord,
+              extra: Callable[[Path], Sequence[str]] | None = None) -> Path:
+    """Write the run directory (created if needed); the manifest last. Returns its path.
+
+    ``extra(path)`` writes further files of this run (SUMO's FCD output) after the data
+    files and before the manifest, and returns their names for the manifest. Files of the
+    previous run that this one does not write (an old sets.npz, fcd.xml) are removed, so
+    the directory never mixes two runs. An OSError names the file it happened on.
+    """
     path = Path(out_dir)
     path.mkdir(parents=True, exist_ok=True)
+    stale = {SETS_FILE, *_listed_files(path)}
     # Until the new manifest is written the directory must not pass for the old run.
-    (path / MANIFEST_FILE).unlink(missing_ok=True)
-    atomic_write_text(path / SUMMARY_FILE,
-                      json.dumps(record.summary, indent=2, allow_nan=False))
-    atomic_write_text(path / SCENARIO_FILE, json.dumps(record.scenario, indent=2))
-    atomic_write(path / TRAJECTORY_FILE, lambda f: _write_trajectory(f, record.trajectory))
-    atomic_write(path / VEHICLES_FILE, lambda f: _write_vehicles(f, record.vehicles))
-    atomic_write(path / PLANS_FILE,
-                 lambda f: np.savez(f, **_plans_arrays(record.plans, record.road,
-                                                       record.limits)), binary=True)
+    _named(path / MANIFEST_FILE, lambda p: p.unlink(missing_ok=True))
+    write_file(path / SUMMARY_FILE, lambda f: f.write(
+        json.dumps(record.summary, indent=2, allow_nan=False)))
+    write_file(path / SCENARIO_FILE, lambda f: f.write(json.dumps(record.scenario, indent=2)))
+    write_file(path / TRAJECTORY_FILE, lambda f: _write_trajectory(f, record.trajectory))
+    write_file(path / VEHICLES_FILE, lambda f: _write_vehicles(f, record.vehicles))
+    write_file(path / PLANS_FILE, lambda f: np.savez(
+        f, **_plans_arrays(record.plans, record.road, record.limits)), binary=True)
     files = list(REQUIRED_FILES)
     if record.sets is not None:
         sets = record.sets
         set_arrays: dict[str, Any] = {k.name: np.asarray(getattr(sets, k.name))
                                       for k in fields(Sets)}
-        atomic_write(path / SETS_FILE, lambda f: np.savez_compressed(f, **set_arrays),
-                     binary=True)
+        write_file(path / SETS_FILE, lambda f: np.savez_compressed(f, **set_arrays), binary=True)
         files.append(SETS_FILE)
+    if extra is not None:
+        files.extend(extra(path))
+    for name in sorted(stale - set(files)):
+        _named(path / name, lambda p: p.unlink(missing_ok=True))
     manifest = {"format": "overtake run directory", "version": FORMAT_VERSION, "files": files}
-    atomic_write_text(path / MANIFEST_FILE, json.dumps(manifest, indent=2) + "\n")
+    write_file(path / MANIFEST_FILE, lambda f: f.write(json.dumps(manifest, indent=2) + "\n"))
     return path
+
+
+def _listed_files(path: Path) -> list[str]:
+    """The plain file names an existing manifest lists (none if it is missing or damaged)."""
+    try:
+        files = json.loads((path / MANIFEST_FILE).read_text(encoding="utf-8"))["files"]
+    except Exception:  # no manifest, or not one of ours: nothing to clean up
+        return []
+    if not isinstance(files, list):
+        return []
+    # only names directly in the directory: a crafted manifest must not delete elsewhere
+    return [n for n in files if isinstance(n, str) and n and Path(n).name == n
+            and n not in ("..", ".")]
+
+
+def _named(path: Path, action: Callable[[Path], Any]) -> None:
+    """``action(path)``; an OSError without a file name (ENOSPC on write) gets ``path``'s."""
+    try:
+        action(path)
+    except OSError as exc:
+        if exc.filename is None or str(exc.filename).endswith(".tmp"):
+            raise OSError(exc.errno, exc.strerror or _one_line(exc), str(path)) from exc
+        raise
+
+
+def write_file(path: Path, write: Callable[[IO[Any]], Any], binary: bool = False) -> None:
+    """``overtake.files.atomic_write``, its OSError naming ``path``."""
+    _named(path, lambda p: atomic_write(p, write, binary=binary))
 
 
 def _write_trajectory(f: IO[str], traj: Trajectory) -> None:
@@ -358,39 +401,49 @@ def read_manifest(run_dir: str | Path) -> dict[str, Any]:
 
 
 def read_run(run_dir: str | Path) -> RunRecord:
-    """Read a run directory written by ``write_run``; ``RunDirError`` (one line) otherwise."""
+    """Read a run directory written by ``write_run``; ``RunDirError`` (one line naming the
+    directory and the file) otherwise, also for a damaged file (bad CSV, JSON or npz)."""
     path = Path(run_dir)
     manifest = read_manifest(path)
-    try:
-        summary = _read_json(path / SUMMARY_FILE)
-        scenario = _read_json(path / SCENARIO_FILE)
-        trajectory = _read_trajectory(path / TRAJECTORY_FILE)
-        vehicles = _read_vehicles(path / VEHICLES_FILE)
-        with np.load(path / PLANS_FILE) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-        sets = None
-        if SETS_FILE in manifest["files"]:
-            with np.load(path / SETS_FILE) as npz:
-                set_arrays = {f.name: npz[f.name] for f in fields(Sets)}
-                set_arrays["lattice_m"] = float(set_arrays["lattice_m"])
-                sets = Sets(**set_arrays)
-        plans = Plans(**{f.name: arrays[f.name] for f in fields(Plans)})
-        ox, oy = (float(v) for v in arrays["road_origin_xy_m"])
-        road = Road(ox, oy, float(arrays["road_heading_rad"]), float(arrays["road_lane_width_m"]),
-                    float(arrays["road_length_m"]), float(arrays["road_speed_limit_mps"]))
-        a_min, a_max = (float(v) for v in arrays["accel_limits_mps2"])
-        limits = VehicleLimits(a_min, a_max, float(arrays["steer_limit_rad"]),
-                               float(arrays["v_max_mps"]), float(arrays["ego_length_m"]),
-                               float(arrays["ego_width_m"]))
-    except RunDirError:
-        raise
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise RunDirError(f"{path}: unreadable run directory ({_one_line(exc)})") from None
+    summary = _read_file(path, SUMMARY_FILE, _read_json)
+    scenario = _read_file(path, SCENARIO_FILE, _read_json)
+    trajectory = _read_file(path, TRAJECTORY_FILE, _read_trajectory)
+    vehicles = _read_file(path, VEHICLES_FILE, _read_vehicles)
+    plans, road, limits = _read_file(path, PLANS_FILE, _read_plans)
+    sets = _read_file(path, SETS_FILE, _read_sets) if SETS_FILE in manifest["files"] else None
     if len(trajectory) == 0:
         raise RunDirError(f"{path}: {TRAJECTORY_FILE} has no steps")
     return RunRecord(summary=summary, scenario=scenario, trajectory=trajectory,
                      vehicles=vehicles, plans=plans, road=road, limits=limits, sets=sets,
                      path=path)
+
+
+def _read_file(run_dir: Path, name: str, read: Callable[[Path], _T]) -> _T:
+    try:
+        return read(run_dir / name)
+    except Exception as exc:  # any damage (BadZipFile, csv.Error, EOFError, ...): one line
+        raise RunDirError(f"{run_dir}: {name} unreadable ({_one_line(exc)})") from None
+
+
+def _read_plans(path: Path) -> tuple[Plans, Road, VehicleLimits]:
+    with np.load(path) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    plans = Plans(**{f.name: arrays[f.name] for f in fields(Plans)})
+    ox, oy = (float(v) for v in arrays["road_origin_xy_m"])
+    road = Road(ox, oy, float(arrays["road_heading_rad"]), float(arrays["road_lane_width_m"]),
+                float(arrays["road_length_m"]), float(arrays["road_speed_limit_mps"]))
+    a_min, a_max = (float(v) for v in arrays["accel_limits_mps2"])
+    limits = VehicleLimits(a_min, a_max, float(arrays["steer_limit_rad"]),
+                           float(arrays["v_max_mps"]), float(arrays["ego_length_m"]),
+                           float(arrays["ego_width_m"]))
+    return plans, road, limits
+
+
+def _read_sets(path: Path) -> Sets:
+    with np.load(path) as npz:
+        set_arrays = {f.name: npz[f.name] for f in fields(Sets)}
+    set_arrays["lattice_m"] = float(set_arrays["lattice_m"])
+    return Sets(**set_arrays)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -50,9 +50,12 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import tempfile
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
@@ -73,10 +76,11 @@ from cosim.sim.rundir import (  # the file columns are re-exported: runner's pub
 )
 from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
-from cosim.sim.sumo_world import FCD_FILE, SumoWorld, write_fcd_replay
+from cosim.sim.sumo_world import FCD_FILE, REPLAY_FILES, SumoWorld, write_fcd_replay
 from cosim.sim.world import EGO_ID, WorldState, perceive
 from overtake import dynamics
 from overtake.config import PlannerConfig, VehicleParams
+from overtake.files import FILE_MODE
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
 
 logger = logging.getLogger(__name__)
@@ -271,12 +275,8 @@ def run_scenario(
     step_s = sc.step_s
     n_steps = int(round(sc.duration_s / step_s))
     end_reason = "duration"
-    fcd_file = None
-    if fcd:
-        assert out_path is not None
-        out_path.mkdir(parents=True, exist_ok=True)
-        fcd_file = out_path / FCD_FILE
-    with SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
+    with _fcd_scratch(out_path if fcd else None) as fcd_file, \
+            SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
         road = world.net.road
         recorder.road = road
         if sumo_driven:
@@ -357,9 +357,11 @@ def run_scenario(
                 sc.name, seed, end_reason, sim_time_s, summary.collisions,
                 summary.overtakes_completed, summary.aborts)
     if out_path is not None:
-        write_outputs(out_path, scenario, summary, recorder)
-        if fcd:
-            write_fcd_replay(out_path, scenario, sim_time_s)
+        try:
+            write_outputs(out_path, scenario, summary, recorder, fcd_file, sim_time_s)
+        finally:
+            if fcd_file is not None:
+                fcd_file.unlink(missing_ok=True)  # moved into place, or the write failed
     return summary
 
 
@@ -773,12 +775,51 @@ def _json_safe(value: Any) -> Any:
 # --- output files ------------------------------------------------------------------------------
 
 
-def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder
-                  ) -> None:
+@contextmanager
+def _fcd_scratch(out_dir: Path | None) -> Iterator[Path | None]:
+    """Where SUMO writes its FCD output during the run: a hidden file in ``out_dir``, moved to
+    fcd.xml with the run's other files only once the run is complete (``write_outputs``), so
+    a failed start or an interrupted run leaves no fcd.xml, complete or truncated. If the run
+    fails, the file and the directories made for it are removed."""
+    if out_dir is None:
+        yield None
+        return
+    made = [d for d in (out_dir, *out_dir.parents) if not d.exists()]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=out_dir, prefix=".fcd.", suffix=".xml")
+    os.close(fd)
+    scratch = Path(name)
+    try:
+        yield scratch
+    except BaseException:
+        scratch.unlink(missing_ok=True)
+        for d in made:  # deepest first; only if still empty
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
+
+
+def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder,
+                  fcd_file: Path | None = None, end_s: float = 0.0) -> None:
     """The run directory (``cosim.sim.rundir``): summary.json, scenario.json (the resolved
     scenario), trajectory.csv, vehicles.csv, plans.npz, sets.npz when sets were recorded,
-    and the run.json manifest."""
+    with ``fcd_file`` SUMO's FCD output as fcd.xml and its replay files (up to ``end_s``),
+    and the run.json manifest last."""
     assert recorder.road is not None  # set before the first step
+
+    def fcd_files(path: Path) -> list[str]:
+        assert fcd_file is not None
+        target = path / FCD_FILE
+        try:
+            os.chmod(fcd_file, FILE_MODE)  # mkstemp made it 0600
+            os.replace(fcd_file, target)
+        except OSError as exc:  # name the file the user asked for, not the scratch file
+            raise OSError(exc.errno, exc.strerror or str(exc), str(target)) from exc
+        write_fcd_replay(path, scenario, end_s)
+        return [FCD_FILE, *REPLAY_FILES]
+
     write_run(out_dir, RunRecord(
         summary=summary.to_dict(),
         scenario=_json_safe(scenario.to_dict()),
@@ -788,4 +829,4 @@ def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, record
         road=recorder.road,
         limits=recorder.limits(),
         sets=recorder.sets_record(),
-    ))
+    ), extra=None if fcd_file is None else fcd_files)

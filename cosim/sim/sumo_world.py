@@ -41,6 +41,7 @@ from traci import constants as tc  # pure Python; the same values as self._sim.c
 
 from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetInfo
+from cosim.sim.rundir import write_file
 from cosim.sim.scenario import Scenario, flow_vtype, lead_start_s_m
 from cosim.sim.traffic import (
     ArrivalFeed,
@@ -531,7 +532,7 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
             s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
             veh.set("lane", net.ego_lane_id)
             veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
-    tree.write(run_dir / REPLAY_FILES[0], encoding="UTF-8", xml_declaration=True)
+    _write_xml(run_dir / REPLAY_FILES[0], tree)
 
     additional = ET.Element("additional")
     sc = scenario
@@ -543,8 +544,7 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
                      width=f"{sc.lead.width_m:g}")
         ET.SubElement(additional, "vType", attrs)
     ET.indent(additional)
-    ET.ElementTree(additional).write(run_dir / REPLAY_FILES[1], encoding="UTF-8",
-                                     xml_declaration=True)
+    _write_xml(run_dir / REPLAY_FILES[1], ET.ElementTree(additional))
 
     config = ET.Element("configuration")
     inp = ET.SubElement(config, "input")
@@ -561,5 +561,10 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
     ET.SubElement(report, "no-warnings", value="true")  # unconnected-edge notes only
     path = run_dir / REPLAY_FILES[2]
     ET.indent(config)
-    ET.ElementTree(config).write(path, encoding="UTF-8", xml_declaration=True)
+    _write_xml(path, ET.ElementTree(config))
     return path
+
+
+def _write_xml(path: Path, tree: ET.ElementTree[Any]) -> None:
+    write_file(path, lambda f: tree.write(f, encoding="UTF-8", xml_declaration=True),
+               binary=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 from dataclasses import fields
@@ -28,6 +29,7 @@ from cosim.sim.rundir import (
 )
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import apply_overrides, default_scenario_path, load_scenario
+from overtake.files import atomic_write as rundir_atomic_write
 from overtake.snapshot import Road
 
 
@@ -109,11 +111,62 @@ def test_a_record_written_and_read_back_has_the_same_fields(tmp_path: Path) -> N
         assert (tmp_path / "again" / name).read_bytes() == (tmp_path / "run" / name).read_bytes()
 
 
-def test_without_sets_none_are_read_even_if_an_old_file_is_there(tmp_path: Path) -> None:
+def test_a_rewrite_reads_back_as_the_new_run_only(tmp_path: Path) -> None:
+    def fcd(path: Path) -> list[str]:
+        (path / "fcd.xml").write_text("<old/>")
+        return ["fcd.xml"]
+
+    write_run(tmp_path, _record(), extra=fcd)
+    new = _record(k=3, with_sets=False)
+    new.summary["seed"] = 4
+    write_run(tmp_path, new)
+    # the first run's sets.npz and fcd.xml are gone, not just left out of the manifest
+    assert not (tmp_path / "sets.npz").exists() and not (tmp_path / "fcd.xml").exists()
+    manifest = json.loads((tmp_path / MANIFEST_FILE).read_text())
+    assert sorted(manifest["files"]) == sorted(p.name for p in tmp_path.iterdir()
+                                               if p.name != MANIFEST_FILE)
+    back = read_run(tmp_path)
+    assert back.sets is None and back.summary["seed"] == 4 and len(back.trajectory) == 3
+
+
+def test_a_manifest_cannot_make_a_rewrite_delete_outside_the_directory(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    write_run(run, _record())
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    manifest = json.loads((run / MANIFEST_FILE).read_text())
+    manifest["files"] += ["../victim.txt", str(victim)]
+    (run / MANIFEST_FILE).write_text(json.dumps(manifest))
+    write_run(run, _record(with_sets=False))
+    assert victim.read_text() == "keep"
+
+
+class _FailOnNth:
+    """Stands in for atomic_write: the n-th file written fails with ``error``."""
+
+    def __init__(self, n: int, error: Exception) -> None:
+        self.n, self.error, self.calls = n, error, 0
+
+    def __call__(self, path, write, **kwargs):
+        self.calls += 1
+        if self.calls == self.n:
+            raise self.error
+        rundir_atomic_write(path, write, **kwargs)
+
+
+def test_a_rewrite_that_fails_halfway_is_refused_not_mixed(tmp_path: Path, monkeypatch) -> None:
     write_run(tmp_path, _record())
-    write_run(tmp_path, _record(with_sets=False))
-    assert (tmp_path / "sets.npz").is_file()  # left over from the first run
-    assert read_run(tmp_path).sets is None
+    fail = _FailOnNth(3, OSError(errno.ENOSPC, "No space left on device"))
+    monkeypatch.setattr(rundir, "atomic_write", fail)
+    with pytest.raises(OSError) as info:  # the third file: trajectory.csv
+        write_run(tmp_path, _record(k=3))
+    assert info.value.errno == errno.ENOSPC
+    assert info.value.filename == str(tmp_path / "trajectory.csv")  # named, though the
+    # error raised inside the write carried no file name
+    monkeypatch.undo()
+    # summary.json and scenario.json are the new run's, the rest the old one's: refused
+    _refused(tmp_path, "not a run directory")
+    assert list(tmp_path.glob(".*.tmp")) == []
 
 
 def _refused(path: Path, match: str) -> str:
@@ -156,10 +209,28 @@ def test_a_manifest_that_leaves_out_a_needed_file_is_refused(tmp_path: Path) -> 
     _refused(tmp_path, "does not list trajectory.csv")
 
 
-def test_a_damaged_file_is_refused_in_one_line(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name,damage", [
+    ("trajectory.csv", b"time_s,x_m\n0.0,1.0\n"),  # other columns
+    ("trajectory.csv", b"\xff\xfe\x00garbage"),  # not UTF-8
+    ("vehicles.csv", b'time_s,id\n"unterminated'),
+    ("summary.json", b"{not json"),
+    ("scenario.json", b"[1, 2]"),  # JSON, not an object
+    ("plans.npz", bytes(range(256)) * 8),  # garbage: np.load would try to unpickle it
+    ("plans.npz", b"PK\x03\x04" + bytes(200)),  # looks like a zip, is not: BadZipFile
+    ("sets.npz", b"PK\x03\x04" + bytes(200)),
+])
+def test_a_damaged_file_is_refused_in_one_line_naming_it(tmp_path: Path, name: str,
+                                                         damage: bytes) -> None:
     write_run(tmp_path, _record())
-    (tmp_path / "trajectory.csv").write_text("time_s,x_m\n0.0,1.0\n")
-    _refused(tmp_path, "unreadable run directory")
+    (tmp_path / name).write_bytes(damage)
+    _refused(tmp_path, f"{name} unreadable")
+
+
+def test_a_truncated_npz_is_refused(tmp_path: Path) -> None:
+    write_run(tmp_path, _record())
+    data = (tmp_path / "plans.npz").read_bytes()
+    (tmp_path / "plans.npz").write_bytes(data[:len(data) // 2])
+    _refused(tmp_path, "plans.npz unreadable")
 
 
 def test_a_failed_rewrite_does_not_leave_the_old_run_readable(tmp_path: Path) -> None:

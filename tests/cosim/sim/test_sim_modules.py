@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 import sumolib
 
 from cosim.cli import main
+from cosim.sim.rundir import read_manifest
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import Scenario, from_dict
-from cosim.sim.sumo_world import REPLAY_FILES, SumoWorld, load_sim_module
+from cosim.sim.sumo_world import FCD_FILE, REPLAY_FILES, SumoWorld, load_sim_module
 from overtake.config import VehicleParams
+from overtake.files import FILE_MODE
 from tests.helpers.lane_speed import LaneSpeedPlanner
 
 
@@ -86,3 +91,104 @@ def test_gui_command_uses_sumo_gui_through_traci() -> None:
     assert Path(cmd[0]).name.startswith("sumo-gui")
     assert {"--start", "--quit-on-end", "--delay"} <= set(cmd)
     assert world._sim.__name__ == "traci"  # sumo-gui is another process: TraCI drives it
+
+
+# --- FCD output only in place once the run is complete -------------------------------------
+
+
+def _hidden(out: Path) -> list[str]:
+    return sorted(p.name for p in out.iterdir() if p.name.startswith("."))
+
+
+@pytest.mark.sumo
+def test_fcd_xml_appears_only_with_the_complete_run(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    seen: list[bool] = []
+
+    class Watching(LaneSpeedPlanner):
+        def step(self, snap):  # type: ignore[no-untyped-def]
+            seen.append((out / FCD_FILE).exists())
+            return super().step(snap)
+
+    run_scenario(_scenario(), out_dir=out, fcd=True, planner_factory=Watching)
+    assert seen and not any(seen)  # never there while SUMO was still writing it
+    assert (out / FCD_FILE).read_text().rstrip().endswith("</fcd-export>")
+    assert _hidden(out) == []  # the scratch file was moved, not copied
+    assert {FCD_FILE, *REPLAY_FILES} <= set(read_manifest(out)["files"])
+    assert (out / FCD_FILE).stat().st_mode & 0o777 == FILE_MODE
+
+
+@pytest.mark.sumo
+def test_a_failing_start_leaves_no_fcd_and_no_directory(tmp_path: Path, monkeypatch) -> None:
+    old = tmp_path / "old"
+    run_scenario(_scenario(), out_dir=old, planner_factory=LaneSpeedPlanner)
+    before = {p.name: p.read_bytes() for p in old.iterdir()}
+
+    def no_start(self: SumoWorld) -> None:
+        raise RuntimeError("SUMO did not start")
+
+    monkeypatch.setattr(SumoWorld, "start", no_start)
+    fresh = tmp_path / "a" / "b"
+    for out in (fresh, old):
+        with pytest.raises(RuntimeError, match="did not start"):
+            run_scenario(_scenario(), out_dir=out, fcd=True, planner_factory=LaneSpeedPlanner)
+    assert not (tmp_path / "a").exists()  # the directories made for the scratch file are gone
+    assert {p.name: p.read_bytes() for p in old.iterdir()} == before  # the old run, intact
+
+
+@pytest.mark.sumo
+def test_an_interrupted_run_leaves_no_fcd(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+
+    class Interrupted(LaneSpeedPlanner):
+        def step(self, snap):  # type: ignore[no-untyped-def]
+            if snap.time_s >= 1.0:
+                raise KeyboardInterrupt
+            return super().step(snap)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(_scenario(), out_dir=out, fcd=True, planner_factory=Interrupted)
+    assert not out.exists()
+
+
+_STALLING_RUN = """
+import sys, time
+from pathlib import Path
+from cosim.sim.runner import run_scenario
+from cosim.sim.scenario import from_dict
+from tests.helpers.lane_speed import LaneSpeedPlanner
+
+out, marker = Path(sys.argv[1]), Path(sys.argv[2])
+
+class Stalling(LaneSpeedPlanner):
+    def step(self, snap):
+        if snap.time_s >= 1.0:  # SUMO has been writing FCD output for 1 s
+            marker.touch()
+            time.sleep(60)
+        return super().step(snap)
+
+run_scenario(from_dict({"scenario": {"name": "stall", "duration_s": 4.0}}), out_dir=out,
+             fcd=True, planner_factory=Stalling)
+"""
+
+
+@pytest.mark.sumo
+def test_sigterm_mid_run_leaves_no_fcd_xml(tmp_path: Path, repo_root: Path) -> None:
+    out, marker = tmp_path / "out", tmp_path / "stalled"
+    proc = subprocess.Popen([sys.executable, "-c", _STALLING_RUN, str(out), str(marker)],
+                            cwd=repo_root, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not marker.exists():
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the run never reached t = 1 s"
+            time.sleep(0.02)
+        assert len(_hidden(out)) == 1  # SUMO writes the scratch file meanwhile
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0
+    assert not (out / FCD_FILE).exists() and not (out / "run.json").exists()
