@@ -217,6 +217,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
+    if args.seed is not None:  # checked like the file's seed, before anything is written
+        from cosim.sim.scenario import with_seed
+
+        scenario = with_seed(scenario, args.seed, key="--seed")
     if args.gui and not has_display():
         raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
                             "replay it where there is one: sumo-gui -c OUT/replay.sumocfg")

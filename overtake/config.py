@@ -51,6 +51,15 @@ class VehicleParams:
             raise ParamError("a_min_mps2", "a_min_mps2 must be < 0 < a_max_mps2")
         if not 0.0 <= self.v_min_mps < self.v_max_mps:
             raise ParamError("v_min_mps", "v_min_mps must be >= 0 and < v_max_mps")
+        # Bounds no road vehicle leaves: beyond them a value is a typo, not an experiment.
+        _within(self, "wheelbase_m", 0.0, 20.0)  # [m] longer than any road vehicle's
+        _within(self, "length_m", 0.0, 30.0)  # [m] a long articulated bus is ~25 m
+        _within(self, "width_m", 0.0, 5.0)  # [m] wider than any lane
+        _within(self, "a_min_mps2", -50.0, 0.0)  # [m/s^2] 5 g: past any tyre's grip
+        _within(self, "a_max_mps2", 0.0, 50.0)  # [m/s^2] 5 g
+        # [rad] below 90 deg: tan(delta) in the bicycle model is infinite there
+        _within(self, "delta_max_rad", 0.0, 1.5)
+        _within(self, "v_max_mps", 0.0, 100.0)  # [m/s] 360 km/h
 
 
 @dataclass(frozen=True)
@@ -90,6 +99,23 @@ class RiskMapParams:
         )
         if self.risk_threshold >= self.risk_max:
             raise ParamError("risk_threshold", "risk_threshold must be below risk_max")
+        _within(self, "sensing_radius_m", 0.0, 200.0)  # [m] the lattice grows with R^2
+        # [m] a finer lattice than 1 cm only costs time and memory (the cell count grows with
+        # (R / resolution)^2; 1e-300 overflowed the lattice size)
+        _within(self, "grid_resolution_m", 0.01, 5.0)
+        if self.sensing_radius_m / self.grid_resolution_m > 2000.0:
+            raise ParamError("grid_resolution_m", "sensing_radius_m / grid_resolution_m must "
+                             "be <= 2000 (the lattice would have more than ~1.2e7 points)")
+        _within(self, "risk_max", 0.0, 1e6)  # [-] the potentials are O(10-100)
+        _within(self, "road_eta_per_m", 0.0, 1e3)  # [1/m] exp(eta * d) overflows beyond
+        _within(self, "yukawa_amplitude", 0.0, 1e6)  # [-]
+        _within(self, "yukawa_alpha_per_m", 0.0, 1e3)  # [1/m] exp(-alpha * d) underflows
+        _within(self, "polygon_inflation", 0.0, 10.0)  # [-] 10x the footprint covers the road
+        _within(self, "triangle_tf_s", 0.0, 60.0)  # [s] a minute of look-ahead
+        _within(self, "triangle_d0_m", 0.0, 1e3)  # [m]
+        _within(self, "triangle_gamma_s_per_m", 0.0, 10.0)  # [s/m] exp(gamma * v) overflows
+        _within(self, "triangle_max_m", 0.0, 1e3)  # [m] beyond a kilometre
+        _within(self, "triangle_min_m", 0.0, self.triangle_max_m)  # [m] floor below the cap
 
 
 @dataclass(frozen=True)
@@ -181,6 +207,26 @@ class BehaviourParams:
             "unseen_oncoming_length_m",
             "lane_tolerance_m",
         )
+        # Speeds up to 100 m/s (360 km/h), times up to a minute, distances up to a kilometre:
+        # beyond these the FSM's predictions are meaningless on any road (typos, not
+        # experiments); rates and gains bounded likewise.
+        for name in ("desired_speed_mps", "overtake_speed_gain_mps", "abort_speed_drop_mps",
+                     "fallback_speed_drop_mps", "max_pass_speed_mps",
+                     "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
+            _within(self, name, 0.0, 100.0)  # [m/s]
+        for name in ("lanekeep_lookahead_s", "follow_trigger_headway_s", "overtake_margin_s",
+                     "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s"):
+            _within(self, name, 0.0, 60.0)  # [s]
+        for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "d_safe_overtake_zone_m",
+                     "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m"):
+            _within(self, name, 0.0, 1000.0)  # [m]
+        for name in ("lane_tolerance_m", "lane_band_m"):
+            _within(self, name, 0.0, 5.0)  # [m] a lane's width
+        for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2"):
+            _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g
+        _within(self, "follow_gap_gain_per_s", 0.0, 100.0)  # [1/s]
+        # [s] sigma_2 steps along the whole pass at this: a tiny step would loop for hours
+        _within(self, "pass_prediction_step_s", 0.001, 10.0)
 
 
 # ipopt: the reference; fatrop: structure-exploiting interior point; fatrop_c: the whole
@@ -254,6 +300,34 @@ class NmpcParams:
         if self.backend not in NMPC_BACKENDS:
             raise ParamError("backend", f"backend must be one of {list(NMPC_BACKENDS)}, got "
                              f"{self.backend!r}")
+        # [-] the NLP (and its generated C) grows with N: 1e6 stages never finished building
+        _within(self, "horizon_steps", 1, 200)
+        _within(self, "step_s", 0.001, 10.0)  # [s] SUMO's minimum step .. a 10 s stage
+        for i, row in enumerate(self.q_diag):
+            for w in row:
+                if not (math.isfinite(w) and 0.0 <= w <= 1e6):
+                    raise ParamError("q_diag", f"q_diag[{i}] weights must be in [0, 1e6], "
+                                     f"got {row!r}")
+        if not self.q_diag:
+            raise ParamError("q_diag", "q_diag needs at least one stage row")
+        for w in self.r_diag:
+            if not (math.isfinite(w) and 0.0 < w <= 1e6):  # > 0: the inputs stay regularised
+                raise ParamError("r_diag", f"r_diag weights must be in (0, 1e6], got "
+                                 f"{self.r_diag!r}")
+        # [-] |x|^n overflows float64 for n beyond ~100 at a few hundred metres
+        _within(self, "ellipse_order", 2, 20)
+        _within(self, "ellipse_inflation", 0.0, 10.0)  # [-] 10x covers the whole road
+        _within(self, "max_obstacles", 1, 50)  # [-] one NMPC per slot count is compiled
+        _within(self, "obstacle_range_m", 0.0, 1e4)  # [m]
+        # [-] a solve needs at least one iteration; -1 gave a plan that never moves the ego
+        _within(self, "max_iter", 1, 10000)
+        _within(self, "fatrop_mu_init", 0.0, 1.0)  # [-] the barrier starts below 1
+        _within(self, "solver_tol", 0.0, 1.0)  # [-]
+        _within(self, "feasibility_tol", 0.0, 1.0)  # [-]
+        _within(self, "ellipse_root_eps", 0.0, 1e-3)  # [-] larger moves the boundary (cm)
+        _within(self, "parked_obstacle_m", 0.0, 1e7)  # [m]
+        _within(self, "brake_steer_gain_per_m", 0.0, 100.0)  # [rad/m]
+        _within(self, "brake_steer_gain", 0.0, 100.0)  # [rad/rad]
 
 
 @dataclass(frozen=True)
@@ -274,6 +348,15 @@ class PlannerConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ParamError(name, f"{name} must be a {cls.__name__}, got "
                                  f"{type(getattr(self, name)).__name__}")
+
+
+def _within(obj: object, name: str, low: float, high: float) -> None:
+    """``low <= value <= high`` (``None``, an optional value left unset, passes)."""
+    value = getattr(obj, name)
+    if value is not None and not low <= value <= high:
+        span = f"[{low}, {high}]" if isinstance(low, int) and isinstance(high, int) else \
+            f"[{low:g}, {high:g}]"
+        raise ParamError(name, f"{name} must be in {span}, got {value!r}")
 
 
 def _positive(obj: object, *names: str) -> None:

@@ -67,7 +67,14 @@ else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
 from cosim.sim.netinfo import NetError, NetInfo, load_net_info
-from cosim.sim.schema import ConfigError, build, convert, require
+from cosim.sim.schema import (
+    ConfigError,
+    build,
+    check_name,
+    check_range,
+    convert,
+    require,
+)
 from cosim.sim.schema import read_toml as read_toml  # re-exported: the study specs use them
 from cosim.sim.schema import suggest as suggest
 
@@ -493,6 +500,30 @@ def _section_to_dict(section: Any) -> dict[str, Any]:
 _require = require
 
 
+# Ranges of the scenario's numbers. Each bound says why it is there: what SUMO refuses, what
+# would hang or exhaust memory, or what no road vehicle does (a typo, not an experiment).
+SEED_MAX = 2**31 - 1  # SUMO's --seed is a C int
+STEP_MIN_S = 0.001  # SUMO refuses a shorter --step-length ("the minimum step-length is 0.001")
+STEP_MAX_S = 1.0  # [s] at 30 m/s a car jumps 30 m per step, past the 20 m sensing radius
+DURATION_MAX_S = 86400.0  # [s] a day: a longer run is a typo (and a huge trajectory.csv)
+# [m/s] SUMO's default maxSpeed of vClass "passenger" (200 km/h). SUMO refuses a departSpeed
+# above the vType's maxSpeed with a TraCIException (measured: 56 fails, 55.5556 passes).
+SUMO_PASSENGER_MAX_SPEED_MPS = 200.0 / 3.6
+LENGTH_MAX_M = 30.0  # [m] longer than any road vehicle (a long articulated bus is ~25 m)
+LANE_CHANGE_MAX_S = 60.0  # [s] a lane change longer than a minute never ends in a run
+FLOW_MAX_VEH_PER_H = 3600.0  # [veh/h] one car a second, above a lane's ~2200 veh/h capacity
+SPEED_STD_MAX_MPS = 20.0  # [m/s] wider spreads are mostly clipped at 1 m/s or SUMO's maximum
+# A flow's drawn speeds are normal: mean + this many std must stay below the vType's maximum
+# speed, or some draw (one in ~1e9 per car) would exceed it and SUMO would refuse the car.
+FLOW_SPEED_SIGMAS = 6.0
+PERCEPTION_MAX_M = 10000.0  # [m] beyond any road the shipped nets have (3 km)
+NOISE_MAX = 100.0  # [m] or [m/s]: noise beyond a road's length scale / any speed is nonsense
+DELAY_MAX_STEPS = 1000  # [steps] 100 s at 0.1 s; the delay line holds this many plans
+# vType attributes checked before SUMO sees them (its own refusal comes without the key)
+_VTYPE_POSITIVE = ("length", "width", "height", "maxSpeed", "accel", "decel", "tau")
+_VTYPE_NON_NEGATIVE = ("minGap", "emergencyDecel", "apparentDecel", "speedDev", "lcOpposite")
+
+
 def _positive(value: float, key: str) -> None:
     _require(value > 0, key, f"must be > 0, got {value!r}")
 
@@ -501,17 +532,48 @@ def _non_negative(value: float, key: str) -> None:
     _require(value >= 0, key, f"must be >= 0, got {value!r}")
 
 
+def _speed(value: float, key: str, vtype: str, limits: Mapping[str, float]) -> None:
+    """A speed SUMO will be given for a car of ``vtype``: >= 0 and at most its maxSpeed."""
+    _non_negative(value, key)
+    high = limits.get(vtype, SUMO_PASSENGER_MAX_SPEED_MPS)
+    _require(value <= high, key, f"must be <= {high:.4g} m/s (SUMO's maximum speed of vType "
+                                 f"{vtype!r}), got {value!r}")
+
+
+def _sumo_path(path: Path, key: str) -> None:
+    # SUMO splits --net-file / --additional-files lists at commas
+    _require("," not in str(path), key, f"SUMO cannot load a path with a comma: {path}")
+    _require(path.is_file(), key, f"no such file: {path}")
+
+
+def check_seed(seed: int, key: str = "scenario.seed") -> None:
+    """A ``ScenarioError`` naming ``key`` unless ``seed`` is one SUMO accepts."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ScenarioError(f"expected an integer, got {seed!r}", key=key)
+    if not 0 <= seed <= SEED_MAX:
+        raise ScenarioError(f"must be in [0, {SEED_MAX}] (SUMO's --seed), got {seed!r}", key=key)
+
+
 def _validate(sc: Scenario) -> None:
     s = sc.scenario
+    check_name(s.name, "scenario.name")  # names runs/<name> and the printed summary
+    check_range(s.duration_s, "scenario.duration_s", 0.0, DURATION_MAX_S)
     _positive(s.duration_s, "scenario.duration_s")
     _positive(s.step_s, "scenario.step_s")
+    check_range(s.step_s, "scenario.step_s", STEP_MIN_S, STEP_MAX_S)
+    _require(s.step_s <= s.duration_s, "scenario.step_s",
+             f"{s.step_s!r} s is longer than scenario.duration_s = {s.duration_s!r} s")
     _require(s.seed >= 0, "scenario.seed", f"must be >= 0, got {s.seed!r}")
+    check_range(s.seed, "scenario.seed", 0, SEED_MAX)
     _non_negative(s.road_end_margin_m, "scenario.road_end_margin_m")
-    _require(s.net_file.is_file(), "scenario.net_file", f"no such file: {s.net_file}")
-    _require(s.vtypes_file.is_file(), "scenario.vtypes_file", f"no such file: {s.vtypes_file}")
-    vtypes = _vtype_ids(s.vtypes_file)
+    _sumo_path(s.net_file, "scenario.net_file")
+    _sumo_path(s.vtypes_file, "scenario.vtypes_file")
+    limits = _vtype_limits(s.vtypes_file)
+    vtypes = frozenset(limits)
     _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
     road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
+    _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
+             f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")
 
     e = sc.ego
     _require(e.driver in EGO_DRIVERS, "ego.driver",
@@ -520,21 +582,30 @@ def _validate(sc: Scenario) -> None:
         _require(e.sumo_type in vtypes, "ego.sumo_type",
                  f"unknown vType {e.sumo_type!r}{suggest(e.sumo_type, vtypes)} in "
                  f"{s.vtypes_file}")
+    ego_type = e.sumo_type if e.driver == "sumo" else "ego"
     _non_negative(e.sumo_lane_change_s, "ego.sumo_lane_change_s")
-    _non_negative(e.desired_speed_mps, "ego.desired_speed_mps")
-    _non_negative(e.start_speed_mps, "ego.start_speed_mps")
+    check_range(e.sumo_lane_change_s, "ego.sumo_lane_change_s", 0.0, LANE_CHANGE_MAX_S)
+    _speed(e.desired_speed_mps, "ego.desired_speed_mps", ego_type, limits)
+    _speed(e.start_speed_mps, "ego.start_speed_mps", ego_type, limits)
     _positive(e.length_m, "ego.length_m")
+    check_range(e.length_m, "ego.length_m", 0.0, LENGTH_MAX_M)
     _positive(e.width_m, "ego.width_m")
+    # the planner keeps the footprint inside its lane: a wider ego cannot drive at all
+    _require(e.width_m <= road.lane_width_m, "ego.width_m",
+             f"{e.width_m!r} m is wider than the lane ({road.lane_width_m:g} m in "
+             f"{s.net_file.name})")
     _station(e.start_s_m, "ego.start_s_m", road.length_m - s.road_end_margin_m)
 
     ld = sc.lead
-    _non_negative(ld.speed_mps, "lead.speed_mps")
-    _non_negative(ld.start_gap_m, "lead.start_gap_m")
-    _positive(ld.length_m, "lead.length_m")
-    _positive(ld.width_m, "lead.width_m")
     _require(ld.type in vtypes, "lead.type",
              f"unknown vType {ld.type!r}{suggest(ld.type, vtypes)}")
-    _speed_changes(ld.speed_changes, "lead.speed_changes")
+    _speed(ld.speed_mps, "lead.speed_mps", ld.type, limits)
+    _non_negative(ld.start_gap_m, "lead.start_gap_m")
+    _positive(ld.length_m, "lead.length_m")
+    check_range(ld.length_m, "lead.length_m", 0.0, LENGTH_MAX_M)
+    _positive(ld.width_m, "lead.width_m")
+    check_range(ld.width_m, "lead.width_m", 0.0, road.lane_width_m)
+    _speed_changes(ld.speed_changes, "lead.speed_changes", ld.type, limits)
     if ld.enabled:
         lead_s = lead_start_s_m(sc)
         _station(lead_s, "lead.start_gap_m", road.length_m)
@@ -542,33 +613,48 @@ def _validate(sc: Scenario) -> None:
     seen = {"ego", "lead"}
     for i, v in enumerate(sc.vehicles):
         where = f"vehicles[{i}]"
-        _require(bool(v.id), f"{where}.id", "must not be empty")
+        # a SUMO id; '.' is kept for the flow ids (flow_oncoming.0)
+        check_name(v.id, f"{where}.id", allow_dot=False)
         _require(v.id not in seen, f"{where}.id", f"duplicate or reserved id {v.id!r}")
-        _require("." not in v.id, f"{where}.id", "must not contain '.' (used by flow ids)")
+        _require(not v.id.startswith("flow_"), f"{where}.id",
+                 f"{v.id!r}: 'flow_' starts the ids of the generated traffic")
         seen.add(v.id)
         _non_negative(v.depart_s, f"{where}.depart_s")
-        _non_negative(v.speed_mps, f"{where}.speed_mps")
+        check_range(v.depart_s, f"{where}.depart_s", 0.0, DURATION_MAX_S)
         _station(v.start_s_m, f"{where}.start_s_m", road.length_m)
         _require(v.vtype in vtypes, f"{where}.type",
                  f"unknown vType {v.vtype!r}{suggest(v.vtype, vtypes)}")
-        _speed_changes(v.speed_changes, f"{where}.speed_changes")
+        _speed(v.speed_mps, f"{where}.speed_mps", v.vtype, limits)
+        _speed_changes(v.speed_changes, f"{where}.speed_changes", v.vtype, limits)
 
     for name in ("oncoming", "same_direction"):
         flow: FlowSection = getattr(sc, name)
         _non_negative(flow.flow_veh_per_hour, f"{name}.flow_veh_per_hour")
-        _non_negative(flow.speed_mean_mps, f"{name}.speed_mean_mps")
-        _non_negative(flow.speed_std_mps, f"{name}.speed_std_mps")
+        check_range(flow.flow_veh_per_hour, f"{name}.flow_veh_per_hour", 0.0,
+                    FLOW_MAX_VEH_PER_H)
         vtype = flow_vtype(flow, Direction.ONCOMING if name == "oncoming" else Direction.SAME)
         _require(vtype in vtypes, f"{name}.type", f"unknown vType {vtype!r}")
+        _speed(flow.speed_mean_mps, f"{name}.speed_mean_mps", vtype, limits)
+        _non_negative(flow.speed_std_mps, f"{name}.speed_std_mps")
+        check_range(flow.speed_std_mps, f"{name}.speed_std_mps", 0.0, SPEED_STD_MAX_MPS)
+        high = limits.get(vtype, SUMO_PASSENGER_MAX_SPEED_MPS)
+        top = flow.speed_mean_mps + FLOW_SPEED_SIGMAS * flow.speed_std_mps
+        _require(flow.flow_veh_per_hour == 0 or top <= high, f"{name}.speed_std_mps",
+                 f"mean + {FLOW_SPEED_SIGMAS:g} std = {top:.4g} m/s exceeds SUMO's maximum "
+                 f"speed {high:.4g} m/s of vType {vtype!r}: some drawn cars would be refused")
 
     _positive(sc.perception.range_m, "perception.range_m")
+    check_range(sc.perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
     f = sc.faults
     for name in ("nmpc_failure_rate", "dropout_rate"):
         value = getattr(f, name)
         _require(0.0 <= value <= 1.0, f"faults.{name}", f"must be in [0, 1], got {value!r}")
     _non_negative(f.position_noise_m, "faults.position_noise_m")
+    check_range(f.position_noise_m, "faults.position_noise_m", 0.0, NOISE_MAX)
     _non_negative(f.speed_noise_mps, "faults.speed_noise_mps")
+    check_range(f.speed_noise_mps, "faults.speed_noise_mps", 0.0, NOISE_MAX)
     _non_negative(f.actuation_delay_steps, "faults.actuation_delay_steps")
+    check_range(f.actuation_delay_steps, "faults.actuation_delay_steps", 0, DELAY_MAX_STEPS)
     if f.active and e.driver != "planner":
         first = next(fl.name for fl in fields(f) if getattr(f, fl.name) != fl.default)
         raise ConfigError(f"faults apply to the planner; ego.driver is {e.driver!r}",
@@ -584,18 +670,48 @@ def _station(value: float, key: str, upper_m: float) -> None:
              f"station {value!r} m is outside the road [0, {upper_m:g}] m")
 
 
-def _speed_changes(changes: tuple[SpeedChange, ...], where: str) -> None:
+def _speed_changes(changes: tuple[SpeedChange, ...], where: str, vtype: str,
+                   limits: Mapping[str, float]) -> None:
     for i, ch in enumerate(changes):
         _non_negative(ch.t_s, f"{where}[{i}].t_s")
-        _non_negative(ch.speed_mps, f"{where}[{i}].speed_mps")
+        check_range(ch.t_s, f"{where}[{i}].t_s", 0.0, DURATION_MAX_S)
+        _speed(ch.speed_mps, f"{where}[{i}].speed_mps", vtype, limits)
 
 
-def _vtype_ids(path: Path) -> frozenset[str]:
+def _vtype_limits(path: Path) -> dict[str, float]:
+    """vType id -> its maximum speed [m/s]; numeric attributes SUMO would refuse are errors
+    here, naming the vType and attribute."""
+    key = "scenario.vtypes_file"
     try:
         root = ET.parse(path).getroot()
-    except (ET.ParseError, OSError) as exc:
-        raise ConfigError(f"cannot parse {path}: {exc}", key="scenario.vtypes_file") from None
-    return frozenset(el.get("id", "") for el in root.iter("vType"))
+    except (ET.ParseError, OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot parse {path}: {exc}", key=key) from None
+    limits: dict[str, float] = {}
+    for el in root.iter("vType"):
+        vid = el.get("id", "")
+        _require(bool(vid), key, f"{path}: a vType without an id")
+        numbers: dict[str, float] = {}
+        for attr in (*_VTYPE_POSITIVE, *_VTYPE_NON_NEGATIVE, "sigma"):
+            text = el.get(attr)
+            if text is None:
+                continue
+            try:
+                numbers[attr] = float(text)
+            except ValueError:
+                raise ConfigError(f"{path}: vType {vid!r}: {attr}={text!r} is not a number",
+                                  key=key) from None
+            value = numbers[attr]
+            if attr in _VTYPE_POSITIVE:
+                ok, wanted = value > 0, "> 0"
+            elif attr == "sigma":
+                ok, wanted = 0 <= value <= 1, "in [0, 1]"
+            else:
+                ok, wanted = value >= 0, ">= 0"
+            _require(ok and math.isfinite(value), key,
+                     f"{path}: vType {vid!r}: {attr}={text!r} must be {wanted}")
+        limits[vid] = min(numbers.get("maxSpeed", SUMO_PASSENGER_MAX_SPEED_MPS),
+                          SUMO_PASSENGER_MAX_SPEED_MPS)
+    return limits
 
 
 def lead_start_s_m(sc: Scenario) -> float:
@@ -609,6 +725,8 @@ def flow_vtype(flow: FlowSection, direction: Direction) -> str:
     return "oncoming" if direction is Direction.ONCOMING else "background"
 
 
-def with_seed(scenario: Scenario, seed: int) -> Scenario:
-    """The same scenario with another seed."""
+def with_seed(scenario: Scenario, seed: int, key: str = "scenario.seed") -> Scenario:
+    """The same scenario with another seed (checked like the file's: ``ScenarioError`` naming
+    ``key``, e.g. "--seed")."""
+    check_seed(seed, key)
     return replace(scenario, scenario=replace(scenario.scenario, seed=seed))

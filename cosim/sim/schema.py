@@ -52,9 +52,9 @@ class ConfigError(ValueError):
 
     def __init__(self, message: str, *, file: str | Path | None = None,
                  key: str | None = None) -> None:
-        self.message = " ".join(str(message).split())  # guarantee a single line
-        self.file = str(file) if file is not None else None
-        self.key = key
+        self.message = _one_line(" ".join(str(message).split()))  # guarantee a single line
+        self.file = _one_line(str(file)) if file is not None else None
+        self.key = _one_line(key) if key is not None else None
         super().__init__(": ".join(p for p in (self.file, self.key, self.message) if p))
 
     def __reduce__(self) -> tuple[Any, ...]:
@@ -68,6 +68,14 @@ class ConfigError(ValueError):
         cls: type[Any] = error if error is not None else type(self)
         key = join_key(key_prefix, self.key) if key_prefix else self.key
         return typing.cast(E, cls(self.message, file=file, key=key))
+
+
+def _one_line(text: str) -> str:
+    """``text`` with control characters (newline, NUL, ...) escaped: one printable line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                   for c in text)
 
 
 def _rebuild(cls: type[ConfigError], message: str, file: str | None,
@@ -108,10 +116,47 @@ def read_toml(path: Path, what: str, error: type[ConfigError]) -> dict[str, Any]
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise error(f"cannot read {what} ({exc.strerror})", file=path) from exc
+    except UnicodeDecodeError as exc:  # Latin-1 or binary: TOML files are UTF-8
+        raise error(f"not a UTF-8 text file (byte {exc.start}: {exc.reason})",
+                    file=path) from exc
+    except ValueError as exc:  # e.g. a NUL byte in the path
+        raise error(f"cannot read {what} ({exc})", file=path) from exc
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise error(f"malformed TOML: {exc}", file=path) from exc
+
+
+# Names that become file or directory names (runs/<name>, samples/<variant>__NNNN.toml) or
+# SUMO ids: a portable file-name character set, no leading "." (no "..", no hidden files),
+# bounded so that the names derived from them stay far below the 255-byte file-name limit.
+NAME_MAX_CHARS = 80
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_+-][A-Za-z0-9_.+-]*")
+
+
+def check_name(value: str, key: str, allow_dot: bool = True) -> None:
+    """A ``ConfigError`` at ``key`` unless ``value`` is a safe name: letters, digits,
+    ``_ - + .`` (``.`` only if ``allow_dot``), not starting with ``.``, 1 to
+    ``NAME_MAX_CHARS`` characters."""
+    allowed = "letters, digits, '_', '-', '+'" + (", '.'" if allow_dot else "")
+    if not value:
+        raise ConfigError(f"must not be empty (a name made of {allowed})", key=key)
+    if len(value) > NAME_MAX_CHARS:
+        raise ConfigError(f"is {len(value)} characters long, at most {NAME_MAX_CHARS}",
+                          key=key)
+    if not _SAFE_NAME.fullmatch(value) or (not allow_dot and "." in value):
+        lead = ", not starting with '.'" if allow_dot else ""
+        raise ConfigError(f"{value!r}: use only {allowed}{lead} (it names files or SUMO ids)",
+                          key=key)
+
+
+def check_range(value: float, key: str, low: float, high: float) -> None:
+    """A ``ConfigError`` at ``key`` unless ``low <= value <= high``."""
+    if not low <= value <= high:
+        def text(v: float) -> str:
+            return str(v) if isinstance(v, int) else f"{v:g}"
+
+        raise ConfigError(f"must be in [{text(low)}, {text(high)}], got {value!r}", key=key)
 
 
 def suggest(name: str, candidates: Iterable[str]) -> str:

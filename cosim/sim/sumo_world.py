@@ -42,7 +42,7 @@ from traci import constants as tc  # pure Python; the same values as self._sim.c
 from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetInfo
 from cosim.sim.rundir import write_file
-from cosim.sim.scenario import Scenario, flow_vtype, lead_start_s_m
+from cosim.sim.scenario import Scenario, ScenarioError, flow_vtype, lead_start_s_m
 from cosim.sim.traffic import (
     ArrivalFeed,
     Occupant,
@@ -212,11 +212,20 @@ class SumoWorld:
             raise RuntimeError("libsumo runs one simulation per process; close the other first")
         if self.gui and not has_display():
             raise RuntimeError("sumo-gui needs a display (DISPLAY is not set)")
-        if self._sim.__name__ == "traci":
-            # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
-            self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
-        else:
-            self._sim.start(self.sumo_command())
+        refused: tuple[type[BaseException], ...] = (
+            self._sim.TraCIException, *([self._sim.FatalTraCIError]
+                                        if hasattr(self._sim, "FatalTraCIError") else []))
+        try:
+            if self._sim.__name__ == "traci":
+                # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
+                self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
+            else:
+                self._sim.start(self.sumo_command())
+        except refused as exc:  # SUMO printed its reason ("Error: ...") on stderr already
+            s = self.scenario.scenario
+            raise ScenarioError(f"SUMO refused to load the net or the vehicle types ({exc}; "
+                                f"its message is above)", file=s.vtypes_file,
+                                key="scenario.vtypes_file") from None
         _active = True
         self._started = True
         try:

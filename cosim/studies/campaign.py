@@ -26,6 +26,7 @@ minimum TTC to oncoming traffic.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -36,11 +37,26 @@ import numpy as np
 import tomli_w
 
 from cosim.sim.scenario import ScenarioError, apply_overrides, load_scenario, read_toml
-from cosim.sim.schema import ConfigError, build, convert, join_key, parse, quote_key, require
+from cosim.sim.schema import (
+    ConfigError,
+    build,
+    check_name,
+    check_range,
+    convert,
+    join_key,
+    parse,
+    quote_key,
+    require,
+)
 from cosim.studies.sweep import SweepPlot, SweepResult, load_sweep_spec, run_sweep, toml_literal
 from overtake.files import atomic_write, atomic_write_text
 
 _SEP = "__"  # sample file names: <variant>__<index>
+SAMPLES_MAX = 100_000
+SPEC_COPY = "campaign_spec.toml"  # the spec DIR was started with (--resume compares it)
+
+
+logger = logging.getLogger(__name__)
 
 
 class CampaignError(ScenarioError):
@@ -127,11 +143,15 @@ class CampaignSpecFile:
     def __post_init__(self) -> None:
         require(self.base.is_file(), "base", f"no such file: {self.base}")
         require(self.samples >= 1, "samples", f"must be >= 1, got {self.samples}")
+        # a scenario file per sample and variant is written: more is a typo
+        check_range(self.samples, "samples", 1, SAMPLES_MAX)
         require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
         require(bool(self.variants), "variants", "must be a table of name = [overrides]")
         for name in self.variants:
             require(bool(name) and _SEP not in name, f"variants.{quote_key(name)}",
                     f"names must be non-empty, without {_SEP!r}")
+            # it names DIR/samples/<name>__NNNN.toml: nothing may land outside DIR
+            check_name(name, f"variants.{quote_key(name)}")
         for r in self.sample.values():
             if r.offset_from is None:
                 continue
@@ -336,6 +356,21 @@ def write_report(reports: list[VariantReport], out_dir: Path) -> tuple[Path, Pat
     return csv_path, md_path
 
 
+def _check_same_spec(spec: CampaignSpec, copy: Path) -> None:
+    """--resume runs the samples drawn when DIR was started: a changed spec would be ignored
+    silently, so it is refused. The parsed TOML is compared (comments and layout may change).
+    """
+    if not copy.is_file():  # a campaign started before the copy was kept: nothing to compare
+        logger.warning("%s: no %s; cannot check that the spec is unchanged", copy.parent,
+                       SPEC_COPY)
+        return
+    started = read_toml(copy, "campaign spec copy", CampaignError)
+    if read_toml(spec.path, "campaign spec", CampaignError) != started:
+        raise CampaignError(f"differs from the spec {copy.parent} was started with ({copy}); "
+                            f"use another --out or start again without --resume",
+                            file=spec.path)
+
+
 def run_campaign(spec_path: str | Path, out_dir: str | Path, workers: int | None = None,
                  scheduler: str | None = None, resume: bool = False, progress: bool = True,
                  plot: SweepPlot | None = None) -> tuple[list[VariantReport], SweepResult]:
@@ -347,9 +382,11 @@ def run_campaign(spec_path: str | Path, out_dir: str | Path, workers: int | None
         raise CampaignError(f"--out {out_dir}: exists and is not a directory")
     sweep_spec_path = out_dir / "campaign_sweep.toml"
     if resume and sweep_spec_path.exists():
+        _check_same_spec(spec, out_dir / SPEC_COPY)
         load_sweep_spec(sweep_spec_path)
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out_dir / SPEC_COPY, spec.path.read_text(encoding="utf-8"))
         sweep_spec_path = write_sweep_spec(spec, write_samples(spec, out_dir), out_dir)
     result = run_sweep(sweep_spec_path, out_dir, workers=workers, scheduler=scheduler,
                        resume=resume, progress=progress, plot=plot)

@@ -127,8 +127,13 @@ class CompareResult:
 
 
 def select_variants(names: Sequence[str] | None) -> tuple[Variant, ...]:
-    if not names:
+    """The variants called ``names``; None: all of them. An empty selection is an error (e.g.
+    ``--variants ,``), not a silent "all"."""
+    if names is None:
         return VARIANTS
+    if not names:
+        raise CompareError(f"--variants: no variant given; expected some of "
+                           f"{', '.join(VARIANT_NAMES)}")
     out = []
     for name in names:
         match = [v for v in VARIANTS if v.name == name]

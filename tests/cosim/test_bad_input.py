@@ -96,3 +96,165 @@ def test_global_options_work_before_and_after_the_command(tmp_path, where):
     assert "INFO cosim.sim.runner: paper_overtake_abort seed 0" in proc.stderr  # -v: INFO logs
     quiet = subprocess.run([sys.executable, "-m", "cosim", *run], capture_output=True, text=True)
     assert quiet.returncode == 0 and "INFO" not in quiet.stderr
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    return err
+
+
+# --- names that become paths or SUMO ids ------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["/somewhere/else", "../../x", "", "..", ".hidden", "a\\u0000b",
+                                  "a\\nb", "a b", "x" * 81])
+def test_a_scenario_name_that_would_leave_runs_is_refused(tmp_path, monkeypatch, capsys, name):
+    work = tmp_path / "work" / "deep"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)  # no --out: the run would go to runs/<name>
+    assert main(["run", "--set", f'scenario.name="{name}"']) == 2
+    assert "scenario.name" in _one_error_line(capsys)
+    assert not any(tmp_path.rglob("*.csv")) and list(work.iterdir()) == []
+    assert not Path("/somewhere").exists()
+
+
+def test_a_scripted_vehicle_id_must_be_a_plain_sumo_id(capsys):
+    assert main(["run", "--set", 'vehicles.0.id="../x y"', "--out", "/nonexistent/x"]) == 2
+    assert "vehicles[0].id" in _one_error_line(capsys)
+
+
+# --- values SUMO would refuse with a traceback ------------------------------------------------
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--set", "lead.speed=56"], "lead.speed_mps"),
+    (["--set", "lead.speed=1_000"], "lead.speed_mps"),  # TOML reads 1_000 as 1000
+    (["--set", "ego.start_speed_mps=100"], "ego.start_speed_mps"),
+    (["--set", "oncoming.speed_mean_mps=1e6"], "oncoming.speed_mean_mps"),
+    (["--set", "oncoming.flow_veh_per_hour=100", "--set", "oncoming.speed_mean_mps=50"],
+     "oncoming.speed_std_mps"),  # mean + 6 std above SUMO's 55.56 m/s
+    (["--set", "vehicles.0.speed_changes=[{t_s = 1, speed_mps = 60}]"],
+     "vehicles[0].speed_changes[0].speed_mps"),
+    (["--seed", "2147483648"], "--seed"),
+    (["--seed", "-1"], "--seed"),
+    (["--set", "scenario.seed=2147483648"], "scenario.seed"),
+    (["--set", "scenario.step_s=0.0005"], "scenario.step_s"),
+    (["--set", "scenario.step_s=0.5", "--set", "scenario.duration_s=0.2"], "scenario.step_s"),
+    (["--set", 'scenario.vtypes_file="/tmp/a,b.xml"'], "comma"),
+    (["--set", 'scenario.net_file="/tmp/a,b.net.xml"'], "scenario.net_file"),
+    # planner fields without which the loop hangs, never moves or runs out of memory
+    (["--set", "planner.max_iter=-1"], "planner.nmpc.max_iter"),
+    (["--set", "planner.horizon_steps=1000000"], "planner.nmpc.horizon_steps"),
+    (["--set", "faults.actuation_delay_steps=1000000000"], "faults.actuation_delay_steps"),
+    (["--set", "planner.risk.grid_resolution_m=1e-300"], "planner.risk.grid_resolution_m"),
+    (["--set", "planner.pass_prediction_step_s=1e-9"], "pass_prediction_step_s"),
+    (["--set", "ego.width_m=3.6"], "wider than the lane"),  # the shipped lanes are 3.5 m
+])
+def test_values_sumo_or_the_planner_cannot_take_are_one_error_line(tmp_path, capsys, argv,
+                                                                    needle):
+    out = tmp_path / "out"
+    assert main(["run", *argv, "--out", str(out)]) == 2
+    assert needle in _one_error_line(capsys)
+    assert not out.exists()
+
+
+def _vtypes(tmp_path: Path, old: str, new: str) -> Path:
+    text = (SHIPPED / "vtypes.xml").read_text()
+    assert old in text
+    path = tmp_path / "vtypes_bad.xml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("old,new,needle", [
+    ('id="lead" vClass="passenger" length="4.8"', 'id="lead" vClass="passenger" length="-1"',
+     "length='-1'"),
+    ('id="lead" vClass="passenger" length="4.8"', 'id="lead" vClass="passenger" length="long"',
+     "not a number"),
+    ('id="lead" vClass="passenger" length="4.8"',
+     'id="lead" vClass="passenger" maxSpeed="4" length="4.8"', "lead.speed_mps"),  # 5 > 4
+])
+def test_vtype_attributes_sumo_refuses_are_caught_before_it_starts(tmp_path, capsys, old, new,
+                                                                   needle):
+    path = _vtypes(tmp_path, old, new)
+    out = tmp_path / "out"
+    assert main(["run", "--set", f'scenario.vtypes_file="{path}"', "--out", str(out)]) == 2
+    assert needle in _one_error_line(capsys)
+    assert not out.exists()
+
+
+@pytest.mark.sumo
+def test_a_vtypes_file_sumo_refuses_at_start_is_one_error_line_naming_it(tmp_path, capsys):
+    path = _vtypes(tmp_path, 'id="lead" vClass="passenger"', 'id="lead" vClass="spaceship"')
+    out = tmp_path / "out"
+    assert main(["run", "--set", f'scenario.vtypes_file="{path}"', "--set",
+                 "scenario.duration_s=0.5", "--out", str(out)]) == 2
+    err = _one_error_line(capsys)  # SUMO's own "Error: ..." goes to the process's fd 2
+    assert str(path) in err and "SUMO refused" in err
+    assert not out.exists()
+
+
+# --- encodings ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("data", ["[scenario]\nname = 'caf\u00e9'\n".encode("latin-1"),
+                                  bytes(range(256)) * 4])
+def test_a_scenario_or_sweep_file_that_is_not_utf8_is_one_error_line(tmp_path, capsys, data):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(data)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 2
+    assert str(path) in _one_error_line(capsys)
+    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 2
+    assert "UTF-8" in _one_error_line(capsys)
+    assert not out.exists()
+
+
+# --- sweeps, comparisons, journals -----------------------------------------------------------
+
+def _sweep_spec(tmp_path: Path, grid: str = '"lead.speed" = [5.0]') -> Path:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f'base = "{SHIPPED / "paper_overtake_abort.toml"}"\nseeds = 1\n'
+                    f'[grid]\n{grid}\n')
+    return spec
+
+
+@pytest.mark.parametrize("grid,needle", [
+    ('"lead.speed" = [5.0, 56.0]', "lead.speed_mps"),
+    ('"planner.max_iter" = [50, -1]', "max_iter"),
+    ('"scenario.name" = ["a", "../b"]', "scenario.name"),
+])
+def test_a_sweep_grid_with_a_bad_point_is_rejected_before_running(tmp_path, capsys, grid,
+                                                                  needle):
+    out = tmp_path / "out"
+    assert main(["sweep", str(_sweep_spec(tmp_path, grid)), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert needle in _one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_compare_refuses_an_empty_variant_selection(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["compare", str(_sweep_spec(tmp_path)), "--variants", ",", "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "--variants" in _one_error_line(capsys)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("journal", ["directory", "binary", "text"])
+def test_resume_over_a_journal_that_is_no_journal_is_one_error_line(tmp_path, capsys, journal):
+    out = tmp_path / "out"
+    out.mkdir()
+    path = out / "runs.jsonl"
+    if journal == "directory":
+        path.mkdir()
+    elif journal == "binary":
+        path.write_bytes(b"\xff\xfe\x00garbage\n" * 10)
+    else:
+        path.write_text("not json\nnor this\n")
+    before = path.read_bytes() if path.is_file() else None
+    assert main(["sweep", str(_sweep_spec(tmp_path)), "--out", str(out), "--resume",
+                 "--no-progress"]) == 2
+    assert "runs.jsonl" in _one_error_line(capsys)
+    assert (path.read_bytes() if path.is_file() else None) == before
+    assert not any((out / name).exists() for name in ("runs.csv", "stats.csv",
+                                                        "sweep_spec.toml", "sweep.json"))

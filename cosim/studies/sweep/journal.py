@@ -12,7 +12,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from cosim.studies.sweep.spec import RunTask
+from cosim.studies.sweep.spec import RunTask, SweepError
 from overtake.files import atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -113,19 +113,37 @@ def write_csv_atomic(path: Path, rows: Sequence[Mapping[str, Any]],
 
 
 def read_journal(path: Path) -> dict[str, dict[str, Any]]:
-    """Latest record per run_id. A torn last line (killed mid-write) is skipped."""
+    """Latest record per run_id. A torn line (killed mid-write) is skipped; a journal that is
+    no journal (a directory, not UTF-8, no record in it at all) is a ``SweepError`` naming it.
+    """
     records: dict[str, dict[str, Any]] = {}
+    if path.exists() and not path.is_file():
+        raise SweepError("is not a file (the sweep journal)", file=path)
     if not path.is_file():
         return records
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-                records[rec["run_id"]] = rec
-            except (json.JSONDecodeError, KeyError, TypeError):
-                logger.warning("%s:%d: skipping an unreadable journal line", path, lineno)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise SweepError(f"cannot read the sweep journal ({exc.strerror})", file=path) from None
+    except UnicodeDecodeError as exc:
+        raise SweepError(f"not a sweep journal: not UTF-8 text (byte {exc.start})",
+                         file=path) from None
+    bad: list[int] = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict) or not isinstance(rec["run_id"], str):
+                raise TypeError
+            records[rec["run_id"]] = rec
+        except (json.JSONDecodeError, KeyError, TypeError):
+            bad.append(lineno)
+            logger.warning("%s:%d: skipping an unreadable journal line", path, lineno)
+    # Every kill leaves at most one torn line; lines and no record at all is not a journal.
+    if len(bad) > 1 and not records:
+        raise SweepError(f"not a sweep journal: none of its {len(bad)} lines is a run record",
+                         file=path)
     return records
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.sim.scenario import (
+    SEED_MAX,
     Scenario,
     ScenarioError,
     apply_overrides,
@@ -20,10 +21,11 @@ from cosim.sim.scenario import (
     read_toml,
     with_seed,
 )
-from cosim.sim.schema import ConfigError, build, join_key, parse, require
+from cosim.sim.schema import ConfigError, build, check_range, join_key, parse, require
 
 SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs", "seed_from_scenario")
 DENSITY_KEY = "oncoming.flow_veh_per_hour"  # the preferred x axis of the plots
+SEEDS_MAX = 100_000
 
 RunFunction = Callable[..., Any]  # run_scenario(scenario, seed=..., out_dir=...) -> RunSummary
 
@@ -162,6 +164,8 @@ class SweepSpecFile:
 
     def __post_init__(self) -> None:
         require(self.seeds >= 1, "seeds", f"must be >= 1, got {self.seeds}")
+        # every grid point runs this many times: more is a typo, not a sweep
+        check_range(self.seeds, "seeds", 1, SEEDS_MAX)
         require(self.timeout_s is None or self.timeout_s > 0, "timeout_s",
                 f"expected a number of seconds > 0, got {self.timeout_s!r}")
 
@@ -193,6 +197,14 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
             scenarios.append(load_scenario(b))
         except ScenarioError as exc:
             raise SweepError(str(exc), file=path, key="base") from None
+    if seed_from_scenario:  # seeds run up from each base's own seed: SUMO's range caps them
+        for written_base, sc in zip(base_list, scenarios):
+            last = sc.scenario.seed + seeds - 1
+            if last > SEED_MAX:
+                raise SweepError(f"seed_from_scenario: {written_base} starts at seed "
+                                 f"{sc.scenario.seed}, "
+                                 f"its last seed {last} exceeds {SEED_MAX}", file=path,
+                                 key="seeds")
     names = [s.scenario.name for s in scenarios]
     if len(set(names)) == len(names):
         labels = names

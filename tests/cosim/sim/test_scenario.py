@@ -313,3 +313,45 @@ def test_planner_params_validate_on_construction_and_name_the_field() -> None:
     with pytest.raises(ParamError) as info:
         replace(NmpcParams(), feasibility_tol=0.0)
     assert info.value.field == "feasibility_tol" and isinstance(info.value, ValueError)
+
+
+def test_control_characters_in_keys_and_values_stay_on_one_line() -> None:
+    sc = load_scenario(default_scenario_path())
+    message = _error(apply_overrides, sc, ["planner.a\nb\x00=1"])  # real control characters
+    assert "\n" not in message and "\x00" not in message and "a\\nb\\x00" in message
+    message = _error(apply_overrides, sc, ['scenario.name="x\\ny"'])
+    assert "\n" not in message and "scenario.name" in message
+
+
+def test_a_vtypes_max_speed_bounds_the_speeds_given_to_that_type(tmp_path: Path) -> None:
+    text = (scn.shipped_data_dir() / "vtypes.xml").read_text()
+    vtypes = tmp_path / "vtypes.xml"
+    vtypes.write_text(text.replace('<vType id="lead" ', '<vType id="lead" maxSpeed="8" '))
+    sc = load_scenario(default_scenario_path())
+    slow = apply_overrides(sc, [f'scenario.vtypes_file="{vtypes}"', "lead.speed=8"])
+    assert slow.lead.speed_mps == 8.0
+    assert "must be <= 8 m/s" in _error(apply_overrides, slow, ["lead.speed=8.5"])
+    # the ego's type keeps SUMO's passenger default (200 km/h)
+    assert apply_overrides(slow, ["ego.start_speed_mps=55"]).ego.start_speed_mps == 55.0
+
+
+def test_with_seed_checks_the_seed_like_the_file() -> None:
+    sc = load_scenario(default_scenario_path())
+    assert scn.with_seed(sc, 2**31 - 1).scenario.seed == 2**31 - 1
+    for bad in (-1, 2**31, True):
+        with pytest.raises(ScenarioError) as err:
+            scn.with_seed(sc, bad, key="--seed")
+        assert err.value.key == "--seed"
+
+
+@pytest.mark.parametrize("override", [
+    "planner.ellipse_order=40", "planner.max_obstacles=0", "planner.r_diag=[0, 50]",
+    "planner.q_diag=[[0, 5, 20, 1e7]]", "planner.delta_max_rad=1.6", "planner.solver_tol=2",
+    "planner.triangle_min_m=60", "planner.sensing_radius_m=250",
+    "planner.unseen_oncoming_speed_mps=1000", "scenario.duration_s=1e6",
+    "oncoming.flow_veh_per_hour=1e5", "perception.range_m=1e9", "lead.width_m=4",
+])
+def test_every_range_has_an_upper_end(override: str) -> None:
+    sc = load_scenario(default_scenario_path())
+    key = override.split("=")[0].rsplit(".", 1)[-1]
+    assert key in _error(apply_overrides, sc, [override])

@@ -55,6 +55,10 @@ CAMPAIGN_CASES = [
      "expected an array"),
     ("", GOOD_SAMPLE + '[variants]\nx = ["planner.abrot=false"]\n', "variants.x",
      "did you mean 'abort'"),
+    # variant names become DIR/samples/<name>__NNNN.toml: nothing may land outside DIR
+    ("", GOOD_SAMPLE + '[variants]\n"../../ESCAPED" = []\n', 'variants."../../ESCAPED"',
+     "use only letters"),
+    ("", GOOD_SAMPLE + '[variants]\n"/abs" = []\n', 'variants."/abs"', "use only letters"),
     # each key alone is fine, together the lead starts beyond the end of the road
     ("", '[sample]\n"ego.start_s_m" = [50.0, 2800.0]\n"lead.start_gap_m" = [10.0, 500.0]\n',
      "variants.planner", "outside the road"),
@@ -123,12 +127,16 @@ SWEEP_CASES = [
     ('base = ["{paper}", "{paper}"]\nseeds = 2\n', "base", "twice"),
     ('base = "{paper}"\nseeds = 2\n[grid]\n"lead.speed" = [5.0, 5.0]\n', 'grid."lead.speed"',
      "duplicate value"),
+    ('base = "{paper}"\nseeds = 100001\n', "seeds", "must be in [1, 100000]"),
+    ('base = "{paper}"\nseeds = 2\n[grid]\n"lead.speed" = [5.0, 56.0]\n', None,
+     "lead.speed_mps: must be <= 55.56"),
 ]
 
 
 @pytest.mark.parametrize(("body", "key", "needle"), SWEEP_CASES)
 def test_a_bad_sweep_spec_names_its_file_and_key_before_writing(tmp_path: Path, body: str,
-                                                                key: str, needle: str) -> None:
+                                                                key: str | None,
+                                                                needle: str) -> None:
     path = tmp_path / "my_sweep.toml"
     path.write_text(body.replace("{paper}", str(PAPER)))
     out = tmp_path / "out"
@@ -136,7 +144,7 @@ def test_a_bad_sweep_spec_names_its_file_and_key_before_writing(tmp_path: Path, 
         run_sweep(path, out, workers=1, progress=False, run_fn=hooks.fake_run)
     exc = err.value
     assert (exc.file, exc.key) == (str(path), key), str(exc)
-    assert str(exc).startswith(f"{path}: {key}: ") and needle in exc.message
+    assert str(exc).startswith(f"{path}: {key + ': ' if key else ''}") and needle in exc.message
     assert not out.exists()
 
 
@@ -149,3 +157,42 @@ def test_spec_errors_keep_file_and_key_through_pickling(tmp_path: Path) -> None:
     copy = pickle.loads(pickle.dumps(err.value))
     assert type(copy) is SweepError
     assert (copy.file, copy.key, str(copy)) == (str(path), "seeds", str(err.value))
+
+
+def test_seeds_counted_from_a_scenarios_seed_stay_in_sumos_range(tmp_path: Path) -> None:
+    base = tmp_path / "late.toml"
+    base.write_text(f"[scenario]\nseed = {2**31 - 3}\n")
+    path = tmp_path / "my_sweep.toml"
+    path.write_text(f'base = "{base}"\nseeds = 3\nseed_from_scenario = true\n')
+    load_sweep_spec(path)  # seeds 2^31 - 3 .. 2^31 - 1: fine
+    path.write_text(f'base = "{base}"\nseeds = 4\nseed_from_scenario = true\n')
+    with pytest.raises(SweepError) as err:
+        load_sweep_spec(path)
+    assert err.value.key == "seeds" and "2147483648" in err.value.message
+
+
+def test_resuming_a_campaign_with_a_changed_spec_is_refused(tmp_path: Path) -> None:
+    path = _campaign(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    # DIR as a started campaign leaves it: the spec's copy and the generated sweep spec
+    (out / "campaign_spec.toml").write_text(path.read_text())
+    (out / "campaign_sweep.toml").write_text("# stands in for the generated sweep spec\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    path.write_text(path.read_text().replace("[4.0, 8.0]", "[4.0, 9.0]"))
+    with pytest.raises(CampaignError) as err:
+        run_campaign(path, out, workers=1, progress=False, resume=True)
+    assert err.value.file == str(path) and "differs from the spec" in err.value.message
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # the same spec, re-laid out with a comment, is the same spec: it gets past the check
+    path.write_text("# a comment\n" + (out / "campaign_spec.toml").read_text())
+    with pytest.raises(SweepError, match="missing required key"):
+        run_campaign(path, out, workers=1, progress=False, resume=True)
+
+
+def test_a_campaign_of_more_samples_than_files_it_may_write_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "huge.toml"
+    path.write_text(f'base = "{BASE}"\nsamples = 100001\n{GOOD_SAMPLE}')
+    with pytest.raises(CampaignError) as err:
+        load_campaign_spec(path)
+    assert err.value.key == "samples" and "[1, 100000]" in err.value.message
