@@ -113,3 +113,12 @@ def slow_fake_run(scenario: Scenario, seed: int | None = None,
     """fake_run that takes a while, so a test can kill the sweep while runs are in flight."""
     time.sleep(0.4)
     return fake_run(scenario, seed, out_dir)
+
+
+def hanging_run(scenario: Scenario, seed: int | None = None,
+                out_dir: Path | None = None) -> dict:
+    """fake_run for seeds 0 and 1; the others hang for a minute (to be killed in flight)."""
+    if seed is not None and seed >= 2:
+        _mark(scenario, seed)
+        time.sleep(60.0)
+    return fake_run(scenario, seed, out_dir)

@@ -11,6 +11,7 @@ import math
 import multiprocessing
 import os
 import pickle
+import shutil
 import signal
 import socket
 import subprocess
@@ -31,6 +32,7 @@ logger = logging.getLogger(__name__)
 
 _DASK_CONNECT_TIMEOUT_S = 20.0
 _DASK_CAPACITY_REFRESH_S = 10.0
+_WORKER_EXIT_S = 5.0  # [s] an interrupted sweep waits this long for its workers to exit
 _MAX_STARTUP_BREAKS = 3  # pool breaks without any finished run before the sweep gives up
 # Environment of each run process: one BLAS/OpenMP thread (K workers x N threads would
 # oversubscribe the cores, and threaded reductions are not bit-reproducible) and a fixed
@@ -99,6 +101,8 @@ def execute_run(task: RunTask) -> RunOutcome:
     # function) unpickles there exactly as here.
     payload = pickle.dumps((list(sys.path), pickle.dumps(task)))
     with tempfile.TemporaryDirectory(prefix="overtake-run-") as tmp:
+        key = object()
+        _IN_FLIGHT[key] = (tmp, None)  # for _on_worker_sigterm: removed even then
         result_path = Path(tmp) / "result.json"
         log_path = Path(tmp) / "output.log"
         with open(log_path, "wb") as log:
@@ -107,6 +111,7 @@ def execute_run(task: RunTask) -> RunOutcome:
                  "from cosim.studies.sweep.executors import _child_main; _child_main()",
                  str(result_path)],
                 stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=env)
+            _IN_FLIGHT[key] = (tmp, proc)
             try:
                 proc.communicate(payload, timeout=task.timeout_s)
             except subprocess.TimeoutExpired:
@@ -119,6 +124,7 @@ def execute_run(task: RunTask) -> RunOutcome:
                 if proc.poll() is None:  # interrupted while waiting: do not leave it running
                     proc.kill()
                     proc.wait()
+                _IN_FLIGHT.pop(key, None)
         wall = time.perf_counter() - t0
         log_tail = _log_tail(log_path, n_lines=20, max_chars=4000, join="\n")
         if result_path.is_file():
@@ -151,8 +157,9 @@ def _log_tail(path: Path, n_lines: int = 3, max_chars: int = 300, join: str = " 
     return (text if join == "\n" else _one_line(text))[-max_chars:]
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this process when its supervisor dies (no orphaned runs)."""
+def _die_with_parent(sig: int = signal.SIGKILL) -> None:
+    """Linux: send this process ``sig`` when its parent dies (no orphaned runs or workers).
+    The caller checks ``os.getppid()`` afterwards: the parent may have died before."""
     if not sys.platform.startswith("linux"):
         return
     with contextlib.suppress(Exception):
@@ -160,7 +167,36 @@ def _die_with_parent() -> None:
 
         libc = ctypes.CDLL(None, use_errno=True)
         pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+        libc.prctl(pr_set_pdeathsig, int(sig))
+
+
+# Isolated runs this process supervises: their temporary directory and process (None until
+# started). Only a local pool worker's SIGTERM handler reads it.
+_IN_FLIGHT: dict[object, tuple[str, subprocess.Popen[bytes] | None]] = {}
+
+
+def _pool_worker_init(sweep_pid: int) -> None:
+    """Initializer of each local pool worker: it ends with the sweep, however that ends.
+
+    The sweep's death (even SIGKILL) sends it SIGTERM, as does an interrupted sweep's
+    clean-up; on SIGTERM it kills its run process (which would die with it anyway) and
+    removes the run's temporary directory before exiting.
+    """
+    _die_with_parent(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, _on_worker_sigterm)
+    if os.getppid() != sweep_pid:  # the sweep died before prctl took effect
+        os._exit(1)
+
+
+def _on_worker_sigterm(signum: int, frame: Any) -> None:
+    for tmp, proc in list(_IN_FLIGHT.values()):
+        if proc is not None:
+            # Not proc.kill()/wait(): the interrupted Popen.wait holds the lock they need.
+            with contextlib.suppress(OSError):
+                os.kill(proc.pid, signal.SIGKILL)
+                os.waitpid(proc.pid, 0)  # gone before its directory is removed
+        shutil.rmtree(tmp, ignore_errors=True)
+    os._exit(128 + signum)
 
 
 def _child_main() -> None:
@@ -204,7 +240,8 @@ class _LocalBackend:
         # spawn: a forked worker would inherit whatever the parent holds (libsumo state,
         # threads, locks); the supervisors need nothing from it.
         self._executor = cf.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+            max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_pool_worker_init, initargs=(os.getpid(),))
         return self._executor
 
     def capacity(self) -> int:
@@ -216,13 +253,23 @@ class _LocalBackend:
         ex, self._executor = self._executor, None
         if ex is None:
             return
+        procs = list(getattr(ex, "_processes", {}).values())  # no public API before 3.14
         if kill:
-            # Interrupted: stop the supervisors now rather than waiting for their runs (their
-            # run processes die with them, see _die_with_parent). No public API before 3.14.
-            for proc in list(getattr(ex, "_processes", {}).values()):
+            # Interrupted: stop the supervisors now rather than waiting for their runs (on
+            # SIGTERM each kills its run and removes its temporary directory, see
+            # _pool_worker_init).
+            for proc in procs:
                 with contextlib.suppress(Exception):
                     proc.terminate()
         ex.shutdown(wait=wait, cancel_futures=True)
+        if kill:  # gone before the sweep returns: nothing of it outlives it
+            deadline = time.monotonic() + _WORKER_EXIT_S
+            for proc in procs:
+                with contextlib.suppress(Exception):
+                    proc.join(max(0.0, deadline - time.monotonic()))
+                    if proc.is_alive():
+                        proc.kill()
+                        proc.join(1.0)
 
 
 class _DaskBackend:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import math
+import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +53,7 @@ SweepPlot = Callable[[SweepSpec, Sequence[Mapping[str, Any]], Path], tuple[Path,
 STATS_CSV = "stats.csv"
 SPEC_COPY = "sweep_spec.toml"
 SWEEP_JSON = "sweep.json"
+LOCK_FILE = "sweep.lock"  # flock-ed by the sweep running in the directory
 _CSV_REWRITE_S = 1.0  # [s] at most this often runs.csv is regenerated while running
 
 
@@ -114,11 +119,32 @@ def run_sweep(
         raise SweepError(f"{spec.path}: timeout_s: needs isolated runs (isolate=True)")
     if out_dir.exists() and not out_dir.is_dir():
         raise SweepError(f"--out {out_dir}: exists and is not a directory")
-    journal_path = out_dir / JOURNAL
-    if journal_path.exists() and not resume:
-        raise SweepError(f"--out {out_dir}: already holds a sweep ({JOURNAL}); "
-                         f"use --resume to continue it or choose another directory")
+    _check_fresh(out_dir, resume)  # refused before anything is written; again under the lock
     tasks = plan_runs(spec, out_dir, run_fn)
+    dask = _DaskBackend(scheduler, workers) if scheduler else None  # before creating anything
+    try:
+        lock = _lock_out_dir(out_dir)
+    except BaseException:
+        if dask is not None:
+            dask.close()
+        raise
+    with lock, _sigterm_as_interrupt():
+        return _run_locked(spec, tasks, out_dir, workers, dask, resume, progress, isolate, plot)
+
+
+def _run_locked(
+    spec: SweepSpec, tasks: Sequence[RunTask], out_dir: Path, workers: int | None,
+    dask: _DaskBackend | None, resume: bool, progress: bool, isolate: bool,
+    plot: SweepPlot | None,
+) -> SweepResult:
+    """run_sweep with ``out_dir`` locked: the journal is read and written by this sweep only."""
+    journal_path = out_dir / JOURNAL
+    try:
+        _check_fresh(out_dir, resume)  # a sweep started just before this one, now finished
+    except SweepError:
+        if dask is not None:
+            dask.close()
+        raise
     records = read_journal(journal_path) if resume else {}
     todo = [t for t in tasks if records.get(t.run_id, {}).get("status") != "ok"]
     n_skipped = len(tasks) - len(todo)
@@ -126,8 +152,8 @@ def run_sweep(
         logger.info("resume: %d of %d runs already done", n_skipped, len(tasks))
 
     backend: _LocalBackend | _DaskBackend
-    if scheduler:
-        backend = _DaskBackend(scheduler, workers)  # connect before creating anything
+    if dask is not None:
+        backend = dask
     else:
         backend = _LocalBackend(max(1, min(workers or default_workers(), len(todo) or 1)))
 
@@ -178,8 +204,11 @@ def run_sweep(
     try:
         if todo:
             _drive(todo, backend, execute_run if isolate else execute_inline, on_outcome)
-    except BaseException:
+    except BaseException as exc:
         interrupted = True
+        if isinstance(exc, KeyboardInterrupt):
+            logger.warning("sweep interrupted: %d runs finished in this invocation are kept in "
+                           "%s; --resume continues", state.executed, journal_path)
         raise
     finally:
         wall_s = time.perf_counter() - t0
@@ -209,6 +238,65 @@ def run_sweep(
                 grid={k: list(v) for k, v in spec.grid}, python=sys.version.split()[0])
     atomic_write_text(out_dir / SWEEP_JSON, json.dumps(info, indent=2) + "\n")
     return result
+
+
+def _check_fresh(out_dir: Path, resume: bool) -> None:
+    if (out_dir / JOURNAL).exists() and not resume:
+        raise SweepError(f"--out {out_dir}: already holds a sweep ({JOURNAL}); "
+                         f"use --resume to continue it or choose another directory")
+
+
+def _lock_out_dir(out_dir: Path) -> contextlib.AbstractContextManager[None]:
+    """Hold an exclusive lock on ``out_dir`` (created if needed) for the sweep, or raise.
+
+    Two sweeps in one directory would both run every remaining run and interleave their
+    journal lines. The lock is an flock on ``out_dir/sweep.lock``: the OS drops it when the
+    holder exits, however it exits, so a crashed sweep never leaves it stale.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / LOCK_FILE
+    if sys.platform == "win32":  # pragma: no cover - no flock; runs unguarded there
+        return contextlib.nullcontext()
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SweepError(f"--out {out_dir}: another sweep is running in this directory "
+                         f"(it holds {path}); wait for it to finish") from None
+    except BaseException:
+        os.close(fd)
+        raise
+
+    @contextlib.contextmanager
+    def held() -> Iterator[None]:
+        try:
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+    return held()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (kill, a batch system's stop) ends the sweep as Ctrl-C does: the runs in
+    flight are stopped, the finished ones kept, runs.csv and stats.csv written."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the clean-up finish
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _draw(plot: SweepPlot | None, spec: SweepSpec, stat_rows: Sequence[Mapping[str, Any]],
