@@ -30,6 +30,7 @@ import logging
 import math
 import os
 import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,6 +88,18 @@ SIM_MODULES = ("libsumo", "traci")
 _GUI_DELAY_MS = 100  # sumo-gui waits this long per step: about real time at 0.1 s steps
 
 _active = False  # libsumo: one simulation per process
+
+
+def close_libsumo() -> None:
+    """Close a libsumo simulation still open in this process, if any: a process that runs
+    one scenario after another (a sweep's run worker) starts each from a closed libsumo."""
+    global _active
+    _active = False
+    lib = sys.modules.get("libsumo")
+    if lib is not None:
+        with contextlib.suppress(Exception):  # e.g. SUMO died with the run
+            if lib.simulation.isLoaded():
+                lib.close()
 
 
 def has_display() -> bool:

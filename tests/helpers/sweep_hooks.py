@@ -122,3 +122,56 @@ def hanging_run(scenario: Scenario, seed: int | None = None,
         _mark(scenario, seed)
         time.sleep(60.0)
     return fake_run(scenario, seed, out_dir)
+
+
+# --- real runs (SUMO) that fail in the middle, for the run-worker tests -----------------------
+
+
+class _FailingPlanner:
+    """The real planner for a few steps, then an exception: the run dies with SUMO open and
+    the solver warm-started."""
+
+    def __init__(self, planner: Any, steps: int) -> None:
+        self._planner, self._left = planner, steps
+
+    def step(self, snapshot: Any, **kwargs: Any) -> Any:
+        self._left -= 1
+        if self._left < 0:
+            raise RuntimeError("planner failed mid-run on purpose")
+        return self._planner.step(snapshot, **kwargs)
+
+
+def failing_real_run(scenario: Scenario, seed: int | None = None,
+                     out_dir: Path | None = None) -> dict:
+    """A real SUMO run whose planner raises after 20 steps."""
+    from cosim.sim.runner import default_planner_factory, run_scenario
+
+    run_scenario(scenario, seed=seed, out_dir=out_dir,
+                 planner_factory=lambda c: _FailingPlanner(default_planner_factory(c), 20))
+    raise AssertionError("unreachable: the planner raises")
+
+
+def leaking_real_run(scenario: Scenario, seed: int | None = None,
+                     out_dir: Path | None = None) -> dict:
+    """Starts SUMO, steps it and raises without closing it (as a crash in a run_fn would)."""
+    from cosim.sim.scenario import planner_config
+    from cosim.sim.sumo_world import SumoWorld
+
+    world = SumoWorld(scenario, planner_config(scenario).vehicle, seed or 0)
+    world.start()
+    for _ in range(10):
+        world.step()
+    raise RuntimeError("left SUMO open on purpose")
+
+
+def hanging_real_run(scenario: Scenario, seed: int | None = None,
+                     out_dir: Path | None = None) -> dict:
+    """A real run's first steps, then a hang (to be killed by timeout_s) with SUMO open."""
+    from cosim.sim.scenario import planner_config
+    from cosim.sim.sumo_world import SumoWorld
+
+    world = SumoWorld(scenario, planner_config(scenario).vehicle, seed or 0)
+    world.start()
+    world.step()
+    time.sleep(60.0)
+    raise AssertionError("unreachable: killed by the timeout")

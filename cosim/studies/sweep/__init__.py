@@ -26,18 +26,23 @@ Modules: ``spec`` (the spec, grid points, run plan and run ids), ``journal`` (ru
 the runs.csv rows), ``executors`` (the run process, the local pool and Dask), ``run``
 (``run_sweep``). Everything public is importable from ``cosim.studies.sweep``.
 
-Execution: every run executes in a fresh Python process (``isolate=True``, the default),
-started by a supervisor task that runs on a worker of a concurrent.futures executor: a local
-``ProcessPoolExecutor`` (spawn context) or Dask's ``Client.get_executor()``. A fresh process
-per run means libsumo state can never leak between runs, a crash or ``os._exit`` in a run
-only kills that run, a run past ``timeout_s`` can be killed, and multi-threaded Dask workers
-are safe (libsumo is one simulation per process). Run processes are started with
-``subprocess``, not ``multiprocessing``, because Dask workers are daemonic and may not have
-multiprocessing children. The cost is the interpreter start and imports, ~0.5 s per run
-(measured: invisible next to 60 s runs on 2 workers). A supervisor that dies itself (broken
-local pool) is handled too: the pool is recreated and the runs that were in flight are re-run
-one at a time, so the one that breaks the pool alone is recorded as the culprit. Run output
-(warnings, SUMO messages) is not shown; its last lines are kept in the journal (``log_tail``).
+Execution: runs execute on a concurrent.futures executor: a local ``ProcessPoolExecutor``
+(spawn context) or Dask's ``Client.get_executor()``. Locally (``isolate="worker"``, the
+default) each pool worker supervises a long-lived run worker process and hands it one task
+at a time over a pipe: the interpreter, the imports and the per-process caches (the parsed
+net, the loaded compiled solvers) are paid once per worker, not per run, while libsumo is
+started and closed for every run and each run builds its own world and planner, so a run's
+results are byte-identical to those of a fresh process (tested). A run that raises is
+recorded and the worker goes on; a run past ``timeout_s``, or one that kills its process
+(segfault, ``os._exit``), is recorded and its worker is replaced. ``isolate="process"``
+starts a fresh Python process per run instead (~1 s of start-up per run); Dask runs always
+do, because Dask's worker threads share one process and libsumo is one simulation per
+process. Run processes are started with ``subprocess``, not ``multiprocessing``, because
+Dask workers are daemonic and may not have multiprocessing children. A supervisor that dies
+itself (broken local pool) is handled too: the pool is recreated and the runs that were in
+flight are re-run one at a time, so the one that breaks the pool alone is recorded as the
+culprit. Run output (warnings, SUMO messages) is not shown; each run's last lines are kept
+in the journal (``log_tail``).
 
 Seeds: seed k is the same at every grid point, so neighbouring densities see correlated
 traffic draws (common random numbers), which makes differences between points less noisy.
@@ -45,16 +50,19 @@ traffic draws (common random numbers), which makes differences between points le
 Scripts calling ``run_sweep`` need the ``if __name__ == "__main__":`` guard: the local pool
 uses the spawn start method, which re-imports the main module in each worker.
 
-Determinism: a run's numbers depend only on its resolved scenario and seed (each run is its own
-process, with PYTHONHASHSEED=0 and one BLAS/OpenMP thread), not on the number of workers or
-the completion order; columns that measure wall time (``timing_column``) are excluded from
-that claim.
+Determinism: a run's numbers depend only on its resolved scenario and seed (run processes and
+workers have PYTHONHASHSEED=0 and one BLAS/OpenMP thread; nothing of a run reaches the next
+one in a worker), not on the number of workers or the completion order; columns that
+measure wall time (``timing_column``) are excluded from that claim.
 """
 
 from cosim.studies.sweep.executors import (
+    ISOLATION_MODES,
+    Isolation,
     RunOutcome,
     _child_main,
     default_workers,
+    execute_in_worker,
     execute_inline,
     execute_run,
 )
@@ -92,10 +100,11 @@ from cosim.studies.sweep.spec import (
 )
 
 __all__ = [
-    "DENSITY_KEY", "JOURNAL", "RUNS_CSV", "SPEC_COPY", "SPEC_KEYS", "STATS_CSV", "SWEEP_JSON",
+    "DENSITY_KEY", "ISOLATION_MODES", "JOURNAL", "RUNS_CSV", "SPEC_COPY", "SPEC_KEYS",
+    "STATS_CSV", "SWEEP_JSON", "Isolation",
     "GridPoint", "RunFunction", "RunOutcome", "RunTask", "SweepError", "SweepPlot",
     "SweepResult", "SweepSpec", "_child_main", "config_hash",
-    "default_workers", "execute_inline", "execute_run", "first_abort_t_s",
+    "default_workers", "execute_in_worker", "execute_inline", "execute_run", "first_abort_t_s",
     "first_overtake_duration_s", "load_sweep_spec", "maneuver_string", "plan_runs",
     "read_journal", "run_row", "run_sweep", "timing_column", "toml_literal", "write_csv_atomic",
 ]

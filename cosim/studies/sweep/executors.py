@@ -1,5 +1,20 @@
-"""Where sweep runs execute: the isolated run process, the local pool and Dask backends,
-and the driver that keeps them busy and recovers from broken pools."""
+"""Where sweep runs execute: the run worker (a long-lived process running one run after
+another), the fresh run process, the local pool and Dask backends, and the driver that keeps
+them busy and recovers from broken pools.
+
+Isolation modes (``run_sweep(isolate=...)``):
+
+- ``"worker"`` (default): each local pool worker supervises one long-lived run worker
+  process and hands it one task at a time over a pipe. The worker imports the simulation
+  stack once and reuses its per-process caches (the parsed net, compiled solvers on disk
+  and loaded); libsumo is started and closed for every run. A run that raises is an error
+  and the worker goes on; one that hangs past ``timeout_s`` or kills its process is an error
+  and the worker is replaced.
+- ``"process"``: a fresh Python process per run (the start-up, ~1 s, is paid by every run).
+  Dask always uses this: its worker threads share one process, and libsumo is one
+  simulation per process.
+- ``"none"``: in the pool worker itself (no timeout; a crash breaks the pool).
+"""
 
 from __future__ import annotations
 
@@ -11,9 +26,11 @@ import math
 import multiprocessing
 import os
 import pickle
+import select
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -23,7 +40,7 @@ from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from cosim.studies.sweep.spec import RunTask, SweepError
 from overtake.files import atomic_write_text
@@ -38,6 +55,22 @@ _MAX_STARTUP_BREAKS = 3  # pool breaks without any finished run before the sweep
 # oversubscribe the cores, and threaded reductions are not bit-reproducible) and a fixed
 # string hash seed (set iteration order must not vary between runs).
 _RUN_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_WORKER_QUIT_S = 2.0  # [s] a run worker told to quit gets this long before it is killed
+_HEADER = struct.Struct("<Q")  # length prefix of each message between supervisor and worker
+
+Isolation = Literal["worker", "process", "none"]
+ISOLATION_MODES: tuple[Isolation, ...] = ("worker", "process", "none")
+
+
+def isolation_mode(isolate: bool | str) -> Isolation:
+    """``isolate`` as a mode: True is ``"worker"`` (runs isolated from the sweep and from
+    each other's failures), False is ``"none"``."""
+    if isinstance(isolate, bool):
+        return "worker" if isolate else "none"
+    if isolate not in ISOLATION_MODES:
+        raise SweepError(f"isolate: expected one of {', '.join(ISOLATION_MODES)}, "
+                         f"got {isolate!r}")
+    return isolate
 
 
 @dataclass(frozen=True)
@@ -93,13 +126,8 @@ def execute_run(task: RunTask) -> RunOutcome:
     """Supervisor: run ``task`` in a fresh Python process, wait (with the timeout), report."""
     t0 = time.perf_counter()
     host = socket.gethostname()
-    env = dict(os.environ)
-    for k, v in _RUN_ENV.items():
-        env.setdefault(k, v)
-    env["PYTHONHASHSEED"] = "0"
-    # The run process gets the supervisor's sys.path so the task (and an injected run
-    # function) unpickles there exactly as here.
-    payload = pickle.dumps((list(sys.path), pickle.dumps(task)))
+    env = _run_env()
+    payload = _task_payload(task)
     with tempfile.TemporaryDirectory(prefix="overtake-run-") as tmp:
         key = object()
         _IN_FLIGHT[key] = (tmp, None)  # for _on_worker_sigterm: removed even then
@@ -148,6 +176,245 @@ def execute_run(task: RunTask) -> RunOutcome:
                           log_tail=log_tail)
 
 
+def _run_env() -> dict[str, str]:
+    env = dict(os.environ)
+    for k, v in _RUN_ENV.items():
+        env.setdefault(k, v)
+    env["PYTHONHASHSEED"] = "0"
+    return env
+
+
+def _task_payload(task: RunTask) -> bytes:
+    # The run process gets the supervisor's sys.path so the task (and an injected run
+    # function) unpickles there exactly as here.
+    return pickle.dumps((list(sys.path), pickle.dumps(task)))
+
+
+def _unpack_task(payload: bytes) -> RunTask:
+    sys_path, blob = pickle.loads(payload)
+    sys.path[:] = sys_path
+    task: RunTask = pickle.loads(blob)
+    return task
+
+
+# --- the run worker: one long-lived process, one run after another ----------------------------
+
+
+class _WorkerGone(Exception):
+    """The run worker closed its end of the pipe (it died, or quit)."""
+
+
+def _read_exact(fd: int, n: int, deadline: float | None) -> bytes | None:
+    """``n`` bytes from ``fd``; None when ``deadline`` (time.monotonic()) passes first."""
+    chunks: list[bytes] = []
+    while n:
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return None
+        chunk = os.read(fd, min(n, 1 << 20))
+        if not chunk:
+            raise _WorkerGone
+        chunks.append(chunk)
+        n -= len(chunk)
+    return b"".join(chunks)
+
+
+def _write_message(fd: int, data: bytes) -> None:
+    view = memoryview(_HEADER.pack(len(data)) + data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_message(fd: int, deadline: float | None = None) -> bytes | None:
+    header = _read_exact(fd, _HEADER.size, deadline)
+    if header is None:
+        return None
+    return _read_exact(fd, _HEADER.unpack(header)[0], deadline)
+
+
+class _RunWorker:
+    """A run worker process and its pipes, owned by one supervisor (a pool worker).
+
+    Tasks go to its stdin, results come back on a pipe of their own: the run's output
+    (warnings, SUMO's messages on fds 1 and 2) goes to a log file that is emptied before each
+    run, so each run keeps its own ``log_tail``.
+    """
+
+    def __init__(self) -> None:
+        self.tmp = tempfile.mkdtemp(prefix="overtake-run-")
+        self.log_path = Path(self.tmp) / "output.log"
+        self.runs = 0
+        self.proc: subprocess.Popen[bytes] | None = None
+        _IN_FLIGHT[self] = (self.tmp, None)  # for _on_worker_sigterm: removed even then
+        read_fd, write_fd = os.pipe()
+        try:
+            # O_APPEND: after the truncation between runs, writes start at 0 again.
+            with open(self.log_path, "ab") as log:
+                self.proc = subprocess.Popen(
+                    [sys.executable, "-c",
+                     "from cosim.studies.sweep.executors import _worker_main; _worker_main()",
+                     str(write_fd)],
+                    stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
+                    env=_run_env(), pass_fds=(write_fd,))
+        except BaseException:
+            os.close(read_fd)
+            self.close()
+            raise
+        finally:
+            os.close(write_fd)
+        self._results = read_fd
+        _IN_FLIGHT[self] = (self.tmp, self.proc)
+
+    def run(self, task: RunTask) -> dict[str, Any] | None:
+        """The task's result dict; None if it timed out. Raises ``_WorkerGone`` if the worker
+        died (or was dead already): the caller reads ``returncode``."""
+        assert self.proc is not None and self.proc.stdin is not None
+        os.truncate(self.log_path, 0)
+        self.runs += 1
+        try:
+            _write_message(self.proc.stdin.fileno(), _task_payload(task))
+        except BrokenPipeError:
+            raise _WorkerGone from None
+        deadline = None if task.timeout_s is None else time.monotonic() + task.timeout_s
+        blob = _read_message(self._results, deadline)
+        if blob is None:
+            return None
+        result: dict[str, Any] = json.loads(blob.decode("utf-8"))
+        return result
+
+    def returncode(self) -> int:
+        assert self.proc is not None
+        return self.proc.wait()
+
+    def close(self, kill: bool = False) -> None:
+        """Stop the worker (EOF on its stdin ends it; killed if it does not end) and remove
+        its directory."""
+        proc, self.proc = self.proc, None
+        if proc is not None:
+            if not kill and proc.stdin is not None:
+                with contextlib.suppress(OSError):
+                    proc.stdin.close()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(_WORKER_QUIT_S)
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if proc.stdin is not None:
+                with contextlib.suppress(OSError):
+                    proc.stdin.close()
+        if getattr(self, "_results", None) is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._results)
+            self._results = -1
+        _IN_FLIGHT.pop(self, None)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+_WORKER: _RunWorker | None = None  # this supervisor's run worker (started on first use)
+
+
+def _close_worker() -> None:
+    global _WORKER
+    worker, _WORKER = _WORKER, None
+    if worker is not None:
+        worker.close()
+
+
+def execute_in_worker(task: RunTask) -> RunOutcome:
+    """Supervisor: run ``task`` in this process's run worker (started if there is none),
+    wait (with the timeout), report; a worker that timed out or died is replaced by the
+    next task. One task at a time per supervisor process."""
+    global _WORKER
+    t0 = time.perf_counter()
+    host = socket.gethostname()
+    if _WORKER is None:
+        _WORKER = _RunWorker()
+    worker = _WORKER
+    try:
+        result = worker.run(task)
+    except _WorkerGone:
+        _WORKER = None
+        rc = worker.returncode()
+        wall = time.perf_counter() - t0
+        log_tail = _log_tail(worker.log_path, n_lines=20, max_chars=4000, join="\n")
+        tail = _log_tail(worker.log_path)
+        worker.close(kill=True)
+        if rc == -signal.SIGINT:
+            return RunOutcome(task.run_id, "interrupted", "interrupted", host=host)
+        how = (f"killed by {signal.Signals(-rc).name}" if rc < 0
+               else f"exited with code {rc}")
+        error = f"run process {how} without a result" + (f"; last output: {tail}" if tail else "")
+        return RunOutcome(task.run_id, "error", _one_line(error), host=host, run_wall_s=wall,
+                          log_tail=log_tail)
+    except BaseException:  # interrupted while waiting: do not leave the run going
+        _WORKER = None
+        worker.close(kill=True)
+        raise
+    wall = time.perf_counter() - t0
+    if result is None:
+        _WORKER = None
+        worker.close(kill=True)
+        return RunOutcome(task.run_id, "error", f"timed out after {task.timeout_s:g} s (timeout_s)",
+                          host=host, run_wall_s=wall)
+    log_tail = _log_tail(worker.log_path, n_lines=20, max_chars=4000, join="\n")
+    if result.get("interrupted"):
+        _WORKER = None
+        worker.close(kill=True)
+        return RunOutcome(task.run_id, "interrupted", "interrupted", host=host)
+    if "summary" in result:
+        return RunOutcome(task.run_id, "ok", summary=result["summary"], host=host,
+                          run_wall_s=wall, log_tail=log_tail)
+    return RunOutcome(task.run_id, "error", result.get("error", "unknown error"),
+                      traceback=result.get("traceback", ""), host=host, run_wall_s=wall,
+                      log_tail=log_tail)
+
+
+def _reset_run_state() -> None:
+    """Between two runs in a run worker: nothing of one run may reach the next. Every run
+    builds its own world, planner and solver instances; what outlives a run is libsumo
+    (closed here should a run have left it open) and garbage (collected now, so solver
+    memory is released at the same point of every run)."""
+    sumo_world = sys.modules.get("cosim.sim.sumo_world")
+    if sumo_world is not None:
+        sumo_world.close_libsumo()
+    import gc
+
+    gc.collect()
+
+
+def _worker_main() -> None:
+    """Entry point of a run worker: tasks on stdin, results (JSON) on the fd in argv[1], one
+    at a time, until stdin closes."""
+    _die_with_parent()
+    parent = os.getppid()
+    out_fd = int(sys.argv[1])
+    in_fd = sys.stdin.buffer.fileno()
+    while True:
+        try:
+            payload = _read_message(in_fd)
+        except (_WorkerGone, KeyboardInterrupt):
+            return  # the supervisor is done with this worker
+        assert payload is not None
+        stop = False
+        try:
+            task = _unpack_task(payload)
+            if os.getppid() != parent:  # the supervisor died before prctl took effect
+                os._exit(1)
+            result: dict[str, Any] = {"summary": _call_run(task)}
+        except KeyboardInterrupt:
+            result, stop = {"interrupted": True}, True
+        except Exception as exc:
+            result = {"error": _one_line(f"{type(exc).__name__}: {exc}"),
+                      "traceback": traceback.format_exc()}
+        _reset_run_state()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        _write_message(out_fd, json.dumps(result, allow_nan=True).encode("utf-8"))
+        if stop:
+            return
+
+
 def _log_tail(path: Path, n_lines: int = 3, max_chars: int = 300, join: str = " | ") -> str:
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
@@ -173,6 +440,7 @@ def _die_with_parent(sig: int = signal.SIGKILL) -> None:
 # Isolated runs this process supervises: their temporary directory and process (None until
 # started). Only a local pool worker's SIGTERM handler reads it.
 _IN_FLIGHT: dict[object, tuple[str, subprocess.Popen[bytes] | None]] = {}
+# (run workers too: their directory and process, for as long as they live)
 
 
 def _pool_worker_init(sweep_pid: int) -> None:
@@ -184,6 +452,9 @@ def _pool_worker_init(sweep_pid: int) -> None:
     """
     _die_with_parent(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _on_worker_sigterm)
+    import atexit
+
+    atexit.register(_close_worker)  # the pool shuts down: its run worker with it
     if os.getppid() != sweep_pid:  # the sweep died before prctl took effect
         os._exit(1)
 
@@ -205,9 +476,7 @@ def _child_main() -> None:
     result_path = Path(sys.argv[1])
     parent = os.getppid()
     try:
-        sys_path, blob = pickle.load(sys.stdin.buffer)
-        sys.path[:] = sys_path
-        task: RunTask = pickle.loads(blob)
+        task = _unpack_task(sys.stdin.buffer.read())
         if os.getppid() != parent:  # the supervisor died before prctl took effect
             os._exit(1)
         result: dict[str, Any] = {"summary": _call_run(task)}

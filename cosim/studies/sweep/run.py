@@ -19,13 +19,16 @@ from typing import Any
 
 from cosim.studies import stats as sweep_stats
 from cosim.studies.sweep.executors import (
+    Isolation,
     RunOutcome,
     _DaskBackend,
     _drive,
     _LocalBackend,
     default_workers,
+    execute_in_worker,
     execute_inline,
     execute_run,
+    isolation_mode,
 )
 from cosim.studies.sweep.journal import (
     JOURNAL,
@@ -73,6 +76,11 @@ class SweepResult:
     sim_s_per_wall_s: float  # simulated seconds (ok runs) per wall-clock second
     backend: str
     workers: int
+    isolate: str = "worker"  # how runs executed (see cosim.studies.sweep.executors)
+    loop_s: float = 0.0  # [s] sum of the executed ok runs' own wall_time_s (their loops)
+    # wall_time_s / (loop_s / workers): 1.0 when the workers did nothing but run loops;
+    # above it, start-up, scheduling and idle workers (0.0: no ok run executed)
+    overhead_ratio: float = 0.0
 
 
 @dataclass
@@ -82,6 +90,7 @@ class _Progress:
     executed: int = 0  # runs finished, of any status
     failed: int = 0
     sim_s: float = 0.0  # [s] simulated by the ok runs
+    loop_s: float = 0.0  # [s] the ok runs' own wall_time_s
     csv_at: float = -math.inf  # [s] time.monotonic() of the last runs.csv write
 
 
@@ -97,7 +106,7 @@ def run_sweep(
     progress: bool = True,
     *,
     run_fn: RunFunction | None = None,
-    isolate: bool = True,
+    isolate: bool | Isolation = "worker",
     plot: SweepPlot | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep and write runs.csv, stats.csv and the plots to ``out_dir``.
@@ -105,8 +114,11 @@ def run_sweep(
     ``workers``: local worker processes (default: the CPUs available); with ``scheduler``
     (a Dask address such as tcp://host:8786) it caps the runs in flight on the cluster.
     ``run_fn``: replaces ``cosim.sim.runner.run_scenario`` (same signature; must be importable by
-    the workers). ``isolate=False`` runs in the worker process itself: less start-up cost, but
-    no ``timeout_s`` and a crashing run takes its worker (recovered as a broken pool).
+    the workers). ``isolate``: ``"worker"`` (or True; the default) runs one run after another
+    in a long-lived run worker process per pool worker, replaced when a run times out or
+    kills it; ``"process"`` starts a fresh Python process per run (~1 s start-up each; Dask
+    always does); ``"none"`` (or False) runs in the pool worker itself: no ``timeout_s``, and
+    a crashing run takes its worker (recovered as a broken pool).
     ``plot``: draws the statistics into ``out_dir`` (``cosim.figures.study_plots.plot_sweep``
     for abort_rate.png and success_collision.png); None: no plots.
     Raises ``SweepError`` (a ``ScenarioError``) before writing anything if the spec is invalid.
@@ -115,7 +127,8 @@ def run_sweep(
     spec = load_sweep_spec(spec_path)
     if workers is not None and (isinstance(workers, bool) or workers < 1):
         raise SweepError(f"--workers: must be >= 1, got {workers!r}")
-    if spec.timeout_s is not None and not isolate:
+    mode = isolation_mode(isolate)
+    if spec.timeout_s is not None and mode == "none":
         raise SweepError(f"{spec.path}: timeout_s: needs isolated runs (isolate=True)")
     if out_dir.exists() and not out_dir.is_dir():
         raise SweepError(f"--out {out_dir}: exists and is not a directory")
@@ -129,12 +142,12 @@ def run_sweep(
             dask.close()
         raise
     with lock, _sigterm_as_interrupt():
-        return _run_locked(spec, tasks, out_dir, workers, dask, resume, progress, isolate, plot)
+        return _run_locked(spec, tasks, out_dir, workers, dask, resume, progress, mode, plot)
 
 
 def _run_locked(
     spec: SweepSpec, tasks: Sequence[RunTask], out_dir: Path, workers: int | None,
-    dask: _DaskBackend | None, resume: bool, progress: bool, isolate: bool,
+    dask: _DaskBackend | None, resume: bool, progress: bool, isolate: Isolation,
     plot: SweepPlot | None,
 ) -> SweepResult:
     """run_sweep with ``out_dir`` locked: the journal is read and written by this sweep only."""
@@ -154,6 +167,8 @@ def _run_locked(
     backend: _LocalBackend | _DaskBackend
     if dask is not None:
         backend = dask
+        if isolate == "worker":
+            isolate = "process"  # Dask worker threads share a process: one run process each
     else:
         backend = _LocalBackend(max(1, min(workers or default_workers(), len(todo) or 1)))
 
@@ -189,6 +204,7 @@ def _run_locked(
         state.executed += 1
         if outcome.status == "ok":
             state.sim_s += float((outcome.summary or {}).get("sim_time_s") or 0.0)
+            state.loop_s += float((outcome.summary or {}).get("wall_time_s") or 0.0)
         else:
             state.failed += 1
             logger.warning("run %s (%s seed %d) failed: %s", task.run_id,
@@ -203,7 +219,9 @@ def _run_locked(
     interrupted = False
     try:
         if todo:
-            _drive(todo, backend, execute_run if isolate else execute_inline, on_outcome)
+            execute = {"worker": execute_in_worker, "process": execute_run,
+                       "none": execute_inline}[isolate]
+            _drive(todo, backend, execute, on_outcome)
     except BaseException as exc:
         interrupted = True
         if isinstance(exc, KeyboardInterrupt):
@@ -230,7 +248,10 @@ def _run_locked(
         wall_time_s=wall_s,
         runs_per_min=60.0 * executed / wall_s if executed and wall_s > 0 else 0.0,
         sim_s_per_wall_s=state.sim_s / wall_s if executed and wall_s > 0 else 0.0,
-        backend=backend.description, workers=backend.workers,
+        backend=backend.description, workers=backend.workers, isolate=isolate,
+        loop_s=state.loop_s,
+        overhead_ratio=(wall_s * backend.workers / state.loop_s
+                        if state.loop_s > 0 and wall_s > 0 else 0.0),
     )
     info = {k: (str(v) if isinstance(v, Path) else v)
             for k, v in dataclasses.asdict(result).items() if k != "plots"}

@@ -346,9 +346,10 @@ def test_raising_run_is_recorded_and_others_finish(tmp_path: Path) -> None:
     assert read_rows(out / "stats.csv")[1]["n_errors"] == "1"
 
 
-@pytest.mark.parametrize("isolate", [True, False], ids=["run-process", "pool-worker"])
+@pytest.mark.parametrize("isolate", ["worker", "process", False],
+                         ids=["run-worker", "run-process", "pool-worker"])
 def test_killed_worker_is_recorded_and_others_finish(tmp_path: Path, count_dir: Path,
-                                                     isolate: bool,
+                                                     isolate: str | bool,
                                                      caplog: pytest.LogCaptureFixture) -> None:
     """os._exit mid-run: with isolation only the run process dies; without it the pool worker
     dies (BrokenProcessPool), the pool is recreated and the suspects re-run one at a time."""
@@ -461,3 +462,26 @@ def test_worker_count_does_not_change_results(tmp_path: Path) -> None:
         (tmp_path / "two" / "runs.csv").read_text()
     assert (tmp_path / "one" / "stats.csv").read_text() == \
         (tmp_path / "two" / "stats.csv").read_text()
+
+
+@pytest.mark.parametrize("isolate", ["worker", "process"])
+def test_run_workers_run_many_runs_each(tmp_path: Path, count_dir: Path, isolate: str) -> None:
+    """A run worker runs one run after another (one process per pool worker, even after a run
+    that raised); ``"process"`` starts one per run. The results are the same."""
+    out = tmp_path / "out"
+    result = run_sweep(basic_spec(tmp_path, seeds=3), out, workers=2, progress=False,
+                       run_fn=hooks.raising_run, isolate=isolate)
+    assert (result.n_ok, result.n_errors, result.isolate) == (5, 1, isolate)
+    pids = {p.name.rsplit("_", 2)[1] for p in count_dir.iterdir()}
+    if isolate == "process":
+        assert len(pids) == 6
+    else:  # one per pool worker (a loaded machine may leave one worker nothing to do)
+        assert len(pids) in (1, 2)
+    assert result.overhead_ratio > 0 and result.loop_s == pytest.approx(5 * 0.01)
+    assert json.loads((out / "sweep.json").read_text())["overhead_ratio"] == \
+        pytest.approx(result.overhead_ratio)
+
+
+def test_unknown_isolation_mode_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(SweepError, match="isolate: expected one of worker, process, none"):
+        run_sweep(basic_spec(tmp_path), tmp_path / "out", progress=False, isolate="thread")
