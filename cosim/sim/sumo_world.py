@@ -24,11 +24,13 @@ What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosi
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import math
 import os
 import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,13 +42,14 @@ from traci import constants as tc  # pure Python; the same values as self._sim.c
 
 from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetInfo
-from cosim.sim.scenario import Scenario, flow_vtype, lead_start_s_m
+from cosim.sim.rundir import write_file
+from cosim.sim.scenario import Scenario, ScenarioError, flow_vtype, lead_start_s_m
 from cosim.sim.traffic import (
-    FlowVehicle,
+    ArrivalFeed,
     Occupant,
     PrefillVehicle,
     flow_rngs,
-    poisson_arrivals,
+    iter_poisson_arrivals,
     prefill,
     prefill_rngs,
 )
@@ -73,11 +76,30 @@ _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was push
 # speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
 _SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
 _INSERT_LATE_S = 1.0  # [s] warn when SUMO delays an insertion longer (blocked departPos)
+# Flow arrivals are handed to SUMO this long before they depart (more than one step, so none
+# is ever added with a departure in SUMO's past); only these are drawn ahead of time.
+_FLOW_LOOKAHEAD_S = 1.0  # [s]
+# A flow is reported as above the lane's capacity when, at the end of the run, at least this
+# many of its vehicles (and this share of those due) are still waiting to be inserted.
+_SATURATED_BACKLOG = 10
+_SATURATED_SHARE = 0.1
 
 SIM_MODULES = ("libsumo", "traci")
 _GUI_DELAY_MS = 100  # sumo-gui waits this long per step: about real time at 0.1 s steps
 
 _active = False  # libsumo: one simulation per process
+
+
+def close_libsumo() -> None:
+    """Close a libsumo simulation still open in this process, if any: a process that runs
+    one scenario after another (a sweep's run worker) starts each from a closed libsumo."""
+    global _active
+    _active = False
+    lib = sys.modules.get("libsumo")
+    if lib is not None:
+        with contextlib.suppress(Exception):  # e.g. SUMO died with the run
+            if lib.simulation.isLoaded():
+                lib.close()
 
 
 def has_display() -> bool:
@@ -92,6 +114,17 @@ def load_sim_module(sim: str | ModuleType) -> ModuleType:
     if sim not in SIM_MODULES:
         raise ValueError(f"sim must be one of {list(SIM_MODULES)}, got {sim!r}")
     return importlib.import_module(sim)
+
+
+@dataclass
+class _Flow:
+    """A random flow during the run (mutable: counts what SUMO has inserted)."""
+
+    feed: ArrivalFeed
+    vtype: str
+    prefix: str  # vehicle ids: prefix.<arrival index> (prefix.pre<i> when prefilled)
+    flow_veh_per_hour: float
+    inserted: int = 0  # its vehicles SUMO inserted, prefilled ones included
 
 
 @dataclass(frozen=True)
@@ -135,7 +168,8 @@ class SumoWorld:
         self._sizes: dict[str, tuple[float, float]] = {}  # vehicle id -> (length, width) [m]
         self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
         self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
-        self.flows: dict[Direction, tuple[FlowVehicle, ...]] = {}
+        # Random flows: arrivals drawn as the run reaches them; counts for the capacity check.
+        self._flows: dict[Direction, _Flow] = {}
         self.prefilled: dict[Direction, tuple[PrefillVehicle, ...]] = {}
         # Vehicles on each lane at t = 0, which prefilled traffic keeps clear of.
         self._occupants: dict[Direction, list[Occupant]] = {d: [] for d in Direction}
@@ -191,11 +225,20 @@ class SumoWorld:
             raise RuntimeError("libsumo runs one simulation per process; close the other first")
         if self.gui and not has_display():
             raise RuntimeError("sumo-gui needs a display (DISPLAY is not set)")
-        if self._sim.__name__ == "traci":
-            # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
-            self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
-        else:
-            self._sim.start(self.sumo_command())
+        refused: tuple[type[BaseException], ...] = (
+            self._sim.TraCIException, *([self._sim.FatalTraCIError]
+                                        if hasattr(self._sim, "FatalTraCIError") else []))
+        try:
+            if self._sim.__name__ == "traci":
+                # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
+                self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
+            else:
+                self._sim.start(self.sumo_command())
+        except refused as exc:  # SUMO printed its reason ("Error: ...") on stderr already
+            s = self.scenario.scenario
+            raise ScenarioError(f"SUMO refused to load the net or the vehicle types ({exc}; "
+                                f"its message is above)", file=s.vtypes_file,
+                                key="scenario.vtypes_file") from None
         _active = True
         self._started = True
         try:
@@ -207,6 +250,8 @@ class SumoWorld:
     def close(self) -> None:
         global _active
         if self._started:
+            with contextlib.suppress(Exception):  # e.g. SUMO died: nothing to report then
+                self._warn_saturated_flows()
             self._started = False
             _active = False
             self._sim.close()
@@ -273,12 +318,12 @@ class SumoWorld:
             vtype = flow_vtype(flow, direction)
             if flow.prefill:
                 self._prefill(direction, flow, vtype, pre_rng, prefix)
-            arrivals = poisson_arrivals(flow.flow_veh_per_hour, flow.speed_mean_mps,
-                                        flow.speed_std_mps, sc.scenario.duration_s, rng)
-            self.flows[direction] = arrivals
-            for i, arrival in enumerate(arrivals):
-                self._add(f"{prefix}.{i}", vtype, direction, arrival.depart_s, None,
-                          arrival.speed_mps, 0.0)
+            self._flows[direction] = _Flow(
+                ArrivalFeed(iter_poisson_arrivals(
+                    flow.flow_veh_per_hour, flow.speed_mean_mps, flow.speed_std_mps,
+                    sc.scenario.duration_s, rng)),
+                vtype, prefix, flow.flow_veh_per_hour)
+            self._feed_flow(direction, self._sim.simulation.getTime())
         self._speed_changes.sort()
 
         # A vehicle added with depart d is inserted during the SUMO step starting at d and
@@ -302,6 +347,32 @@ class SumoWorld:
         for i, v in enumerate(vehicles):
             self._add(f"{prefix}.pre{i}", vtype, direction, 0.0, None, v.speed_mps, 0.0,
                       front_pos_m=v.front_pos_m)
+
+    def _feed_flow(self, direction: Direction, sumo_now_s: float) -> None:
+        """Add the flow's arrivals departing within the look-ahead (SUMO time ``sumo_now_s``:
+        before the step that starts then)."""
+        flow = self._flows[direction]
+        first = flow.feed.handed_out
+        for i, arrival in enumerate(flow.feed.until(sumo_now_s + _FLOW_LOOKAHEAD_S), first):
+            self._add(f"{flow.prefix}.{i}", flow.vtype, direction, arrival.depart_s, None,
+                      arrival.speed_mps, 0.0)
+
+    def _warn_saturated_flows(self) -> None:
+        """A flow above what its lane can take is capped by SUMO, which keeps the rest
+        waiting at the lane start: say so, with the numbers."""
+        now = self.time_s
+        for direction, flow in self._flows.items():
+            waiting = sum(1 for p in self._pending.values()
+                          if not p.scripted and p.direction is direction and p.depart_s <= now)
+            requested = flow.inserted + waiting
+            if waiting >= _SATURATED_BACKLOG and waiting >= _SATURATED_SHARE * requested:
+                rate = 3600.0 * flow.inserted / now if now > 0 else 0.0
+                logger.warning(
+                    "%s flow of %g veh/h is more than its lane can take: of %d vehicles due "
+                    "by t = %.1f s, SUMO inserted %d (~%.0f veh/h); %d were still waiting at "
+                    "the start of the lane",
+                    "same-direction" if direction is Direction.SAME else "oncoming",
+                    flow.flow_veh_per_hour, requested, now, flow.inserted, rate, waiting)
 
     def _add(
         self, vehicle_id: str, vtype: str, direction: Direction, depart_s: float,
@@ -357,6 +428,8 @@ class SumoWorld:
     def step(self) -> None:
         """Advance SUMO by one step (scripted speed changes due now are applied first)."""
         now = self.time_s
+        for direction in self._flows:
+            self._feed_flow(direction, now + self._t0_s)
         while self._speed_changes and self._speed_changes[0][0] <= now + 1e-9:
             _, vehicle_id, speed = self._speed_changes.pop(0)
             self._targets[vehicle_id] = speed
@@ -378,6 +451,8 @@ class SumoWorld:
             self._sizes[vehicle_id] = (self._sim.vehicle.getLength(vehicle_id),
                                        self._sim.vehicle.getWidth(vehicle_id))
             planned = self._pending.pop(vehicle_id, None)
+            if planned is not None and not planned.scripted:
+                self._flows[planned.direction].inserted += 1
             if vehicle_id == EGO_ID:
                 if self.sumo_driven:  # SUMO's driver, at most the scenario's desired speed
                     self._sim.vehicle.setMaxSpeed(EGO_ID, self.scenario.ego.desired_speed_mps)
@@ -479,7 +554,7 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
             s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
             veh.set("lane", net.ego_lane_id)
             veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
-    tree.write(run_dir / REPLAY_FILES[0], encoding="UTF-8", xml_declaration=True)
+    _write_xml(run_dir / REPLAY_FILES[0], tree)
 
     additional = ET.Element("additional")
     sc = scenario
@@ -491,8 +566,7 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
                      width=f"{sc.lead.width_m:g}")
         ET.SubElement(additional, "vType", attrs)
     ET.indent(additional)
-    ET.ElementTree(additional).write(run_dir / REPLAY_FILES[1], encoding="UTF-8",
-                                     xml_declaration=True)
+    _write_xml(run_dir / REPLAY_FILES[1], ET.ElementTree(additional))
 
     config = ET.Element("configuration")
     inp = ET.SubElement(config, "input")
@@ -509,5 +583,10 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
     ET.SubElement(report, "no-warnings", value="true")  # unconnected-edge notes only
     path = run_dir / REPLAY_FILES[2]
     ET.indent(config)
-    ET.ElementTree(config).write(path, encoding="UTF-8", xml_declaration=True)
+    _write_xml(path, ET.ElementTree(config))
     return path
+
+
+def _write_xml(path: Path, tree: ET.ElementTree[Any]) -> None:
+    write_file(path, lambda f: tree.write(f, encoding="UTF-8", xml_declaration=True),
+               binary=True)

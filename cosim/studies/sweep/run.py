@@ -2,26 +2,33 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import math
+import os
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cosim.studies import stats as sweep_stats
 from cosim.studies.sweep.executors import (
+    Isolation,
     RunOutcome,
     _DaskBackend,
     _drive,
     _LocalBackend,
     default_workers,
+    execute_in_worker,
     execute_inline,
     execute_run,
+    isolation_mode,
 )
 from cosim.studies.sweep.journal import (
     JOURNAL,
@@ -49,6 +56,7 @@ SweepPlot = Callable[[SweepSpec, Sequence[Mapping[str, Any]], Path], tuple[Path,
 STATS_CSV = "stats.csv"
 SPEC_COPY = "sweep_spec.toml"
 SWEEP_JSON = "sweep.json"
+LOCK_FILE = "sweep.lock"  # flock-ed by the sweep running in the directory
 _CSV_REWRITE_S = 1.0  # [s] at most this often runs.csv is regenerated while running
 
 
@@ -68,6 +76,11 @@ class SweepResult:
     sim_s_per_wall_s: float  # simulated seconds (ok runs) per wall-clock second
     backend: str
     workers: int
+    isolate: str = "worker"  # how runs executed (see cosim.studies.sweep.executors)
+    loop_s: float = 0.0  # [s] sum of the executed ok runs' own wall_time_s (their loops)
+    # wall_time_s / (loop_s / workers): 1.0 when the workers did nothing but run loops;
+    # above it, start-up, scheduling and idle workers (0.0: no ok run executed)
+    overhead_ratio: float = 0.0
 
 
 @dataclass
@@ -77,6 +90,7 @@ class _Progress:
     executed: int = 0  # runs finished, of any status
     failed: int = 0
     sim_s: float = 0.0  # [s] simulated by the ok runs
+    loop_s: float = 0.0  # [s] the ok runs' own wall_time_s
     csv_at: float = -math.inf  # [s] time.monotonic() of the last runs.csv write
 
 
@@ -92,7 +106,7 @@ def run_sweep(
     progress: bool = True,
     *,
     run_fn: RunFunction | None = None,
-    isolate: bool = True,
+    isolate: bool | Isolation = "worker",
     plot: SweepPlot | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep and write runs.csv, stats.csv and the plots to ``out_dir``.
@@ -100,8 +114,11 @@ def run_sweep(
     ``workers``: local worker processes (default: the CPUs available); with ``scheduler``
     (a Dask address such as tcp://host:8786) it caps the runs in flight on the cluster.
     ``run_fn``: replaces ``cosim.sim.runner.run_scenario`` (same signature; must be importable by
-    the workers). ``isolate=False`` runs in the worker process itself: less start-up cost, but
-    no ``timeout_s`` and a crashing run takes its worker (recovered as a broken pool).
+    the workers). ``isolate``: ``"worker"`` (or True; the default) runs one run after another
+    in a long-lived run worker process per pool worker, replaced when a run times out or
+    kills it; ``"process"`` starts a fresh Python process per run (~1 s start-up each; Dask
+    always does); ``"none"`` (or False) runs in the pool worker itself: no ``timeout_s``, and
+    a crashing run takes its worker (recovered as a broken pool).
     ``plot``: draws the statistics into ``out_dir`` (``cosim.figures.study_plots.plot_sweep``
     for abort_rate.png and success_collision.png); None: no plots.
     Raises ``SweepError`` (a ``ScenarioError``) before writing anything if the spec is invalid.
@@ -110,15 +127,37 @@ def run_sweep(
     spec = load_sweep_spec(spec_path)
     if workers is not None and (isinstance(workers, bool) or workers < 1):
         raise SweepError(f"--workers: must be >= 1, got {workers!r}")
-    if spec.timeout_s is not None and not isolate:
+    mode = isolation_mode(isolate)
+    if spec.timeout_s is not None and mode == "none":
         raise SweepError(f"{spec.path}: timeout_s: needs isolated runs (isolate=True)")
     if out_dir.exists() and not out_dir.is_dir():
         raise SweepError(f"--out {out_dir}: exists and is not a directory")
-    journal_path = out_dir / JOURNAL
-    if journal_path.exists() and not resume:
-        raise SweepError(f"--out {out_dir}: already holds a sweep ({JOURNAL}); "
-                         f"use --resume to continue it or choose another directory")
+    _check_fresh(out_dir, resume)  # refused before anything is written; again under the lock
     tasks = plan_runs(spec, out_dir, run_fn)
+    dask = _DaskBackend(scheduler, workers) if scheduler else None  # before creating anything
+    try:
+        lock = _lock_out_dir(out_dir)
+    except BaseException:
+        if dask is not None:
+            dask.close()
+        raise
+    with lock, _sigterm_as_interrupt():
+        return _run_locked(spec, tasks, out_dir, workers, dask, resume, progress, mode, plot)
+
+
+def _run_locked(
+    spec: SweepSpec, tasks: Sequence[RunTask], out_dir: Path, workers: int | None,
+    dask: _DaskBackend | None, resume: bool, progress: bool, isolate: Isolation,
+    plot: SweepPlot | None,
+) -> SweepResult:
+    """run_sweep with ``out_dir`` locked: the journal is read and written by this sweep only."""
+    journal_path = out_dir / JOURNAL
+    try:
+        _check_fresh(out_dir, resume)  # a sweep started just before this one, now finished
+    except SweepError:
+        if dask is not None:
+            dask.close()
+        raise
     records = read_journal(journal_path) if resume else {}
     todo = [t for t in tasks if records.get(t.run_id, {}).get("status") != "ok"]
     n_skipped = len(tasks) - len(todo)
@@ -126,8 +165,10 @@ def run_sweep(
         logger.info("resume: %d of %d runs already done", n_skipped, len(tasks))
 
     backend: _LocalBackend | _DaskBackend
-    if scheduler:
-        backend = _DaskBackend(scheduler, workers)  # connect before creating anything
+    if dask is not None:
+        backend = dask
+        if isolate == "worker":
+            isolate = "process"  # Dask worker threads share a process: one run process each
     else:
         backend = _LocalBackend(max(1, min(workers or default_workers(), len(todo) or 1)))
 
@@ -163,6 +204,7 @@ def run_sweep(
         state.executed += 1
         if outcome.status == "ok":
             state.sim_s += float((outcome.summary or {}).get("sim_time_s") or 0.0)
+            state.loop_s += float((outcome.summary or {}).get("wall_time_s") or 0.0)
         else:
             state.failed += 1
             logger.warning("run %s (%s seed %d) failed: %s", task.run_id,
@@ -177,9 +219,14 @@ def run_sweep(
     interrupted = False
     try:
         if todo:
-            _drive(todo, backend, execute_run if isolate else execute_inline, on_outcome)
-    except BaseException:
+            execute = {"worker": execute_in_worker, "process": execute_run,
+                       "none": execute_inline}[isolate]
+            _drive(todo, backend, execute, on_outcome)
+    except BaseException as exc:
         interrupted = True
+        if isinstance(exc, KeyboardInterrupt):
+            logger.warning("sweep interrupted: %d runs finished in this invocation are kept in "
+                           "%s; --resume continues", state.executed, journal_path)
         raise
     finally:
         wall_s = time.perf_counter() - t0
@@ -201,7 +248,10 @@ def run_sweep(
         wall_time_s=wall_s,
         runs_per_min=60.0 * executed / wall_s if executed and wall_s > 0 else 0.0,
         sim_s_per_wall_s=state.sim_s / wall_s if executed and wall_s > 0 else 0.0,
-        backend=backend.description, workers=backend.workers,
+        backend=backend.description, workers=backend.workers, isolate=isolate,
+        loop_s=state.loop_s,
+        overhead_ratio=(wall_s * backend.workers / state.loop_s
+                        if state.loop_s > 0 and wall_s > 0 else 0.0),
     )
     info = {k: (str(v) if isinstance(v, Path) else v)
             for k, v in dataclasses.asdict(result).items() if k != "plots"}
@@ -209,6 +259,65 @@ def run_sweep(
                 grid={k: list(v) for k, v in spec.grid}, python=sys.version.split()[0])
     atomic_write_text(out_dir / SWEEP_JSON, json.dumps(info, indent=2) + "\n")
     return result
+
+
+def _check_fresh(out_dir: Path, resume: bool) -> None:
+    if (out_dir / JOURNAL).exists() and not resume:
+        raise SweepError(f"--out {out_dir}: already holds a sweep ({JOURNAL}); "
+                         f"use --resume to continue it or choose another directory")
+
+
+def _lock_out_dir(out_dir: Path) -> contextlib.AbstractContextManager[None]:
+    """Hold an exclusive lock on ``out_dir`` (created if needed) for the sweep, or raise.
+
+    Two sweeps in one directory would both run every remaining run and interleave their
+    journal lines. The lock is an flock on ``out_dir/sweep.lock``: the OS drops it when the
+    holder exits, however it exits, so a crashed sweep never leaves it stale.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / LOCK_FILE
+    if sys.platform == "win32":  # pragma: no cover - no flock; runs unguarded there
+        return contextlib.nullcontext()
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SweepError(f"--out {out_dir}: another sweep is running in this directory "
+                         f"(it holds {path}); wait for it to finish") from None
+    except BaseException:
+        os.close(fd)
+        raise
+
+    @contextlib.contextmanager
+    def held() -> Iterator[None]:
+        try:
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+    return held()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (kill, a batch system's stop) ends the sweep as Ctrl-C does: the runs in
+    flight are stopped, the finished ones kept, runs.csv and stats.csv written."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the clean-up finish
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _draw(plot: SweepPlot | None, spec: SweepSpec, stat_rows: Sequence[Mapping[str, Any]],

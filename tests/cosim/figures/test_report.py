@@ -65,7 +65,8 @@ def test_sections_quote_the_measured_numbers(tmp_path: Path) -> None:
                         or line.startswith("| F") or line.startswith("| O")))
     _table_ok("\n".join(line for line in text.splitlines() if line.startswith("| 5")
                         or "lead [m/s]" in line))
-    assert "| O | 9.9 s | 10.1 s |" in text
+    first_o = next(m["t_start"] for m in paper["maneuvers"] if m["state"] == "O")
+    assert f"| O | 9.9 s | {first_o:.1f} s |" in text  # the paper's time beside the run's
     assert f"{paper['max_lat_accel_mps2']:.1f} m/s² lateral" in text
     assert f"max steering rate {paper['max_steer_rate_radps']:.2f} rad/s" in text
     assert f"peak tyre utilisation {dyn['peak_tyre_utilisation']:.2f}" in text
