@@ -343,6 +343,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"throughput  {result.runs_per_min:.1f} runs/min, "
               f"{result.sim_s_per_wall_s:.1f} simulated s per wall s "
               f"({result.wall_time_s:.1f} s wall)")
+        if result.overhead_ratio:
+            # 1.00: the workers did nothing but run simulation loops
+            print(f"overhead    wall / (run loops / workers) = {result.overhead_ratio:.2f} "
+                  f"({result.loop_s:.1f} s of loops on {result.workers} workers, "
+                  f"runs in {result.isolate} mode)")
     else:
         print("throughput  n/a (nothing left to run)")
     files = [result.runs_csv, result.stats_csv, *result.plots]
@@ -418,6 +423,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     for name, v in result.stages_ms.items():
         print(f"  {name:18s} {v['median']:7.3f} / {v['p95']:7.3f}")
     print(f"realtime factor of the recording run: {result.realtime_factor:.1f}x")
+    if result.startup is not None:
+        samples = ", ".join(f"{t:.2f}" for t in result.startup.samples)
+        print(f"start-up: a whole `overtake run --set scenario.duration_s=0.1` subprocess: "
+              f"{result.startup.run_s:.2f} s median ({samples} s)")
+    if (sw := result.sweep) is not None:
+        print(f"sweep of {sw.runs} runs on {sw.workers} workers ({sw.isolate} mode): "
+              f"{sw.wall_s:.2f} s wall, {sw.loop_s:.2f} s in run loops; wall / (loops / "
+              f"workers) = {sw.overhead_ratio:.2f}, {sw.overhead_per_run_s:.2f} s overhead "
+              f"per run")
     if args.out is not None:
         write_bench_json(result, args.out)
         print(f"wrote {args.out}")

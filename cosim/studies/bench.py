@@ -12,12 +12,25 @@ Figures are printed and optionally written as JSON:
 (mean_iterations: null for the compiled solver, which reports none),
 ``speedup_vs_ipopt.<name>`` (ratio of median solve times, same run),
 ``stages_ms.<stage>.median`` (and ``p95``), ``realtime_factor``.
+
+3. Start-up: a whole ``overtake run --set scenario.duration_s=0.1`` subprocess (interpreter,
+   imports, SUMO start, net, solver load; 1 loop step), median of a few: ``startup.run_s``.
+4. Per-run overhead of a sweep: a small sweep of the same scenario (seeds 0..n-1, the same
+   --set overrides) on the local pool: ``sweep.overhead_ratio`` = wall / (sum of the runs'
+   own ``wall_time_s`` / workers) (1.0: the workers did nothing but run loops) and
+   ``sweep.overhead_per_run_s`` = (wall x workers - sum of the loops) / runs.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -35,6 +48,11 @@ from overtake.config import NMPC_BACKENDS, PlannerConfig
 from overtake.files import atomic_write
 from overtake.nmpc import Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
 
 log = logging.getLogger(__name__)
 
@@ -60,12 +78,31 @@ class BackendFigures:
 
 
 @dataclass(frozen=True)
+class StartupFigures:
+    run_s: float  # [s] median wall time of a whole 0.1 s `overtake run` subprocess
+    samples: tuple[float, ...]  # [s] each subprocess's wall time
+
+
+@dataclass(frozen=True)
+class SweepOverhead:
+    runs: int
+    workers: int
+    isolate: str  # how the sweep's runs executed (cosim.studies.sweep.executors)
+    wall_s: float  # [s] the sweep's execution phase
+    loop_s: float  # [s] sum of the runs' own wall_time_s
+    overhead_ratio: float  # wall_s / (loop_s / workers)
+    overhead_per_run_s: float  # [s] (wall_s * workers - loop_s) / runs
+
+
+@dataclass(frozen=True)
 class BenchResult:
     problems: int
     backends: dict[str, BackendFigures]
     speedup_vs_ipopt: dict[str, float]
     stages_ms: dict[str, dict[str, float]]
     realtime_factor: float | None
+    startup: StartupFigures | None = None
+    sweep: SweepOverhead | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -79,6 +116,13 @@ class BenchResult:
             "speedup_vs_ipopt": self.speedup_vs_ipopt,
             "stages_ms": self.stages_ms,
             "realtime_factor": self.realtime_factor,
+            "startup": None if self.startup is None else {
+                "run_s": self.startup.run_s, "samples_s": list(self.startup.samples)},
+            "sweep": None if self.sweep is None else {
+                "runs": self.sweep.runs, "workers": self.sweep.workers,
+                "isolate": self.sweep.isolate, "wall_s": self.sweep.wall_s,
+                "loop_s": self.sweep.loop_s, "overhead_ratio": self.sweep.overhead_ratio,
+                "overhead_per_run_s": self.sweep.overhead_per_run_s},
         }
 
 
@@ -120,8 +164,57 @@ def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> 
                           mean_iter)
 
 
+def measure_startup(scenario_path: Path, overrides: list[str], samples: int = 3
+                    ) -> StartupFigures:
+    """Wall time of whole ``overtake run ... --set scenario.duration_s=0.1`` subprocesses:
+    what every fresh process pays before its first loop step (and after its last)."""
+    cmd = [sys.executable, "-m", "cosim", "run", str(scenario_path),
+           *(f"--set={o}" for o in overrides), "--set", "scenario.duration_s=0.1"]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])  # the checkout holding cosim/
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, (root, env.get("PYTHONPATH"))))
+    walls = []
+    for _ in range(samples):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - t0)
+    return StartupFigures(statistics.median(walls), tuple(walls))
+
+
+def _grid_literal(text: str) -> str:
+    """An override's value as the TOML literal a sweep grid lists (bare words: strings)."""
+    try:
+        tomllib.loads(f"v = {text}")
+    except tomllib.TOMLDecodeError:
+        return json.dumps(text)
+    return text
+
+
+def measure_sweep_overhead(scenario_path: Path, overrides: list[str], runs: int = 4,
+                           workers: int = 2) -> SweepOverhead:
+    """A small sweep of the scenario (seeds 0..runs-1) on the local pool: its wall time
+    against the time its runs spent in their loops."""
+    from cosim.studies.sweep import run_sweep
+
+    grid = "".join(f'"{k.strip()}" = [{_grid_literal(v.strip())}]\n'
+                   for k, v in (o.split("=", 1) for o in overrides))
+    with tempfile.TemporaryDirectory(prefix="overtake-bench-") as tmp:
+        spec = Path(tmp) / "sweep.toml"
+        spec.write_text(f"base = {json.dumps(str(scenario_path.resolve()))}\n"
+                        f"seeds = {runs}\n[grid]\n{grid}", encoding="utf-8")
+        result = run_sweep(spec, Path(tmp) / "out", workers=workers, progress=False)
+    if result.n_errors:
+        raise RuntimeError(f"bench sweep: {result.n_errors} of {runs} runs failed")
+    per_run = (result.wall_time_s * result.workers - result.loop_s) / max(1, result.n_executed)
+    return SweepOverhead(result.n_executed, result.workers, result.isolate,
+                         result.wall_time_s, result.loop_s, result.overhead_ratio, per_run)
+
+
 def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = None,
-              backends: tuple[str, ...] = NMPC_BACKENDS) -> BenchResult:
+              backends: tuple[str, ...] = NMPC_BACKENDS, startup_samples: int = 3,
+              sweep_runs: int = 8) -> BenchResult:
+    """``startup_samples`` / ``sweep_runs``: 0 skips that measurement."""
     path = scenario_path or default_scenario_path()
     overrides = list(overrides or [])
     problems, summary = record_problems(path, overrides)
@@ -134,7 +227,11 @@ def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = N
     stages = {name: {"median": v["median"], "p95": v["p95"]}
               for name, v in summary["step_ms"]["stages"].items()}
     stages["step"] = {"median": summary["step_ms"]["median"], "p95": summary["step_ms"]["p95"]}
-    return BenchResult(len(problems), figures, speedup, stages, summary["realtime_factor"])
+    startup = measure_startup(path, overrides, startup_samples) if startup_samples else None
+    sweep = (measure_sweep_overhead(path, overrides, sweep_runs, min(2, sweep_runs))
+             if sweep_runs else None)
+    return BenchResult(len(problems), figures, speedup, stages, summary["realtime_factor"],
+                       startup, sweep)
 
 
 def write_bench_json(result: BenchResult, path: Path) -> None:

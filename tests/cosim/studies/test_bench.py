@@ -54,7 +54,21 @@ def test_bench_replays_every_recorded_problem_through_each_backend_and_writes_js
         assert stages[name]["median"] <= stages["step"]["median"], name
     assert data["realtime_factor"] > 1.0
 
+    # start-up: whole `overtake run` subprocesses; the sweep: 8 runs of the same 3 s
+    startup = data["startup"]
+    assert len(startup["samples_s"]) == 3 and min(startup["samples_s"]) > 0.0
+    assert startup["run_s"] == sorted(startup["samples_s"])[1]
+    sweep = data["sweep"]
+    assert (sweep["runs"], sweep["workers"], sweep["isolate"]) == (8, 2, "worker")
+    # the loops ran inside the wall time, at most two at once: the ratio cannot be below 1
+    assert sweep["overhead_ratio"] == pytest.approx(
+        sweep["wall_s"] / (sweep["loop_s"] / 2)) and sweep["overhead_ratio"] >= 1.0
+    assert sweep["overhead_per_run_s"] == pytest.approx(
+        (sweep["wall_s"] * 2 - sweep["loop_s"]) / 8)
+
     printed = capsys.readouterr().out
+    assert "start-up: a whole `overtake run" in printed
+    assert "wall / (loops / workers)" in printed
     assert f"NMPC: {STEPS} problems recorded" in printed
     assert any(line.startswith("fatrop_c ") for line in printed.splitlines())
 
