@@ -80,7 +80,7 @@ class RunOutcome:
     error: str = ""
     summary: Mapping[str, Any] | None = None
     traceback: str = ""
-    run_wall_s: float = 0.0  # [s] including process start-up
+    run_wall_s: float = 0.0  # [s] as the supervisor saw it (with isolate="process": start-up too)
     host: str = ""
     log_tail: str = ""  # last lines the run printed or logged (isolated runs only)
 
