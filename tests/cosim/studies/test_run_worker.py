@@ -108,6 +108,9 @@ def test_reused_worker_matches_fresh_processes(tasks: list[RunTask], tmp_path: P
         assert got[0] == want[0], task.params
         assert got[1] == want[1], f"trajectory.csv differs for {task.params}"
         assert got[2] == want[2], f"vehicles.csv differs for {task.params}"
-    assert outputs(moved(a, fresh))[1] != outputs(moved(b, fresh))[1]  # the seed matters
+    # the comparisons see real differences: another seed draws other traffic, another flow
+    # makes the ego drive otherwise
+    assert outputs(moved(c, fresh))[2] != outputs(moved(d, fresh))[2]
+    assert outputs(moved(a, fresh))[1] != outputs(moved(c, fresh))[1]
     # c ran twice in worker order (first run of the first worker, last of the second)
     assert outputs(moved(c, w)) == outputs(moved(c, tmp_path / "worker2"))
