@@ -16,10 +16,12 @@ from cosim.studies.sweep import SweepResult, load_sweep_spec, run_sweep, timing_
 DATA = shipped_data_dir()
 
 # The density base, shortened to 8 s and started where random oncoming traffic comes into
-# view within those 8 s, so the seed matters and determinism is tested on real randomness.
+# view within those 8 s, so the seed matters and determinism is tested on real randomness
+# (each run's files are kept, to compare them byte for byte).
 TINY_SPEC = f"""
 base = "{DATA / 'density_base.toml'}"
 seeds = 2
+save_runs = true
 [grid]
 "oncoming.flow_veh_per_hour" = [200, 800]
 "ego.start_s_m" = [2700.0]
@@ -31,6 +33,11 @@ seeds = 2
 def read_rows(path: Path) -> list[dict[str, str]]:
     with open(path, newline="", encoding="utf-8") as fh:
         return list(csv.DictReader(fh))
+
+
+def run_files(out: Path, name: str) -> dict[str, bytes]:
+    """A saved file of every run, by run id."""
+    return {d.name: (d / name).read_bytes() for d in sorted((out / "runs").iterdir())}
 
 
 def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
@@ -83,9 +90,10 @@ def test_tiny_real_sweep_two_workers(two_workers: SweepResult) -> None:
     assert {"nmpc.median_ms", "overtake_duration_s", "first_abort_t_s",
             "sumo_collisions.ego"} <= set(rows[0])
     # 800 veh/h: oncoming cars are in view and the seeds see different traffic
-    dense = [r for r in rows if r["oncoming.flow_veh_per_hour"] == "800"]
-    assert all(r["min_ttc_oncoming_s"] for r in dense)
-    assert dense[0]["min_ttc_oncoming_s"] != dense[1]["min_ttc_oncoming_s"]
+    dense = [r["run_id"] for r in rows if r["oncoming.flow_veh_per_hour"] == "800"]
+    vehicles = run_files(out, "vehicles.csv")
+    assert vehicles[dense[0]].count(b",oncoming") > 0
+    assert vehicles[dense[0]] != vehicles[dense[1]]
     stat_rows = read_rows(out / "stats.csv")
     assert [(r["oncoming.flow_veh_per_hour"], r["n"], r["n_errors"]) for r in stat_rows] == [
         ("200", "2", "0"), ("800", "2", "0")]
@@ -102,6 +110,8 @@ def test_one_worker_gives_identical_results(two_workers: SweepResult, tiny_spec:
     b = read_rows(tmp_path / "one" / "runs.csv")
     assert list(a[0]) == list(b[0])
     assert without_timing(a) == without_timing(b)
+    for name in ("trajectory.csv", "vehicles.csv"):
+        assert run_files(two_workers.out_dir, name) == run_files(tmp_path / "one", name)
 
 
 @pytest.mark.sumo
