@@ -84,6 +84,14 @@ class VehicleParams:
         # [rad] below 90 deg: tan(delta) in the bicycle model is infinite there
         _within(self, "delta_max_rad", 0.0, 1.5)
         _within(self, "v_max_mps", 0.0, 100.0)  # [m/s] 360 km/h
+        # Drivable-motion limits: the upper ends lie beyond any road tyre, where a limit no
+        # longer binds (paper_unlimited.toml raises them to these values).
+        _within(self, "lat_accel_max_mps2", 0.0, 100.0)  # [m/s^2] ~10 g
+        _within(self, "lat_accel_max_abort_mps2", 0.0, 100.0)  # [m/s^2]
+        _within(self, "lat_accel_max_emergency_mps2", 0.0, 100.0)  # [m/s^2]
+        _within(self, "steer_rate_max_radps", 0.0, 10.0)  # [rad/s] lock to lock in < 0.1 s
+        _within(self, "jerk_max_mps3", 0.0, 1000.0)  # [m/s^3] the whole a range in 0.015 s
+        _within(self, "jerk_brake_abort_mps3", 0.0, 1000.0)  # [m/s^3]
 
 
 @dataclass(frozen=True)
