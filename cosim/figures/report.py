@@ -64,6 +64,11 @@ class SpeedRow:
     run_dir: Path
 
 
+def _visibility_m(file_name: str) -> float:
+    """The sight distance a shipped scenario declares, for the text (it is not a constant)."""
+    return load_scenario(_scenarios_dir() / file_name).perception.range_m
+
+
 def _scenarios_dir() -> Path:
     return default_scenario_path().parent
 
@@ -104,7 +109,7 @@ def _paper_section(paper: dict[str, Any], sumo: dict[str, Any], dyn: dict[str, A
         "",
         "`overtake run` (`sumo_scenarios/paper_overtake_abort.toml`): the ego starts at rest, "
         "wants 10 m/s, a 5 m/s lead vehicle ahead, three scripted oncoming cars, visibility "
-        "150 m.",
+        f"{_visibility_m('paper_overtake_abort.toml'):.0f} m.",
         "",
         "| manoeuvre starts | paper (Sec. IV) | this run |",
         "|---|---|---|",
@@ -217,7 +222,8 @@ def _compare_section(table_md: str, compare_rows: Sequence[dict[str, Any]],
         "",
         f"`overtake compare {spec_path.relative_to(spec_path.parent.parent)} --out DIR`: "
         f"the density base scenario (5 m/s lead, ego wants 10 m/s, Poisson oncoming traffic "
-        f"at 15 ± 2 m/s, visibility 150 m) at three oncoming densities, 5 seeds each, "
+        f"at 15 ± 2 m/s, visibility {_visibility_m('density_base.toml'):.0f} m) at three "
+        f"oncoming densities, 5 seeds each, "
         f"{n_runs} runs in {wall_s / 60:.1f} min. Variants: `planner` (as configured), "
         f"`planner_no_abort` (`planner.abort = false`), `planner_no_interim` "
         f"(`planner.intermediate_reference = false`), `planner_full_lane_change` "
@@ -401,7 +407,8 @@ def _differences_section(paper: dict[str, Any], paper_dir: Path, sumo_dir: Path,
         f"{success['planner_dynamic_plant']}, {success['sumo_driver']}. Five seeds per "
         "density are few: read the Wilson intervals in the table before ranking variants.",
         f"- **What the abort buys.** The planner aborted {aborts('planner')} overtakes it "
-        "started: oncoming cars come into view at the 150 m visibility limit during a pass. "
+        "started: oncoming cars come into view at the "
+        f"{_visibility_m('density_base.toml'):.0f} m visibility limit during a pass. "
         "Without the abort every started pass is completed (runs with a collision: "
         f"{collisions['planner_no_abort']}), but closer to "
         "the oncoming cars: the lowest per-density 5th percentile of the minimum TTC is "
