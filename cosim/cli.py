@@ -329,10 +329,9 @@ def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
     from cosim.figures.study_plots import plot_sweep
     from cosim.studies.sweep import run_sweep
-
-    """0 = all runs ok, 1 = some runs failed (recorded)."""
     with _output_dir(args.out):
         result = run_sweep(args.spec, args.out, workers=args.workers, scheduler=args.scheduler,
                            resume=args.resume, progress=args.progress, plot=plot_sweep)
@@ -360,12 +359,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
     from cosim.figures.study_plots import plot_compare, plot_sweep
     from cosim.studies.compare import VARIANTS_DIR, format_cell, run_compare
-
-    """0 = all runs ok, 1 = some runs failed (recorded)."""
-    names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants \
-        else None
+    names = None if args.variants is None else [
+        n.strip() for n in args.variants.split(",") if n.strip()]
     with _output_dir(args.out):
         result = run_compare(args.spec, args.out, variants=names, workers=args.workers,
                              scheduler=args.scheduler, resume=args.resume,
@@ -439,11 +437,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
     from cosim.figures.study_plots import plot_sweep
     from cosim.studies.campaign import format_cell as campaign_cell
     from cosim.studies.campaign import run_campaign
-
-    """0 = all runs ok, 1 = some runs failed (recorded)."""
     with _output_dir(args.out):
         reports, result = run_campaign(args.spec, args.out, args.workers, args.scheduler,
                                        args.resume, args.progress, plot=plot_sweep)

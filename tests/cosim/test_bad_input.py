@@ -232,10 +232,11 @@ def test_a_sweep_grid_with_a_bad_point_is_rejected_before_running(tmp_path, caps
     assert not out.exists()
 
 
-def test_compare_refuses_an_empty_variant_selection(tmp_path, capsys):
+@pytest.mark.parametrize("selection", [",", ""])
+def test_compare_refuses_an_empty_variant_selection(tmp_path, capsys, selection):
     out = tmp_path / "out"
-    assert main(["compare", str(_sweep_spec(tmp_path)), "--variants", ",", "--out", str(out),
-                 "--no-progress"]) == 2
+    assert main(["compare", str(_sweep_spec(tmp_path)), "--variants", selection, "--out",
+                 str(out), "--no-progress"]) == 2
     assert "--variants" in _one_error_line(capsys)
     assert not out.exists()
 
