@@ -465,6 +465,10 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:  # bad input, from any layer: one line, nothing written
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of stdout went away (`| head`): not a file error
+        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except OSError as exc:  # the environment failed (disk full, ...): the input was fine
         print(f"error: {_os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import shutil
+import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -222,3 +223,19 @@ def test_plot_in_a_fresh_interpreter_prints_no_traceback(tmp_path: Path) -> None
     assert proc.returncode == 2
     assert proc.stderr.startswith("error:") and proc.stderr.count("\n") == 1, proc.stderr
     assert "summary.json unreadable" in proc.stderr  # the first file read
+
+
+@pytest.mark.sumo
+def test_a_reader_that_stops_reading_stdout_is_not_reported_as_a_file_error(
+        tmp_path: Path) -> None:
+    """`overtake run | head -1`: the pipe closes before the summary is printed."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cosim", "run", "--set", "scenario.duration_s=1.0",
+         "--out", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before the run prints anything
+    stderr = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) in (0, 1)
+    assert "Traceback" not in stderr and "error:" not in stderr, stderr
+    assert (tmp_path / "run" / MANIFEST_FILE).is_file()  # the run itself was written
