@@ -98,7 +98,6 @@ from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snaps
 
 logger = logging.getLogger(__name__)
 
-PLANT_SUBSTEPS = 4  # RK4 substeps per co-simulation step for the kinematic ego plant
 PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-keeping wobble)
 SET_LATTICE_M = 0.5  # [m] recorded S_SR points are snapped to this lattice (small files)
 NO_MANEUVER = "-"  # the FSM columns of a SUMO-driven ego
@@ -294,7 +293,7 @@ def run_scenario(
     sumo_driven = scenario.ego.driver == "sumo"
     planner = None if sumo_driven else (planner_factory or default_planner_factory)(config)
     plant: Plant = (DynamicPlant(config.vehicle) if scenario.ego.plant == "dynamic"
-                    else KinematicPlant(config.vehicle, PLANT_SUBSTEPS))
+                    else KinematicPlant(config.vehicle))
     faults = _FaultInjector(scenario.faults, seed)
     recorder = _Recorder(config.vehicle, record_sets and not sumo_driven)
 

@@ -344,7 +344,7 @@ def apply_overrides(scenario: Scenario, overrides: Iterable[str]) -> Scenario:
         keys = dotted.split(".")
         if len(keys) < 2 or not all(keys):
             raise ScenarioError(f"override {item!r}: expected section.key=value")
-        value = _parse_literal(text)
+        value = parse_literal(text)
         section = keys[0]
         if section == "vehicles":
             if len(keys) != 3:
@@ -465,7 +465,8 @@ def _planner_value(sub: str, name: str, value: Any, where: str) -> Any:
     return convert(typing.get_type_hints(_PLANNER_SUBS[sub])[name], value, where, Path())
 
 
-def _parse_literal(text: str) -> Any:
+def parse_literal(text: str) -> Any:
+    """An override's value: a TOML literal, else (a bare word) the text as a string."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:

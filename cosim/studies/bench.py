@@ -42,17 +42,14 @@ from cosim.sim.scenario import (
     apply_overrides,
     default_scenario_path,
     load_scenario,
+    parse_literal,
     planner_config,
 )
+from cosim.studies.sweep import run_sweep, toml_literal
 from overtake.config import NMPC_BACKENDS, PlannerConfig
 from overtake.files import atomic_write
 from overtake.nmpc import MotionLimits, Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on 3.10 only
-    import tomli as tomllib
 
 log = logging.getLogger(__name__)
 
@@ -188,22 +185,11 @@ def measure_startup(scenario_path: Path, overrides: list[str], samples: int = 3
     return StartupFigures(statistics.median(walls), tuple(walls))
 
 
-def _grid_literal(text: str) -> str:
-    """An override's value as the TOML literal a sweep grid lists (bare words: strings)."""
-    try:
-        tomllib.loads(f"v = {text}")
-    except tomllib.TOMLDecodeError:
-        return json.dumps(text)
-    return text
-
-
 def measure_sweep_overhead(scenario_path: Path, overrides: list[str], runs: int = 4,
                            workers: int = 2) -> SweepOverhead:
     """A small sweep of the scenario (seeds 0..runs-1) on the local pool: its wall time
     against the time its runs spent in their loops."""
-    from cosim.studies.sweep import run_sweep
-
-    grid = "".join(f'"{k.strip()}" = [{_grid_literal(v.strip())}]\n'
+    grid = "".join(f'"{k.strip()}" = [{toml_literal(parse_literal(v.strip()))}]\n'
                    for k, v in (o.split("=", 1) for o in overrides))
     with tempfile.TemporaryDirectory(prefix="overtake-bench-") as tmp:
         spec = Path(tmp) / "sweep.toml"

@@ -7,8 +7,7 @@ import pytest
 
 from overtake import dynamics
 from overtake.config import VehicleParams
-
-PLANT_SUBSTEPS = 4  # what the co-simulation's plant uses (cosim.sim.runner.PLANT_SUBSTEPS)
+from overtake.plant import KINEMATIC_SUBSTEPS
 
 
 @pytest.mark.slow
@@ -27,7 +26,7 @@ def test_plant_step_matches_dynamics_step_bit_for_bit() -> None:
                                   rng.uniform(-p.delta_max_rad, p.delta_max_rad)]))
         cases.append((state, (a, delta)))
     for state, control in cases:
-        for dt, substeps in ((0.1, PLANT_SUBSTEPS), (0.1, 1), (0.05, 3)):
+        for dt, substeps in ((0.1, KINEMATIC_SUBSTEPS), (0.1, 1), (0.05, 3)):
             want = dynamics.step(state, np.array(control, dtype=float), p, dt, substeps)
             got = dynamics.step_floats(state, control, p, dt, substeps)
             assert got.tobytes() == want.tobytes(), (state, control, dt, substeps)
