@@ -41,8 +41,9 @@ class AnimationError(ValueError):
     """An animation option cannot be honoured (e.g. mp4 without ffmpeg)."""
 
 
-def _frame_rows(run: RunRecord, every: int | None, t_start_s: float | None,
+def frame_rows(run: RunRecord, every: int | None, t_start_s: float | None,
                 t_end_s: float | None) -> np.ndarray:
+    """The rows the animation draws; AnimationError if the time range holds no step."""
     t = run.time_s
     keep = np.ones(len(t), dtype=bool)
     if t_start_s is not None:
@@ -84,7 +85,7 @@ def animate_run(
         raise AnimationError(f"format must be one of {list(ANIMATION_FORMATS)}, got {fmt!r}")
     if fmt == "mp4" and shutil.which("ffmpeg") is None:
         raise AnimationError("mp4 needs ffmpeg on PATH; use the gif format")
-    rows = _frame_rows(run, every, t_start_s, t_end_s)
+    rows = frame_rows(run, every, t_start_s, t_end_s)
     road = run.road
     t = run.time_s
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.1

@@ -26,8 +26,7 @@ from typing import Any
 
 import numpy as np
 
-# _frame_rows: the animation's own frame selection, checked before any figure is written
-from cosim.figures.animation import _frame_rows, animate_run
+from cosim.figures.animation import animate_run, frame_rows
 from cosim.figures.style import (
     LEAD_ID,
     MANEUVER_COLOURS,
@@ -274,7 +273,7 @@ def plot_run(run_dir: str | Path, animation: bool = False, out_dir: str | Path |
     """
     run = read_run(run_dir)
     if animation:
-        _frame_rows(run, animation_options.get("every"), animation_options.get("t_start_s"),
+        frame_rows(run, animation_options.get("every"), animation_options.get("t_start_s"),
                     animation_options.get("t_end_s"))
     out = Path(out_dir if out_dir is not None else run_dir)
     out.mkdir(parents=True, exist_ok=True)
