@@ -53,10 +53,11 @@ _WARNED_COMPILE = False  # warn once per process when the compiled backend falls
 _SLOT_TIERS = (1, 2, 4)
 # Parameters that reach the solver only as call inputs (bounds, obstacle semi-axes) or not at
 # all: a change needs no new compiled solver. The safety campaign draws the ego's footprint
-# per sample; keying on it compiled four solvers for every run. Everything else is in the key.
+# per sample; keying on it compiled four solvers for every run. Everything else is in the key
+# (the steering-rate limit too: the terminal cost uses it, Nmpc._settled).
 _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
                               "delta_max_rad", "v_min_mps", "v_max_mps", "lat_accel_max_mps2",
-                              "lat_accel_max_abort_mps2", "steer_rate_max_radps",
+                              "lat_accel_max_abort_mps2",
                               "jerk_max_mps3", "jerk_brake_abort_mps3",
                               "lat_accel_max_emergency_mps2"})
 # g entries of the path constraints in constraint_slots (gaps are -1, obstacles 0..m-1)
@@ -164,6 +165,34 @@ def path_bounds(x0: np.ndarray, u_prev: np.ndarray, limits: MotionLimits,
     return lo, hi
 
 
+def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle],
+                    vehicle: VehicleParams, params: NmpcParams) -> np.ndarray:
+    """(len(obstacles), N): the lower bounds of the super-ellipse constraints, stages 1..N.
+
+    0 (outside) as a rule. An obstacle the measured state is already inside (a plant that
+    is not the NMPC's model drifted over a boundary the last plan rode along, as when
+    cutting in ahead of a car just passed) made every later solve infeasible, IPOPT's as
+    well, until the fallbacks braked in lane in front of that car. For such an obstacle
+    each stage is bounded by the value of the path that holds last step's input
+    (``u_prev``; no deeper than doing nothing new) instead, so the plan steers out as fast
+    as its limits allow. The planner's own model never starts inside (its plans keep
+    stages 1..N out), so with the kinematic plant every bound stays 0."""
+    n, dt = params.horizon_steps, params.step_s
+    x = np.asarray(x0, dtype=float)[:N_STATES]
+    held = [x]
+    for _ in range(n):
+        x = dynamics.step(x, np.asarray(u_prev, dtype=float), vehicle, dt)
+        held.append(x)
+    lb = np.zeros((len(obstacles), n))
+    for j, o in enumerate(obstacles):
+        g = np.array([ellipse_value(o, k, dt, held[k][StateIndex.X], held[k][StateIndex.Y],
+                                    params.ellipse_order) for k in range(n + 1)])
+        if g[0] < -params.feasibility_tol:
+            # 1e-3 below the held path's value: room for the solver's tolerance
+            lb[j] = np.minimum(0.0, g[1:] - 1e-3)
+    return lb
+
+
 def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: int,
                   dt_s: float, sign: float) -> float:
     """The jerk limit [m/s^3], raised if needed: ``sign`` +1 releases braking (a rises
@@ -245,6 +274,7 @@ class _Slots:
     eq_idx: np.ndarray
     ineq_idx: np.ndarray
     path_idx: np.ndarray  # (n, N_PATH) where stage k's path constraints sit in g
+    obs_idx: np.ndarray  # (m, n) where obstacle j's constraint of stage k + 1 sits in g
     par_template: np.ndarray
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
 
@@ -310,7 +340,7 @@ class Nmpc:
         for k in range(n):
             e = x_ref - xs[k][:N_STATES]
             cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-        e = x_ref - xs[n][:N_STATES]
+        e = x_ref - self._settled(xs[n])
         cost += ca.mtimes([e.T, q[n], e])
 
         g: list[ca.SX] = []  # in the order of constraint_layout
@@ -330,6 +360,31 @@ class Nmpc:
         if nlp["g"].numel() != constraint_layout(n, m).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
+
+    def _settled(self, x: ca.SX) -> ca.SX:
+        """The terminal state once the last steering angle is unwound to straight at the
+        steering-rate limit (speed held): what the terminal cost weighs.
+
+        Unwinding delta takes |delta| / rate, longer than the 1 s horizon from the angles a
+        low-speed return uses (0.38 rad: 1.3 s), and the car keeps turning meanwhile. A
+        terminal cost on the state at N alone cannot see that heading and offset, so the
+        NMPC steered into returns it could not stop in time (overshoot past the lane centre,
+        then an oscillation that grew on the dynamic plant). With delta ramping linearly to 0
+        over T = |delta| / rate (small angles, tan(delta) ~ delta):
+        d_psi = v delta T / (2 L),  d_y = v T sin(psi) + v^2 delta T^2 / (3 L)."""
+        veh = self.vehicle
+        delta, v, psi = x[AugIndex.DELTA_PREV], x[AugIndex.V], x[AugIndex.PSI]
+        # smooth |delta|: 1e-3 rad moves T by 3 ms at the 0.3 rad/s limit
+        t_unwind = ca.sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
+        d_psi = v * delta * t_unwind / (2.0 * veh.wheelbase_m)
+        d_y = v * t_unwind * ca.sin(psi) + v * v * delta * t_unwind ** 2 / (3.0 * veh.wheelbase_m)
+        # then the heading left is turned out with a triangular steering pulse at the rate
+        # limit (peak sqrt(|psi_s| L rate / v), heading falling from psi_s to 0 on average
+        # linearly): the lateral distance the car still needs to straighten out
+        psi_s = psi + d_psi
+        d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * ca.sqrt(
+            veh.wheelbase_m * (v + 1e-3) / veh.steer_rate_max_radps)
+        return ca.vertcat(x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v)
 
     def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``)."""
@@ -368,8 +423,11 @@ class Nmpc:
             [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m)])
         path_idx = np.flatnonzero(constraint_slots(self.n, m) == _PATH_SLOT).reshape(
             self.n, N_PATH)
+        slot_of = constraint_slots(self.n, m)
+        obs_idx = np.array([np.flatnonzero(slot_of == j) for j in range(m)], dtype=int)
         return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
-                      np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, par_template,
+                      np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, obs_idx,
+                      par_template,
                       g_in_full)
 
     def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
@@ -463,7 +521,8 @@ class Nmpc:
               limits: MotionLimits | None = None) -> NmpcResult:
         """Plan from the measured state x0 (road frame) towards x_ref. ``u_prev`` is the input
         applied over the last step (default: u_0 of the last successful solve, zero after a
-        reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O)."""
+        reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O). An
+        obstacle the ego is already inside is bounded by ``obstacle_bounds`` instead of 0."""
         x0 = np.asarray(x0, dtype=float)
         u_prev = self._u_last if u_prev is None else np.asarray(u_prev, dtype=float)
         limits = limits or motion_limits(self.vehicle)
@@ -474,6 +533,10 @@ class Nmpc:
         lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
         lbg[slots.path_idx], ubg[slots.path_idx] = path_bounds(
             x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
+        used = obstacles[: slots.m]
+        if used:
+            lbg[slots.obs_idx[: len(used)]] = obstacle_bounds(
+                x0, u_prev, used, self.vehicle, self.params)
         par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
         args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._warm is not None:
@@ -568,5 +631,5 @@ def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
 
 
 __all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex",
-           "AugIndex", "PathRow", "MotionLimits", "motion_limits", "path_bounds",
+           "AugIndex", "PathRow", "MotionLimits", "motion_limits", "path_bounds", "obstacle_bounds",
            "lat_accel_mps2"]

@@ -9,7 +9,7 @@ import pytest
 from overtake.config import NmpcParams, PlannerConfig, VehicleParams
 from overtake.dynamics import StateIndex, step
 from overtake.geometry import RoadVehicle
-from overtake.nmpc import Nmpc, ellipse_for, ellipse_value
+from overtake.nmpc import Nmpc, ellipse_for, ellipse_value, obstacle_bounds
 from overtake.plan import ControlSource, SolveStatus
 from overtake.planner import Planner
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
@@ -110,12 +110,11 @@ def test_after_a_failure_the_shifted_previous_plan_is_applied_then_braking():
     snap = Snapshot(0.0, EgoState(0.0, -1.75, 0.0, 10.0), road, ())
     good = planner.step(snap)
     assert good.control_source is ControlSource.NMPC
-    # an ego already inside an obstacle makes every solve infeasible
-    blocker = PerceivedVehicle("b", 1.0, -1.75, 0.0, 10.0, 4.5, 1.8, Direction.SAME)
-    bad = Snapshot(0.1, EgoState(1.0, -1.75, 0.0, 10.0), road, (blocker,))
+    # every solve fails (injected: an ego inside an obstacle is planned out of it now)
+    bad = Snapshot(0.1, EgoState(1.0, -1.75, 0.0, 10.0), road, ())
     sources, accels = [], []
     for _ in range(PAR.horizon_steps + 1):
-        plan = planner.step(bad)
+        plan = planner.step(bad, discard_solve=True)
         assert not plan.nmpc.ok
         sources.append(plan.control_source)
         accels.append(plan.accel_mps2)
@@ -253,3 +252,24 @@ def test_several_compiled_solvers_live_side_by_side_in_one_process(caplog):
     assert first.ok and other.ok and again.ok
     np.testing.assert_allclose(first.states, again.states, atol=1e-6)  # no shared state
     assert not np.allclose(first.states, other.states)
+
+
+def test_an_ego_inside_an_obstacle_is_planned_out_no_deeper_than_holding_its_input():
+    # a plant that is not the NMPC's model can drift over a boundary the last plan rode
+    # along; the solve must stay feasible and steer out, not fail until the brake fallback
+    nmpc = Nmpc(VEH, PAR)
+    lead = RoadVehicle("lead", 0.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
+    obs = ellipse_for(lead, VEH, PAR)
+    x0 = np.array([1.5, 0.55, -0.05, 10.0])  # cutting in ahead of the lead, just inside
+    u_prev = np.array([0.0, -0.02])
+    assert ellipse_value(obs, 0, PAR.step_s, x0[0], x0[1], PAR.ellipse_order) < 0.0
+    res = nmpc.solve(x0, np.array([40.0, -1.75, 0.0, 10.0]), [obs], D_BOUNDS, u_prev=u_prev)
+    assert res.ok
+    lb = obstacle_bounds(x0, u_prev, [obs], VEH, PAR)[0]
+    g = [ellipse_value(obs, k, PAR.step_s, res.states[k, 0], res.states[k, 1],
+                       PAR.ellipse_order) for k in range(1, PAR.horizon_steps + 1)]
+    assert np.all(np.array(g) >= lb - 1e-5)
+    assert g[-1] > g[0]  # on the way out
+    # outside every obstacle the bounds stay 0
+    far = np.array([-30.0, -1.75, 0.0, 10.0])
+    assert not obstacle_bounds(far, u_prev, [obs], VEH, PAR).any()

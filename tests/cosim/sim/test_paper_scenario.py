@@ -90,3 +90,31 @@ def test_the_planned_motion_stays_within_the_drivable_limits(paper_out):
         assert jerk[i - 1] <= jerk_limit + tol, (i, state[i])
     assert {r["control_source"] for r in rows} == {"nmpc"}
     assert summary["emergency_brake_steps"] == 0 and summary["emergency_plan_steps"] == 0
+
+
+def test_on_the_dynamic_plant_the_abort_returns_without_oscillation_or_failure(paper_scenario,
+                                                                             tmp_path):
+    # A 1 s horizon cannot see the steering the 0.3 rad/s limit still has to unwind after
+    # it; before the NMPC's terminal cost accounted for that, the abort returned at -0.48
+    # rad heading, overshot the lane centre to the road edge and oscillated across both lanes
+    # on the dynamic plant (NMPC failures, steering jumps of emergency plans, 0 m gap)
+    scenario = apply_overrides(paper_scenario, ["ego.plant=dynamic"])
+    run = run_scenario(scenario, out_dir=tmp_path).to_dict()
+    assert [m["state"] for m in run["maneuvers"]] == ["L", "F", "O", "A", "F", "O", "L"]
+    assert run["collisions"] == 0 and run["sumo_collisions"]["ego"] == 0
+    assert run["min_distance_m"] > 0.2
+    assert run["nmpc"]["failures"] == 0
+    assert run["emergency_plan_steps"] == 0 and run["emergency_brake_steps"] == 0
+    assert run["max_steer_rate_radps"] <= VehicleParams().steer_rate_max_radps + 1e-6
+    with open(tmp_path / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    # after the abort (A) ends, until the second pass: the ego stays in its lane, no swing
+    # across it (lane centre -1.75 m, half a lane 1.75 m), and its heading stays moderate
+    a_end = max(float(r["time_s"]) for r in rows if r["maneuver"] == "A")
+    o2 = min(float(r["time_s"]) for r in rows
+             if r["maneuver"] == "O" and float(r["time_s"]) > a_end)
+    after = [r for r in rows if a_end < float(r["time_s"]) < o2]
+    y = np.array([float(r["y_m"]) for r in after])
+    psi = np.array([float(r["psi_rad"]) for r in after])
+    assert np.abs(y + 1.75).max() < 0.6
+    assert np.abs(psi).max() < 0.35
