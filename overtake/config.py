@@ -54,9 +54,16 @@ class VehicleParams:
     # braking fallback has no jerk limit.
     jerk_brake_abort_mps3: float = 10.0
     # [m/s^2] when no plan within the manoeuvre's limits exists, the NMPC is solved once more
-    # with only this lateral bound (a tyre's ~0.8 g on dry asphalt) and no jerk or steering-
-    # rate limit, before the previous plan or the braking fallback is used (assumed)
+    # with only this lateral bound (a tyre's ~0.8 g on dry asphalt), no jerk limit and the
+    # steering rate below, before the previous plan or the braking fallback is used (assumed)
     lat_accel_max_emergency_mps2: float = 8.0
+    # [rad/s] road-wheel steering rate of that emergency retry. Unbounded (a full-range step
+    # within 0.1 s) it planned steering-rate peaks of ~5 rad/s, which the kinematic model
+    # follows at once but a real car cannot: with the dynamic plant they saturated the tyres
+    # and the car slid into the ellipse the plan had just cleared (assumed: 1 rad/s, ~860
+    # deg/s at the steering wheel with a 15:1 ratio, the fast end of an electric power
+    # steering actuator)
+    steer_rate_max_emergency_radps: float = 1.0
 
     @property
     def l_r_m(self) -> float:
@@ -68,7 +75,8 @@ class VehicleParams:
     def validate(self) -> None:
         _positive(self, "wheelbase_m", "length_m", "width_m", "delta_max_rad", "v_max_mps",
                   "lat_accel_max_mps2", "lat_accel_max_abort_mps2", "steer_rate_max_radps",
-                  "jerk_max_mps3", "jerk_brake_abort_mps3", "lat_accel_max_emergency_mps2")
+                  "jerk_max_mps3", "jerk_brake_abort_mps3", "lat_accel_max_emergency_mps2",
+                  "steer_rate_max_emergency_radps")
         if not 0.0 < self.l_f_m < self.wheelbase_m:
             raise ParamError("l_f_m", "l_f_m must lie strictly between 0 and wheelbase_m")
         if not self.a_min_mps2 < 0.0 < self.a_max_mps2:
@@ -295,6 +303,12 @@ class NmpcParams:
     r_diag: tuple[float, float] = (5.0, 50.0)  # on (a, delta), every stage, paper
     ellipse_order: int = 6  # [-] super-ellipse n, authors
     ellipse_inflation: float = 1.2  # [-] alpha, authors
+    # [m] added to both semi-axes after the inflation: the tracking error the plan must
+    # tolerate. The NMPC's kinematic model is not the car: on the dynamic single-track plant
+    # a plan that rides an ellipse's edge (cutting back in alongside the car just passed) is
+    # missed by ~1 cm per step and more while the heading changes, and the next solve starts
+    # inside (assumed: 0.2 m, a few steps of that error; 0 reproduces the authors' ellipse)
+    tracking_margin_m: float = 0.2
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)
@@ -337,7 +351,8 @@ class NmpcParams:
         _positive(self, "step_s", "ellipse_inflation", "obstacle_range_m", "fatrop_mu_init",
                   "fatrop_bound_push",
                   "solver_tol", "feasibility_tol", "parked_obstacle_m")
-        _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain")
+        _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain",
+                      "tracking_margin_m")
         if self.ellipse_order < 2 or self.ellipse_order % 2:
             raise ParamError("ellipse_order", "ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:

@@ -59,7 +59,8 @@ _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
                               "delta_max_rad", "v_min_mps", "v_max_mps", "lat_accel_max_mps2",
                               "lat_accel_max_abort_mps2",
                               "jerk_max_mps3", "jerk_brake_abort_mps3",
-                              "lat_accel_max_emergency_mps2"})
+                              "lat_accel_max_emergency_mps2",
+                              "steer_rate_max_emergency_radps"})
 # g entries of the path constraints in constraint_slots (gaps are -1, obstacles 0..m-1)
 _PATH_SLOT = -2
 
@@ -106,14 +107,14 @@ def motion_limits(vehicle: VehicleParams, abort: bool = False,
     acceleration and a faster build-up of braking; ``emergency`` (the retry when nothing
     within those is feasible) the tyre's lateral bound only (VehicleParams, docs/design.md)."""
     if emergency:
-        # no jerk or steering-rate limit: a change across the whole range within 0.1 s.
-        # Finite: an infinite bound, once passed to the compiled FATROP, changes its later
-        # solves (by ~1e-8, measured)
+        # no jerk limit: a change across the whole range within 0.1 s. Finite: an infinite
+        # bound, once passed to the compiled FATROP, changes its later solves (by ~1e-8,
+        # measured). The steering rate keeps a (larger) limit: a car cannot follow steps.
         jump_s = 0.1  # [s]
         return MotionLimits(vehicle.lat_accel_max_emergency_mps2,
                             (vehicle.a_max_mps2 - vehicle.a_min_mps2) / jump_s,
                             (vehicle.a_max_mps2 - vehicle.a_min_mps2) / jump_s,
-                            2.0 * vehicle.delta_max_rad / jump_s)
+                            vehicle.steer_rate_max_emergency_radps)
     return MotionLimits(
         vehicle.lat_accel_max_abort_mps2 if abort else vehicle.lat_accel_max_mps2,
         vehicle.jerk_max_mps3,
@@ -166,31 +167,65 @@ def path_bounds(x0: np.ndarray, u_prev: np.ndarray, limits: MotionLimits,
 
 
 def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle],
-                    vehicle: VehicleParams, params: NmpcParams) -> np.ndarray:
+                    vehicle: VehicleParams, params: NmpcParams,
+                    limits: MotionLimits | None = None) -> np.ndarray:
     """(len(obstacles), N): the lower bounds of the super-ellipse constraints, stages 1..N.
 
     0 (outside) as a rule. An obstacle the measured state is already inside (a plant that
     is not the NMPC's model drifted over a boundary the last plan rode along, as when
-    cutting in ahead of a car just passed) made every later solve infeasible, IPOPT's as
-    well, until the fallbacks braked in lane in front of that car. For such an obstacle
-    each stage is bounded by the value of the path that holds last step's input
-    (``u_prev``; no deeper than doing nothing new) instead, so the plan steers out as fast
-    as its limits allow. The planner's own model never starts inside (its plans keep
-    stages 1..N out), so with the kinematic plant every bound stays 0."""
+    cutting in alongside or ahead of a car just passed) made every later solve infeasible,
+    IPOPT's as well, until the fallbacks braked in lane in front of that car. For such an
+    obstacle each stage is bounded by the value of an escape path instead: last step's
+    acceleration held, the steering turned away from the obstacle at the rate limit of
+    ``limits`` (default: the comfort ones) as far as its lateral-acceleration bound allows,
+    whichever direction ends farther out. The plan must get out at least as fast as that
+    path, which is within its limits, so the bound is feasible. (Bounding by the path that
+    merely holds last step's input let a car that was heading in go on in: each solve
+    started deeper and allowed deeper, and on the dynamic plant the ego slid into the car
+    it was passing.) The planner's own model never starts inside (its plans keep stages
+    1..N out), so with the kinematic plant every bound stays 0."""
     n, dt = params.horizon_steps, params.step_s
-    x = np.asarray(x0, dtype=float)[:N_STATES]
-    held = [x]
-    for _ in range(n):
-        x = dynamics.step(x, np.asarray(u_prev, dtype=float), vehicle, dt)
-        held.append(x)
+    limits = limits or motion_limits(vehicle)
     lb = np.zeros((len(obstacles), n))
-    for j, o in enumerate(obstacles):
-        g = np.array([ellipse_value(o, k, dt, held[k][StateIndex.X], held[k][StateIndex.Y],
-                                    params.ellipse_order) for k in range(n + 1)])
-        if g[0] < -params.feasibility_tol:
-            # 1e-3 below the held path's value: room for the solver's tolerance
-            lb[j] = np.minimum(0.0, g[1:] - 1e-3)
+    x_start = np.asarray(x0, dtype=float)[:N_STATES]
+    inside = [j for j, o in enumerate(obstacles)
+              if ellipse_value(o, 0, dt, x_start[StateIndex.X], x_start[StateIndex.Y],
+                               params.ellipse_order) < -params.feasibility_tol]
+    if not inside:
+        return lb
+    paths = [_escape_path(x_start, u_prev, sign, limits, vehicle, n, dt)
+             for sign in (-1.0, 1.0)]
+    for j in inside:
+        o = obstacles[j]
+        gs = [np.array([ellipse_value(o, k, dt, path[k][StateIndex.X], path[k][StateIndex.Y],
+                                      params.ellipse_order) for k in range(1, n + 1)])
+              for path in paths]
+        g = max(gs, key=lambda v: float(v[-1]))
+        # 1e-3 below the escape path's value: room for the solver's tolerance
+        lb[j] = np.minimum(0.0, g - 1e-3)
     return lb
+
+
+def _escape_path(x0: np.ndarray, u_prev: np.ndarray, sign: float, limits: MotionLimits,
+                 vehicle: VehicleParams, n: int, dt_s: float) -> list[np.ndarray]:
+    """States 0..n when steering towards ``sign`` (+1 left) at the rate limit, with last
+    step's acceleration held, |delta| clipped to delta_max and to the lateral-acceleration
+    bound at both ends of the stage; an angle already over that bound is only unwound, at
+    the rate limit (as ``path_bounds`` relaxes it)."""
+    x = x0.copy()
+    a = float(u_prev[InputIndex.A])
+    r = limits.steer_rate_radps * dt_s  # [rad] per step
+    delta = float(u_prev[InputIndex.DELTA])
+    out = [x]
+    for k in range(n):
+        v = max(float(x[StateIndex.V]), float(x[StateIndex.V]) + a * dt_s, 1e-3)
+        lat_delta = math.atan(limits.lat_accel_mps2 * vehicle.wheelbase_m / (v * v))
+        unwound = abs(float(u_prev[InputIndex.DELTA])) - (k + 1) * r
+        cap = min(vehicle.delta_max_rad, max(lat_delta, unwound))
+        delta = float(np.clip(delta + sign * r, -cap, cap))
+        x = dynamics.step(x, np.array([a, delta]), vehicle, dt_s)
+        out.append(x)
+    return out
 
 
 def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: int,
@@ -216,7 +251,8 @@ def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: 
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if keeps_bounds(mid) else (mid, hi)
     return hi
-_RUNTIME_NMPC = frozenset({"ellipse_inflation", "max_obstacles", "obstacle_range_m", "backend",
+_RUNTIME_NMPC = frozenset({"ellipse_inflation", "tracking_margin_m", "max_obstacles",
+                           "obstacle_range_m", "backend",
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
                            "brake_steer_gain"})
 
@@ -242,13 +278,15 @@ class Obstacle:
 
 
 def ellipse_for(veh: RoadVehicle, ego: VehicleParams, p: NmpcParams) -> Obstacle:
-    """Authors: a = (2^(1/n) L_obs/2 + L_ego/2) * alpha, b likewise with the widths.
+    """Authors: a = (2^(1/n) L_obs/2 + L_ego/2) * alpha, b likewise with the widths; plus
+    the tracking margin (NmpcParams.tracking_margin_m) on both.
 
     2^(1/n) scales the rectangle's half sides so its corners lie on the super-ellipse.
     """
     k = 2.0 ** (1.0 / p.ellipse_order)
-    a = (k * 0.5 * veh.length_m + 0.5 * ego.length_m) * p.ellipse_inflation
-    b = (k * 0.5 * veh.width_m + 0.5 * ego.width_m) * p.ellipse_inflation
+    pad = p.tracking_margin_m  # [m]
+    a = (k * 0.5 * veh.length_m + 0.5 * ego.length_m) * p.ellipse_inflation + pad
+    b = (k * 0.5 * veh.width_m + 0.5 * ego.width_m) * p.ellipse_inflation + pad
     return Obstacle(veh.s_m, veh.d_m, veh.psi_rad, veh.v_mps, a, b)
 
 
@@ -536,7 +574,7 @@ class Nmpc:
         used = obstacles[: slots.m]
         if used:
             lbg[slots.obs_idx[: len(used)]] = obstacle_bounds(
-                x0, u_prev, used, self.vehicle, self.params)
+                x0, u_prev, used, self.vehicle, self.params, limits)
         par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
         args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._warm is not None:

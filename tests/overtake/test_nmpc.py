@@ -254,9 +254,10 @@ def test_several_compiled_solvers_live_side_by_side_in_one_process(caplog):
     assert not np.allclose(first.states, other.states)
 
 
-def test_an_ego_inside_an_obstacle_is_planned_out_no_deeper_than_holding_its_input():
+def test_an_ego_inside_an_obstacle_is_planned_out_at_least_as_fast_as_its_escape_path():
     # a plant that is not the NMPC's model can drift over a boundary the last plan rode
-    # along; the solve must stay feasible and steer out, not fail until the brake fallback
+    # along; the solve must stay feasible and steer out, not fail until the brake fallback,
+    # nor follow the car's heading in deeper
     nmpc = Nmpc(VEH, PAR)
     lead = RoadVehicle("lead", 0.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
     obs = ellipse_for(lead, VEH, PAR)
