@@ -420,8 +420,12 @@ class Nmpc:
         # limit (peak sqrt(|psi_s| L rate / v), heading falling from psi_s to 0 on average
         # linearly): the lateral distance the car still needs to straighten out
         psi_s = psi + d_psi
+        # |v| smoothed (>= 1e-3 m/s), not v + 1e-3: FATROP's iterates may leave the bound
+        # v >= v_min (its bounds are inequality constraints), and the root of a negative
+        # speed was NaN, on which its restoration phase never returned
+        v_pos = ca.sqrt(v * v + 1e-6)
         d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * ca.sqrt(
-            veh.wheelbase_m * (v + 1e-3) / veh.steer_rate_max_radps)
+            veh.wheelbase_m * v_pos / veh.steer_rate_max_radps)
         return ca.vertcat(x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v)
 
     def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
