@@ -274,3 +274,34 @@ def test_an_ego_inside_an_obstacle_is_planned_out_at_least_as_fast_as_its_escape
     # outside every obstacle the bounds stay 0
     far = np.array([-30.0, -1.75, 0.0, 10.0])
     assert not obstacle_bounds(far, u_prev, [obs], VEH, PAR).any()
+
+
+def test_the_nlp_and_its_derivatives_stay_finite_outside_the_variable_bounds():
+    # FATROP's iterates may leave the variable bounds (negative speed, steering past its
+    # limit), and after one NaN in the cost or its derivatives its restoration phase never
+    # returns: every term must be finite wherever an iterate can go
+    import casadi as ca
+
+    nmpc = Nmpc(VEH, PAR)
+    m = 2
+    nlp = nmpc._nlp(m)
+    x, p = nlp["x"], nlp["p"]
+    lam_sym = ca.SX.sym("lam_g", nlp["g"].numel())
+    lag = nlp["f"] + ca.dot(lam_sym, nlp["g"])
+    fun = ca.Function("nlp", [x, p, lam_sym],
+                      [nlp["f"], nlp["g"], ca.gradient(nlp["f"], x), ca.jacobian(nlp["g"], x),
+                       ca.hessian(lag, x)[0]])
+    rng = np.random.default_rng(3)
+    lead = RoadVehicle("lead", 12.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
+    car = RoadVehicle("car", 60.0, 1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING)
+    obs = [ellipse_for(v, VEH, PAR) for v in (lead, car)]
+    slots = next(s for s in nmpc._slots if s.m == m)
+    par = nmpc._params(slots, np.array([40.0, -1.75, 0.0, 10.0]), obs)
+    n_w = x.numel()
+    for trial in range(200):
+        w = rng.normal(0.0, 1.0, n_w) * rng.choice([0.1, 1.0, 10.0, 100.0])
+        if trial % 2 == 0:  # speeds below zero, down to -50 m/s
+            w[3::nmpc._stride] = -rng.uniform(0.0, 50.0, len(w[3::nmpc._stride]))
+        out = fun(w, par, rng.normal(0.0, 1.0, nlp["g"].numel()))
+        for value in out:
+            assert np.all(np.isfinite(np.asarray(ca.DM(value)))), trial
