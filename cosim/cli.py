@@ -449,7 +449,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     for r in reports:
         print(f"{r.variant:14s} runs {r.runs}, errors {r.errors}, collisions {r.collisions} "
               f"(at fault {r.collisions_at_fault}) in {r.runs_with_collision} runs, "
-              f"aborts {r.aborts}, min gap p5 {campaign_cell(r.min_gap_p5_m) or 'n/a'} m, "
+              f"near misses {r.near_misses}, aborts {r.aborts}, "
+              f"min gap p5 {campaign_cell(r.min_gap_p5_m) or 'n/a'} m, "
               f"min TTC p5 {campaign_cell(r.min_ttc_p5_s) or 'n/a'} s")
     print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
     return 1 if result.n_errors else 0

@@ -88,6 +88,7 @@ class VariantReport:
     runs: int
     errors: int
     runs_with_collision: int
+    near_misses: int  # runs without contact, closer than NEAR_MISS_TTC_S or NEAR_MISS_GAP_M
     collisions: int
     collisions_at_fault: int
     aborts: int
@@ -289,6 +290,22 @@ def write_sweep_spec(spec: CampaignSpec, sample_paths: list[Path], out_dir: Path
     return path
 
 
+# A run without contact is a near miss when its minimum TTC to an oncoming vehicle falls
+# below 1.5 s (the critical TTC of traffic-conflict studies, e.g. van der Horst and Hogema
+# 1993) or two footprints come closer than 0.3 m (this project's choice: about the NMPC's
+# tracking margin on its ellipses, 0.2 m, plus one step of relative motion at walking pace).
+NEAR_MISS_TTC_S = 1.5  # [s]
+NEAR_MISS_GAP_M = 0.3  # [m]
+
+
+def _near_miss(row: dict[str, str]) -> bool:
+    if (_num(row, "collisions") or 0) > 0:
+        return False
+    ttc, gap = _num(row, "min_ttc_oncoming_s"), _num(row, "min_distance_m")
+    return (ttc is not None and ttc < NEAR_MISS_TTC_S) or (gap is not None
+                                                          and gap < NEAR_MISS_GAP_M)
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
@@ -318,6 +335,7 @@ def report(runs_csv: Path, variants: list[str]) -> list[VariantReport]:
         out.append(VariantReport(
             variant=name, runs=len(mine), errors=len(mine) - len(ok),
             runs_with_collision=sum(1 for r in ok if (_num(r, "collisions") or 0) > 0),
+            near_misses=sum(1 for r in ok if _near_miss(r)),
             collisions=total("collisions"), collisions_at_fault=total("collisions_at_fault"),
             aborts=total("aborts"), overtakes_completed=total("overtakes_completed"),
             min_gap_p5_m=_percentile(gaps, 5), min_gap_p50_m=_percentile(gaps, 50),
@@ -328,7 +346,7 @@ def report(runs_csv: Path, variants: list[str]) -> list[VariantReport]:
     return out
 
 
-_COLUMNS = ("variant", "runs", "errors", "runs_with_collision", "collisions",
+_COLUMNS = ("variant", "runs", "errors", "runs_with_collision", "near_misses", "collisions",
             "collisions_at_fault", "aborts", "overtakes_completed", "min_gap_p5_m",
             "min_gap_p50_m", "min_gap_min_m", "min_ttc_p5_s", "min_ttc_p50_s", "min_ttc_min_s")
 

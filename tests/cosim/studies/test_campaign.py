@@ -6,7 +6,14 @@ from pathlib import Path
 import pytest
 
 from cosim.cli import main
-from cosim.studies.campaign import draw_samples, load_campaign_spec, run_campaign
+from cosim.studies.campaign import (
+    NEAR_MISS_GAP_M,
+    NEAR_MISS_TTC_S,
+    draw_samples,
+    load_campaign_spec,
+    report,
+    run_campaign,
+)
 
 SHIPPED = Path(__file__).resolve().parents[3] / "sumo_scenarios"
 
@@ -59,3 +66,22 @@ def test_a_tiny_campaign_runs_every_sample_under_every_variant_with_the_same_see
     assert {row["variant"] for row in table} == {"planner", "no_abort"}
     assert "collisions_at_fault" in table[0]
     assert (out / "campaign.md").read_text().startswith("| variant |")
+
+
+def test_a_near_miss_is_a_run_without_contact_that_came_closer_than_the_thresholds(tmp_path):
+    runs = tmp_path / "runs.csv"
+    rows = [  # scenario, status, collisions, min_ttc_oncoming_s, min_distance_m
+        ("a__0", "ok", 0, NEAR_MISS_TTC_S - 0.1, 2.0),  # near miss by TTC
+        ("a__1", "ok", 0, "", NEAR_MISS_GAP_M - 0.05),  # by gap, no oncoming car met
+        ("a__2", "ok", 0, NEAR_MISS_TTC_S + 0.1, NEAR_MISS_GAP_M + 0.05),  # clear
+        ("a__3", "ok", 1, 0.0, 0.0),  # a collision, not a near miss
+        ("a__4", "error", 0, 0.1, 0.1),  # a failed run counts for nothing
+        ("b__0", "ok", 0, 0.5, 0.1),
+    ]
+    with runs.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scenario", "status", "collisions", "min_ttc_oncoming_s", "min_distance_m"])
+        w.writerows(rows)
+    a, b = report(runs, ["a", "b"])
+    assert (a.runs, a.errors, a.near_misses, a.runs_with_collision) == (5, 1, 2, 1)
+    assert b.near_misses == 1
