@@ -301,6 +301,9 @@ class NmpcParams:
         (0, 50, 50, 30),
     )
     r_diag: tuple[float, float] = (5.0, 50.0)  # on (a, delta), every stage, paper
+    # the terminal cost weighs the state once the last steering angle is unwound at the
+    # steering-rate limit (Nmpc._settled; docs/design.md); False: the paper's cost on x_N
+    settled_terminal_cost: bool = True
     ellipse_order: int = 6  # [-] super-ellipse n, authors
     ellipse_inflation: float = 1.2  # [-] alpha, authors
     # [m] added to both semi-axes after the inflation: the tracking error the plan must

@@ -378,7 +378,7 @@ class Nmpc:
         for k in range(n):
             e = x_ref - xs[k][:N_STATES]
             cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-        e = x_ref - self._settled(xs[n])
+        e = x_ref - (self._settled(xs[n]) if p.settled_terminal_cost else xs[n][:N_STATES])
         cost += ca.mtimes([e.T, q[n], e])
 
         g: list[ca.SX] = []  # in the order of constraint_layout
