@@ -310,6 +310,9 @@ def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
                    help="also write the figures as JSON")
     p.add_argument("--backends", default=",".join(NMPC_BACKENDS),
                    help=f"comma-separated, from {', '.join(NMPC_BACKENDS)}")
+    p.add_argument("--repeats", type=int, default=5, metavar="K",
+                   help="replays per backend; each problem's time is its minimum over them "
+                        "(default 5)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
 
@@ -403,11 +406,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if unknown or not backends:
         raise ScenarioError(f"--backends: unknown backend {unknown[0] if unknown else '(none)'!r}"
                             f"; choose from {', '.join(NMPC_BACKENDS)}")
+    if args.repeats < 1:
+        raise ScenarioError(f"--repeats: must be >= 1, got {args.repeats}")
     if args.out is not None:
         _check_output_file(args.out)
-    result = run_bench(args.scenario, args.overrides, backends)
+    result = run_bench(args.scenario, args.overrides, backends, repeats=args.repeats)
     print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
-          "per backend in this process")
+          f"{args.repeats}x per backend in this process (per problem the fastest replay)")
     print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s} "
           f"{'failures':>8s} {'iters':>6s} {'vs ipopt':>8s}")
     for name, f in result.backends.items():

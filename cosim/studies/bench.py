@@ -151,16 +151,27 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
     return problems, summary
 
 
-def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> BackendFigures:
-    nmpc = Nmpc(config.vehicle, replace(config.nmpc, backend=backend))
-    times, iterations, failures = [], [], 0
-    for prob in problems:
-        res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds,
-                         prob.u_prev, prob.limits)
-        times.append(res.solve_time_ms)
-        iterations.append(res.iterations)
-        failures += not res.ok
-    t = np.asarray(times)
+def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str,
+           repeats: int = 1) -> BackendFigures:
+    """Solve the recorded problems in their order (each warm-started from the one before,
+    as in the loop), ``repeats`` times with a fresh solver; each problem's time is its
+    minimum over the repeats. A shared machine only ever adds time, so the minimum is the
+    solver's own cost and the tail percentiles are not the neighbours' load."""
+    best: np.ndarray | None = None
+    iterations: list[int] = []
+    failures = 0
+    for _ in range(max(1, repeats)):
+        nmpc = Nmpc(config.vehicle, replace(config.nmpc, backend=backend))
+        times, iterations, failures = [], [], 0
+        for prob in problems:
+            res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds,
+                             prob.u_prev, prob.limits)
+            times.append(res.solve_time_ms)
+            iterations.append(res.iterations)
+            failures += not res.ok
+        best = np.asarray(times) if best is None else np.minimum(best, times)
+    assert best is not None
+    t = best
     mean_iter = float(np.mean(iterations)) if min(iterations, default=-1) >= 0 else None
     return BackendFigures(nmpc.backend, float(np.median(t)), float(np.percentile(t, 95)),
                           float(np.percentile(t, 99)), float(t.max()), failures, len(t),
@@ -205,13 +216,14 @@ def measure_sweep_overhead(scenario_path: Path, overrides: list[str], runs: int 
 
 def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = None,
               backends: tuple[str, ...] = NMPC_BACKENDS, startup_samples: int = 3,
-              sweep_runs: int = 8) -> BenchResult:
-    """``startup_samples`` / ``sweep_runs``: 0 skips that measurement."""
+              sweep_runs: int = 8, repeats: int = 5) -> BenchResult:
+    """``startup_samples`` / ``sweep_runs``: 0 skips that measurement; ``repeats``: replays
+    per backend, each problem's time the minimum over them."""
     path = scenario_path or default_scenario_path()
     overrides = list(overrides or [])
     problems, summary = record_problems(path, overrides)
     config = planner_config(apply_overrides(load_scenario(path), overrides))
-    figures = {name: replay(problems, config, name) for name in backends}
+    figures = {name: replay(problems, config, name, repeats) for name in backends}
     speedup = {}
     if "ipopt" in figures:
         base = figures["ipopt"].median_ms

@@ -98,3 +98,41 @@ def test_bench_rejects_an_unknown_backend(capsys: pytest.CaptureFixture[str]) ->
     assert main(["bench", "--backends", "ipopt,acados"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "acados" in err and err.count("\n") == 1
+
+
+def test_each_problems_time_is_its_fastest_replay(monkeypatch: pytest.MonkeyPatch,
+                                                 paper_scenario_path: Path) -> None:
+    # a stand-in solver whose k-th instance takes times[k][i] on problem i: load on a shared
+    # machine only adds time, so the bench keeps each problem's minimum over the replays
+    import cosim.studies.bench as bench
+
+    times = [[3.0, 1.0, 5.0], [1.0, 4.0, 6.0], [2.0, 2.0, 0.5]]
+    made: list[int] = []
+
+    class Result:
+        def __init__(self, ms: float) -> None:
+            self.solve_time_ms, self.iterations, self.ok = ms, 4, True
+
+    class FakeNmpc:
+        backend = "fake"
+
+        def __init__(self, *args: object) -> None:
+            self.k, self.i = len(made), 0
+            made.append(self.k)
+
+        def solve(self, *args: object) -> Result:
+            self.i += 1
+            return Result(times[self.k][self.i - 1])
+
+    monkeypatch.setattr(bench, "Nmpc", FakeNmpc)
+    config = planner_config(load_scenario(paper_scenario_path))
+    problem = bench.NmpcProblem(np.zeros(4), np.zeros(4), (), (-1.0, 1.0), None, None)
+    fig = bench.replay([problem] * 3, config, "fatrop", repeats=3)
+    assert len(made) == 3  # a fresh solver per replay: the same warm-start sequence
+    assert (fig.median_ms, fig.max_ms, fig.solves) == (1.0, 1.0, 3)
+
+
+def test_bench_rejects_zero_repeats(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--repeats", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "--repeats" in err and err.count("\n") == 1
