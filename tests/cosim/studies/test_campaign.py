@@ -85,3 +85,11 @@ def test_a_near_miss_is_a_run_without_contact_that_came_closer_than_the_threshol
     a, b = report(runs, ["a", "b"])
     assert (a.runs, a.errors, a.near_misses, a.runs_with_collision) == (5, 1, 2, 1)
     assert b.near_misses == 1
+
+
+def test_the_dynamic_plant_campaign_draws_the_same_samples_as_the_safety_campaign():
+    kinematic = load_campaign_spec(SHIPPED / "safety_campaign.toml")
+    dynamic = load_campaign_spec(SHIPPED / "safety_campaign_dynamic.toml")
+    assert draw_samples(kinematic) == draw_samples(dynamic)
+    for _, overrides in dynamic.variants:
+        assert "ego.plant=dynamic" in overrides
