@@ -310,6 +310,9 @@ def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
                    help="also write the figures as JSON")
     p.add_argument("--backends", default=",".join(NMPC_BACKENDS),
                    help=f"comma-separated, from {', '.join(NMPC_BACKENDS)}")
+    p.add_argument("--repeats", type=int, default=5, metavar="K",
+                   help="replays per backend; each problem's time is its minimum over them "
+                        "(default 5)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a scenario key (repeatable)")
 
@@ -403,11 +406,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if unknown or not backends:
         raise ScenarioError(f"--backends: unknown backend {unknown[0] if unknown else '(none)'!r}"
                             f"; choose from {', '.join(NMPC_BACKENDS)}")
+    if args.repeats < 1:
+        raise ScenarioError(f"--repeats: must be >= 1, got {args.repeats}")
     if args.out is not None:
         _check_output_file(args.out)
-    result = run_bench(args.scenario, args.overrides, backends)
+    result = run_bench(args.scenario, args.overrides, backends, repeats=args.repeats)
     print(f"NMPC: {result.problems} problems recorded in one closed-loop run, replayed "
-          "per backend in this process")
+          f"{args.repeats}x per backend in this process (per problem the fastest replay)")
     print(f"{'backend':10s} {'median':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s} "
           f"{'failures':>8s} {'iters':>6s} {'vs ipopt':>8s}")
     for name, f in result.backends.items():
@@ -449,7 +454,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     for r in reports:
         print(f"{r.variant:14s} runs {r.runs}, errors {r.errors}, collisions {r.collisions} "
               f"(at fault {r.collisions_at_fault}) in {r.runs_with_collision} runs, "
-              f"aborts {r.aborts}, min gap p5 {campaign_cell(r.min_gap_p5_m) or 'n/a'} m, "
+              f"near misses {r.near_misses}, aborts {r.aborts}, "
+              f"min gap p5 {campaign_cell(r.min_gap_p5_m) or 'n/a'} m, "
               f"min TTC p5 {campaign_cell(r.min_ttc_p5_s) or 'n/a'} s")
     print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
     return 1 if result.n_errors else 0
