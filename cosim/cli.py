@@ -2,7 +2,8 @@
 ``cosim.sim``, ``cosim.studies`` and ``cosim.figures``.
 
 Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, ``--gui``
-live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
+live in sumo-gui), ``replay`` (a run's FCD output in SUMO, ``--gui`` with the planner's
+view), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
 grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
 ``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
 (randomized safety campaign). Global options (``-v``) go before or after the command.
@@ -21,6 +22,7 @@ import shutil
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +127,8 @@ def _parser() -> argparse.ArgumentParser:
 
     _add_run_arguments(command("run", _cmd_run,
                                "run one scenario (default: the paper scenario)"))
+    _add_replay_arguments(command(
+        "replay", _cmd_replay, "replay a run recorded with --fcd in SUMO (--gui: in sumo-gui)"))
     _add_plot_arguments(command("plot", _cmd_plot,
                                 "the paper's figures (PNG) and an animation of a run"))
     _add_compare_arguments(command(
@@ -152,10 +156,70 @@ def _add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--plot", action="store_true",
                      help="record the sets and write the figures and animation.gif to --out")
     run.add_argument("--fcd", action="store_true",
-                     help="write SUMO FCD output to OUT/fcd.xml and OUT/replay.sumocfg "
-                          "(replay it: sumo-gui -c OUT/replay.sumocfg)")
-    run.add_argument("--gui", action="store_true",
-                     help="run live in sumo-gui through TraCI (needs a display)")
+                     help="write SUMO FCD output to OUT/fcd.xml and the files to replay it "
+                          "(overtake replay OUT --gui, or sumo-gui -c OUT/replay.sumocfg)")
+    _add_gui_arguments(run, "run live in sumo-gui through TraCI (needs a display), "
+                            "following the ego, with the planner's view drawn")
+
+
+def _add_gui_arguments(p: argparse.ArgumentParser, help: str) -> None:
+    from cosim.sim.gui import LAYERS
+
+    p.add_argument("--gui", action="store_true", help=help)
+    p.add_argument("--gui-speed", type=float, default=None, metavar="FACTOR",
+                   help="--gui: simulated time per wall time (default 1: real time; inf: "
+                        "as fast as it goes)")
+    p.add_argument("--gui-quit", action="store_true",
+                   help="--gui: close sumo-gui at the end (default: it stays open until "
+                        "its window is closed)")
+    p.add_argument("--gui-layers", default=None, metavar="LIST",
+                   help=f"--gui: the planner's layers to draw, comma-separated from "
+                        f"{','.join(LAYERS)} (default all; none: only follow the ego)")
+
+
+def _add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", type=Path, metavar="DIR",
+                   help="a run directory written with overtake run --fcd (it may have moved)")
+    _add_gui_arguments(p, "replay in sumo-gui (needs a display), following the ego, with "
+                          "the planner's recorded view drawn step by step")
+
+
+def _gui_options(args: argparse.Namespace) -> Any:
+    """The --gui* options as GuiOptions (None without --gui); ScenarioError for bad ones."""
+    from cosim.sim.gui import GuiOptions, parse_layers
+    from cosim.sim.sumo_world import has_display
+
+    given = [name for name, value in (("--gui-speed", args.gui_speed),
+                                      ("--gui-quit", args.gui_quit or None),
+                                      ("--gui-layers", args.gui_layers)) if value is not None]
+    if not args.gui:
+        if given:
+            raise ScenarioError(f"{given[0]}: needs --gui")
+        return None
+    if args.gui_speed is not None and not args.gui_speed > 0.0:
+        raise ScenarioError(f"--gui-speed: must be > 0, got {args.gui_speed}")
+    try:
+        layers = parse_layers(args.gui_layers) if args.gui_layers is not None else None
+    except ValueError as exc:
+        raise ScenarioError(f"--gui-layers: {exc}") from None
+    if not has_display():
+        raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
+                            "replay it where there is one: overtake replay OUT --gui")
+    options = GuiOptions(quit_at_end=args.gui_quit)
+    if args.gui_speed is not None:
+        options = replace(options, speed=args.gui_speed)
+    if layers is not None:
+        options = replace(options, layers=layers)
+    return options
+
+
+def _wait_for_gui() -> None:
+    from cosim.sim.gui import open_windows, wait_for_windows
+
+    if open_windows():
+        print("sumo-gui    stays open: close its window to finish (--gui-quit: close at "
+              "the end)", flush=True)
+        wait_for_windows()
 
 
 def _add_plot_arguments(p: argparse.ArgumentParser) -> None:
@@ -213,7 +277,6 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
 def _cmd_run(args: argparse.Namespace) -> int:
     from cosim.figures.plots import plot_run
     from cosim.sim.runner import run_scenario
-    from cosim.sim.sumo_world import has_display
 
     path = args.scenario or default_scenario_path()
     scenario = apply_overrides(load_scenario(path), args.overrides)
@@ -221,20 +284,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from cosim.sim.scenario import with_seed
 
         scenario = with_seed(scenario, args.seed, key="--seed")
-    if args.gui and not has_display():
-        raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
-                            "replay it where there is one: sumo-gui -c OUT/replay.sumocfg")
+    gui = _gui_options(args)
     out_dir = args.out or Path("runs") / scenario.scenario.name
     with _output_dir(out_dir):
         summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir,
-                               record_sets=args.plot, fcd=args.fcd, gui=args.gui)
+                               record_sets=args.plot, fcd=args.fcd, gui=gui or False)
     print(_format_summary(summary.to_dict(), out_dir))
     if args.fcd:
-        print(f"fcd         {out_dir / 'fcd.xml'}; replay: sumo-gui -c "
-              f"{out_dir / 'replay.sumocfg'}")
+        print(f"fcd         {out_dir / 'fcd.xml'}; replay: overtake replay {out_dir} --gui")
     if args.plot:
         paths = plot_run(out_dir, animation=True)
         print(f"figures     {', '.join(str(p) for p in paths)}")
+    _wait_for_gui()
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from cosim.sim.replay import replay
+    from cosim.sim.rundir import RunDirError
+
+    gui = _gui_options(args)
+    try:
+        result = replay(args.run_dir, gui)
+    except RunDirError as exc:
+        raise ScenarioError(str(exc)) from None
+    print(f"replay      {result.steps} steps of {args.run_dir}: the ego within "
+          f"{result.max_ego_error_m:.3f} m of its fcd.xml rows on {result.ego_steps} steps, "
+          f"the planner's view on {result.layer_steps}")
+    _wait_for_gui()
     return 0
 
 

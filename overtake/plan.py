@@ -10,6 +10,7 @@ import shapely
 import shapely.affinity
 
 from overtake.fsm import Maneuver
+from overtake.geometry import ObstacleShape
 from overtake.risk.search import SafeSetQuery
 
 
@@ -65,6 +66,9 @@ class Plan:
     interim_fallback: bool  # S_SR was empty; the in-lane braking reference was used
     nmpc: NmpcResult | None
     timings_ms: dict[str, float]  # perception, fsm, reachable, safe_set_interim, nmpc, total
+    # the lead's configuration-space hexagon with its velocity triangles (road frame), as
+    # the behaviour layer used it this step; None without a lead
+    lead_shape: ObstacleShape | None = None
 
     @property
     def safe_reachable(self) -> shapely.MultiPoint:

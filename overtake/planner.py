@@ -196,6 +196,7 @@ class Planner:
             interim_fallback=fallback,
             nmpc=result,
             timings_ms=timings,
+            lead_shape=scene.lead_shape,
         )
 
 

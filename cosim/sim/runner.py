@@ -76,6 +76,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from cosim.sim.gui import GuiOptions, LiveView, StepLayers
+from cosim.sim.replay import REPLAY_FILES, write_fcd_replay
 from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
     TRAJECTORY_COLUMNS,  # noqa: F401
     VEHICLE_COLUMNS,  # noqa: F401
@@ -89,7 +91,7 @@ from cosim.sim.rundir import (  # the file columns are re-exported: runner's pub
 )
 from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
-from cosim.sim.sumo_world import FCD_FILE, REPLAY_FILES, SumoWorld, write_fcd_replay
+from cosim.sim.sumo_world import FCD_FILE, SumoWorld
 from cosim.sim.world import EGO_ID, WorldState, perceive
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.files import FILE_MODE
@@ -272,16 +274,18 @@ def run_scenario(
     *,
     record_sets: bool = False,
     fcd: bool = False,
-    gui: bool = False,
+    gui: bool | GuiOptions = False,
     sim: str | ModuleType = "libsumo",
 ) -> RunSummary:
     """Run one closed-loop co-simulation; with ``out_dir`` write its files there.
 
     ``record_sets``: also write sets.npz (R and the subsampled S_SR of every step, for the
     animation; costs ~1-3 ms per step). ``fcd``: SUMO writes ``out_dir/fcd.xml``, plus the
-    files to replay it: ``sumo-gui -c out_dir/replay.sumocfg``. ``gui``: run live in
-    sumo-gui (through TraCI; needs a display). ``sim``: "libsumo" (default) or "traci", the
-    module that drives SUMO (same loop, same results).
+    files to replay it (``cosim.sim.replay``: ``overtake replay out_dir --gui``), the
+    planner's view of every step included. ``gui`` (True or ``cosim.sim.gui.GuiOptions``):
+    run live in sumo-gui (through TraCI; needs a display), following the ego with the
+    planner's view drawn, at real time by default. ``sim``: "libsumo" (default) or "traci",
+    the module that drives SUMO (same loop, same results).
     """
     if seed is not None:
         scenario = with_seed(scenario, seed)
@@ -303,6 +307,9 @@ def run_scenario(
     end_reason = "duration"
     with _fcd_scratch(out_path if fcd else None) as fcd_file, \
             SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
+        # sumo-gui's picture of each plan and the replay's record of it (cosim.sim.gui)
+        view = LiveView(world.sim_module if world.gui else None, world.gui_options, fcd) \
+            if world.gui or fcd else None
         road = world.net.road
         recorder.road = road
         if sumo_driven:
@@ -323,6 +330,8 @@ def run_scenario(
                 end_reason = "road_end"
                 break
             if planner is None:
+                if view is not None:
+                    view.update(ws.time_s, None, (state[0], state[1]))
                 world.step()
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
@@ -346,6 +355,9 @@ def run_scenario(
                 else:
                     plan = planner.step(snapshot)
                 t_planned = time.perf_counter()
+                if view is not None:  # drawn before the step that shows it
+                    view.update(ws.time_s, plan, (state[0], state[1]))
+                t_viewed = time.perf_counter()
 
                 applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
                 next_state = plant.step(state, applied, step_s)
@@ -354,7 +366,9 @@ def run_scenario(
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
                 stages = {"snapshot": t_perceived - t_begin,  # visibility filter, faults
-                          "sumo_step": t_stepped - t_planned}
+                          "sumo_step": t_stepped - t_viewed}
+                if view is not None:  # drawing, and the wait for real time
+                    stages["view"] = t_viewed - t_planned
 
             next_safety = monitor.update(
                 next_ws.time_s, _ego(next_state), next_ws.vehicles,
@@ -384,7 +398,8 @@ def run_scenario(
                 summary.overtakes_completed, summary.aborts)
     if out_path is not None:
         try:
-            write_outputs(out_path, scenario, summary, recorder, fcd_file, sim_time_s)
+            write_outputs(out_path, scenario, summary, recorder, fcd_file, sim_time_s,
+                          (view.recorded or ()) if view is not None else ())
         finally:
             if fcd_file is not None:
                 fcd_file.unlink(missing_ok=True)  # moved into place, or the write failed
@@ -840,10 +855,12 @@ def _fcd_scratch(out_dir: Path | None) -> Iterator[Path | None]:
 
 
 def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder,
-                  fcd_file: Path | None = None, end_s: float = 0.0) -> None:
+                  fcd_file: Path | None = None, end_s: float = 0.0,
+                  layers: Sequence[StepLayers] = ()) -> None:
     """The run directory (``cosim.sim.rundir``): summary.json, scenario.json (the resolved
     scenario), trajectory.csv, vehicles.csv, plans.npz, sets.npz when sets were recorded,
-    with ``fcd_file`` SUMO's FCD output as fcd.xml and its replay files (up to ``end_s``),
+    with ``fcd_file`` SUMO's FCD output as fcd.xml and its replay files (up to ``end_s``;
+    ``layers``: the planner's view of each step),
     and the run.json manifest last."""
     assert recorder.road is not None  # set before the first step
 
@@ -855,7 +872,7 @@ def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, record
             os.replace(fcd_file, target)
         except OSError as exc:  # name the file the user asked for, not the scratch file
             raise OSError(exc.errno, exc.strerror or str(exc), str(target)) from exc
-        write_fcd_replay(path, scenario, end_s)
+        write_fcd_replay(path, scenario, end_s, layers)
         return [FCD_FILE, *REPLAY_FILES]
 
     write_run(out_dir, RunRecord(

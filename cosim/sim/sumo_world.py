@@ -1,7 +1,8 @@
 """The traffic world: SUMO through libsumo (or TraCI). The only module that drives the simulator.
 
 The simulation module is injectable: ``sim="libsumo"`` (default, in-process, fast) or
-``sim="traci"`` (a SUMO process over a socket; needed for ``gui=True``, which runs sumo-gui).
+``sim="traci"`` (a SUMO process over a socket; needed for ``gui``, which runs sumo-gui with
+``cosim.sim.gui``'s options).
 Both expose the same API, so the loop code is the same; the runs are identical.
 
 What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosim_sumo.py):
@@ -31,7 +32,6 @@ import math
 import os
 import subprocess
 import sys
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType, TracebackType
@@ -41,8 +41,8 @@ import sumolib
 from traci import constants as tc  # pure Python; the same values as self._sim.constants
 
 from cosim.sim.geometry import centre_from_front, front_from_centre
+from cosim.sim.gui import GuiOptions, keep_open, start_sumo, sumo_gui_args
 from cosim.sim.netinfo import NetInfo
-from cosim.sim.rundir import write_file
 from cosim.sim.scenario import Scenario, ScenarioError, flow_vtype, lead_start_s_m
 from cosim.sim.traffic import (
     ArrivalFeed,
@@ -57,14 +57,13 @@ from cosim.sim.world import EGO_ID, SumoCollision, WorldState, perceive
 from overtake.config import VehicleParams
 from overtake.snapshot import Direction, PerceivedVehicle
 
-__all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID", "write_fcd_replay"]
+__all__ = ["SumoWorld", "WorldState", "perceive", "EGO_ID", "LEAD_ID"]
 
 logger = logging.getLogger(__name__)
 
 LEAD_ID = "lead"
 LEAD_RUN_TYPE = "lead@run"  # the run's copy of the lead's vType (the scenario sets its size)
-FCD_FILE = "fcd.xml"
-REPLAY_FILES = ("fcd_replay.xml", "replay_vtypes.xml", "replay.sumocfg")
+FCD_FILE = "fcd.xml"  # the replay files beside it: cosim.sim.replay
 _EGO_ROUTE = "route_ego_edge"
 _OPP_ROUTE = "route_opposite_edge"
 # Read every step. A vehicle's length and width never change once it is inserted (the run's
@@ -85,7 +84,6 @@ _SATURATED_BACKLOG = 10
 _SATURATED_SHARE = 0.1
 
 SIM_MODULES = ("libsumo", "traci")
-_GUI_DELAY_MS = 100  # sumo-gui waits this long per step: about real time at 0.1 s steps
 
 _active = False  # libsumo: one simulation per process
 
@@ -143,13 +141,15 @@ class SumoWorld:
 
     def __init__(
         self, scenario: Scenario, vehicle_params: VehicleParams, seed: int | None = None,
-        *, sim: str | ModuleType = "libsumo", gui: bool = False,
+        *, sim: str | ModuleType = "libsumo", gui: bool | GuiOptions = False,
         fcd_file: str | Path | None = None,
     ) -> None:
         if gui and sim == "libsumo":
             sim = "traci"  # sumo-gui is a separate process: only TraCI can drive it
         self._sim = load_sim_module(sim)
-        self.gui = gui
+        self.gui_options = GuiOptions() if gui is True else (gui or None)
+        self.gui = self.gui_options is not None
+        self._process: subprocess.Popen[Any] | None = None  # sumo-gui's
         self.fcd_file = Path(fcd_file) if fcd_file is not None else None
         self.sumo_driven = scenario.ego.driver == "sumo"
         self.scenario = scenario
@@ -186,7 +186,12 @@ class SumoWorld:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        self.close()
+        self.close(keep_window=exc is None)
+
+    @property
+    def sim_module(self) -> ModuleType:
+        """The module driving SUMO (libsumo or traci), for drawing into it (cosim.sim.gui)."""
+        return self._sim
 
     def sumo_command(self) -> list[str]:
         s = self.scenario.scenario
@@ -213,8 +218,8 @@ class SumoWorld:
             cmd += ["--lanechange.duration", f"{self.scenario.ego.sumo_lane_change_s:.6g}"]
         if self.fcd_file is not None:
             cmd += ["--fcd-output", str(self.fcd_file)]
-        if self.gui:
-            cmd += ["--start", "true", "--quit-on-end", "true", "--delay", str(_GUI_DELAY_MS)]
+        if self.gui_options is not None:
+            cmd += sumo_gui_args(self.gui_options)
         return cmd
 
     def start(self) -> None:
@@ -229,7 +234,9 @@ class SumoWorld:
             self._sim.TraCIException, *([self._sim.FatalTraCIError]
                                         if hasattr(self._sim, "FatalTraCIError") else []))
         try:
-            if self._sim.__name__ == "traci":
+            if self.gui:  # its process may outlive the connection (the window stays open)
+                self._process = start_sumo(self._sim, self.sumo_command())
+            elif self._sim.__name__ == "traci":
                 # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
                 self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
             else:
@@ -247,14 +254,29 @@ class SumoWorld:
             self.close()
             raise
 
-    def close(self) -> None:
+    def close(self, keep_window: bool = False) -> None:
+        """End the simulation. sumo-gui's window stays open with ``keep_window`` unless its
+        options quit at the end (``cosim.sim.gui.wait_for_windows`` waits for it)."""
         global _active
         if self._started:
             with contextlib.suppress(Exception):  # e.g. SUMO died: nothing to report then
                 self._warn_saturated_flows()
             self._started = False
             _active = False
-            self._sim.close()
+            if self._process is None:
+                self._sim.close()
+                return
+            process, self._process = self._process, None
+            try:
+                self._sim.close(wait=False)
+            finally:
+                assert self.gui_options is not None
+                if keep_window and not self.gui_options.quit_at_end:
+                    keep_open(process)
+                else:  # quits by itself at the end; after an error it is closed
+                    if not keep_window:
+                        process.terminate()
+                    process.wait()
 
     # --- setup -------------------------------------------------------------------------------
 
@@ -532,61 +554,3 @@ class SumoWorld:
             if edge_id != expected:
                 self.edge_mismatches += 1
                 logger.warning("ego mapped to edge %r, expected %r", edge_id, expected)
-
-
-# --- FCD replay --------------------------------------------------------------------------------
-
-
-def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
-    """Files to replay ``run_dir/fcd.xml`` in sumo-gui: ``sumo-gui -c run_dir/replay.sumocfg``.
-
-    SUMO's fcd-replay device (``--device.fcd-replay.file``) routes each vehicle over the
-    lanes its FCD records name. The ego's records name the opposite lane while it overtakes,
-    and the two edges are not connected, so the device rejects that route: fcd_replay.xml
-    is fcd.xml with the ego's opposite-lane records mapped onto its own lane at the same
-    station (x, y and angle unchanged, which is what the device displays).
-    replay_vtypes.xml defines the run-time vTypes (the lead's copy) that fcd.xml names.
-    """
-    net = scenario.net_info()
-    tree = ET.parse(run_dir / FCD_FILE)
-    for veh in tree.getroot().iter("vehicle"):
-        if veh.get("id") == EGO_ID and veh.get("lane") == net.opposite_lane_id:
-            s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
-            veh.set("lane", net.ego_lane_id)
-            veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
-    _write_xml(run_dir / REPLAY_FILES[0], tree)
-
-    additional = ET.Element("additional")
-    sc = scenario
-    if sc.lead.enabled:
-        source = next((el for el in ET.parse(sc.scenario.vtypes_file).getroot().iter("vType")
-                       if el.get("id") == sc.lead.type), None)
-        attrs = dict(source.attrib) if source is not None else {}
-        attrs.update(id=LEAD_RUN_TYPE, length=f"{sc.lead.length_m:g}",
-                     width=f"{sc.lead.width_m:g}")
-        ET.SubElement(additional, "vType", attrs)
-    ET.indent(additional)
-    _write_xml(run_dir / REPLAY_FILES[1], ET.ElementTree(additional))
-
-    config = ET.Element("configuration")
-    inp = ET.SubElement(config, "input")
-    ET.SubElement(inp, "net-file", value=str(sc.scenario.net_file))
-    ET.SubElement(inp, "additional-files",
-                  value=f"{sc.scenario.vtypes_file},{REPLAY_FILES[1]}")
-    timing = ET.SubElement(config, "time")
-    ET.SubElement(timing, "begin", value="0")
-    ET.SubElement(timing, "end", value=f"{end_s + 2 * sc.scenario.step_s:.6g}")
-    ET.SubElement(timing, "step-length", value=f"{sc.scenario.step_s:.6g}")
-    device = ET.SubElement(config, "device")
-    ET.SubElement(device, "device.fcd-replay.file", value=REPLAY_FILES[0])
-    report = ET.SubElement(config, "report")
-    ET.SubElement(report, "no-warnings", value="true")  # unconnected-edge notes only
-    path = run_dir / REPLAY_FILES[2]
-    ET.indent(config)
-    _write_xml(path, ET.ElementTree(config))
-    return path
-
-
-def _write_xml(path: Path, tree: ET.ElementTree[Any]) -> None:
-    write_file(path, lambda f: tree.write(f, encoding="UTF-8", xml_declaration=True),
-               binary=True)

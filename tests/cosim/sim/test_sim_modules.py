@@ -12,10 +12,11 @@ import pytest
 import sumolib
 
 from cosim.cli import main
+from cosim.sim.replay import REPLAY_FILES
 from cosim.sim.rundir import read_manifest
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import Scenario, from_dict
-from cosim.sim.sumo_world import FCD_FILE, REPLAY_FILES, SumoWorld, load_sim_module
+from cosim.sim.sumo_world import FCD_FILE, SumoWorld, load_sim_module
 from overtake.config import VehicleParams
 from overtake.files import FILE_MODE
 from tests.helpers.lane_speed import LaneSpeedPlanner
