@@ -63,6 +63,7 @@ _LINE_M = {"path": 0.25, "refs": 0.25, "lead": 0.2}  # [m] polyline widths
 _CROSS_ARM_M = 0.8  # [m] p_ref's cross
 _DOT_M = 1.0  # [m] p_interim's dot diameter
 
+_CONNECT_TIMEOUT_S = 60.0  # [s] for SUMO to load and listen (traci's default: 60 x 1 s)
 DEFAULT_WINDOW_PX = (1280, 800)  # sumo-gui's window; its view is ~1270 x 610 px of it
 DEFAULT_VIEW_WIDTH_M = 80.0  # [m] along the road: a 4.8 m car is ~75 px long
 
@@ -162,11 +163,12 @@ def step_layers(plan: Any, time_s: float) -> StepLayers:
         a = _CROSS_ARM_M
         cross = ((x, y), (x + a, y + a), (x, y), (x - a, y + a), (x, y), (x - a, y - a),
                  (x, y), (x + a, y - a), (x, y))
-        shapes.append(Shape("refs", "p_ref", cross, _PURPLE, line_width_m=_LINE_M["refs"]))
+        shapes.append(Shape("refs", "p_ref", _points(cross), _PURPLE,
+                            line_width_m=_LINE_M["refs"]))
     interim = getattr(plan, "p_interim_xy", None)
     if interim is not None and all(math.isfinite(v) for v in interim):
-        shapes.append(Shape("refs", "p_interim", ((float(interim[0]), float(interim[1])),),
-                            _PURPLE, poi=True, size_m=_DOT_M))
+        shapes.append(Shape("refs", "p_interim", _points([interim]), _PURPLE, poi=True,
+                            size_m=_DOT_M))
     query = getattr(plan, "safe_set_query", None)
     if query is not None:
         reach = plan.reachable_set
@@ -370,8 +372,17 @@ def start_sumo(traci: ModuleType, cmd: list[str]) -> subprocess.Popen[Any]:
     port = sumolib.miscutils.getFreeSocketPort()
     # SUMO's start-up chatter would mix with the CLI's output on stdout
     process = subprocess.Popen([*cmd, "--remote-port", str(port)], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + _CONNECT_TIMEOUT_S
     try:
-        traci.init(port, proc=process)
+        # one attempt at a time: traci's own retries print to stdout and wait 1 s each
+        while True:
+            try:
+                traci.init(port, numRetries=0, proc=process)
+                break
+            except traci.FatalTraCIError:  # not listening yet; a dead SUMO raises another
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
     except BaseException:
         if process.poll() is None:
             process.terminate()
