@@ -213,9 +213,17 @@ def _gui_options(args: argparse.Namespace) -> Any:
     return options
 
 
-def _wait_for_gui() -> None:
-    from cosim.sim.gui import open_windows, wait_for_windows
+@contextmanager
+def _gui_windows() -> Iterator[None]:
+    """Around a command that may leave sumo-gui open: at its end wait for the window to be
+    closed; if the command fails, close it."""
+    from cosim.sim.gui import close_windows, open_windows, wait_for_windows
 
+    try:
+        yield
+    except BaseException:
+        close_windows()
+        raise
     if open_windows():
         print("sumo-gui    stays open: close its window to finish (--gui-quit: close at "
               "the end)", flush=True)
@@ -286,16 +294,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = with_seed(scenario, args.seed, key="--seed")
     gui = _gui_options(args)
     out_dir = args.out or Path("runs") / scenario.scenario.name
-    with _output_dir(out_dir):
-        summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir,
-                               record_sets=args.plot, fcd=args.fcd, gui=gui or False)
-    print(_format_summary(summary.to_dict(), out_dir))
-    if args.fcd:
-        print(f"fcd         {out_dir / 'fcd.xml'}; replay: overtake replay {out_dir} --gui")
-    if args.plot:
-        paths = plot_run(out_dir, animation=True)
-        print(f"figures     {', '.join(str(p) for p in paths)}")
-    _wait_for_gui()
+    with _gui_windows():
+        with _output_dir(out_dir):
+            summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir,
+                                   record_sets=args.plot, fcd=args.fcd, gui=gui or False)
+        print(_format_summary(summary.to_dict(), out_dir))
+        if args.fcd:
+            print(f"fcd         {out_dir / 'fcd.xml'}; replay: overtake replay {out_dir} "
+                  f"--gui")
+        if args.plot:
+            paths = plot_run(out_dir, animation=True)
+            print(f"figures     {', '.join(str(p) for p in paths)}")
     return 0
 
 
@@ -304,14 +313,14 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from cosim.sim.rundir import RunDirError
 
     gui = _gui_options(args)
-    try:
-        result = replay(args.run_dir, gui)
-    except RunDirError as exc:
-        raise ScenarioError(str(exc)) from None
-    print(f"replay      {result.steps} steps of {args.run_dir}: the ego within "
-          f"{result.max_ego_error_m:.3f} m of its fcd.xml rows on {result.ego_steps} steps, "
-          f"the planner's view on {result.layer_steps}")
-    _wait_for_gui()
+    with _gui_windows():
+        try:
+            result = replay(args.run_dir, gui)
+        except RunDirError as exc:
+            raise ScenarioError(str(exc)) from None
+        print(f"replay      {result.steps} steps of {args.run_dir}: the ego within "
+              f"{result.max_ego_error_m:.3f} m of its fcd.xml rows on {result.ego_steps} "
+              f"steps, the planner's view on {result.layer_steps}")
     return 0
 
 

@@ -31,7 +31,7 @@ import math
 import subprocess
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import ModuleType
 from typing import Any
 
@@ -117,6 +117,18 @@ class GuiOptions:
         unknown = sorted(self.layers - set(LAYERS))
         if unknown:
             raise ValueError(f"unknown layer(s) {', '.join(unknown)} (known: {', '.join(LAYERS)})")
+
+
+def run_options(gui: bool | GuiOptions, fcd: bool) -> GuiOptions | None:
+    """The options a run uses (None: no sumo-gui). With FCD output the window closes at the
+    end: sumo-gui completes its output files only when it exits, and the run's files are
+    written after SUMO is done (``overtake replay DIR --gui`` shows the run again and stays
+    open)."""
+    options = GuiOptions() if gui is True else (gui or None)
+    if options is not None and fcd and not options.quit_at_end:
+        logger.info("sumo-gui closes at the end of the run: fcd.xml is complete only then")
+        options = replace(options, quit_at_end=True)
+    return options
 
 
 def parse_layers(text: str) -> frozenset[str]:
@@ -413,8 +425,15 @@ def wait_for_windows() -> None:
             _open_windows[0].wait()
             _open_windows.pop(0)
     except BaseException:
-        for p in _open_windows:
-            p.terminate()
-        _open_windows.clear()
+        close_windows()
         raise
+
+
+def close_windows() -> None:
+    """Close the windows left open (the command that opened them failed)."""
+    while _open_windows:
+        process = _open_windows.pop()
+        if process.poll() is None:
+            process.terminate()
+        process.wait()
 

@@ -76,7 +76,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cosim.sim.gui import GuiOptions, LiveView, StepLayers
+from cosim.sim.gui import GuiOptions, LiveView, StepLayers, run_options
 from cosim.sim.replay import REPLAY_FILES, write_fcd_replay
 from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
     TRAJECTORY_COLUMNS,  # noqa: F401
@@ -305,8 +305,10 @@ def run_scenario(
     step_s = sc.step_s
     n_steps = int(round(sc.duration_s / step_s))
     end_reason = "duration"
+    gui_options = run_options(gui, fcd)
     with _fcd_scratch(out_path if fcd else None) as fcd_file, \
-            SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui, fcd_file=fcd_file) as world:
+            SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui_options or False,
+                      fcd_file=fcd_file) as world:
         # sumo-gui's picture of each plan and the replay's record of it (cosim.sim.gui)
         view = LiveView(world.sim_module if world.gui else None, world.gui_options, fcd) \
             if world.gui or fcd else None

@@ -24,6 +24,7 @@ from cosim.sim.gui import (
     ShapeDrawer,
     StepLayers,
     parse_layers,
+    run_options,
     safe_rings,
     step_layers,
 )
@@ -79,6 +80,13 @@ def test_layer_lists_and_options() -> None:
             GuiOptions(speed=speed)
     with pytest.raises(ValueError, match="unknown layer"):
         GuiOptions(layers=frozenset({"lanes"}))
+
+
+def test_with_fcd_output_the_window_closes_at_the_end() -> None:
+    # sumo-gui completes fcd.xml only when it exits, and the run's files follow it
+    assert run_options(True, fcd=True) == GuiOptions(quit_at_end=True)
+    assert run_options(GuiOptions(speed=3.0), fcd=False) == GuiOptions(speed=3.0)
+    assert run_options(False, fcd=True) is None
 
 
 @pytest.mark.parametrize("argv, key", [
@@ -281,7 +289,9 @@ def test_the_window_follows_the_ego_at_a_readable_zoom(tmp_path: Path, virtual_d
                 seen["boundary"] = traci.gui.getBoundary(VIEW_ID)
             return plan
 
-    options = GuiOptions(speed=math.inf, quit_at_end=True)
+    # 4x real time: sumo-gui draws every step (as fast as it goes, it draws the screenshot
+    # some steps later, when tracking may lag behind the ego)
+    options = GuiOptions(speed=4.0, quit_at_end=True)
     scenario = apply_overrides(paper_scenario, [f"scenario.duration_s={at_s + 1.0}"])
     run_scenario(scenario, planner_factory=Shooting, gui=options)
     assert seen["maneuver"] == "O"
