@@ -184,7 +184,7 @@ def _add_replay_arguments(p: argparse.ArgumentParser) -> None:
                           "the planner's recorded view drawn step by step")
 
 
-def _gui_options(args: argparse.Namespace) -> Any:
+def _gui_options(args: argparse.Namespace, no_display: str) -> Any:
     """The --gui* options as GuiOptions (None without --gui); ScenarioError for bad ones."""
     from cosim.sim.gui import GuiOptions, parse_layers
     from cosim.sim.sumo_world import has_display
@@ -203,8 +203,7 @@ def _gui_options(args: argparse.Namespace) -> Any:
     except ValueError as exc:
         raise ScenarioError(f"--gui-layers: {exc}") from None
     if not has_display():
-        raise ScenarioError("--gui: no display (DISPLAY is not set); run with --fcd and "
-                            "replay it where there is one: overtake replay OUT --gui")
+        raise ScenarioError(f"--gui: no display (DISPLAY is not set); {no_display}")
     options = GuiOptions(quit_at_end=args.gui_quit)
     if args.gui_speed is not None:
         options = replace(options, speed=args.gui_speed)
@@ -292,7 +291,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from cosim.sim.scenario import with_seed
 
         scenario = with_seed(scenario, args.seed, key="--seed")
-    gui = _gui_options(args)
+    gui = _gui_options(args, "run with --fcd and replay it where there is one: "
+                             "overtake replay OUT --gui")
     out_dir = args.out or Path("runs") / scenario.scenario.name
     with _gui_windows():
         with _output_dir(out_dir):
@@ -312,7 +312,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from cosim.sim.replay import replay
     from cosim.sim.rundir import RunDirError
 
-    gui = _gui_options(args)
+    gui = _gui_options(args, "replay it where there is one, or without --gui (headless)")
     with _gui_windows():
         try:
             result = replay(args.run_dir, gui)

@@ -204,7 +204,8 @@ def replay(run_dir: str | Path, gui: GuiOptions | None = None,
     record = read_run(path)  # complete and current, or RunDirError
     missing = [n for n in (FCD_FILE, *REPLAY_FILES) if n not in read_manifest(path)["files"]]
     if missing:
-        raise RunDirError(f"{path}: no {missing[0]}: run it with --fcd to replay it")
+        raise RunDirError(f"{path}: has no {missing[0]}; a run replays when recorded with "
+                          f"overtake run --fcd")
     step_s = float(record.scenario["scenario"]["step_s"])
     layers = read_layers(path / LAYERS_FILE)
     maneuvers = {round(float(t), 6): str(m) for t, m in
