@@ -49,11 +49,25 @@ NUMPY = MathBackend(np.sin, np.cos, np.tan, np.arctan, lambda rows: np.stack(row
 CASADI = MathBackend(ca.sin, ca.cos, ca.tan, ca.atan, lambda rows: ca.vertcat(*rows))
 
 
-def continuous(state: Any, control: Any, p: VehicleParams, m: MathBackend = NUMPY) -> Any:
-    """dx/dt of the kinematic bicycle (Kong et al. 2015), state (x, y, psi, v), input (a, delta)."""
+def continuous(state: Any, control: Any, p: VehicleParams, m: MathBackend = NUMPY,
+               curvature: Any = None) -> Any:
+    """dx/dt of the kinematic bicycle (Kong et al. 2015), state (x, y, psi, v), input (a, delta).
+
+    With ``curvature`` [1/m] (of a reference path) the state is curvilinear instead: station
+    s, offset d to the left, heading relative to the path, v; then
+    s_dot = v cos(psi + beta) / (1 - kappa d), d_dot = v sin(psi + beta) and the relative
+    heading turns by kappa s_dot less. kappa = 0 gives the same values as the plain model."""
     psi, v = state[StateIndex.PSI], state[StateIndex.V]
     a, delta = control[InputIndex.A], control[InputIndex.DELTA]
     beta = m.atan(p.l_r_m / p.wheelbase_m * m.tan(delta))  # eq. (11)
+    if curvature is not None:
+        s_dot = v * m.cos(psi + beta) / (1.0 - curvature * state[StateIndex.Y])
+        return m.stack([
+            s_dot,
+            v * m.sin(psi + beta),
+            v / p.wheelbase_m * m.cos(beta) * m.tan(delta) - curvature * s_dot,
+            a + 0.0 * v,
+        ])
     return m.stack(
         [
             v * m.cos(psi + beta),  # eq. (7)
@@ -64,12 +78,13 @@ def continuous(state: Any, control: Any, p: VehicleParams, m: MathBackend = NUMP
     )
 
 
-def rk4(state: Any, control: Any, p: VehicleParams, dt_s: float, m: MathBackend = NUMPY) -> Any:
-    """One explicit RK4 step of length dt_s with the input held (zero-order hold)."""
-    k1 = continuous(state, control, p, m)
-    k2 = continuous(state + 0.5 * dt_s * k1, control, p, m)
-    k3 = continuous(state + 0.5 * dt_s * k2, control, p, m)
-    k4 = continuous(state + dt_s * k3, control, p, m)
+def rk4(state: Any, control: Any, p: VehicleParams, dt_s: float, m: MathBackend = NUMPY,
+        curvature: Any = None) -> Any:
+    """One explicit RK4 step of length dt_s with the input (and the curvature) held."""
+    k1 = continuous(state, control, p, m, curvature)
+    k2 = continuous(state + 0.5 * dt_s * k1, control, p, m, curvature)
+    k3 = continuous(state + 0.5 * dt_s * k2, control, p, m, curvature)
+    k4 = continuous(state + dt_s * k3, control, p, m, curvature)
     return state + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
@@ -142,3 +157,13 @@ def casadi_discrete(p: VehicleParams, dt_s: float) -> ca.Function:
     x = ca.SX.sym("x", N_STATES)
     u = ca.SX.sym("u", N_INPUTS)
     return ca.Function("F", [x, u], [rk4(x, u, p, dt_s, CASADI)], ["x", "u"], ["x_next"])
+
+
+def casadi_discrete_curvilinear(p: VehicleParams, dt_s: float) -> ca.Function:
+    """F(x, u, kappa) -> x_next in a path's curvilinear frame (``continuous``), kappa [1/m]
+    held over the step."""
+    x = ca.SX.sym("x", N_STATES)
+    u = ca.SX.sym("u", N_INPUTS)
+    kappa = ca.SX.sym("kappa")
+    return ca.Function("F", [x, u, kappa], [rk4(x, u, p, dt_s, CASADI, kappa)],
+                       ["x", "u", "kappa"], ["x_next"])

@@ -53,7 +53,7 @@ class RoadVehicle:
 def to_road_vehicle(v: PerceivedVehicle, road: Road) -> RoadVehicle:
     s, d = road.to_road_point(v.x_m, v.y_m)
     return RoadVehicle(
-        v.vehicle_id, s, d, wrap_angle(v.psi_rad - road.heading_rad), v.v_mps,
+        v.vehicle_id, s, d, wrap_angle(v.psi_rad - road.heading_at_point(s)), v.v_mps,
         v.length_m, v.width_m, v.direction,
     )
 

@@ -36,7 +36,14 @@ import numpy as np
 from overtake import dynamics
 from overtake.codegen import CompileError, NativeFunction, load_or_compile
 from overtake.config import NmpcParams, VehicleParams
-from overtake.dynamics import N_INPUTS, N_STATES, InputIndex, StateIndex, casadi_discrete
+from overtake.dynamics import (
+    N_INPUTS,
+    N_STATES,
+    InputIndex,
+    StateIndex,
+    casadi_discrete,
+    casadi_discrete_curvilinear,
+)
 from overtake.geometry import RoadVehicle
 from overtake.plan import NmpcResult, SolveStatus
 
@@ -346,7 +353,11 @@ class Nmpc:
     def _build(self) -> None:
         veh, n, m = self.vehicle, self.n, self.m
         tiers = sorted({t for t in _SLOT_TIERS if t < m} | {m})
+        self._tiers = tiers
         self._slots = [self._make_slots(t) for t in tiers]
+        # the solvers of a curved road's frame (curvature per stage), made on first use: a
+        # straight road keeps the plain model's solvers and their results to the last bit
+        self._curved_slots: list[_Slots] | None = None
         backends = {sl.backend for sl in self._slots}
         # the backend in use; "fatrop" if any solver had to fall back to it
         self.backend = backends.pop() if len(backends) == 1 else "fatrop"
@@ -363,10 +374,18 @@ class Nmpc:
         self._ubx_template = np.concatenate([np.concatenate([hi_x, hi_u])] * n + [hi_x])
         self._y_idx = np.arange(n + 1) * self._stride + StateIndex.Y
 
-    def _nlp(self, m: int) -> dict:
-        """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N."""
+    def _nlp(self, m: int, curved: bool = False) -> dict:
+        """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N.
+        ``curved``: in a curved road's frame, the path's curvature per stage a parameter
+        (``dynamics.continuous``; with kappa = 0 it is the plain model)."""
         p, veh, n = self.params, self.vehicle, self.n
-        f = casadi_discrete(veh, p.step_s)
+        kappa = ca.SX.sym("kappa", n if curved else 0)
+        f_curved = casadi_discrete_curvilinear(veh, p.step_s)
+        f_plain = casadi_discrete(veh, p.step_s)
+
+        def f(x: ca.SX, u: ca.SX, k: int) -> ca.SX:
+            return f_curved(x, u, kappa[k]) if curved else f_plain(x, u)
+
         xs = [ca.SX.sym(f"x{k}", N_AUG) for k in range(n + 1)]
         us = [ca.SX.sym(f"u{k}", N_INPUTS) for k in range(n)]
         x_ref = ca.SX.sym("x_ref", N_STATES)
@@ -383,7 +402,7 @@ class Nmpc:
 
         g: list[ca.SX] = []  # in the order of constraint_layout
         for k in range(n):
-            g.append(xs[k + 1] - ca.vertcat(f(xs[k][:N_STATES], us[k]), us[k]))
+            g.append(xs[k + 1] - ca.vertcat(f(xs[k][:N_STATES], us[k], k), us[k]))
             g.append(self._path(xs[k], us[k]))
             if k > 0:
                 g += [self._ellipse(xs[k], obs[:, j], k * p.step_s) for j in range(m)]
@@ -393,7 +412,7 @@ class Nmpc:
         for k in range(n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs)),
+        nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs), kappa),
                "f": cost, "g": ca.vertcat(*g)}
         if nlp["g"].numel() != constraint_layout(n, m).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
@@ -455,14 +474,15 @@ class Nmpc:
         # otherwise give 0 * inf = NaN); it moves the boundary by ~1e-13
         return ((dx / a) ** n + (dy / b) ** n + self.params.ellipse_root_eps) ** (1.0 / n) - 1.0
 
-    def _make_slots(self, m: int) -> _Slots:
+    def _make_slots(self, m: int, curved: bool = False) -> _Slots:
         is_eq = constraint_layout(self.n, m)
-        solver, backend = self._make_solver(m)
+        solver, backend = self._make_solver(m, curved)
         # the full layout's entries that this solver has: the gaps and its first m slots
         g_in_full = np.flatnonzero(constraint_slots(self.n, self.m) < m)
         far = self.params.parked_obstacle_m
         par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m)])
+            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m),
+             np.zeros(self.n if curved else 0)])
         path_idx = np.flatnonzero(constraint_slots(self.n, m) == _PATH_SLOT).reshape(
             self.n, N_PATH)
         slot_of = constraint_slots(self.n, m)
@@ -472,24 +492,27 @@ class Nmpc:
                       par_template,
                       g_in_full)
 
-    def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
+    def _make_solver(self, m: int, curved: bool = False
+                     ) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function for m obstacles and the backend actually in use."""
         p = self.params
 
         def interpreted(backend: str) -> ca.Function:
-            return ca.nlpsol("nmpc", backend, self._nlp(m), self._solver_options(backend, m))
+            return ca.nlpsol("nmpc", backend, self._nlp(m, curved),
+                             self._solver_options(backend, m))
 
         if p.backend != "fatrop_c":
             return interpreted(p.backend), p.backend
         # What defines the compiled problem: the parameters that enter it, the slot count,
-        # the solver options and the source that turns them into the NLP (this module, the
-        # dynamics).
+        # the solver options, the frame and the source that turns them into the NLP (this
+        # module, the dynamics).
         defining = (_defining(self.vehicle, _RUNTIME_VEHICLE), _defining(p, _RUNTIME_NMPC), m,
-                    self._solver_options("fatrop", m))
+                    self._solver_options("fatrop", m), *(("curved",) if curved else ()))
         key = (repr(defining).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
-            return load_or_compile(f"overtake_nmpc_fatrop_m{m}", "nmpc", key,
+            return load_or_compile(f"overtake_nmpc_fatrop_m{m}{'_curved' if curved else ''}",
+                                   "nmpc", key,
                                    lambda: interpreted("fatrop"),
                                    ("fatrop", "blasfeo")), "fatrop_c"
         except (CompileError, OSError, RuntimeError) as exc:
@@ -533,10 +556,12 @@ class Nmpc:
         ubx[:N_AUG] = x0
         return lbx, ubx
 
-    def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle]
-                ) -> np.ndarray:
+    def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle],
+                curvature: np.ndarray | None = None) -> np.ndarray:
         par = slots.par_template.copy()
         par[:N_STATES] = x_ref
+        if curvature is not None:
+            par[-self.n:] = curvature
         for j, o in enumerate(obstacles[: slots.m]):
             start = N_STATES + j * _OBSTACLE_FIELDS
             par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m)
@@ -560,8 +585,10 @@ class Nmpc:
     # -- solve -------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
               d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
-              limits: MotionLimits | None = None) -> NmpcResult:
-        """Plan from the measured state x0 (road frame) towards x_ref. ``u_prev`` is the input
+              limits: MotionLimits | None = None,
+              curvature: np.ndarray | None = None) -> NmpcResult:
+        """Plan from the measured state x0 (road frame) towards x_ref. ``curvature`` [1/m]:
+        the reference path's at stages 0..N-1 (default 0: a straight road). ``u_prev``: the input
         applied over the last step (default: u_0 of the last successful solve, zero after a
         reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O). An
         obstacle the ego is already inside is bounded by ``obstacle_bounds`` instead of 0."""
@@ -569,7 +596,13 @@ class Nmpc:
         u_prev = self._u_last if u_prev is None else np.asarray(u_prev, dtype=float)
         limits = limits or motion_limits(self.vehicle)
         count = min(len(obstacles), self.m)
-        slots = next(sl for sl in self._slots if sl.m >= count)
+        if curvature is None:
+            tiers = self._slots
+        else:
+            if self._curved_slots is None:
+                self._curved_slots = [self._make_slots(t, curved=True) for t in self._tiers]
+            tiers = self._curved_slots
+        slots = next(sl for sl in tiers if sl.m >= count)
         x0_aug = np.concatenate([x0, u_prev])
         lbx, ubx = self._bounds(x0_aug, d_bounds)
         lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
@@ -579,7 +612,7 @@ class Nmpc:
         if used:
             lbg[slots.obs_idx[: len(used)]] = obstacle_bounds(
                 x0, u_prev, used, self.vehicle, self.params, limits)
-        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
+        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles, curvature)
         args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._warm is not None:
             args["x0"] = self._warm["x0"]

@@ -79,6 +79,10 @@ class Plan:
     def reachable_set(self) -> shapely.Polygon:
         """R in the world frame."""
         road = self.safe_set_query.road
+        if not road.straight:
+            return shapely.transform(self.reachable_road,
+                                     lambda sd: np.column_stack(road.to_world(sd[:, 0],
+                                                                              sd[:, 1])))
         c, s = np.cos(road.heading_rad), np.sin(road.heading_rad)
         return shapely.affinity.affine_transform(
             self.reachable_road, [c, -s, s, c, road.origin_x_m, road.origin_y_m])

@@ -13,6 +13,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+import shapely
 
 from overtake import behaviour, fsm, reachability
 from overtake.behaviour import EgoRoadState
@@ -24,7 +25,7 @@ from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.risk.potential import obstacle_clearance_m, safe_reachable_area
 from overtake.risk.search import SafeSetQuery, may_be_near
-from overtake.snapshot import Snapshot
+from overtake.snapshot import Road, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +65,7 @@ class Planner:
 
         # -- perception in the road frame ---------------------------------------------
         s, d = road.to_road_point(snap.ego.x_m, snap.ego.y_m)
-        ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_rad),
+        ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_at_point(s)),
                            snap.ego.v_mps, float(self._u_applied[0]))
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
         timings["perception"] = _ms(t_start)
@@ -89,6 +90,8 @@ class Planner:
         t = time.perf_counter()
         reach = reachable_set(ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps, veh,
                               cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
+        if not road.straight:
+            reach = curvilinear_reachable(reach, road, ego.s_m)
         timings["reachable"] = _ms(t)
 
         # -- safe set and intermediate reference, eq. (13) ------------------------------
@@ -132,15 +135,18 @@ class Planner:
         half_w = 0.5 * veh.width_m
         d_bounds = (road.right_edge_d + half_w, road.left_edge_d - half_w)
         limits = motion_limits(veh, abort=new_state is fsm.Maneuver.ABORT)
+        # the path's curvature where each stage is predicted to be (at the current speed)
+        kappa = None if road.straight else road.curvature_at(
+            ego.s_m + ego.v_mps * cfg.nmpc.step_s * (np.arange(cfg.nmpc.horizon_steps) + 0.5))
         result = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
-                                 limits=limits)
+                                 limits=limits, curvature=kappa)
         emergency = False
         if not result.ok and not discard_solve:
             # A comfort limit must not be what makes the plan infeasible (braking harder or
             # steering faster may still avoid a collision): solve once more within the
             # vehicle's bounds and the tyre's lateral limit only.
             retry = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
-                                    limits=motion_limits(veh, emergency=True))
+                                    limits=motion_limits(veh, emergency=True), curvature=kappa)
             if retry.ok:
                 log.info("t=%.1f s: no plan within the motion limits (%s); emergency plan",
                          snap.time_s, result.solver_message)
@@ -184,12 +190,12 @@ class Planner:
             steer_rad=float(inputs[0, 1]),
             control_source=source,
             predicted_xy=np.column_stack([px, py]),
-            predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_rad,
+            predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_at(states[:, StateIndex.X]),
             predicted_v_mps=states[:, StateIndex.V].copy(),
             p_ref_xy=ref_xy,
             p_interim_xy=int_xy,
             v_ref_mps=float(v_ref),
-            psi_ref_rad=float(ref.psi_rad + road.heading_rad),
+            psi_ref_rad=float(ref.psi_rad + road.heading_at_point(ref.s_m)),
             lead_vehicle_id=scene.lead.vehicle_id if scene.lead is not None else None,
             safe_set_query=query,
             reachable_road=reach,
@@ -197,6 +203,23 @@ class Planner:
             nmpc=result,
             timings_ms=timings,
         )
+
+
+def curvilinear_reachable(reach: shapely.Polygon, road: Road, ego_s_m: float
+                          ) -> shapely.Polygon:
+    """R computed as on a straight road, moved into a curved road's frame: at constant
+    curvature kappa, a point ds ahead in the ego's tangent frame lies kappa ds^2 / 2 further
+    to the right of the path (second order in kappa ds, 0.05 m at kappa = 0.01 1/m and
+    ds = 10 m), so d is sheared by that."""
+    kappa = float(road.curvature_at(np.array([ego_s_m]))[0])
+    if kappa == 0.0:
+        return reach
+
+    def shear(xy: np.ndarray) -> np.ndarray:
+        ds = xy[:, 0] - ego_s_m
+        return np.column_stack([xy[:, 0], xy[:, 1] - 0.5 * kappa * ds * ds])
+
+    return shapely.transform(reach, shear)
 
 
 def _ms(t0: float) -> float:

@@ -9,10 +9,12 @@ centre of mass, which the planner also uses as its footprint centre).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import numpy as np
+
+from overtake.refpath import RefPath
 
 
 class Direction(str, Enum):
@@ -47,11 +49,17 @@ class PerceivedVehicle:
 
 @dataclass(frozen=True)
 class Road:
-    """A straight two-lane bidirectional road (one lane each way, right-hand traffic).
+    """A two-lane bidirectional road (one lane each way, right-hand traffic).
 
-    The road frame (R) has its origin at ``origin`` on the centre line, s along the ego's
-    driving direction and d to the left. The ego lane is d in [-lane_width, 0], the
-    opposite lane d in [0, lane_width]. The planner works in this frame internally.
+    The road frame (R) has s along the centre line in the ego's driving direction and d to
+    the left of it. The ego lane is d in [-lane_width, 0], the opposite lane d in
+    [0, lane_width]. The planner works in this frame internally.
+
+    Straight (``path`` None): the frame is the world frame rotated and shifted onto
+    ``origin`` and ``heading``. Curved: ``path`` is the centre line, and the frame is its
+    curvilinear one (``overtake.refpath``); origin and heading are then the path's start,
+    ``lane_width_m`` and ``speed_limit_mps`` the values where the ego is (``at``), and the
+    path has them per station.
     """
 
     origin_x_m: float  # [m] world x of a point on the centre line
@@ -62,6 +70,35 @@ class Road:
     # [m/s] of the opposite lane: what sigma_2 assumes for an unseen oncoming car unless
     # planner.unseen_oncoming_speed_mps says otherwise (cosim reads it from the net)
     speed_limit_mps: float = 25.0
+    path: RefPath | None = None  # the centre line of a curved road
+
+    @property
+    def straight(self) -> bool:
+        return self.path is None
+
+    def at(self, s_m: float) -> Road:
+        """This road with the lane width and speed limit of station ``s_m`` (a curved road's
+        vary along it; a straight road is returned as it is)."""
+        if self.path is None:
+            return self
+        width = float(self.path.lane_width_at(s_m))
+        limit = float(self.path.speed_limit_at(s_m))
+        if width == self.lane_width_m and limit == self.speed_limit_mps:
+            return self
+        return replace(self, lane_width_m=width, speed_limit_mps=limit)
+
+    def heading_at_point(self, s_m: float) -> float:
+        """[rad] the frame's heading at station ``s_m`` (world, CCW from x)."""
+        return self.heading_rad if self.path is None else self.path.heading_at_point(s_m)
+
+    def heading_at(self, s_m: np.ndarray) -> np.ndarray | float:
+        return self.heading_rad if self.path is None else self.path.heading_at(s_m)
+
+    def curvature_at(self, s_m: np.ndarray) -> np.ndarray:
+        """[1/m] of the centre line at stations ``s_m`` (left turns positive)."""
+        if self.path is None:
+            return np.zeros(np.shape(s_m))
+        return self.path.curvature_at(s_m)
 
     # Lateral offsets in the road frame (d, metres, positive to the left).
     @property
@@ -86,6 +123,8 @@ class Road:
 
     def to_road(self, x_m: np.ndarray | float, y_m: np.ndarray | float) -> tuple:
         """World (x, y) -> road (s, d)."""
+        if self.path is not None:
+            return self.path.to_road(x_m, y_m)
         c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
         dx = np.asarray(x_m) - self.origin_x_m
         dy = np.asarray(y_m) - self.origin_y_m
@@ -93,6 +132,8 @@ class Road:
 
     def to_world(self, s_m: np.ndarray | float, d_m: np.ndarray | float) -> tuple:
         """Road (s, d) -> world (x, y)."""
+        if self.path is not None:
+            return self.path.to_world(s_m, d_m)
         c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
         s_arr, d_arr = np.asarray(s_m), np.asarray(d_m)
         return self.origin_x_m + c * s_arr - s * d_arr, self.origin_y_m + s * s_arr + c * d_arr
@@ -100,11 +141,15 @@ class Road:
     # One point on Python floats: the same operations as above, so the same values, without
     # numpy's per-call cost on scalars (several calls every step).
     def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:
+        if self.path is not None:
+            return self.path.to_road_point(x_m, y_m)
         c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
         dx, dy = float(x_m) - self.origin_x_m, float(y_m) - self.origin_y_m
         return c * dx + s * dy, -s * dx + c * dy
 
     def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
+        if self.path is not None:
+            return self.path.to_world_point(s_m, d_m)
         c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
         s_m, d_m = float(s_m), float(d_m)
         return self.origin_x_m + c * s_m - s * d_m, self.origin_y_m + s * s_m + c * d_m

@@ -1,10 +1,12 @@
 """The road geometry as SUMO built it, read from the .net.xml with sumolib.
 
-The planner's ``Road`` (origin on the centre line, heading, lane width, length) is derived
-from the lane shapes netconvert wrote, not assumed: the shipped net has the eastbound lane
-centre at y = -1.75 m and the westbound one at y = +1.75 m (centre line y = 0, x from 0 to
-3000 m), and this module checks that the two lanes really are straight, parallel, adjacent
-and opposite before anything relies on it.
+The planner's ``Road`` is derived from the lane shapes netconvert wrote along the ego's
+route (``cosim.sim.route``), not assumed. A route whose centre line is straight (the shipped
+road: the eastbound lane centre at y = -1.75 m, the westbound one at y = +1.75 m, x from 0
+to 3000 m) gives a straight ``Road`` (origin on the centre line, heading, lane width,
+length); any other a curved one, whose ``path`` is the centre line with the lane width and
+speed limit per station. Both lanes of every route edge are checked to lie half a lane
+either side of the centre line before anything relies on it.
 """
 
 from __future__ import annotations
@@ -15,102 +17,219 @@ import xml.sax
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import sumolib
+from sumolib import geomhelper
 
+from cosim.sim.route import RouteEdge, RouteError, centre_line, check_route, default_route
+from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
 _TOL_M = 0.01  # [m] geometric tolerance for "straight" and "adjacent"
+# [m] the same on a curved road: the centre line rounds the lane polylines' corners
+# (overtake.refpath.SMOOTH_HALF_WINDOW_M), which moves a corner of theta by ~ 0.75 m * theta
+_CURVED_TOL_M = 0.3
 
 
 class NetError(ValueError):
-    """The net is not a straight two-lane bidirectional road this package can use."""
+    """The net is not a two-lane bidirectional road this package can use; ``key`` is the
+    scenario key to blame."""
+
+    def __init__(self, message: str, key: str = "scenario.net_file") -> None:
+        super().__init__(message)
+        self.key = key
 
 
 @dataclass(frozen=True)
 class NetInfo:
     net_file: Path
     road: Road
-    ego_edge_id: str
+    ego_edge_id: str  # the route's first edge
     ego_lane_id: str
-    opposite_edge_id: str
+    opposite_edge_id: str  # its opposite
     opposite_lane_id: str
     opposite_start_s_m: float  # [m] road station of the opposite lane's start point
+    route: tuple[RouteEdge, ...] = ()
+    lane_tolerance_m: float = _TOL_M  # [m] how far a lane may lie off +-width/2
+    # [m] station spans (start, end) of each route edge's ego lane, and of each opposite
+    # lane in the order oncoming traffic drives them (the last route edge's first)
+    ego_spans: tuple[tuple[float, float], ...] = ()
+    opposite_spans: tuple[tuple[float, float], ...] = ()
+
+    @property
+    def single_edge(self) -> bool:
+        return len(self.route) <= 1
+
+    @property
+    def ego_edges(self) -> tuple[str, ...]:
+        return tuple(e.edge_id for e in self.route)
+
+    @property
+    def opposite_edges(self) -> tuple[str, ...]:
+        """The opposite edges in the order oncoming traffic drives them."""
+        return tuple(e.opposite_edge_id for e in reversed(self.route))
 
     def ego_lane_pos_m(self, s_m: float) -> float:
-        """Road station -> lane position on the ego lane (SUMO's s along that lane)."""
+        """Road station -> lane position on the first edge's ego lane (SUMO's s along it)."""
         return s_m  # the road origin is the ego lane's start, both measured along s
 
     def opposite_lane_pos_m(self, s_m: float) -> float:
         """Road station -> lane position on the opposite lane (it runs towards smaller s)."""
         return self.opposite_start_s_m - s_m
 
+    def ego_place(self, s_m: float) -> tuple[int, float]:
+        """Road station of a point on the ego lane -> (route edge index, lane position)."""
+        if self.single_edge:
+            return 0, self.ego_lane_pos_m(s_m)
+        width = float(self.road.at(s_m).lane_width_m)
+        point = self.road.to_world_point(s_m, -0.5 * width)
+        return _place(point, s_m, self.ego_spans,
+                      [(e.lane_shape, e.lane_length_m) for e in self.route])
 
-@functools.lru_cache(maxsize=8)
-def _load(net_file: Path, mtime_ns: int, ego_edge_id: str) -> NetInfo:
-    try:
-        net = sumolib.net.readNet(str(net_file), withInternal=False)
-    except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
-        reason = " ".join(str(exc).split()) or type(exc).__name__
-        raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
-    if not net.hasEdge(ego_edge_id):
-        edges = sorted(e.getID() for e in net.getEdges())
-        raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {', '.join(edges)})")
-    ego_edge = net.getEdge(ego_edge_id)
-    if ego_edge.getLaneNumber() != 1:
-        raise NetError(f"{net_file}: edge {ego_edge_id!r} must have exactly one lane")
-    ego_lane = ego_edge.getLane(0)
-    opp_lane_id = ego_lane.getNeigh()
-    if not opp_lane_id:
-        raise NetError(
-            f"{net_file}: lane {ego_lane.getID()!r} has no opposite neighbour "
-            "(build the net with netconvert --opposites.guess)"
-        )
-    opp_lane = net.getLane(opp_lane_id if isinstance(opp_lane_id, str) else opp_lane_id.getID())
+    def opposite_place(self, s_m: float) -> tuple[int, float]:
+        """Road station of a point on the opposite lane -> (index in ``opposite_edges``,
+        lane position)."""
+        if self.single_edge:
+            return 0, self.opposite_lane_pos_m(s_m)
+        width = float(self.road.at(s_m).lane_width_m)
+        point = self.road.to_world_point(s_m, 0.5 * width)
+        return _place(point, s_m, self.opposite_spans,
+                      [(e.opposite_shape, e.opposite_length_m) for e in reversed(self.route)])
 
-    shape = ego_lane.getShape()
-    (x0, y0), (x1, y1) = shape[0], shape[-1]
+    def lane_station_m(self, lane_id: str, pos_m: float) -> float:
+        """Road station of lane position ``pos_m`` on a route lane of either direction."""
+        for e in self.route:
+            for lid, shape, length in ((e.lane_id, e.lane_shape, e.lane_length_m),
+                                       (e.opposite_lane_id, e.opposite_shape,
+                                        e.opposite_length_m)):
+                if lid == lane_id:
+                    geo = geomhelper.polyLength(shape)
+                    x, y = geomhelper.positionAtShapeOffset(shape, pos_m * geo / length)
+                    return self.road.to_road_point(x, y)[0]
+        raise KeyError(lane_id)
+
+
+def _place(point: tuple[float, float], s_m: float, spans: tuple[tuple[float, float], ...],
+           lanes: list[tuple[tuple[tuple[float, float], ...], float]]) -> tuple[int, float]:
+    """The lane (index) whose station span holds ``s_m`` (else the nearest lane) and the
+    lane position of ``point`` on it."""
+    inside = [i for i, (a, b) in enumerate(spans) if min(a, b) <= s_m <= max(a, b)]
+    best = None
+    for i in inside or range(len(lanes)):
+        shape, length = lanes[i]
+        offset, dist = geomhelper.polygonOffsetAndDistanceToPoint(point, shape)
+        if best is None or dist < best[0]:
+            best = (dist, i, offset * length / geomhelper.polyLength(shape))
+    assert best is not None
+    return best[1], max(0.0, best[2])
+
+
+def _straight_road(first: RouteEdge, route: tuple[RouteEdge, ...], xs: list[float],
+                   ys: list[float]) -> Road | None:
+    """The straight Road of a route whose centre line is a line, else None."""
+    shape = first.lane_shape
+    (x0, y0), (x1, y1) = shape[0], (route[-1].lane_shape[-1] if len(route) > 1 else shape[-1])
     heading = math.atan2(y1 - y0, x1 - x0)
-    width = ego_lane.getWidth()
-    if abs(opp_lane.getWidth() - width) > _TOL_M:
-        raise NetError(f"{net_file}: the two lanes have different widths")
+    width = first.lane_width_m
+    if any(abs(e.lane_width_m - width) > _TOL_M or e.speed_limit_mps != first.speed_limit_mps
+           for e in route):
+        return None
     # The centre line is half a lane to the left of the ego lane centre.
     half = 0.5 * width
+    length = first.lane_length_m if len(route) == 1 else math.hypot(x1 - x0, y1 - y0)
     road = Road(
         origin_x_m=x0 - half * math.sin(heading),
         origin_y_m=y0 + half * math.cos(heading),
         heading_rad=heading,
         lane_width_m=width,
-        length_m=ego_lane.getLength(),
-        speed_limit_mps=opp_lane.getSpeed(),
+        length_m=length,
+        speed_limit_mps=first.speed_limit_mps,
     )
-    for label, lane, d_expected in (
-        ("ego", ego_lane, road.ego_lane_center_d),
-        ("opposite", opp_lane, road.opposite_lane_center_d),
-    ):
-        for px, py in lane.getShape():
-            _, d = road.to_road(px, py)
-            if abs(float(d) - d_expected) > _TOL_M:
-                raise NetError(
-                    f"{net_file}: {label} lane {lane.getID()!r} is not straight and parallel "
-                    f"at d = {d_expected:+.2f} m (point {px:.2f},{py:.2f} is at d = {d:+.3f} m)"
-                )
-    opp_start_s, _ = road.to_road(*opp_lane.getShape()[0])
+    for x, y in zip(xs, ys):
+        if abs(road.to_road_point(x, y)[1]) > _TOL_M:
+            return None
+    return road
+
+
+def _curved_road(xs: list[float], ys: list[float], widths: list[float], limits: list[float]
+                 ) -> Road:
+    path = RefPath.from_polyline(np.array(xs), np.array(ys), np.array(widths),
+                                 np.array(limits))
+    return Road(
+        origin_x_m=float(path.x_m[0]), origin_y_m=float(path.y_m[0]),
+        heading_rad=float(path.heading_rad[0]), lane_width_m=float(path.lane_width_m[0]),
+        length_m=path.length_m, speed_limit_mps=float(path.speed_limit_mps[0]), path=path)
+
+
+@functools.lru_cache(maxsize=8)
+def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str, ...]
+          ) -> NetInfo:
+    try:
+        net = sumolib.net.readNet(str(net_file), withInternal=False)
+    except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
+    if not ego_route:
+        if not net.hasEdge(ego_edge_id):
+            edges = sorted(e.getID() for e in net.getEdges())
+            shown = ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
+            raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {shown})",
+                           key="scenario.ego_edge")
+        names = default_route(net, ego_edge_id)
+        key = "scenario.net_file"
+    else:
+        names, key = ego_route, "scenario.ego_route"
+    try:
+        route = check_route(net, names, _TOL_M)
+    except RouteError as exc:
+        raise NetError(f"{net_file}: {exc}", key=key) from None
+
+    xs, ys, widths, limits = centre_line(route)
+    first = route[0]
+    road = _straight_road(first, route, xs, ys)
+    tol = _TOL_M if road is not None else _CURVED_TOL_M
+    if road is None:
+        road = _curved_road(xs, ys, widths, limits)
+    for e in route:
+        for label, lane_id, shape, sign in (("ego", e.lane_id, e.lane_shape, -1.0),
+                                            ("opposite", e.opposite_lane_id, e.opposite_shape,
+                                             1.0)):
+            for px, py in shape:
+                s, d = road.to_road_point(px, py)
+                expected = sign * 0.5 * float(road.at(s).lane_width_m)
+                if abs(d - expected) > tol:
+                    what = ("is not straight and parallel" if road.straight
+                            else "does not run half a lane from the centre line")
+                    raise NetError(
+                        f"{net_file}: edge {e.edge_id!r}: {label} lane {lane_id!r} {what} "
+                        f"at d = {expected:+.2f} m (point {px:.2f},{py:.2f} is at "
+                        f"d = {d:+.3f} m)", key=key)
+    ego_spans = tuple((road.to_road_point(*e.lane_shape[0])[0],
+                       road.to_road_point(*e.lane_shape[-1])[0]) for e in route)
+    opp_spans = tuple((road.to_road_point(*e.opposite_shape[0])[0],
+                       road.to_road_point(*e.opposite_shape[-1])[0]) for e in reversed(route))
+    opp_start_s, _ = road.to_road(*first.opposite_shape[0])
     return NetInfo(
         net_file=net_file,
         road=road,
-        ego_edge_id=ego_edge_id,
-        ego_lane_id=ego_lane.getID(),
-        opposite_edge_id=opp_lane.getEdge().getID(),
-        opposite_lane_id=opp_lane.getID(),
+        ego_edge_id=first.edge_id,
+        ego_lane_id=first.lane_id,
+        opposite_edge_id=first.opposite_edge_id,
+        opposite_lane_id=first.opposite_lane_id,
         opposite_start_s_m=float(opp_start_s),
+        route=route,
+        lane_tolerance_m=tol,
+        ego_spans=ego_spans,
+        opposite_spans=opp_spans,
     )
 
 
-def load_net_info(net_file: str | Path, ego_edge_id: str = "eastbound") -> NetInfo:
+def load_net_info(net_file: str | Path, ego_edge_id: str = "eastbound",
+                  ego_route: tuple[str, ...] = ()) -> NetInfo:
     """Read and check the net (cached per file and modification time)."""
     path = Path(net_file).resolve()
     try:
         mtime_ns = path.stat().st_mtime_ns
     except OSError as exc:
         raise NetError(f"{path}: cannot read net file ({exc.strerror})") from exc
-    return _load(path, mtime_ns, ego_edge_id)
+    return _load(path, mtime_ns, ego_edge_id, tuple(ego_route))

@@ -34,6 +34,7 @@ from typing import IO, Any, TypeVar
 import numpy as np
 
 from overtake.files import atomic_write
+from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
 logger = logging.getLogger(__name__)
@@ -363,6 +364,12 @@ def _plans_arrays(plans: Plans, road: Road, limits: VehicleLimits) -> dict[str, 
         "v_max_mps": np.array(limits.v_max_mps, dtype=float),
         "ego_length_m": np.array(limits.length_m, dtype=float),
         "ego_width_m": np.array(limits.width_m, dtype=float),
+        # a curved road's centre line (a straight road has none: its file is as before)
+        **({} if road.path is None else {
+            "road_path_xy_m": np.column_stack([road.path.x_m, road.path.y_m]),
+            "road_path_heading_rad": road.path.heading_rad,
+            "road_path_lane_width_m": road.path.lane_width_m,
+            "road_path_speed_limit_mps": road.path.speed_limit_mps}),
     })
     return out
 
@@ -430,8 +437,13 @@ def _read_plans(path: Path) -> tuple[Plans, Road, VehicleLimits]:
         arrays = {k: npz[k] for k in npz.files}
     plans = Plans(**{f.name: arrays[f.name] for f in fields(Plans)})
     ox, oy = (float(v) for v in arrays["road_origin_xy_m"])
+    centre: RefPath | None = None
+    if "road_path_xy_m" in arrays:
+        xy = arrays["road_path_xy_m"]
+        centre = RefPath(xy[:, 0], xy[:, 1], arrays["road_path_heading_rad"],
+                       arrays["road_path_lane_width_m"], arrays["road_path_speed_limit_mps"])
     road = Road(ox, oy, float(arrays["road_heading_rad"]), float(arrays["road_lane_width_m"]),
-                float(arrays["road_length_m"]), float(arrays["road_speed_limit_mps"]))
+                float(arrays["road_length_m"]), float(arrays["road_speed_limit_mps"]), centre)
     a_min, a_max = (float(v) for v in arrays["accel_limits_mps2"])
     limits = VehicleLimits(a_min, a_max, float(arrays["steer_limit_rad"]),
                            float(arrays["v_max_mps"]), float(arrays["ego_length_m"]),

@@ -222,6 +222,7 @@ class RunSummary:
             "min_ttc_oncoming_s": self.min_ttc_oncoming_s,
             "time_in_opposite_lane_s": self.time_in_opposite_lane_s,
             "max_intrusion_m": self.max_intrusion_m,
+            "max_off_road_m": self.safety.max_off_road_m,
             "intrusion_integral_m_s": self.intrusion_integral_m_s,
             "max_abs_accel_mps2": self.max_abs_accel_mps2,
             "max_abs_steer_rad": self.max_abs_steer_rad,
@@ -309,7 +310,7 @@ def run_scenario(
             state = _sumo_ego_state(world.read())
         else:
             x0, y0 = road.to_world(scenario.ego.start_s_m, road.ego_lane_center_d)
-            state = np.array([float(x0), float(y0), road.heading_rad,
+            state = np.array([float(x0), float(y0), road.heading_at_point(scenario.ego.start_s_m),
                               scenario.ego.start_speed_mps])
         monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
         ws = world.read()
@@ -337,7 +338,9 @@ def run_scenario(
                 ego = _ego(state)
                 visible = faults.perceive(perceive(ws, (ego.x_m, ego.y_m),
                                                    scenario.perception.range_m))
-                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road, vehicles=visible,
+                # a curved road's lane width and speed limit where the ego is
+                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road.at(s_ego),
+                                    vehicles=visible,
                                     visibility_m=scenario.perception.range_m)
                 t_perceived = time.perf_counter()
 

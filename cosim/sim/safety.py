@@ -77,6 +77,9 @@ class SafetySummary:
     intrusion_integral_m_s: float
     max_abs_accel_mps2: float
     max_abs_steer_rad: float
+    # [m] farthest any corner of the ego's footprint was beyond the road's edges (the
+    # lane width either side of the centre line at its station); 0: on the road throughout
+    max_off_road_m: float = 0.0
 
 
 _BOUND_SLACK_M = 1e-6  # [m] widens every bound far beyond the rounding of the corners
@@ -190,6 +193,7 @@ class SafetyMonitor:
         self._intrusion_integral = 0.0
         self._max_accel = 0.0
         self._max_steer = 0.0
+        self._max_off_road = 0.0
 
     def update(
         self,
@@ -220,6 +224,10 @@ class SafetyMonitor:
         corners = footprints.compute(rows)
         ego_s, ego_d = self._to_road(corners[0])
         ego_d_max, ego_d_min = max(ego_d), min(ego_d)
+        road = self.road if self.road.path is None else self.road.at(sum(ego_s) / 4.0)
+        off_road = max(ego_d_max - road.left_edge_d, road.right_edge_d - ego_d_min)
+        if off_road > self._max_off_road:
+            self._max_off_road = off_road
 
         intrusion = max(0.0, ego_d_max)
         if count_time:
@@ -310,6 +318,7 @@ class SafetyMonitor:
         cos_h, sin_h = self._cos_h, self._sin_h
         ex, ey, ev = ego.x_m, ego.y_m, ego.v_mps
         ego_s_c, ego_d_c = road.to_road_point(ex, ey)
+        curved = road.path is not None  # the inline straight-frame formulas do not hold
         outer_e, inner_e = self._ego_outer_m, self._ego_inner_m
         slack = _BOUND_SLACK_M
         same, oncoming = Direction.SAME, Direction.ONCOMING
@@ -331,7 +340,8 @@ class SafetyMonitor:
             upper = (upper if upper > 0.0 else 0.0) + slack
             if upper < best_all:
                 best_all = upper
-            if cos_h * (x - ox) + sin_h * (y - oy) > ego_s_c:  # ahead: Road.to_road's station
+            s_v = road.to_road_point(x, y)[0] if curved else cos_h * (x - ox) + sin_h * (y - oy)
+            if s_v > ego_s_c:  # ahead: Road.to_road's station
                 if v.direction is same:
                     figures.append(_LEAD)
                     if upper < best_lead:
@@ -364,6 +374,13 @@ class SafetyMonitor:
                 row = row_of.get(i)
                 if row is None:
                     v = vehicles[i]
+                    if curved:  # no cheap bound in a curvilinear frame: check the corners
+                        row = len(rows) // 14
+                        rows += _rect_row(v.x_m, v.y_m, math.cos(v.psi_rad),
+                                          math.sin(v.psi_rad), 0.5 * v.length_m,
+                                          0.5 * v.width_m)
+                        ttc_rows.append((row, i))
+                        continue
                     c, s = math.cos(v.psi_rad), math.sin(v.psi_rad)
                     hl, hw = 0.5 * v.length_m, 0.5 * v.width_m
                     d_c = -sin_h * (v.x_m - ox) + cos_h * (v.y_m - oy)
@@ -395,4 +412,5 @@ class SafetyMonitor:
             intrusion_integral_m_s=self._intrusion_integral,
             max_abs_accel_mps2=self._max_accel,
             max_abs_steer_rad=self._max_steer,
+            max_off_road_m=self._max_off_road,
         )

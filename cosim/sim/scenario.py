@@ -126,6 +126,9 @@ class ScenarioSection:
     net_file: Path = field(default_factory=lambda: shipped_data_dir() / "road.net.xml")
     vtypes_file: Path = field(default_factory=lambda: shipped_data_dir() / "vtypes.xml")
     ego_edge: str = "eastbound"  # the ego's edge; its lane's opposite neighbour is the other
+    # the ego's edges in order (SUMO ids); empty: from ego_edge on, its unique successors
+    # that have an opposite lane (cosim.sim.route)
+    ego_route: tuple[str, ...] = ()
     road_end_margin_m: float = 100.0  # [m] the run ends when the ego is this close to the end
 
 
@@ -239,7 +242,8 @@ class Scenario:
     source: Path | None = None  # the TOML file it came from (None: built in code)
 
     def net_info(self) -> NetInfo:
-        return load_net_info(self.scenario.net_file, self.scenario.ego_edge)
+        return load_net_info(self.scenario.net_file, self.scenario.ego_edge,
+                             self.scenario.ego_route)
 
     def to_dict(self) -> dict[str, Any]:
         """The TOML-shaped dict of this scenario (absolute paths); ``from_dict`` inverts it."""
@@ -323,7 +327,7 @@ def _from_dict(
     except ConfigError as exc:
         raise exc.located(where, ScenarioError) from None
     except NetError as exc:
-        raise ScenarioError(str(exc), file=where, key="scenario.net_file") from None
+        raise ScenarioError(str(exc), file=where, key=exc.key) from None
     return scenario
 
 
@@ -576,7 +580,7 @@ def _validate(sc: Scenario) -> None:
     limits = _vtype_limits(s.vtypes_file)
     vtypes = frozenset(limits)
     _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
-    road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
+    road = load_net_info(s.net_file, s.ego_edge, s.ego_route).road  # NetError if unusable
     _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
              f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")
 

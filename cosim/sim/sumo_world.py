@@ -259,30 +259,31 @@ class SumoWorld:
     # --- setup -------------------------------------------------------------------------------
 
     def lane_shapes(self) -> dict[str, tuple[tuple[float, float], ...]]:
-        """The two lanes' shapes as the running SUMO has them (world x, y in metres)."""
-        return {
-            lane: tuple(self._sim.lane.getShape(lane))
-            for lane in (self.net.ego_lane_id, self.net.opposite_lane_id)
-        }
+        """The route's lanes' shapes as the running SUMO has them (world x, y in metres)."""
+        lanes = [lane for e in self.net.route for lane in (e.lane_id, e.opposite_lane_id)]
+        return {lane: tuple(self._sim.lane.getShape(lane)) for lane in lanes}
 
     def _check_net(self) -> None:
         """The loaded net must agree with the Road read from the file by sumolib."""
         road = self.net.road
-        expected = {
-            self.net.ego_lane_id: road.ego_lane_center_d,
-            self.net.opposite_lane_id: road.opposite_lane_center_d,
-        }
+        sign = {lane: side for e in self.net.route
+                for lane, side in ((e.lane_id, -0.5), (e.opposite_lane_id, 0.5))}
         for lane, shape in self.lane_shapes().items():
             for x, y in shape:
-                _, d = road.to_road(x, y)
-                if abs(float(d) - expected[lane]) > 0.01:
+                s, d = road.to_road(x, y)
+                expected = sign[lane] * road.at(float(s)).lane_width_m
+                if abs(float(d) - expected) > self.net.lane_tolerance_m:
                     raise RuntimeError(f"SUMO's lane {lane} point ({x}, {y}) is off the road model")
 
     def _setup(self) -> None:
         sc = self.scenario
         self._check_net()
-        self._sim.route.add(_EGO_ROUTE, [self.net.ego_edge_id])
-        self._sim.route.add(_OPP_ROUTE, [self.net.opposite_edge_id])
+        # one route from each edge on, so a vehicle can depart on any of them
+        ego_edges, opp_edges = self.net.ego_edges, self.net.opposite_edges
+        for k in range(len(ego_edges)):
+            self._sim.route.add(_route_id(_EGO_ROUTE, k), list(ego_edges[k:]))
+        for k in range(len(opp_edges)):
+            self._sim.route.add(_route_id(_OPP_ROUTE, k), list(opp_edges[k:]))
         self._sim.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
 
         # The ego has the planner's footprint (also when SUMO drives it, for the same metrics).
@@ -338,9 +339,12 @@ class SumoWorld:
     def _prefill(self, direction: Direction, flow: Any, vtype: str, rng: Any, prefix: str
                  ) -> None:
         lane = self.net.ego_lane_id if direction is Direction.SAME else self.net.opposite_lane_id
+        # several edges: positions along the whole route (``_add`` maps them to an edge)
+        length = (self._sim.lane.getLength(lane) if self.net.single_edge
+                  else self.net.road.length_m)
         vehicles = prefill(
             flow.flow_veh_per_hour, flow.speed_mean_mps, flow.speed_std_mps,
-            self._sim.lane.getLength(lane), self._sim.vehicletype.getLength(vtype), rng,
+            length, self._sim.vehicletype.getLength(vtype), rng,
             tuple(self._occupants[direction]),
         )
         self.prefilled[direction] = vehicles
@@ -381,18 +385,24 @@ class SumoWorld:
     ) -> None:
         """Queue a vehicle at its centre's station ``start_s_m`` or its front bumper's lane
         position ``front_pos_m``; neither: at the start of its edge."""
-        if direction is Direction.SAME:
-            route = _EGO_ROUTE
-            lane_pos = self.net.ego_lane_pos_m
-        else:
-            route = _OPP_ROUTE
-            lane_pos = self.net.opposite_lane_pos_m
+        same = direction is Direction.SAME
+        base, place = ((_EGO_ROUTE, self.net.ego_place) if same
+                       else (_OPP_ROUTE, self.net.opposite_place))
+        route, route_pos = base, front_pos_m
         if front_pos_m is None and start_s_m is not None:
-            front_pos_m = lane_pos(start_s_m) + 0.5 * length_m
+            k, pos = place(start_s_m)
+            route, front_pos_m = _route_id(base, k), pos + 0.5 * length_m
+            route_pos = (start_s_m if same else self.net.road.length_m - start_s_m
+                         ) + 0.5 * length_m if not self.net.single_edge else front_pos_m
+        elif front_pos_m is not None and not self.net.single_edge:
+            # a position along the whole route (prefill): its edge and lane position
+            centre_s = front_pos_m - 0.5 * length_m
+            k, pos = place(centre_s if same else self.net.road.length_m - centre_s)
+            route, front_pos_m = _route_id(base, k), pos + 0.5 * length_m
         # departPos is the front bumper's lane position; "base" puts the rear at the lane start.
         depart_pos = "base" if front_pos_m is None else f"{front_pos_m:.4f}"
-        if depart_s == 0.0 and front_pos_m is not None:
-            self._occupants[direction].append(Occupant(front_pos_m, length_m, speed_mps))
+        if depart_s == 0.0 and route_pos is not None:
+            self._occupants[direction].append(Occupant(route_pos, length_m, speed_mps))
         # SUMO depart = scenario depart: inserted during the SUMO step starting then, visible
         # after it, i.e. at scenario time depart_s (scenario time = SUMO time - one step).
         self._sim.vehicle.add(
@@ -497,8 +507,10 @@ class SumoWorld:
             length, width = sizes[vehicle_id]
             fx, fy = r[tc.VAR_POSITION]
             cx, cy, psi = centre_from_front(fx, fy, r[tc.VAR_ANGLE], length)
+            heading = (road.heading_rad if road.path is None
+                       else road.heading_at_point(road.to_road_point(cx, cy)[0]))
             direction = (
-                Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0 else Direction.ONCOMING
+                Direction.SAME if math.cos(psi - heading) >= 0.0 else Direction.ONCOMING
             )
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
@@ -527,9 +539,12 @@ class SumoWorld:
             logger.warning("SUMO put the ego %.3f m from where it was pushed", error)
         # Expected mapping: the edge whose lane the front bumper is on.
         _, d = self.net.road.to_road_point(px, py)
-        if abs(d) > 0.05:  # right on the centre line either edge is fine
-            expected = self.net.opposite_edge_id if d > 0 else self.net.ego_edge_id
-            if edge_id != expected:
+        # near the centre line either edge is fine (on a curved road the centre line is the
+        # lanes' rounded one, up to a few cm off theirs); ":" is a junction's internal lane
+        near_m = 0.05 if self.net.road.straight else 0.25
+        if abs(d) > near_m and not edge_id.startswith(":"):
+            expected = self.net.opposite_edges if d > 0 else self.net.ego_edges
+            if edge_id not in expected:
                 self.edge_mismatches += 1
                 logger.warning("ego mapped to edge %r, expected %r", edge_id, expected)
 
@@ -549,11 +564,18 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
     """
     net = scenario.net_info()
     tree = ET.parse(run_dir / FCD_FILE)
+    opposite = {e.opposite_lane_id for e in net.route}
     for veh in tree.getroot().iter("vehicle"):
-        if veh.get("id") == EGO_ID and veh.get("lane") == net.opposite_lane_id:
-            s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
-            veh.set("lane", net.ego_lane_id)
-            veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
+        if veh.get("id") == EGO_ID and veh.get("lane") in opposite:
+            if net.single_edge:
+                s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
+                lane, pos = net.ego_lane_id, net.ego_lane_pos_m(s_m)
+            else:
+                s_m = net.lane_station_m(str(veh.get("lane")), float(veh.get("pos", "0")))
+                k, pos = net.ego_place(s_m)
+                lane = net.route[k].lane_id
+            veh.set("lane", lane)
+            veh.set("pos", f"{pos:.2f}")
     _write_xml(run_dir / REPLAY_FILES[0], tree)
 
     additional = ET.Element("additional")
@@ -585,6 +607,11 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float) -> Path:
     ET.indent(config)
     _write_xml(path, ET.ElementTree(config))
     return path
+
+
+def _route_id(base: str, k: int) -> str:
+    """The route from edge k on (the first keeps the plain id)."""
+    return base if k == 0 else f"{base}.{k}"
 
 
 def _write_xml(path: Path, tree: ET.ElementTree[Any]) -> None:

@@ -62,6 +62,7 @@ class NmpcProblem:
     d_bounds: tuple[float, float]
     u_prev: np.ndarray | None  # the input applied the step before (rate limits start there)
     limits: MotionLimits | None  # the manoeuvre's motion limits
+    curvature: np.ndarray | None = None  # [1/m] per stage on a curved road
 
 
 @dataclass(frozen=True)
@@ -137,12 +138,13 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
 
         def recording_solve(x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
                             d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
-                            limits: MotionLimits | None = None) -> NmpcResult:
+                            limits: MotionLimits | None = None,
+                            curvature: np.ndarray | None = None) -> NmpcResult:
             problems.append(NmpcProblem(
                 np.array(x0, dtype=float), np.array(x_ref, dtype=float), tuple(obstacles),
                 (d_bounds[0], d_bounds[1]), None if u_prev is None else np.array(u_prev),
-                limits))
-            return solve(x0, x_ref, obstacles, d_bounds, u_prev, limits)
+                limits, None if curvature is None else np.array(curvature)))
+            return solve(x0, x_ref, obstacles, d_bounds, u_prev, limits, curvature)
 
         planner.nmpc.solve = recording_solve  # type: ignore[method-assign]
         return planner
@@ -156,7 +158,7 @@ def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> 
     times, iterations, failures = [], [], 0
     for prob in problems:
         res = nmpc.solve(prob.x0, prob.x_ref, list(prob.obstacles), prob.d_bounds,
-                         prob.u_prev, prob.limits)
+                         prob.u_prev, prob.limits, prob.curvature)
         times.append(res.solve_time_ms)
         iterations.append(res.iterations)
         failures += not res.ok

@@ -261,7 +261,9 @@ def test_net_that_is_not_a_two_lane_road(tmp_path: Path) -> None:
     text = (REPO / "sumo_scenarios" / "road.net.xml").read_text()
     net.write_text(text.replace('<neigh lane="westbound_0"/>', ""))
     path = _write(tmp_path, '[scenario]\nnet_file = "bad.net.xml"\n')
-    assert "no opposite neighbour" in _error(load_scenario, path)
+    message = _error(load_scenario, path)
+    assert "edge 'eastbound' has no opposite lane" in message
+    assert "scenario.net_file" in message
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,157 @@
+"""The ego's route through a SUMO net: which edges, checked, and the centre line along them.
+
+A route is a list of edges in the ego's direction, each with exactly one lane whose
+opposite neighbour (``<neigh>``, written by ``netconvert --opposites.guess`` or for an OSM
+two-way road) is the other direction's single lane. Without ``scenario.ego_route`` it is
+found from ``scenario.ego_edge``: follow the successor as long as there is exactly one
+successor edge (the ego edge's own opposite, a U-turn, does not count) that has an opposite
+lane. Each refusal is a ``RouteError`` naming the edge and the reason.
+
+The centre line (the road frame's d = 0) is the ego lane's centre line moved half its width
+to the left, edge after edge; across a junction it runs straight from one edge's lane end to
+the next one's start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+
+class RouteError(ValueError):
+    """A route the planner cannot drive; ``key`` is the scenario key to blame."""
+
+    def __init__(self, message: str, key: str = "scenario.ego_route") -> None:
+        super().__init__(message)
+        self.key = key
+
+
+@dataclass(frozen=True)
+class RouteEdge:
+    """One edge of the route with its lane and the opposite lane beside it."""
+
+    edge_id: str
+    lane_id: str
+    opposite_edge_id: str
+    opposite_lane_id: str
+    lane_width_m: float  # [m] of the ego lane (the opposite lane has the same)
+    speed_limit_mps: float  # [m/s] of the opposite lane (what an unseen oncoming car drives)
+    lane_shape: tuple[tuple[float, float], ...]  # [m] ego lane centre line, world x, y
+    opposite_shape: tuple[tuple[float, float], ...]  # [m] the opposite lane's
+    lane_length_m: float  # [m] SUMO's lane length (lane positions are measured in it)
+    opposite_length_m: float  # [m]
+
+
+def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
+    """``ego_edge`` and its unique successors that have an opposite lane."""
+    route = [ego_edge]
+    seen = {ego_edge}
+    edge = net.getEdge(ego_edge)
+    while True:
+        opposite = _opposite_edge_id(edge)
+        nexts = [e for e in edge.getOutgoing()
+                 if e.getID() != opposite and _opposite_edge_id(e) is not None]
+        if len(nexts) != 1 or nexts[0].getID() in seen:
+            return tuple(route)
+        edge = nexts[0]
+        route.append(edge.getID())
+        seen.add(edge.getID())
+
+
+def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[RouteEdge, ...]:
+    """The route's edges, or a ``RouteError`` for the first one that is not usable."""
+    if not route:
+        raise RouteError("is empty")
+    out: list[RouteEdge] = []
+    for i, edge_id in enumerate(route):
+        if not net.hasEdge(edge_id):
+            edges = sorted(e.getID() for e in net.getEdges())
+            shown = ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
+            raise RouteError(f"no edge {edge_id!r} in the net (edges: {shown})")
+        edge = net.getEdge(edge_id)
+        if i > 0:
+            prev = net.getEdge(route[i - 1])
+            if edge not in prev.getOutgoing():
+                raise RouteError(f"edge {edge_id!r} does not follow edge {route[i - 1]!r} "
+                                 "(no connection between them): the route is not connected")
+        lanes = edge.getLaneNumber()
+        if lanes != 1:
+            raise RouteError(f"edge {edge_id!r} has {lanes} lanes in the ego's direction; "
+                             "one lane each way is needed")
+        lane = edge.getLane(0)
+        neigh = lane.getNeigh()
+        if not neigh:
+            raise RouteError(f"edge {edge_id!r} has no opposite lane (lane {lane.getID()!r} "
+                             "has no <neigh>; build the net with netconvert --opposites.guess)")
+        opp = net.getLane(neigh if isinstance(neigh, str) else neigh.getID())
+        opp_edge = opp.getEdge()
+        if opp_edge.getLaneNumber() != 1:
+            raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} has "
+                             f"{opp_edge.getLaneNumber()} lanes; one lane each way is needed")
+        if abs(opp.getWidth() - lane.getWidth()) > width_tol_m:
+            raise RouteError(f"edge {edge_id!r}: its lane is {lane.getWidth():g} m wide, the "
+                             f"opposite lane {opp.getID()!r} {opp.getWidth():g} m")
+        if out and net.getEdge(out[-1].opposite_edge_id) not in opp_edge.getOutgoing():
+            raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} does "
+                             f"not lead to {out[-1].opposite_edge_id!r}, the opposite of "
+                             f"{out[-1].edge_id!r}: oncoming traffic cannot follow the road")
+        out.append(RouteEdge(
+            edge_id, lane.getID(), opp_edge.getID(), opp.getID(), float(lane.getWidth()),
+            float(opp.getSpeed()), tuple(map(tuple, lane.getShape())),
+            tuple(map(tuple, opp.getShape())), float(lane.getLength()),
+            float(opp.getLength())))
+    return tuple(out)
+
+
+def centre_line(edges: tuple[RouteEdge, ...]) -> tuple[list[float], list[float], list[float],
+                                                       list[float]]:
+    """Vertices (x, y) of the centre line and, per vertex, the lane width and speed limit
+    of the edge it belongs to."""
+    xs: list[float] = []
+    ys: list[float] = []
+    widths: list[float] = []
+    limits: list[float] = []
+    for e in edges:
+        for x, y in offset_left(e.lane_shape, 0.5 * e.lane_width_m):
+            if xs and math.hypot(x - xs[-1], y - ys[-1]) < 1e-6:
+                continue
+            xs.append(x)
+            ys.append(y)
+            widths.append(e.lane_width_m)
+            limits.append(e.speed_limit_mps)
+    return xs, ys, widths, limits
+
+
+def offset_left(shape: tuple[tuple[float, float], ...], offset_m: float
+                ) -> list[tuple[float, float]]:
+    """A polyline moved ``offset_m`` to its left, corners mitred (as netconvert offsets the
+    lanes from an edge's geometry)."""
+    pts = [p for i, p in enumerate(shape) if i == 0 or p != shape[i - 1]]
+    normals = []
+    for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+        length = math.hypot(x1 - x0, y1 - y0)
+        normals.append((-(y1 - y0) / length, (x1 - x0) / length))
+    out = []
+    for i, (x, y) in enumerate(pts):
+        if i == 0:
+            nx, ny = normals[0]
+        elif i == len(pts) - 1:
+            nx, ny = normals[-1]
+        else:
+            (ax, ay), (bx, by) = normals[i - 1], normals[i]
+            mx, my = ax + bx, ay + by
+            dot = (mx * ax + my * ay) or 1e-12  # = 1 + cos(turn), > 0 below a U-turn
+            nx, ny = mx / dot, my / dot
+        out.append((x + offset_m * nx, y + offset_m * ny))
+    return out
+
+
+def _opposite_edge_id(edge: Any) -> str | None:
+    if edge.getLaneNumber() != 1:
+        return None
+    neigh = edge.getLane(0).getNeigh()
+    if not neigh:
+        return None
+    lane_id = neigh if isinstance(neigh, str) else neigh.getID()
+    return str(lane_id.rsplit("_", 1)[0])

@@ -1,0 +1,274 @@
+"""A curved reference path and its curvilinear (Frenet-like) frame.
+
+The path is a polyline of vertices along the road's centre line (between the two directions)
+with, at each vertex, a station s (arc length), a heading, the lane width and the speed
+limit. Its frame maps a point to (s, d): s along the path, d to the left of it.
+
+Inside a segment from vertex A to vertex B the frame is spanned by the segment and the
+vertex normals interpolated linearly:
+
+    P(lambda, d) = A + lambda (B - A) + d ((1 - lambda) n_A + lambda n_B),  s = s_A + lambda L
+
+with n the unit normal (to the left) of the vertex heading. It is continuous across
+vertices (both neighbours share the vertex normal), and the inverse is exact: for a point,
+lambda solves a quadratic per segment (``_solve``). The frame's heading varies linearly
+along each segment, so the curvature is constant per segment: (theta_B - theta_A) / L.
+Within |d| below the smallest radius of curvature the mapping is one to one.
+
+The numpy path handles arrays of points (figures, lattices); the scalar methods do the same
+for one point on Python floats (the planner converts a handful of vehicles every step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+RESAMPLE_STEP_M = 1.0  # [m] vertex spacing of a path built by ``from_polyline``
+# [m] half window of the moving average that rounds the kinks of a net's lane polylines
+# (OSM geometry: a corner at every node). A kink of theta moves ~ window * theta / 4.
+SMOOTH_HALF_WINDOW_M = 3.0
+_SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex
+
+
+@dataclass(frozen=True, eq=False)
+class RefPath:
+    """Vertices (n + 1) of the path; the derived segment data is filled in on creation."""
+
+    x_m: np.ndarray  # [m] world x of the vertices
+    y_m: np.ndarray  # [m] world y
+    heading_rad: np.ndarray  # [rad] frame heading at the vertices (unwrapped, CCW from x)
+    lane_width_m: np.ndarray  # [m] width of each lane at the vertices
+    speed_limit_mps: np.ndarray  # [m/s] the speed limit at the vertices
+    s_m: np.ndarray = field(init=False)  # [m] stations of the vertices
+    curvature_1pm: np.ndarray = field(init=False)  # [1/m] per segment (n,)
+    # segment vectors and lengths, vertex normals, for the projection
+    _ex: np.ndarray = field(init=False, repr=False)
+    _ey: np.ndarray = field(init=False, repr=False)
+    _len: np.ndarray = field(init=False, repr=False)
+    _nx: np.ndarray = field(init=False, repr=False)
+    _ny: np.ndarray = field(init=False, repr=False)
+    # x, y, ex, ey, len, nx, ny, s, heading as lists, for the scalar methods
+    _lists: tuple[list[float], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        x, y = np.asarray(self.x_m, float), np.asarray(self.y_m, float)
+        if x.ndim != 1 or x.size < 2 or x.shape != y.shape:
+            raise ValueError("a reference path needs at least two vertices")
+        ex, ey = np.diff(x), np.diff(y)
+        length = np.hypot(ex, ey)
+        if not (length > 1e-6).all():
+            raise ValueError("a reference path has no repeated vertices")
+        theta = np.asarray(self.heading_rad, float)
+        nx, ny = -np.sin(theta), np.cos(theta)
+        s = np.concatenate([[0.0], np.cumsum(length)])
+        sets = object.__setattr__
+        for name, value in (("x_m", x), ("y_m", y), ("heading_rad", theta),
+                            ("lane_width_m", np.asarray(self.lane_width_m, float)),
+                            ("speed_limit_mps", np.asarray(self.speed_limit_mps, float)),
+                            ("s_m", s), ("curvature_1pm", np.diff(theta) / length)):
+            value.setflags(write=False)
+            sets(self, name, value)
+        # segment data for the projection
+        sets(self, "_ex", ex)
+        sets(self, "_ey", ey)
+        sets(self, "_len", length)
+        sets(self, "_nx", nx)
+        sets(self, "_ny", ny)
+        # plain lists for the scalar path (indexing numpy scalars costs more than math)
+        sets(self, "_lists", tuple(a.tolist() for a in (x, y, ex, ey, length, nx, ny, s,
+                                                         theta)))
+
+    @property
+    def length_m(self) -> float:
+        return float(self.s_m[-1])
+
+    # -- building ---------------------------------------------------------------------
+    @classmethod
+    def from_polyline(cls, x_m: np.ndarray, y_m: np.ndarray, lane_width_m: np.ndarray,
+                      speed_limit_mps: np.ndarray, step_m: float = RESAMPLE_STEP_M,
+                      smooth_half_window_m: float = SMOOTH_HALF_WINDOW_M) -> RefPath:
+        """A path through a polyline (e.g. a net's centre line with a corner at every node),
+        resampled every ``step_m`` and its corners rounded by a moving average; the width
+        and limit given per input vertex are carried over piecewise constant (the value of
+        the segment a new vertex falls in)."""
+        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
+        seg = np.hypot(np.diff(x), np.diff(y))
+        keep = np.concatenate([[True], seg > 1e-6])
+        x, y = x[keep], y[keep]
+        width, limit = np.asarray(lane_width_m, float)[keep], np.asarray(speed_limit_mps,
+                                                                         float)[keep]
+        s_in = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+        n = max(2, int(math.ceil(s_in[-1] / step_m)) + 1)
+        s_new = np.linspace(0.0, s_in[-1], n)
+        xs, ys = np.interp(s_new, s_in, x), np.interp(s_new, s_in, y)
+        k = int(round(smooth_half_window_m / (s_new[1] - s_new[0])))
+        if k > 0 and n > 2:
+            # "twicing": the average plus the average of what it took away, so a bend of
+            # constant curvature keeps its radius (a plain average moves it inwards by
+            # ~ kappa k^2 h^2 / 6: 2 cm on R = 100 m)
+            xs = _moving_average(xs, k) + _moving_average(xs - _moving_average(xs, k), k)
+            ys = _moving_average(ys, k) + _moving_average(ys - _moving_average(ys, k), k)
+        idx = np.clip(np.searchsorted(s_in, s_new, side="right") - 1, 0, len(s_in) - 2)
+        return cls.with_headings(xs, ys, width[idx], limit[idx])
+
+    @classmethod
+    def with_headings(cls, x_m: np.ndarray, y_m: np.ndarray, lane_width_m: np.ndarray,
+                      speed_limit_mps: np.ndarray) -> RefPath:
+        """Vertex headings from the segments: the bisector inside, the segment at the ends."""
+        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
+        seg = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+        theta = np.concatenate([[seg[0]], 0.5 * (seg[:-1] + seg[1:]), [seg[-1]]])
+        return cls(x, y, theta, lane_width_m, speed_limit_mps)
+
+    # -- per-station values --------------------------------------------------------------
+    def heading_at(self, s_m: np.ndarray | float) -> np.ndarray:
+        return np.interp(s_m, self.s_m, self.heading_rad)
+
+    def heading_at_point(self, s_m: float) -> float:
+        i, lam = self._locate(s_m)
+        th = self._lists[8]
+        return th[i] + lam * (th[i + 1] - th[i])
+
+    def curvature_at(self, s_m: np.ndarray | float) -> np.ndarray:
+        """[1/m] of the segment each station is in (beyond the ends: the end segments')."""
+        i = np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, self._len.size - 1)
+        return self.curvature_1pm[i]
+
+    def lane_width_at(self, s_m: np.ndarray | float) -> np.ndarray:
+        i = np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, self._len.size - 1)
+        return self.lane_width_m[i]
+
+    def speed_limit_at(self, s_m: np.ndarray | float) -> np.ndarray:
+        i = np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, self._len.size - 1)
+        return self.speed_limit_mps[i]
+
+    # -- the frame ---------------------------------------------------------------------
+    def to_world(self, s_m: np.ndarray | float, d_m: np.ndarray | float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(s, d) -> world (x, y); stations beyond the ends extend the end segments."""
+        s = np.asarray(s_m, float)
+        d = np.asarray(d_m, float)
+        i = np.clip(np.searchsorted(self.s_m, s, side="right") - 1, 0, self._len.size - 1)
+        lam = (s - self.s_m[i]) / self._len[i]
+        lam_c = np.clip(lam, 0.0, 1.0)  # normals are not extrapolated beyond the ends
+        nx = self._nx[i] + lam_c * (self._nx[i + 1] - self._nx[i])
+        ny = self._ny[i] + lam_c * (self._ny[i + 1] - self._ny[i])
+        return (self.x_m[i] + lam * self._ex[i] + d * nx,
+                self.y_m[i] + lam * self._ey[i] + d * ny)
+
+    def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
+        x, y, ex, ey, _, nx, ny, _, _ = self._lists
+        i, lam = self._locate(float(s_m))
+        lam_c = min(max(lam, 0.0), 1.0)
+        d = float(d_m)
+        return (x[i] + lam * ex[i] + d * (nx[i] + lam_c * (nx[i + 1] - nx[i])),
+                y[i] + lam * ey[i] + d * (ny[i] + lam_c * (ny[i + 1] - ny[i])))
+
+    def to_road(self, x_m: np.ndarray | float, y_m: np.ndarray | float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """World (x, y) -> (s, d), for arrays of any shape."""
+        px, py = np.asarray(x_m, float), np.asarray(y_m, float)
+        shape = np.broadcast(px, py).shape
+        px, py = np.broadcast_to(px, shape).ravel(), np.broadcast_to(py, shape).ravel()
+        near = np.empty(px.size, dtype=np.intp)
+        chunk = max(1, 2_000_000 // self.x_m.size)
+        for lo in range(0, px.size, chunk):
+            sl = slice(lo, lo + chunk)
+            dist2 = ((px[sl, None] - self.x_m[None, :]) ** 2
+                     + (py[sl, None] - self.y_m[None, :]) ** 2)
+            near[sl] = np.argmin(dist2, axis=1)
+        n_seg = self._len.size
+        best_s = np.full(px.size, np.nan)
+        best_d = np.full(px.size, np.nan)
+        best_cost = np.full(px.size, np.inf)
+        for off in range(-_SEARCH_SEGMENTS, _SEARCH_SEGMENTS):
+            i = np.clip(near + off, 0, n_seg - 1)
+            lam, d = self._solve(i, px, py)
+            # a station outside the segment costs its distance along the path from it
+            out = np.maximum(np.maximum(-lam, lam - 1.0), 0.0) * self._len[i]
+            first, last = i == 0, i == n_seg - 1
+            out = np.where(first & (lam < 0.0), 0.0, out)  # extrapolate before the start
+            out = np.where(last & (lam > 1.0), 0.0, out)  # and beyond the end
+            cost = out * 1e6 + np.abs(d)
+            better = cost < best_cost
+            best_cost = np.where(better, cost, best_cost)
+            best_s = np.where(better, self.s_m[i] + lam * self._len[i], best_s)
+            best_d = np.where(better, d, best_d)
+        return best_s.reshape(shape), best_d.reshape(shape)
+
+    def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """``to_road`` for one point, on Python floats (several calls every step)."""
+        px, py = float(x_m), float(y_m)
+        x, y, ex, ey, length, nx, ny, s, _ = self._lists
+        dist2 = (self.x_m - px) ** 2 + (self.y_m - py) ** 2
+        near = int(dist2.argmin())
+        n_seg = len(length)
+        best = (math.inf, math.nan, math.nan)
+        for i in range(max(0, near - _SEARCH_SEGMENTS), min(n_seg, near + _SEARCH_SEGMENTS)):
+            lam, d = _solve_point(px - x[i], py - y[i], ex[i], ey[i], nx[i], ny[i],
+                                  nx[i + 1] - nx[i], ny[i + 1] - ny[i])
+            out = max(-lam, lam - 1.0, 0.0) * length[i]
+            if (i == 0 and lam < 0.0) or (i == n_seg - 1 and lam > 1.0):
+                out = 0.0
+            cost = out * 1e6 + abs(d)
+            if cost < best[0]:
+                best = (cost, s[i] + lam * length[i], d)
+        return best[1], best[2]
+
+    def _locate(self, s_m: float) -> tuple[int, float]:
+        """Segment index and lambda of a station (extrapolated beyond the ends)."""
+        s = self._lists[7]
+        i = int(np.searchsorted(self.s_m, s_m, side="right")) - 1
+        i = min(max(i, 0), len(s) - 2)
+        return i, (s_m - s[i]) / self._lists[4][i]
+
+    def _solve(self, i: np.ndarray, px: np.ndarray, py: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(lambda, d) of points in segment i's frame (lambda unbounded)."""
+        wx, wy = px - self.x_m[i], py - self.y_m[i]
+        ex, ey = self._ex[i], self._ey[i]
+        ax, ay = self._nx[i], self._ny[i]
+        bx, by = self._nx[i + 1] - ax, self._ny[i + 1] - ay
+        # (W - lambda E) x (n_A + lambda dn) = 0:  c0 + c1 lambda + c2 lambda^2 = 0
+        c0 = wx * ay - wy * ax
+        c1 = (wx * by - wy * bx) - (ex * ay - ey * ax)
+        c2 = -(ex * by - ey * bx)
+        lam = _root(c0, c1, c2)
+        nx, ny = ax + lam * bx, ay + lam * by
+        rx, ry = wx - lam * ex, wy - lam * ey
+        d = (rx * nx + ry * ny) / (nx * nx + ny * ny)
+        return lam, d
+
+
+def _root(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
+    """The root of c0 + c1 x + c2 x^2 nearest the linear one (-c0 / c1), stable for c2 ~ 0."""
+    disc = np.sqrt(np.maximum(c1 * c1 - 4.0 * c2 * c0, 0.0))
+    q = -0.5 * (c1 + np.where(c1 >= 0.0, disc, -disc))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(q != 0.0, c0 / q, 0.0)
+
+
+def _solve_point(wx: float, wy: float, ex: float, ey: float, ax: float, ay: float,
+                 bx: float, by: float) -> tuple[float, float]:
+    c0 = wx * ay - wy * ax
+    c1 = (wx * by - wy * bx) - (ex * ay - ey * ax)
+    c2 = -(ex * by - ey * bx)
+    disc = math.sqrt(max(c1 * c1 - 4.0 * c2 * c0, 0.0))
+    q = -0.5 * (c1 + (disc if c1 >= 0.0 else -disc))
+    lam = c0 / q if q != 0.0 else 0.0
+    nx, ny = ax + lam * bx, ay + lam * by
+    rx, ry = wx - lam * ex, wy - lam * ey
+    return lam, (rx * nx + ry * ny) / (nx * nx + ny * ny)
+
+
+def _moving_average(v: np.ndarray, k: int) -> np.ndarray:
+    """Centred moving average over 2k + 1 samples; the window shrinks symmetrically towards
+    the ends, so the end points stay where they are."""
+    n = v.size
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    i = np.arange(n)
+    half = np.minimum(np.minimum(i, n - 1 - i), k)
+    return (c[i + half + 1] - c[i - half]) / (2 * half + 1)

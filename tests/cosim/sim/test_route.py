@@ -1,0 +1,137 @@
+"""The ego's route through a net of several edges (cosim.sim.route, cosim.sim.netinfo), and
+the refusals of nets the planner cannot drive: one ``error:`` line naming the edge, exit 2,
+nothing written."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+from pathlib import Path
+
+import pytest
+import sumolib
+
+from cosim.cli import main
+from cosim.sim.netinfo import load_net_info
+
+# A curved road of three edges per direction: a left bend, a right bend, a straight.
+_NODES = [("n0", 0.0, 0.0), ("n1", 200.0, 30.0), ("n2", 380.0, 20.0), ("n3", 520.0, 20.0)]
+
+
+def _bend(a: tuple[float, float], b: tuple[float, float], bulge_m: float) -> list[tuple]:
+    """Points of a circular-ish arc from a to b bulging ``bulge_m`` to the left."""
+    (x0, y0), (x1, y1) = a, b
+    length = math.hypot(x1 - x0, y1 - y0)
+    nx, ny = -(y1 - y0) / length, (x1 - x0) / length
+    pts = []
+    for i in range(21):
+        t = i / 20
+        off = 4.0 * bulge_m * t * (1.0 - t)
+        pts.append((x0 + t * (x1 - x0) + off * nx, y0 + t * (y1 - y0) + off * ny))
+    return pts
+
+
+def _write_net(directory: Path, lanes_fwd1: int = 1) -> Path:
+    nodes = "\n".join(f'  <node id="{n}" x="{x}" y="{y}"/>' for n, x, y in _NODES)
+    (directory / "c.nod.xml").write_text(f"<nodes>\n{nodes}\n</nodes>\n")
+    edges = []
+    for i, bulge in enumerate((15.0, -12.0, 0.0)):
+        (a, ax, ay), (b, bx, by) = _NODES[i], _NODES[i + 1]
+        pts = _bend((ax, ay), (bx, by), bulge)
+        fwd = " ".join(f"{x:.3f},{y:.3f}" for x, y in pts)
+        bwd = " ".join(f"{x:.3f},{y:.3f}" for x, y in reversed(pts))
+        lanes = lanes_fwd1 if i == 1 else 1
+        edges.append(f'  <edge id="fwd{i}" from="{a}" to="{b}" numLanes="{lanes}" '
+                     f'speed="{20.0 if i != 1 else 15.0}" shape="{fwd}"/>')
+        edges.append(f'  <edge id="bwd{i}" from="{b}" to="{a}" numLanes="1" '
+                     f'speed="{20.0 if i != 1 else 15.0}" shape="{bwd}"/>')
+    (directory / "c.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    out = directory / "c.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "c.nod.xml",
+                    "--edge-files", "c.edg.xml", "--opposites.guess", "true",
+                    "--no-turnarounds", "true", "-o", out.name], cwd=directory, check=True,
+                   capture_output=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def curved_net(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _write_net(tmp_path_factory.mktemp("net"))
+
+
+def test_default_route_follows_the_successors_with_an_opposite_lane(curved_net: Path) -> None:
+    info = load_net_info(curved_net, "fwd0")
+    assert info.ego_edges == ("fwd0", "fwd1", "fwd2")
+    assert info.opposite_edges == ("bwd2", "bwd1", "bwd0")
+    road = info.road
+    assert not road.straight
+    assert road.length_m == pytest.approx(sum(
+        sumolib.net.readNet(str(curved_net)).getEdge(e).getLength() for e in info.ego_edges),
+        rel=0.02)
+    # both bends are in the curvature, with their signs
+    assert road.path is not None
+    assert road.path.curvature_1pm.max() > 1e-3 and road.path.curvature_1pm.min() < -1e-3
+    # the speed limit per station: 15 m/s on the middle edge
+    mid = 0.5 * sum(info.ego_spans[1])
+    assert road.at(mid).speed_limit_mps == 15.0 and road.at(20.0).speed_limit_mps == 20.0
+
+
+def test_stations_map_onto_the_edge_that_holds_them(curved_net: Path) -> None:
+    info = load_net_info(curved_net, "fwd0")
+    for s in (10.0, 250.0, 480.0):
+        k, pos = info.ego_place(s)
+        lo, hi = info.ego_spans[k]
+        assert lo - 1.0 <= s <= hi + 1.0
+        # back to the station from the lane position
+        assert info.lane_station_m(info.route[k].lane_id, pos) == pytest.approx(s, abs=0.05)
+        j, opp_pos = info.opposite_place(s)
+        lane = info.route[len(info.route) - 1 - j].opposite_lane_id
+        assert info.lane_station_m(lane, opp_pos) == pytest.approx(s, abs=0.05)
+
+
+def test_an_explicit_route_may_stop_early(curved_net: Path) -> None:
+    info = load_net_info(curved_net, "fwd0", ("fwd0", "fwd1"))
+    assert info.ego_edges == ("fwd0", "fwd1")
+    assert info.road.length_m < load_net_info(curved_net, "fwd0").road.length_m - 100.0
+
+
+def _refused(tmp_path: Path, net: Path, route: tuple[str, ...] | None, capsys) -> str:
+    lines = [f'net_file = "{net}"', 'ego_edge = "fwd0"']
+    if route is not None:
+        lines.append("ego_route = [" + ", ".join(f'"{e}"' for e in route) + "]")
+    toml = tmp_path / "s.toml"
+    toml.write_text("[scenario]\n" + "\n".join(lines) + "\n[lead]\nenabled = false\n")
+    out = tmp_path / "out"
+    code = main(["run", str(toml), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert not out.exists()
+    return err
+
+
+def test_a_route_edge_without_opposite_lane_is_refused(curved_net: Path, tmp_path: Path,
+                                                      capsys) -> None:
+    bad = tmp_path / "noopp.net.xml"
+    text = curved_net.read_text()
+    assert '<neigh lane="bwd1_0"/>' in text
+    bad.write_text(text.replace('<neigh lane="bwd1_0"/>', ""))
+    err = _refused(tmp_path, bad, ("fwd0", "fwd1", "fwd2"), capsys)
+    assert "edge 'fwd1' has no opposite lane" in err and "scenario.ego_route" in err
+
+
+def test_a_route_that_is_not_connected_is_refused(curved_net: Path, tmp_path: Path,
+                                                  capsys) -> None:
+    err = _refused(tmp_path, curved_net, ("fwd0", "fwd2"), capsys)
+    assert "edge 'fwd2' does not follow edge 'fwd0'" in err and "not connected" in err
+
+
+def test_an_edge_with_two_lanes_in_one_direction_is_refused(tmp_path: Path, capsys) -> None:
+    net = _write_net(tmp_path, lanes_fwd1=2)
+    err = _refused(tmp_path, net, ("fwd0", "fwd1", "fwd2"), capsys)
+    assert "edge 'fwd1' has 2 lanes in the ego's direction" in err
+
+
+def test_an_unknown_route_edge_is_refused(curved_net: Path, tmp_path: Path, capsys) -> None:
+    err = _refused(tmp_path, curved_net, ("fwd0", "fwd9"), capsys)
+    assert "no edge 'fwd9'" in err and "scenario.ego_route" in err
