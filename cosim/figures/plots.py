@@ -141,6 +141,10 @@ def _in_lead_frame(run: RunRecord, lead: VehicleTrack
     idx = np.searchsorted(lead.time_s, t)
     idx = np.clip(idx, 0, len(lead.time_s) - 1)
     keep = np.abs(lead.time_s[idx] - t) < 1e-6 + 0.5 * step_s(t)
+    if not run.road.straight:  # along a curved road: the road frame's differences
+        s_e, d_e = run.road.to_road(run.trajectory.x_m, run.trajectory.y_m)
+        s_l, d_l = run.road.to_road(lead.x_m[idx], lead.y_m[idx])
+        return s_e - s_l, d_e - d_l, keep
     dx = run.trajectory.x_m - lead.x_m[idx]
     dy = run.trajectory.y_m - lead.y_m[idx]
     psi = lead.psi_rad[idx]

@@ -43,12 +43,14 @@ def rectangle(x_m: float, y_m: float, psi_rad: float, length_m: float, width_m: 
 def lane_lines(ax: Any, road: Road, s_lo_m: float, s_hi_m: float, d_offset_m: float = 0.0,
                frame: str = "world") -> None:
     """Road edges and centre line, dashed, between stations s_lo and s_hi."""
-    s = np.array([s_lo_m, s_hi_m])
+    # a curved road's lines follow its bends (a point every 2 m)
+    s = (np.array([s_lo_m, s_hi_m]) if road.straight or frame != "world"
+         else np.linspace(s_lo_m, s_hi_m, max(2, int((s_hi_m - s_lo_m) / 2.0) + 1)))
     for d in (road.right_edge_d, road.centre_line_d, road.left_edge_d):
         if frame == "world":
-            x, y = road.to_world(s, np.full(2, d))
+            x, y = road.to_world(s, np.full(s.size, d))
         else:  # a frame moving along the road (s relative, d relative)
-            x, y = s, np.full(2, d - d_offset_m)
+            x, y = s, np.full(s.size, d - d_offset_m)
         ax.plot(x, y, "--", color="0.35", lw=0.8, zorder=1)
 
 
