@@ -21,6 +21,7 @@ for one point on Python floats (the planner converts a handful of vehicles every
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -31,6 +32,10 @@ RESAMPLE_STEP_M = 1.0  # [m] vertex spacing of a path built by ``from_polyline``
 # (OSM geometry: a corner at every node). A kink of theta moves ~ window * theta / 4.
 SMOOTH_HALF_WINDOW_M = 3.0
 _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex
+# [m] cells of the grid that finds a point's nearest vertex without scanning them all: a cell
+# lists the vertices in it and its eight neighbours, which holds the nearest one of any point
+# within a cell's size of the path (the road and far beyond it); others scan all vertices
+_CELL_M = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,6 +57,9 @@ class RefPath:
     _ny: np.ndarray = field(init=False, repr=False)
     # x, y, ex, ey, len, nx, ny, s, heading as lists, for the scalar methods
     _lists: tuple[list[float], ...] = field(init=False, repr=False)
+    # grid cell -> runs (first, last) of consecutive vertices in it and its neighbours
+    _cells: dict[tuple[int, int], list[tuple[int, int]]] = field(init=False, repr=False)
+    _uniform: bool = field(init=False, repr=False)  # one lane width and limit throughout
 
     def __post_init__(self) -> None:
         x, y = np.asarray(self.x_m, float), np.asarray(self.y_m, float)
@@ -80,6 +88,17 @@ class RefPath:
         # plain lists for the scalar path (indexing numpy scalars costs more than math)
         sets(self, "_lists", tuple(a.tolist() for a in (x, y, ex, ey, length, nx, ny, s,
                                                          theta)))
+        own: dict[tuple[int, int], list[int]] = {}
+        for i, (cx, cy) in enumerate(zip(np.floor(x / _CELL_M).astype(int).tolist(),
+                                         np.floor(y / _CELL_M).astype(int).tolist())):
+            own.setdefault((cx, cy), []).append(i)
+        cells: dict[tuple[int, int], list[int]] = {}
+        for (cx, cy), members in own.items():
+            for key in ((cx + a, cy + b) for a in (-1, 0, 1) for b in (-1, 0, 1)):
+                cells.setdefault(key, []).extend(members)
+        sets(self, "_cells", {k: _runs(sorted(v)) for k, v in cells.items()})
+        sets(self, "_uniform", bool(np.ptp(self.lane_width_m) == 0.0
+                                    and np.ptp(self.speed_limit_mps) == 0.0))
 
     @property
     def length_m(self) -> float:
@@ -126,6 +145,16 @@ class RefPath:
     # -- per-station values --------------------------------------------------------------
     def heading_at(self, s_m: np.ndarray | float) -> np.ndarray:
         return np.interp(s_m, self.s_m, self.heading_rad)
+
+    @property
+    def uniform(self) -> bool:
+        """One lane width and one speed limit all along."""
+        return self._uniform
+
+    def segment_index(self, s_m: float) -> int:
+        """The segment a station is in (the end segments beyond the ends)."""
+        i = bisect.bisect_right(self._lists[7], s_m) - 1
+        return min(max(i, 0), len(self._lists[4]) - 1)
 
     def heading_at_point(self, s_m: float) -> float:
         i, lam = self._locate(s_m)
@@ -203,9 +232,37 @@ class RefPath:
         """``to_road`` for one point, on Python floats (several calls every step)."""
         px, py = float(x_m), float(y_m)
         x, y, ex, ey, length, nx, ny, s, _ = self._lists
-        dist2 = (self.x_m - px) ** 2 + (self.y_m - py) ** 2
-        near = int(dist2.argmin())
+        near = -1
+        runs = self._cells.get((math.floor(px / _CELL_M), math.floor(py / _CELL_M)))
+        if runs is not None:
+            best_d2 = math.inf
+            for lo, hi in runs:
+                # the distance to the vertices of a short run near the path has one minimum
+                # (the point is well inside the bends' radii): bisect on its slope
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if ((x[mid + 1] - px) ** 2 + (y[mid + 1] - py) ** 2
+                            < (x[mid] - px) ** 2 + (y[mid] - py) ** 2):
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                d2 = (x[lo] - px) ** 2 + (y[lo] - py) ** 2
+                if d2 < best_d2:
+                    near, best_d2 = lo, d2
+            if best_d2 > _CELL_M * _CELL_M:  # a nearer vertex may be outside the neighbours
+                near = -1
+        if near < 0:  # far from the path
+            near = int(((self.x_m - px) ** 2 + (self.y_m - py) ** 2).argmin())
         n_seg = len(length)
+        # the foot point lies on a segment next to the nearest vertex (the frame is one to
+        # one: only one segment holds it); the wider search is a fallback
+        for i in (near - 1, near):
+            if 0 <= i < n_seg:
+                lam, d = _solve_point(px - x[i], py - y[i], ex[i], ey[i], nx[i], ny[i],
+                                      nx[i + 1] - nx[i], ny[i + 1] - ny[i])
+                if (0.0 <= lam <= 1.0 or (i == 0 and lam < 0.0)
+                        or (i == n_seg - 1 and lam > 1.0)):
+                    return s[i] + lam * length[i], d
         best = (math.inf, math.nan, math.nan)
         for i in range(max(0, near - _SEARCH_SEGMENTS), min(n_seg, near + _SEARCH_SEGMENTS)):
             lam, d = _solve_point(px - x[i], py - y[i], ex[i], ey[i], nx[i], ny[i],
@@ -220,10 +277,8 @@ class RefPath:
 
     def _locate(self, s_m: float) -> tuple[int, float]:
         """Segment index and lambda of a station (extrapolated beyond the ends)."""
-        s = self._lists[7]
-        i = int(np.searchsorted(self.s_m, s_m, side="right")) - 1
-        i = min(max(i, 0), len(s) - 2)
-        return i, (s_m - s[i]) / self._lists[4][i]
+        i = self.segment_index(s_m)
+        return i, (s_m - self._lists[7][i]) / self._lists[4][i]
 
     def _solve(self, i: np.ndarray, px: np.ndarray, py: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -262,6 +317,17 @@ def _solve_point(wx: float, wy: float, ex: float, ey: float, ax: float, ay: floa
     nx, ny = ax + lam * bx, ay + lam * by
     rx, ry = wx - lam * ex, wy - lam * ey
     return lam, (rx * nx + ry * ny) / (nx * nx + ny * ny)
+
+
+def _runs(indices: list[int]) -> list[tuple[int, int]]:
+    """Sorted indices -> (first, last) of each run of consecutive ones."""
+    out: list[tuple[int, int]] = []
+    for i in indices:
+        if out and i <= out[-1][1] + 1:
+            out[-1] = (out[-1][0], max(out[-1][1], i))
+        else:
+            out.append((i, i))
+    return out
 
 
 def _moving_average(v: np.ndarray, k: int) -> np.ndarray:

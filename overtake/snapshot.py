@@ -79,10 +79,11 @@ class Road:
     def at(self, s_m: float) -> Road:
         """This road with the lane width and speed limit of station ``s_m`` (a curved road's
         vary along it; a straight road is returned as it is)."""
-        if self.path is None:
+        if self.path is None or self.path.uniform:
             return self
-        width = float(self.path.lane_width_at(s_m))
-        limit = float(self.path.speed_limit_at(s_m))
+        i = self.path.segment_index(s_m)
+        width = float(self.path.lane_width_m[i])
+        limit = float(self.path.speed_limit_mps[i])
         if width == self.lane_width_m and limit == self.speed_limit_mps:
             return self
         return replace(self, lane_width_m=width, speed_limit_mps=limit)
