@@ -13,7 +13,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-import shapely
 
 from overtake import behaviour, fsm, reachability
 from overtake.behaviour import EgoRoadState
@@ -25,7 +24,7 @@ from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.risk.potential import obstacle_clearance_m, safe_reachable_area
 from overtake.risk.search import SafeSetQuery, may_be_near
-from overtake.snapshot import Road, Snapshot
+from overtake.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -88,10 +87,10 @@ class Planner:
 
         # -- safe and reachable set ---------------------------------------------------
         t = time.perf_counter()
+        # on a curved road sheared into its frame by the curvature at the ego
         reach = reachable_set(ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps, veh,
-                              cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
-        if not road.straight:
-            reach = curvilinear_reachable(reach, road, ego.s_m)
+                              cfg.nmpc.horizon_steps, cfg.nmpc.step_s,
+                              0.0 if road.straight else road.curvature_at_point(ego.s_m))
         timings["reachable"] = _ms(t)
 
         # -- safe set and intermediate reference, eq. (13) ------------------------------
@@ -203,23 +202,6 @@ class Planner:
             nmpc=result,
             timings_ms=timings,
         )
-
-
-def curvilinear_reachable(reach: shapely.Polygon, road: Road, ego_s_m: float
-                          ) -> shapely.Polygon:
-    """R computed as on a straight road, moved into a curved road's frame: at constant
-    curvature kappa, a point ds ahead in the ego's tangent frame lies kappa ds^2 / 2 further
-    to the right of the path (second order in kappa ds, 0.05 m at kappa = 0.01 1/m and
-    ds = 10 m), so d is sheared by that."""
-    kappa = float(road.curvature_at(np.array([ego_s_m]))[0])
-    if kappa == 0.0:
-        return reach
-
-    def shear(xy: np.ndarray) -> np.ndarray:
-        ds = xy[:, 0] - ego_s_m
-        return np.column_stack([xy[:, 0], xy[:, 1] - 0.5 * kappa * ds * ds])
-
-    return shapely.transform(reach, shear)
 
 
 def _ms(t0: float) -> float:

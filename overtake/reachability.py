@@ -142,13 +142,20 @@ def prepare(p: VehicleParams, steps: int, dt_s: float) -> None:
 
 def reachable_set(
     x_m: float, y_m: float, psi_rad: float, v_mps: float, p: VehicleParams, steps: int,
-    dt_s: float,
+    dt_s: float, curvature_1pm: float = 0.0,
 ) -> shapely.Polygon:
-    """R as a polygon, in the same frame as (x, y, psi)."""
+    """R as a polygon, in the same frame as (x, y, psi). ``curvature_1pm``: that frame is a
+    curved road's curvilinear one, whose path has this curvature at the ego: R is computed as
+    on a straight road and sheared into it (a point ds ahead in the tangent frame lies
+    kappa ds^2 / 2 further right of the path; second order in kappa ds, 0.05 m at 0.01 1/m
+    and 10 m)."""
     bin_index = int(math.floor(v_mps / _SPEED_BIN_MPS))
     table = _ring_table(p, steps, dt_s)
     ring = table[bin_index] if 0 <= bin_index < len(table) else _ego_frame_ring(
         bin_index, p, steps, dt_s)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     world = ring @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
+    if curvature_1pm != 0.0:
+        ds = world[:, 0] - x_m
+        world[:, 1] -= 0.5 * curvature_1pm * ds * ds
     return shapely.polygons(world)  # the Polygon constructor builds the same, slower

@@ -60,6 +60,7 @@ class RefPath:
     # grid cell -> runs (first, last) of consecutive vertices in it and its neighbours
     _cells: dict[tuple[int, int], list[tuple[int, int]]] = field(init=False, repr=False)
     _uniform: bool = field(init=False, repr=False)  # one lane width and limit throughout
+    _curvature_list: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         x, y = np.asarray(self.x_m, float), np.asarray(self.y_m, float)
@@ -97,6 +98,7 @@ class RefPath:
             for key in ((cx + a, cy + b) for a in (-1, 0, 1) for b in (-1, 0, 1)):
                 cells.setdefault(key, []).extend(members)
         sets(self, "_cells", {k: _runs(sorted(v)) for k, v in cells.items()})
+        sets(self, "_curvature_list", self.curvature_1pm.tolist())
         sets(self, "_uniform", bool(np.ptp(self.lane_width_m) == 0.0
                                     and np.ptp(self.speed_limit_mps) == 0.0))
 
@@ -165,6 +167,9 @@ class RefPath:
         """[1/m] of the segment each station is in (beyond the ends: the end segments')."""
         i = np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, self._len.size - 1)
         return self.curvature_1pm[i]
+
+    def curvature_at_point(self, s_m: float) -> float:
+        return float(self._curvature_list[self.segment_index(s_m)])
 
     def lane_width_at(self, s_m: np.ndarray | float) -> np.ndarray:
         i = np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, self._len.size - 1)

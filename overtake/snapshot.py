@@ -95,6 +95,12 @@ class Road:
     def heading_at(self, s_m: np.ndarray) -> np.ndarray | float:
         return self.heading_rad if self.path is None else self.path.heading_at(s_m)
 
+    def curvature_at_point(self, s_m: float) -> float:
+        """[1/m] ``curvature_at`` for one station, on floats."""
+        if self.path is None:
+            return 0.0
+        return self.path.curvature_at_point(s_m)
+
     def curvature_at(self, s_m: np.ndarray) -> np.ndarray:
         """[1/m] of the centre line at stations ``s_m`` (left turns positive)."""
         if self.path is None:

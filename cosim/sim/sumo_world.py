@@ -166,6 +166,7 @@ class SumoWorld:
         self._speed_mode: dict[str, int] = {}  # vehicles not on SUMO's default speed mode
         self._pushed_front: tuple[float, float] | None = None
         self._sizes: dict[str, tuple[float, float]] = {}  # vehicle id -> (length, width) [m]
+        self._directions: dict[str, Direction] = {}  # vehicle id -> its route's direction
         self.move_mismatches = 0  # steps where SUMO did not put the ego where it was pushed
         self.edge_mismatches = 0  # steps where the ego was mapped to the unexpected edge
         # Random flows: arrivals drawn as the run reaches them; counts for the capacity check.
@@ -410,6 +411,7 @@ class SumoWorld:
             departLane="0", departPos=depart_pos, departSpeed=f"{speed_mps:.4f}",
         )
         self._targets[vehicle_id] = speed_mps
+        self._directions[vehicle_id] = direction
         scripted = not vehicle_id.startswith("flow_")
         self._pending[vehicle_id] = _Planned(vehicle_id, depart_s, speed_mps, direction, scripted)
 
@@ -507,11 +509,11 @@ class SumoWorld:
             length, width = sizes[vehicle_id]
             fx, fy = r[tc.VAR_POSITION]
             cx, cy, psi = centre_from_front(fx, fy, r[tc.VAR_ANGLE], length)
-            heading = (road.heading_rad if road.path is None
-                       else road.heading_at_point(road.to_road_point(cx, cy)[0]))
-            direction = (
-                Direction.SAME if math.cos(psi - heading) >= 0.0 else Direction.ONCOMING
-            )
+            if road.path is None:
+                direction = (Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0
+                             else Direction.ONCOMING)
+            else:  # the heading changes along a curved road: the route it was given
+                direction = self._directions[vehicle_id]
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
                 length_m=length, width_m=width, direction=direction,

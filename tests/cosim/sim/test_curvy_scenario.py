@@ -44,3 +44,19 @@ def test_the_ego_passes_the_lead_in_the_bend_and_returns(curvy_run: tuple[dict, 
     with open(out / "trajectory.csv") as f:
         psi = np.array([float(r["psi_rad"]) for r in csv.DictReader(f)])
     assert np.ptp(psi) > 0.3
+
+
+def test_with_oncoming_traffic_along_all_edges_no_collision(tmp_path: Path,
+                                                          shipped_dir: Path) -> None:
+    scenario = apply_overrides(load_scenario(shipped_dir / "curvy_oncoming.toml"),
+                               ["scenario.duration_s=30"])
+    summary = run_scenario(scenario, out_dir=tmp_path).to_dict()
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert summary["min_ttc_oncoming_s"] is not None  # it did meet oncoming cars
+    # the prefilled oncoming cars stand on all three edges of the route at the start
+    road = scenario.net_info().road
+    with open(tmp_path / "vehicles.csv") as f:
+        first = [r for r in csv.DictReader(f)
+                 if r["direction"] == "oncoming" and float(r["time_s"]) < 0.15]
+    stations = [road.to_road_point(float(r["x_m"]), float(r["y_m"]))[0] for r in first]
+    assert len(stations) >= 4 and max(stations) - min(stations) > 600.0
