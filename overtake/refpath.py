@@ -36,6 +36,7 @@ _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex
 # lists the vertices in it and its eight neighbours, which holds the nearest one of any point
 # within a cell's size of the path (the road and far beyond it); others scan all vertices
 _CELL_M = 10.0
+_MEMO_POINTS = 64  # projections kept (a step has a few dozen at most)
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +62,9 @@ class RefPath:
     _cells: dict[tuple[int, int], list[tuple[int, int]]] = field(init=False, repr=False)
     _uniform: bool = field(init=False, repr=False)  # one lane width and limit throughout
     _curvature_list: list[float] = field(init=False, repr=False)
+    # the last points projected: a step projects the ego's and each vehicle's centre in
+    # several places (runner, planner, safety, lane tracking); same inputs, same result
+    _memo: dict[tuple[float, float], tuple[float, float]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         x, y = np.asarray(self.x_m, float), np.asarray(self.y_m, float)
@@ -99,6 +103,7 @@ class RefPath:
                 cells.setdefault(key, []).extend(members)
         sets(self, "_cells", {k: _runs(sorted(v)) for k, v in cells.items()})
         sets(self, "_curvature_list", self.curvature_1pm.tolist())
+        sets(self, "_memo", {})
         sets(self, "_uniform", bool(np.ptp(self.lane_width_m) == 0.0
                                     and np.ptp(self.speed_limit_mps) == 0.0))
 
@@ -236,6 +241,16 @@ class RefPath:
     def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:
         """``to_road`` for one point, on Python floats (several calls every step)."""
         px, py = float(x_m), float(y_m)
+        memo = self._memo
+        hit = memo.get((px, py))
+        if hit is not None:
+            return hit
+        if len(memo) >= _MEMO_POINTS:
+            memo.clear()
+        memo[(px, py)] = result = self._project_point(px, py)
+        return result
+
+    def _project_point(self, px: float, py: float) -> tuple[float, float]:
         x, y, ex, ey, length, nx, ny, s, _ = self._lists
         near = -1
         runs = self._cells.get((math.floor(px / _CELL_M), math.floor(py / _CELL_M)))

@@ -26,8 +26,9 @@ from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
 _TOL_M = 0.01  # [m] geometric tolerance for "straight" and "adjacent"
-# [m] the same on a curved road: the centre line rounds the lane polylines' corners
-# (overtake.refpath.SMOOTH_HALF_WINDOW_M), which moves a corner of theta by ~ 0.75 m * theta
+# [m] the same on a curved road, checked in the frame of the unrounded centre line (its
+# vertices as the lanes have them): at a corner of theta the lanes' mitred offset is
+# w/2 / cos(theta/2) there (0.25 m more at 60 degrees)
 _CURVED_TOL_M = 0.3
 
 
@@ -188,15 +189,24 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
     first = route[0]
     road = _straight_road(first, route, xs, ys)
     tol = _TOL_M if road is not None else _CURVED_TOL_M
+    # the lanes are checked against the centre line as built from them; a curved road's
+    # planner frame rounds its corners (overtake.refpath), a few cm off the lanes
+    check = road if road is not None else Road(
+        xs[0], ys[0], 0.0, widths[0], 0.0, limits[0],
+        path=RefPath.with_headings(np.array(xs), np.array(ys), np.array(widths),
+                                   np.array(limits)))
     if road is None:
         road = _curved_road(xs, ys, widths, limits)
+    off_m = 0.0  # [m] largest distance of a lane point from +-w/2 in the planner's frame
     for e in route:
         for label, lane_id, shape, sign in (("ego", e.lane_id, e.lane_shape, -1.0),
                                             ("opposite", e.opposite_lane_id, e.opposite_shape,
                                              1.0)):
             for px, py in shape:
-                s, d = road.to_road_point(px, py)
-                expected = sign * 0.5 * float(road.at(s).lane_width_m)
+                s, d = check.to_road_point(px, py)
+                expected = sign * 0.5 * float(check.at(s).lane_width_m)
+                s_r, d_r = road.to_road_point(px, py)
+                off_m = max(off_m, abs(d_r - sign * 0.5 * float(road.at(s_r).lane_width_m)))
                 if abs(d - expected) > tol:
                     what = ("is not straight and parallel" if road.straight
                             else "does not run half a lane from the centre line")
@@ -218,7 +228,8 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         opposite_lane_id=first.opposite_lane_id,
         opposite_start_s_m=float(opp_start_s),
         route=route,
-        lane_tolerance_m=tol,
+        # what the running SUMO's lanes are checked against (the same file: the same shapes)
+        lane_tolerance_m=_TOL_M if road.straight else off_m + _TOL_M,
         ego_spans=ego_spans,
         opposite_spans=opp_spans,
     )

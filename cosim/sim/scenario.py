@@ -3,7 +3,7 @@
 Sections and keys (defaults in the dataclasses below)::
 
     [scenario]        name, duration_s, step_s, seed, net_file, vtypes_file, ego_edge,
-                      road_end_margin_m
+                      ego_route, road_end_margin_m
     [ego]             desired_speed_mps (alias desired_speed), start_s_m, start_speed_mps,
                       length_m, width_m, driver ("planner" | "sumo"), sumo_type,
                       sumo_lane_change_s, plant ("kinematic" | "dynamic")
@@ -27,10 +27,11 @@ overtaking (LC2013) drive the ego, with vType ``ego.sumo_type`` (its ``lcOpposit
 attribute sets the eagerness), the desired speed as its maximum speed and continuous lane
 changes of ``sumo_lane_change_s``; the planner is not used and ``[planner]`` is ignored.
 
-Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the ego's
-lane from its start. ``lead.start_gap_m`` is the bumper-to-bumper gap (ego front to lead rear)
-at t = 0. Relative paths are relative to the TOML file; ``net_file`` and ``vtypes_file``
-default to the shipped files (see ``shipped_data_dir``).
+Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the road's
+centre line from the start of the ego's route (``cosim.sim.route``). ``lead.start_gap_m`` is
+the bumper-to-bumper gap (ego front to lead rear) at t = 0. Relative paths are relative to
+the TOML file; ``net_file`` and ``vtypes_file`` default to the shipped files (see
+``shipped_data_dir``).
 
 Every problem (unknown key, wrong type, value out of range, malformed TOML, missing file)
 raises ``ScenarioError`` (a ``cosim.sim.schema.ConfigError``: ``file`` and ``key`` are data)

@@ -271,9 +271,9 @@ class SumoWorld:
                 for lane, side in ((e.lane_id, -0.5), (e.opposite_lane_id, 0.5))}
         for lane, shape in self.lane_shapes().items():
             for x, y in shape:
-                s, d = road.to_road(x, y)
-                expected = sign[lane] * road.at(float(s)).lane_width_m
-                if abs(float(d) - expected) > self.net.lane_tolerance_m:
+                s, d = road.to_road_point(x, y)
+                expected = sign[lane] * road.at(s).lane_width_m
+                if abs(d - expected) > self.net.lane_tolerance_m:
                     raise RuntimeError(f"SUMO's lane {lane} point ({x}, {y}) is off the road model")
 
     def _setup(self) -> None:

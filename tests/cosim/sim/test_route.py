@@ -135,3 +135,31 @@ def test_an_edge_with_two_lanes_in_one_direction_is_refused(tmp_path: Path, caps
 def test_an_unknown_route_edge_is_refused(curved_net: Path, tmp_path: Path, capsys) -> None:
     err = _refused(tmp_path, curved_net, ("fwd0", "fwd9"), capsys)
     assert "no edge 'fwd9'" in err and "scenario.ego_route" in err
+
+
+def test_sharp_corners_of_an_imported_polyline_are_accepted(tmp_path: Path) -> None:
+    """OSM geometry has a corner at every node; a 40 degree one inside an edge is a road, and
+    the frame's centre line rounds it without refusing the net."""
+    corner = (150.0, 0.0)
+    end = (150.0 + 150.0 * math.cos(math.radians(40)), 150.0 * math.sin(math.radians(40)))
+    fwd = f"0,0 {corner[0]},{corner[1]} {end[0]:.3f},{end[1]:.3f}"
+    bwd = f"{end[0]:.3f},{end[1]:.3f} {corner[0]},{corner[1]} 0,0"
+    (tmp_path / "b.nod.xml").write_text(
+        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{end[0]:.3f}" y="{end[1]:.3f}"/>'
+        "</nodes>")
+    (tmp_path / "k.edg.xml").write_text(
+        f'<edges><edge id="f" from="a" to="b" numLanes="1" shape="{fwd}"/>'
+        f'<edge id="r" from="b" to="a" numLanes="1" shape="{bwd}"/></edges>')
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "b.nod.xml",
+                    "--edge-files", "k.edg.xml", "--opposites.guess", "true",
+                    "--no-turnarounds", "true", "-o", "k.net.xml"], cwd=tmp_path, check=True,
+                   capture_output=True)
+    info = load_net_info(tmp_path / "k.net.xml", "f")
+    road = info.road
+    assert not road.straight and info.opposite_edges == ("r",)
+    # the frame's lane centre is the rounded corner: half a metre inside SUMO's lane vertex
+    # at the corner itself, on the lane elsewhere
+    lane = info.route[0].lane_shape
+    offsets = [abs(road.to_road_point(x, y)[1] + 0.5 * road.lane_width_m) for x, y in lane]
+    assert max(offsets) < 0.6
+    assert offsets[0] < 0.01 and offsets[-1] < 0.01
