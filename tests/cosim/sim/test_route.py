@@ -163,3 +163,41 @@ def test_sharp_corners_of_an_imported_polyline_are_accepted(tmp_path: Path) -> N
     offsets = [abs(road.to_road_point(x, y)[1] + 0.5 * road.lane_width_m) for x, y in lane]
     assert max(offsets) < 0.6
     assert offsets[0] < 0.01 and offsets[-1] < 0.01
+
+
+def _osm_net(directory: Path, shipped_dir: Path, *options: str) -> Path:
+    out = directory / "osm.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
+                    str(shipped_dir / "curvy_road.osm"), *options, "-o", str(out)],
+                   check=True, capture_output=True)
+    return out
+
+
+def test_an_osm_import_with_default_options_is_refused_naming_the_fix(
+        tmp_path: Path, shipped_dir: Path, capsys) -> None:
+    """netconvert does not pair an OSM two-way road's directions by itself."""
+    net = _osm_net(tmp_path, shipped_dir)
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "100"\n')
+    assert main(["run", str(toml), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "edge '100' has no opposite lane" in err and "--opposites.guess" in err
+    assert err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.sumo
+def test_an_osm_import_with_opposites_and_its_u_turns_drives(tmp_path: Path,
+                                                             shipped_dir: Path) -> None:
+    """Only --opposites.guess on top of the defaults (the U-turn lanes at the road ends kept):
+    the default route still follows the road, and a pass runs on it."""
+    from cosim.sim.runner import run_scenario
+    from cosim.sim.scenario import apply_overrides, load_scenario
+
+    net = _osm_net(tmp_path, shipped_dir, "--opposites.guess", "true")
+    info = load_net_info(net, "100")
+    assert info.ego_edges == ("100", "101", "102")
+    scenario = apply_overrides(load_scenario(shipped_dir / "curvy_overtake.toml"),
+                               [f'scenario.net_file="{net}"', "scenario.duration_s=15"])
+    summary = run_scenario(scenario).to_dict()
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert [m["state"] for m in summary["maneuvers"]] == ["L", "F", "O", "L"]
