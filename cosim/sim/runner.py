@@ -309,7 +309,8 @@ def run_scenario(
         if sumo_driven:
             state = _sumo_ego_state(world.read())
         else:
-            x0, y0 = road.to_world(scenario.ego.start_s_m, road.ego_lane_center_d)
+            x0, y0 = road.to_world(scenario.ego.start_s_m,
+                                   road.at(scenario.ego.start_s_m).ego_lane_center_d)
             state = np.array([float(x0), float(y0), road.heading_at_point(scenario.ego.start_s_m),
                               scenario.ego.start_speed_mps])
         monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
