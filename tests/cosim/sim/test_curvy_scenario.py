@@ -60,3 +60,16 @@ def test_with_oncoming_traffic_along_all_edges_no_collision(tmp_path: Path,
                  if r["direction"] == "oncoming" and float(r["time_s"]) < 0.15]
     stations = [road.to_road_point(float(r["x_m"]), float(r["y_m"]))[0] for r in first]
     assert len(stations) >= 4 and max(stations) - min(stations) > 600.0
+
+
+def test_a_fast_oncoming_car_makes_the_ego_abort_in_the_bend(tmp_path: Path,
+                                                            shipped_dir: Path) -> None:
+    """curvy_abort.toml: the car comes into sight mid-pass; the abort is perception's."""
+    summary = run_scenario(load_scenario(shipped_dir / "curvy_abort.toml"),
+                           out_dir=tmp_path).to_dict()
+    states = [m["state"] for m in summary["maneuvers"]]
+    assert states[:4] == ["L", "F", "O", "A"] and summary["aborts"] == 1
+    assert states[-1] == "L" and summary["overtakes_completed"] == 1
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert summary["min_ttc_oncoming_s"] is not None and summary["min_ttc_oncoming_s"] > 1.0
+    assert summary["max_lat_accel_mps2"] <= VehicleParams().lat_accel_max_abort_mps2 + 1e-3
