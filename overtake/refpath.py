@@ -29,9 +29,10 @@ import numpy as np
 
 RESAMPLE_STEP_M = 1.0  # [m] vertex spacing of a path built by ``from_polyline``
 # [m] half window of the moving average that rounds the kinks of a net's lane polylines
-# (OSM geometry: a corner at every node). A kink of theta moves ~ window * theta / 4.
+# (OSM geometry: a corner at every node): the path passes 0.1 m inside a 10 degree corner,
+# 0.2 m inside a 20 degree one, 0.44 m inside 45 degrees
 SMOOTH_HALF_WINDOW_M = 3.0
-_SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex
+_SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex (arrays; fallback)
 # [m] cells of the grid that finds a point's nearest vertex without scanning them all: a cell
 # lists the vertices in it and its eight neighbours, which holds the nearest one of any point
 # within a cell's size of the path (the road and far beyond it); others scan all vertices
