@@ -512,8 +512,12 @@ class SumoWorld:
             if road.path is None:
                 direction = (Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0
                              else Direction.ONCOMING)
-            else:  # the heading changes along a curved road: the route it was given
-                direction = self._directions[vehicle_id]
+            else:  # the heading changes along a curved road: the route it was given, or
+                # (a vehicle this world did not insert) the path's heading where it is
+                known = self._directions.get(vehicle_id)
+                direction = known if known is not None else (
+                    Direction.SAME if math.cos(psi - road.heading_at_point(
+                        road.to_road_point(cx, cy)[0])) >= 0.0 else Direction.ONCOMING)
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
                 length_m=length, width_m=width, direction=direction,
