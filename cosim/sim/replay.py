@@ -82,11 +82,18 @@ def write_fcd_replay(run_dir: Path, scenario: Scenario, end_s: float,
     sc = scenario.scenario
     net = scenario.net_info()
     tree = ET.parse(run_dir / FCD_FILE)
+    opposite = {e.opposite_lane_id for e in net.route}
     for veh in tree.getroot().iter("vehicle"):
-        if veh.get("id") == EGO_ID and veh.get("lane") == net.opposite_lane_id:
-            s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
-            veh.set("lane", net.ego_lane_id)
-            veh.set("pos", f"{net.ego_lane_pos_m(s_m):.2f}")
+        if veh.get("id") == EGO_ID and veh.get("lane") in opposite:
+            if net.single_edge:
+                s_m = net.opposite_start_s_m - float(veh.get("pos", "0"))
+                lane, pos = net.ego_lane_id, net.ego_lane_pos_m(s_m)
+            else:
+                s_m = net.lane_station_m(str(veh.get("lane")), float(veh.get("pos", "0")))
+                k, pos = net.ego_place(s_m)
+                lane = net.route[k].lane_id
+            veh.set("lane", lane)
+            veh.set("pos", f"{pos:.2f}")
     _write_xml(run_dir / FCD_REPLAY_FILE, tree)
 
     data = Path(sc.net_file).read_bytes()

@@ -3,7 +3,7 @@
 Sections and keys (defaults in the dataclasses below)::
 
     [scenario]        name, duration_s, step_s, seed, net_file, vtypes_file, ego_edge,
-                      road_end_margin_m
+                      ego_route, road_end_margin_m
     [ego]             desired_speed_mps (alias desired_speed), start_s_m, start_speed_mps,
                       length_m, width_m, driver ("planner" | "sumo"), sumo_type,
                       sumo_lane_change_s, plant ("kinematic" | "dynamic")
@@ -27,10 +27,11 @@ overtaking (LC2013) drive the ego, with vType ``ego.sumo_type`` (its ``lcOpposit
 attribute sets the eagerness), the desired speed as its maximum speed and continuous lane
 changes of ``sumo_lane_change_s``; the planner is not used and ``[planner]`` is ignored.
 
-Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the ego's
-lane from its start. ``lead.start_gap_m`` is the bumper-to-bumper gap (ego front to lead rear)
-at t = 0. Relative paths are relative to the TOML file; ``net_file`` and ``vtypes_file``
-default to the shipped files (see ``shipped_data_dir``).
+Stations (``start_s_m``) are road stations of the vehicle CENTRE, measured along the road's
+centre line from the start of the ego's route (``cosim.sim.route``). ``lead.start_gap_m`` is
+the bumper-to-bumper gap (ego front to lead rear) at t = 0. Relative paths are relative to
+the TOML file; ``net_file`` and ``vtypes_file`` default to the shipped files (see
+``shipped_data_dir``).
 
 Every problem (unknown key, wrong type, value out of range, malformed TOML, missing file)
 raises ``ScenarioError`` (a ``cosim.sim.schema.ConfigError``: ``file`` and ``key`` are data)
@@ -126,6 +127,9 @@ class ScenarioSection:
     net_file: Path = field(default_factory=lambda: shipped_data_dir() / "road.net.xml")
     vtypes_file: Path = field(default_factory=lambda: shipped_data_dir() / "vtypes.xml")
     ego_edge: str = "eastbound"  # the ego's edge; its lane's opposite neighbour is the other
+    # the ego's edges in order (SUMO ids); empty: from ego_edge on, its unique successors
+    # that have an opposite lane (cosim.sim.route)
+    ego_route: tuple[str, ...] = ()
     road_end_margin_m: float = 100.0  # [m] the run ends when the ego is this close to the end
 
 
@@ -239,7 +243,8 @@ class Scenario:
     source: Path | None = None  # the TOML file it came from (None: built in code)
 
     def net_info(self) -> NetInfo:
-        return load_net_info(self.scenario.net_file, self.scenario.ego_edge)
+        return load_net_info(self.scenario.net_file, self.scenario.ego_edge,
+                             self.scenario.ego_route)
 
     def to_dict(self) -> dict[str, Any]:
         """The TOML-shaped dict of this scenario (absolute paths); ``from_dict`` inverts it."""
@@ -323,7 +328,7 @@ def _from_dict(
     except ConfigError as exc:
         raise exc.located(where, ScenarioError) from None
     except NetError as exc:
-        raise ScenarioError(str(exc), file=where, key="scenario.net_file") from None
+        raise ScenarioError(str(exc), file=where, key=exc.key) from None
     return scenario
 
 
@@ -576,7 +581,7 @@ def _validate(sc: Scenario) -> None:
     limits = _vtype_limits(s.vtypes_file)
     vtypes = frozenset(limits)
     _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
-    road = load_net_info(s.net_file, s.ego_edge).road  # raises NetError if unusable
+    road = load_net_info(s.net_file, s.ego_edge, s.ego_route).road  # NetError if unusable
     _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
              f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")
 
