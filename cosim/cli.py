@@ -5,7 +5,8 @@ Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, 
 live in sumo-gui), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
 grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
 ``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
-(randomized safety campaign). Global options (``-v``) go before or after the command.
+(randomized safety campaign), ``psd`` (the passing sight distance study). Global options
+(``-v``) go before or after the command.
 Exit codes: 0 done, 1 some runs of a batch failed (recorded) or the results could not be
 written (an OS error such as a full disk; one ``error:`` line naming the file), 2 bad input
 (one ``error:`` line on stderr, nothing written; an --out that cannot be written is bad
@@ -138,6 +139,8 @@ def _parser() -> argparse.ArgumentParser:
         "bench", _cmd_bench, "NMPC backends on the same recorded problems; loop cost per stage"))
     _add_campaign_arguments(command(
         "campaign", _cmd_campaign, "randomized safety campaign: variants over random scenarios"))
+    _add_psd_arguments(command(
+        "psd", _cmd_psd, "shortest sight distance to pass, per design speed, against AASHTO"))
     return p
 
 
@@ -325,6 +328,19 @@ def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false")
 
 
+def _add_psd_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", type=Path, metavar="SPEC.toml",
+                   help="study spec, e.g. sumo_scenarios/passing_sight_distance.toml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="output directory (psd.md, psd.csv, runs.csv, psd.png, rounds/)")
+    p.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="local worker processes (default: the CPUs available)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the study in DIR: reuse runs that finished ok")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bars on stderr")
+
+
 # --- the batch commands ----------------------------------------------------------------------
 
 
@@ -453,6 +469,34 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
               f"min TTC p5 {campaign_cell(r.min_ttc_p5_s) or 'n/a'} s")
     print(f"wrote       {args.out / 'campaign.csv'}, {args.out / 'campaign.md'}")
     return 1 if result.n_errors else 0
+
+
+def _cmd_psd(args: argparse.Namespace) -> int:
+    """0 = all runs ok, 1 = some runs failed (recorded)."""
+    from cosim.figures.study_plots import plot_psd
+    from cosim.studies.psd import TABLE_MD, required_cell, run_psd
+    with _output_dir(args.out):
+        result = run_psd(args.spec, args.out, workers=args.workers, resume=args.resume,
+                         progress=args.progress, plot=plot_psd)
+    print(f"psd         {result.n_runs} runs ({result.n_executed} executed) in "
+          f"{result.wall_time_s:.0f} s")
+    for r in result.rows:
+        ratio = "n/a" if r.ratio is None else f"{r.ratio:.2f} x PSD"
+        print(f"  {r.speed_mph} mph: PSD {r.psd_m:.0f} m, required sight "
+              f"{required_cell(r)} m ({ratio}), aborts without a visible conflict "
+              f"{r.aborts_without_visible_conflict}")
+    if result.adversarial:
+        print(f"adversarial {len(result.adversarial)} runs: collisions "
+              f"{sum(a.collisions for a in result.adversarial)}, aborts "
+              f"{sum(a.aborts for a in result.adversarial)}, completed passes "
+              f"{sum(a.overtakes_completed for a in result.adversarial)}")
+    print(f"wrote       {', '.join(str(p) for p in result.files)}")
+    if result.n_errors:
+        print(f"warning: {result.n_errors} runs failed, see the error column of "
+              f"{args.out / 'runs.csv'} ({args.out / TABLE_MD} counts them as no pass)",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""The studies' figures: a sweep's rate plots and a comparison's plot per metric.
+"""The studies' figures: a sweep's rate plots, a comparison's plot per metric, the passing
+sight distance study's ratio plot.
 
 The studies (``cosim.studies``) draw nothing themselves; ``run_sweep`` and ``run_compare`` take
 these functions as their ``plot`` callbacks, which the command line and the report pass.
@@ -13,6 +14,7 @@ from typing import Any
 
 from cosim.figures.style import new_figure
 from cosim.studies.compare import METRICS
+from cosim.studies.psd import PSD_TARGET_RATIO, SpeedRow
 from cosim.studies.sweep import DENSITY_KEY, SweepSpec
 
 
@@ -191,3 +193,36 @@ def plot_compare(rows: Sequence[Mapping[str, Any]], grid_keys: Sequence[str], ou
         fig.savefig(path, dpi=110)
         paths.append(path)
     return tuple(paths)
+
+
+def plot_psd(rows: Sequence[SpeedRow], out_dir: Path) -> tuple[Path, ...]:
+    """psd.png for ``run_psd(plot=...)``: the required sight over the AASHTO PSD against the
+    design speed, with the 1.1 x PSD target; a speed with no pass up to the longest tested
+    sight is drawn as an open triangle at that sight (the ratio is above it)."""
+    if not rows:
+        return ()
+    fig = new_figure(7.0, 4.2)
+    ax = fig.add_subplot()
+    found = [(r.speed_mph, r.required_sight_m / r.psd_m) for r in rows
+             if r.required_sight_m is not None]
+    missing = [r for r in rows if r.required_sight_m is None]
+    if found:
+        ax.plot(*zip(*found), "o-", color="tab:blue", label="required sight / PSD")
+    if missing:
+        ax.plot([r.speed_mph for r in missing], [r.longest_tested_m / r.psd_m for r in missing],
+                "^", color="tab:red", mfc="none", ms=9,
+                label="no pass up to this sight / PSD")
+    speeds = [r.speed_mph for r in rows]
+    ax.axhline(PSD_TARGET_RATIO, color="tab:green", ls="--",
+               label=f"target: {PSD_TARGET_RATIO:g} x PSD")
+    ax.axhline(1.0, color="0.5", lw=0.8, label="AASHTO PSD")
+    ax.set_xticks(speeds)
+    ax.set_xlabel("design speed V [mph] (lead at V - 12 mph, unseen oncoming car at V)")
+    ax.set_ylabel("sight distance / AASHTO PSD")
+    ax.set_ylim(0.0, max([1.5] + [r.longest_tested_m / r.psd_m * 1.08 for r in rows]))
+    ax.set_title("Shortest sight at which the pass completes without abort")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small", loc="upper left")
+    path = out_dir / "psd.png"
+    fig.savefig(path, dpi=110)
+    return (path,)
