@@ -302,6 +302,9 @@ def _add_report_arguments(p: argparse.ArgumentParser) -> None:
                    help="keep the run directories here (default: a temporary directory)")
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="worker processes for the comparison (default: the CPUs available)")
+    p.add_argument("--psd", type=Path, default=None, metavar="DIR",
+                   help="a finished `overtake psd` study to report (default: run the reduced "
+                        "sumo_scenarios/psd_report.toml)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress output on stderr")
 
@@ -406,7 +409,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     work = nullcontext() if args.work is None else _output_dir(args.work, "--work")
     with _output_dir(args.out), work:
-        path = build_report(args.out, args.work, args.workers, args.progress)
+        path = build_report(args.out, args.work, args.workers, args.progress, args.psd)
     print(f"wrote       {path} and {path.parent / FIGURES}/")
     return 0
 

@@ -10,7 +10,11 @@ What it runs (about 3-4 minutes on 2 cores):
    plant (``ego.plant = "dynamic"``) under the same planner;
 2. the speed range (``speed_range.toml``): lead at 5, 10, 15, 20 m/s;
 3. the comparison (``compare_density.toml``, ``overtake compare``): six variants x three
-   oncoming densities x five seeds.
+   oncoming densities x five seeds;
+4. the passing sight distance study (``overtake psd``) against AASHTO: with ``psd_dir`` (the
+   command's ``--psd DIR``) the tables of a finished study are used (the full
+   ``passing_sight_distance.toml`` takes ~20 min on 2 loaded cores); without it the reduced
+   ``psd_report.toml`` runs (3 design speeds, coarser grid; several minutes more).
 
 Everything measured is written from this run's numbers; the explanations of where and why the
 results differ from the paper are written once here and quote those numbers. Intermediate run
@@ -38,12 +42,20 @@ import numpy as np
 
 from cosim.figures.animation import animate_run
 from cosim.figures.plots import plot_run
-from cosim.figures.study_plots import plot_compare, plot_sweep
+from cosim.figures.study_plots import plot_compare, plot_psd, plot_sweep
 from cosim.figures.style import lane_lines, new_figure
 from cosim.sim.rundir import read_run
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
 from cosim.studies.compare import run_compare
+from cosim.studies.psd import (
+    AdversarialRow,
+    load_psd_spec,
+    markdown_tables,
+    read_study,
+    run_psd,
+)
+from cosim.studies.psd import SpeedRow as PsdRow
 from cosim.studies.sweep import load_sweep_spec
 
 logger = logging.getLogger(__name__)
@@ -51,6 +63,8 @@ logger = logging.getLogger(__name__)
 PAPER_TIMELINE_S = (("F", 5.0), ("O", 9.9), ("A", 12.8), ("O", 23.7), ("L", 30.6))
 COMPARE_SPEC = "compare_density.toml"
 SPEED_SPEC = "speed_range.toml"
+PSD_SPEC = "passing_sight_distance.toml"  # the full study
+PSD_REPORT_SPEC = "psd_report.toml"  # its reduced grid, run when no finished study is given
 FIGURES = "figures"
 SIZE_BUDGET_BYTES = 3_000_000  # docs/ must stay small (committed)
 TYRE_LIMIT_MPS2 = 9.0  # [m/s^2] about 0.9 g: what tyres give on dry asphalt
@@ -241,6 +255,39 @@ def _compare_section(table_md: str, compare_rows: Sequence[dict[str, Any]],
         "![TTC](figures/compare_min_ttc_oncoming_p5_s.png)",
         "![lateral acceleration](figures/compare_max_lat_accel_mean_mps2.png)",
         "![steering rate](figures/compare_max_steer_rate_mean_radps.png)",
+        "",
+    ]
+
+
+def _psd_section(rows: Sequence[PsdRow], adversarial: Sequence[AdversarialRow],
+                 info: dict[str, Any], reduced: bool) -> list[str]:
+    spec = Path(info["spec"]).name
+    meets = sum(r.meets_target for r in rows)
+    source = (f"This report ran the reduced study `sumo_scenarios/{PSD_REPORT_SPEC}` "
+              f"({info['runs']} runs in {info['wall_time_s'] / 60:.1f} min; the full one, "
+              f"`overtake psd sumo_scenarios/{PSD_SPEC} --out DIR`, covers 30-70 mph in 5 mph "
+              f"steps, bisects to 5 m and takes far longer: `overtake report --psd DIR` "
+              f"uses its tables)." if reduced else
+              f"From the finished study `{spec}` ({info['runs']} runs, "
+              f"{info['wall_time_s'] / 60:.1f} min when it ran), given as "
+              f"`overtake report --psd DIR`.")
+    return [
+        "## 5. Passing sight distance (AASHTO)",
+        "",
+        "The reference a road engineer holds a passing manoeuvre against: the passing sight "
+        "distance (PSD) of the AASHTO Green Book (2011, from NCHRP Report 605), where the "
+        "passing and the opposing vehicle drive at the design speed V and the passed "
+        "vehicle 12 mph slower. `overtake psd`: the shipped straight road, a lead at "
+        "V - 12 mph, the ego wanting V, `planner.unseen_oncoming_speed_mps` and "
+        "`max_pass_speed_mps` = V, no other traffic (part 1); then one oncoming car at V "
+        "placed to come into view before and during the pass (part 2). " + source,
+        "",
+        f"At {meets} of {len(rows)} design speeds the pass completes without abort at a "
+        "sight of at most 1.1 x PSD.",
+        "",
+        *markdown_tables(rows, adversarial, float(info["resolution_m"]),
+                         str(info["aborts_source"])),
+        "![required sight over PSD](figures/psd.png)",
         "",
     ]
 
@@ -470,14 +517,20 @@ def _plot_speed_range(rows: Sequence[SpeedRow], path: Path) -> None:
 
 
 def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = None,
-                 workers: int | None = None, progress: bool = True) -> Path:
-    """Run everything and write ``out_dir/results.md`` and ``out_dir/figures/``."""
+                 workers: int | None = None, progress: bool = True,
+                 psd_dir: str | Path | None = None) -> Path:
+    """Run everything and write ``out_dir/results.md`` and ``out_dir/figures/``;
+    ``psd_dir``: a finished ``overtake psd`` study to report instead of running the reduced
+    one."""
     t0 = time.perf_counter()
     out = Path(out_dir)
     spec_dir = _scenarios_dir()
     compare_spec = spec_dir / COMPARE_SPEC
     speed_spec = load_sweep_spec(spec_dir / SPEED_SPEC)  # validated before anything runs
     load_sweep_spec(compare_spec)
+    psd_study = read_study(psd_dir) if psd_dir is not None else None
+    if psd_study is None:
+        load_psd_spec(spec_dir / PSD_REPORT_SPEC)
     paper_sc = load_scenario(default_scenario_path())
     if out.exists() and not out.is_dir():
         raise ScenarioError(f"--out {out}: exists and is not a directory")
@@ -523,6 +576,14 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
         table_md = result.compare_md.read_text(encoding="utf-8")
         n_runs = sum(r.n_planned for _, r in result.sweeps)
 
+        if psd_study is None:
+            _say(progress, "passing sight distance (reduced grid)")
+            run_psd(spec_dir / PSD_REPORT_SPEC, work / "psd", workers=workers,
+                    progress=progress)
+            psd_study = read_study(work / "psd")
+        psd_rows, psd_adversarial, psd_info = psd_study
+        plot_psd(psd_rows, figures)
+
         wall = time.perf_counter() - t0
         header = [
             "# Results: the paper's figures, baselines and ablations",
@@ -538,13 +599,16 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
                                     n_runs)
                  + _differences_section(paper, work / "paper", work / "paper_sumo",
                                         speed_rows, result.rows, dyn)
+                 + _psd_section(psd_rows, psd_adversarial, psd_info, psd_dir is None)
                  + _reproduce_section())
         path = out / "results.md"
         path.write_text("\n".join(lines), encoding="utf-8")
         (out / "results.json").write_text(json.dumps({
             "paper": paper, "paper_sumo_driver": sumo, "paper_dynamic_plant": dyn,
             "speed_range": [r.summary for r in speed_rows],
-            "compare": list(result.rows)}, indent=1, default=str) + "\n", encoding="utf-8")
+            "compare": list(result.rows), "psd": psd_info["rows"],
+            "psd_adversarial": psd_info["adversarial"]}, indent=1, default=str) + "\n",
+            encoding="utf-8")
         size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
         if size > SIZE_BUDGET_BYTES:
             logger.warning("%s holds %.1f MB, over the %.1f MB budget", out, size / 1e6,
@@ -557,7 +621,7 @@ def build_report(out_dir: str | Path = "docs", work_dir: str | Path | None = Non
 
 def _reproduce_section() -> list[str]:
     return [
-        "## 5. Reproduce",
+        "## 6. Reproduce",
         "",
         "```bash",
         "overtake run --plot --out runs/paper           # section 1 (+ animation.gif)",
@@ -565,7 +629,9 @@ def _reproduce_section() -> list[str]:
         "overtake run --set ego.plant=dynamic --out runs/paper_dynamic",
         "overtake sweep sumo_scenarios/speed_range.toml --out runs/speed_range   # section 2",
         "overtake compare sumo_scenarios/compare_density.toml --out runs/compare  # section 3",
+        "overtake psd sumo_scenarios/passing_sight_distance.toml --out runs/psd  # section 5",
         "overtake report --out docs                     # all of it, this file",
+        "overtake report --out docs --psd runs/psd      # ... with that finished study",
         "```",
         "",
         "Watching a run in SUMO's own GUI: `overtake run --fcd --out runs/paper` writes "

@@ -893,6 +893,20 @@ def markdown_tables(rows: Sequence[SpeedRow], adversarial: Sequence[AdversarialR
     return lines
 
 
+def adversarial_detail(adversarial: Sequence[AdversarialRow]) -> list[str]:
+    """Part 2 run by run, as markdown lines."""
+    lines = ["| V [mph] | sight [m] | planned view (x pass) | seen at [s] | phase | manoeuvres "
+             "| aborts | collisions (at fault) | min TTC [s] | min gap [m] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for a in adversarial:
+        lines.append(
+            f"| {a.speed_mph} | {a.sight_m:.0f} | {a.view_fraction:+.2f} | "
+            f"{_fmt(a.first_view_t_s)} | {a.phase} | {a.maneuvers} | {a.aborts} | "
+            f"{a.collisions} ({a.collisions_at_fault}) | {_fmt(a.min_ttc_oncoming_s, '.2f')} "
+            f"| {_fmt(a.min_distance_m, '.2f')} |")
+    return [*lines, ""]
+
+
 _PHASE_ORDER = {"before pass": 0, "O early": 1, "O mid": 2, "O late": 3, "after pass": 4}
 
 
@@ -910,6 +924,8 @@ def _write_outputs(out: Path, spec: PsdSpec, rows: Sequence[SpeedRow],
           f"Spec {spec.path.name}: design speeds {', '.join(map(str, spec.speeds_mph))} mph, "
           f"lead at V - {spec.file.passed_speed_drop_mph:g} mph, {len(runs)} runs.", "",
           *markdown_tables(rows, adversarial, spec.file.search.resolution_m, aborts_source)]
+    if adversarial:
+        md += ["## Part 2, run by run", "", *adversarial_detail(adversarial)]
     atomic_write_text(out / TABLE_MD, "\n".join(md))
     info = {
         "spec": str(spec.path), "runs": len(runs),
