@@ -333,3 +333,41 @@ def test_a_tiny_real_study_at_one_design_speed(tmp_path):
     assert adv.first_view_t_s is not None  # the placed car came into view
     assert adv.collisions == 0  # footprint contacts
     assert (out / "psd.md").is_file()
+
+
+# --- the tables and the report's input --------------------------------------------------------
+
+
+def _table_widths(lines: list[str]) -> set[int]:
+    return {line.count("|") for line in lines if line.startswith("|")}
+
+
+def test_the_markdown_tables_are_well_formed_with_and_without_a_pass():
+    from cosim.studies.psd import AdversarialRow, SpeedRow, adversarial_detail, markdown_tables
+
+    found = SpeedRow(50, 22.352, 16.99, 800.0, 243.84, 387.1, 708.1, 310.0, 1.5875, False, 17,
+                     9, 9, "F O L", 17.0, 12.1, 2.99, 3.0)
+    none = SpeedRow(60, 26.82, 21.46, 1000.0, 304.8, None, 883.9, None, None, False, 13, 0, 0,
+                    "", None, None, None, None)
+    adv = AdversarialRow(50, 387.1, 0.5, 9.0, "O mid", "F O A F O L", 1, 1, 0, 0, 0, 2.5,
+                         1.0, 4.9, "ok")
+    lines = markdown_tables([found, none], [adv], 5.0, "observed")
+    part1 = lines[:lines.index("")]
+    assert len(_table_widths(part1)) == 1 and len(part1) == 4
+    assert "| > 884 |" in part1[3] and "| 387 | 1.59 | no | 310 |" in part1[2]
+    assert "9 of 9" in part1[2]
+    part2 = [line for line in lines[lines.index("") + 1:] if line.startswith("|")]
+    assert len(_table_widths(part2)) == 1 and len(part2) == 3
+    assert "| 1 | O mid | 1 | 1 | 0 | 0 (0) |" in part2[2]
+    assert len(_table_widths(adversarial_detail([adv]))) == 1
+    assert "None" not in "\n".join(lines) and "nan" not in "\n".join(lines)
+
+
+def test_the_report_refuses_a_psd_directory_without_a_study(tmp_path, capsys):
+    empty = tmp_path / "not_a_study"
+    empty.mkdir()
+    out = tmp_path / "docs"
+    assert main(["report", "--out", str(out), "--psd", str(empty), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "psd.json" in err and len(err.splitlines()) == 1
+    assert not out.exists()
