@@ -219,7 +219,8 @@ def plot_psd(rows: Sequence[SpeedRow], out_dir: Path) -> tuple[Path, ...]:
     ax.set_xticks(speeds)
     ax.set_xlabel("design speed V [mph] (lead at V - 12 mph, unseen oncoming car at V)")
     ax.set_ylabel("sight distance / AASHTO PSD")
-    ax.set_ylim(0.0, max([1.5] + [r.longest_tested_m / r.psd_m * 1.08 for r in rows]))
+    drawn = [y for _, y in found] + [r.longest_tested_m / r.psd_m for r in missing]
+    ax.set_ylim(0.0, 1.15 * max([1.4, *drawn]))
     ax.set_title("Shortest sight at which the pass completes without abort")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small", loc="upper left")
