@@ -259,17 +259,22 @@ def _compare_section(table_md: str, compare_rows: Sequence[dict[str, Any]],
     ]
 
 
+def _study_wall_s(info: dict[str, Any]) -> float:
+    """A study's wall time over all its invocations (older psd.json: the last one's)."""
+    return float(info.get("study_wall_time_s", info["wall_time_s"]))
+
+
 def _psd_section(rows: Sequence[PsdRow], adversarial: Sequence[AdversarialRow],
                  info: dict[str, Any], reduced: bool) -> list[str]:
     spec = Path(info["spec"]).name
     meets = sum(r.meets_target for r in rows)
     source = (f"This report ran the reduced study `sumo_scenarios/{PSD_REPORT_SPEC}` "
-              f"({info['runs']} runs in {info['wall_time_s'] / 60:.1f} min; the full one, "
+              f"({info['runs']} runs in {_study_wall_s(info) / 60:.1f} min; the full one, "
               f"`overtake psd sumo_scenarios/{PSD_SPEC} --out DIR`, covers 30-70 mph in 5 mph "
               f"steps, bisects to 5 m and takes far longer: `overtake report --psd DIR` "
               f"uses its tables)." if reduced else
               f"From the finished study `{spec}` ({info['runs']} runs, "
-              f"{info['wall_time_s'] / 60:.1f} min when it ran), given as "
+              f"{_study_wall_s(info) / 60:.1f} min of wall time), given as "
               f"`overtake report --psd DIR`.")
     return [
         "## 5. Passing sight distance (AASHTO)",

@@ -46,7 +46,8 @@ acceleration during O (the pass) and A (the abort) separately.
 
 Outputs in DIR: ``runs.csv`` (every run of both parts), ``psd.csv`` and ``psd.md`` (one row
 per design speed), ``adversarial.csv`` (one row per part-2 run, summarised in psd.md),
-``psd.json`` (the study's figures and wall time), the ``plot`` callback's figure
+``psd.json`` (the study's figures; its wall time, over all invocations with --resume, and
+the runs' summed wall times), the ``plot`` callback's figure
 (``cosim.figures.study_plots.plot_psd``: ``psd.png``), ``psd_spec.toml`` (the spec the
 study was started with), ``scenarios/`` and ``rounds/`` (the sweeps).
 """
@@ -669,6 +670,14 @@ def run_psd(spec_path: str | Path, out_dir: str | Path, workers: int | None = No
                                                                    PsdError):
             raise PsdError(f"differs from the spec {out} was started with ({copy}); use "
                            f"another --out or start again without --resume", file=spec.path)
+    # wall time of the earlier invocations of a resumed study (psd.json's total)
+    earlier_s = 0.0
+    if resume and (out / STUDY_JSON).is_file():
+        try:
+            earlier = json.loads((out / STUDY_JSON).read_text(encoding="utf-8"))
+            earlier_s = float(earlier.get("study_wall_time_s", earlier.get("wall_time_s", 0)))
+        except (OSError, ValueError, TypeError, AttributeError):
+            logger.warning("%s: unreadable; the study's total wall time restarts", STUDY_JSON)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(copy, spec.path.read_text(encoding="utf-8"))
     rounds = _Rounds(spec, out, workers, resume, progress, run_fn)
@@ -694,7 +703,7 @@ def run_psd(spec_path: str | Path, out_dir: str | Path, workers: int | None = No
     sources = {aborts_without_visible_conflict(r.summary)[1] for r in rounds.runs if r.ok}
     aborts_source = "summary.json" if sources == {"summary.json"} else "observed"
     files = _write_outputs(out, spec, rows, adversarial, rounds.runs, aborts_source,
-                           time.perf_counter() - t0)
+                           time.perf_counter() - t0, earlier_s)
     if plot is not None:
         try:
             files += plot(rows, out)
@@ -912,7 +921,8 @@ _PHASE_ORDER = {"before pass": 0, "O early": 1, "O mid": 2, "O late": 3, "after 
 
 def _write_outputs(out: Path, spec: PsdSpec, rows: Sequence[SpeedRow],
                    adversarial: Sequence[AdversarialRow], runs: Sequence[_Run],
-                   aborts_source: str, wall_s: float) -> tuple[Path, ...]:
+                   aborts_source: str, wall_s: float, earlier_s: float
+                   ) -> tuple[Path, ...]:
     order = sorted(runs, key=lambda r: (r.part, r.speed_mph, r.sight_m,
                                         -math.inf if r.view_fraction is None
                                         else r.view_fraction))
@@ -929,7 +939,11 @@ def _write_outputs(out: Path, spec: PsdSpec, rows: Sequence[SpeedRow],
     atomic_write_text(out / TABLE_MD, "\n".join(md))
     info = {
         "spec": str(spec.path), "runs": len(runs),
-        "errors": sum(1 for r in runs if not r.ok), "wall_time_s": wall_s,
+        "errors": sum(1 for r in runs if not r.ok),
+        "wall_time_s": wall_s,  # [s] this invocation (up to here)
+        "study_wall_time_s": earlier_s + wall_s,  # [s] all invocations (--resume) together
+        # [s] the runs' own wall times, summed (what the study costs on one worker)
+        "run_wall_s_total": sum(float(r.record.get("run_wall_s") or 0.0) for r in runs),
         "aborts_source": aborts_source,
         "resolution_m": spec.file.search.resolution_m,
         "rows": [_plain(r) for r in rows], "adversarial": [_plain(a) for a in adversarial],
