@@ -8,7 +8,7 @@ design speed V, the passing and the opposing vehicle at V, the passed vehicle 12
     design_speeds_mph = [30, 35, ..., 70]   # each must be in the AASHTO table
     passed_speed_drop_mph = 12.0            # the lead drives at V - this
     speed_keys = ["ego.desired_speed_mps", ...]  # `--set` keys set to V [m/s]
-    start_headway_s = 2.0                   # start gap (ego front to lead rear) / lead speed
+    start_headway_s = 4.0                   # start gap (ego front to lead rear) / lead speed
     timeout_s = 300.0                       # per run
     [search]                                # part 1
     sight_min_psd = 0.5                     # coarse grid of sights, x PSD
@@ -163,7 +163,7 @@ class PsdSpecFile:
     speed_keys: tuple[str, ...] = ("ego.desired_speed_mps",
                                    "planner.behaviour.unseen_oncoming_speed_mps")
     passed_speed_drop_mph: float = 12.0  # [mph] AASHTO
-    start_headway_s: float = 2.0  # [s]
+    start_headway_s: float = 4.0  # [s] beyond the planner's follow distance
     timeout_s: float | None = 300.0  # [s] per run
     search: SearchSection = field(default_factory=SearchSection)
     adversarial: AdversarialSection = field(default_factory=AdversarialSection)
