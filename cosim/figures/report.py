@@ -268,6 +268,11 @@ def _psd_section(rows: Sequence[PsdRow], adversarial: Sequence[AdversarialRow],
                  info: dict[str, Any], reduced: bool) -> list[str]:
     spec = Path(info["spec"]).name
     meets = sum(r.meets_target for r in rows)
+    setup = ""  # what the study set (psd.json of older studies does not say)
+    if "start_headway_s" in info:
+        setup += f"the ego starting at the lead's speed {info['start_headway_s']:g} s behind it, "
+    if info.get("speed_keys"):
+        setup += ", ".join(f"`{k}`" for k in info["speed_keys"]) + " = V, "
     source = (f"This report ran the reduced study `sumo_scenarios/{PSD_REPORT_SPEC}` "
               f"({info['runs']} runs in {_study_wall_s(info) / 60:.1f} min; the full one, "
               f"`overtake psd sumo_scenarios/{PSD_SPEC} --out DIR`, covers 30-70 mph in 5 mph "
@@ -283,9 +288,8 @@ def _psd_section(rows: Sequence[PsdRow], adversarial: Sequence[AdversarialRow],
         "distance (PSD) of the AASHTO Green Book (2011, from NCHRP Report 605), where the "
         "passing and the opposing vehicle drive at the design speed V and the passed "
         "vehicle 12 mph slower. `overtake psd`: the shipped straight road, a lead at "
-        "V - 12 mph, the ego wanting V, `planner.unseen_oncoming_speed_mps` and "
-        "`max_pass_speed_mps` = V, no other traffic (part 1); then one oncoming car at V "
-        "placed to come into view before and during the pass (part 2). " + source,
+        f"V - 12 mph, {setup}no other traffic (part 1); then one oncoming car at V placed "
+        "to come into view before and during the pass (part 2). " + source,
         "",
         f"At {meets} of {len(rows)} design speeds the pass completes without abort at a "
         "sight of at most 1.1 x PSD.",

@@ -946,6 +946,8 @@ def _write_outputs(out: Path, spec: PsdSpec, rows: Sequence[SpeedRow],
         "run_wall_s_total": sum(float(r.record.get("run_wall_s") or 0.0) for r in runs),
         "aborts_source": aborts_source,
         "resolution_m": spec.file.search.resolution_m,
+        "start_headway_s": spec.file.start_headway_s,
+        "speed_keys": list(spec.file.speed_keys),
         "rows": [_plain(r) for r in rows], "adversarial": [_plain(a) for a in adversarial],
     }
     atomic_write_text(out / STUDY_JSON, json.dumps(info, indent=1) + "\n")
