@@ -302,9 +302,10 @@ def test_the_study_runs_its_rounds_writes_its_tables_and_resumes(tmp_path, capsy
 @pytest.mark.slow
 def test_a_tiny_real_study_at_one_design_speed(tmp_path):
     base = tmp_path / "base.toml"
-    # the shipped base, shortened: a pass at 50 mph takes ~17 s in O
+    # the shipped base, shortened: at 50 mph the ego catches up and follows for ~9 s, then
+    # takes ~17 s in O
     base.write_text(BASE.read_text(encoding="utf-8").replace("duration_s = 90.0",
-                                                             "duration_s = 25.0"),
+                                                             "duration_s = 32.0"),
                     encoding="utf-8")
     spec = _spec(tmp_path, base=base, speeds="[50]",
                  search="sight_min_psd = 2.0\nsight_max_psd = 2.0\ncoarse_step_psd = 0.5",
@@ -321,6 +322,8 @@ def test_a_tiny_real_study_at_one_design_speed(tmp_path):
     assert passed == (part1[0]["aborts"] == "0" and int(part1[0]["overtakes_completed"]) >= 1
                       and part1[0]["collisions"] == "0")
     assert (row.required_sight_m is not None) == passed
+    assert part1[0]["end_reason"] == "duration" and part1[0]["in_pass_at_end"] == (
+        "true" if part1[0]["maneuvers"].endswith("O") else "false")
     # no oncoming traffic in part 1: the observer saw none, so every abort lacks one
     assert part1[0]["first_view_t_s"] == ""
     assert int(part1[0]["aborts_without_visible_conflict"]) == int(part1[0]["aborts"])
