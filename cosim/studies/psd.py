@@ -98,6 +98,9 @@ STUDY_JSON = "psd.json"
 COARSE_POINTS_MAX = 200  # per design speed: more is a typo in [search]
 _VIEW_MARGIN_M = 1.0  # [m] a placed car is this far beyond the sight at its planned view time
 _ROAD_END_CLEARANCE_M = 10.0  # [m] oncoming cars start at most this close to the road end
+# keys point_scenario sets from the spec's other entries (aliases included)
+_STUDY_KEYS = frozenset({"lead.speed_mps", "lead.speed", "ego.start_speed_mps",
+                         "lead.start_gap_m", "perception.range_m", "scenario.name"})
 _EARLY, _LATE = 1.0 / 3.0, 2.0 / 3.0  # view_phase: thirds of the reference pass
 
 
@@ -182,6 +185,8 @@ class PsdSpecFile:
                 f"{self.passed_speed_drop_mph!r}")
         for i, key in enumerate(self.speed_keys):
             require("." in key, f"speed_keys[{i}]", f"expected SECTION.KEY, got {key!r}")
+            require(key not in _STUDY_KEYS, f"speed_keys[{i}]",
+                    f"{key!r} is set by the study itself (lead speed, start, sight)")
         check_range(self.start_headway_s, "start_headway_s", 0.0, 60.0)
         require(self.timeout_s is None or self.timeout_s > 0, "timeout_s",
                 f"expected a number of seconds > 0, got {self.timeout_s!r}")

@@ -41,7 +41,8 @@ SPEED_KEYS = ('["ego.desired_speed_mps", "planner.behaviour.unseen_oncoming_spee
 def _spec(tmp_path: Path, top: str = "", search: str = "", adversarial: str = "",
           base: Path = BASE, speeds: str = "[30, 50]") -> Path:
     p = tmp_path / "psd.toml"
-    p.write_text(f'base = "{base}"\ndesign_speeds_mph = {speeds}\nspeed_keys = {SPEED_KEYS}\n'
+    keys = "" if "speed_keys" in top else f"speed_keys = {SPEED_KEYS}\n"
+    p.write_text(f'base = "{base}"\ndesign_speeds_mph = {speeds}\n{keys}'
                  f'{top}\n[search]\n{search}\n[adversarial]\n{adversarial}\n',
                  encoding="utf-8")
     return p
@@ -178,6 +179,7 @@ def test_view_phases_follow_the_runs_own_pass():
     ("", "", "view_fractions = []", "adversarial.view_fractions"),
     ("", "", "enable = true", "adversarial.enable"),
     ("timeout_s = -1", "", "", "timeout_s"),
+    ('speed_keys = ["lead.speed"]', "", "", "speed_keys[0]"),
 ])
 def test_bad_spec_keys_are_one_error_naming_the_key(tmp_path, top, search, adversarial, key):
     with pytest.raises(PsdError) as err:
