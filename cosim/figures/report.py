@@ -14,7 +14,7 @@ What it runs (about 3-4 minutes on 2 cores):
 4. the passing sight distance study (``overtake psd``) against AASHTO: with ``psd_dir`` (the
    command's ``--psd DIR``) the tables of a finished study are used (the full
    ``passing_sight_distance.toml`` took 13 min on 2 loaded cores); without it the reduced
-   ``psd_report.toml`` runs (3 design speeds, coarser grid: 38 runs, 2.5 min more).
+   ``psd_report.toml`` runs (3 design speeds, coarser grid: 38 runs, 2.3 min more).
 
 Everything measured is written from this run's numbers; the explanations of where and why the
 results differ from the paper are written once here and quote those numbers. Intermediate run
