@@ -144,25 +144,30 @@ def path_bounds(x0: np.ndarray, u_prev: np.ndarray, limits: MotionLimits,
     """
     veh = vehicle
     r = limits.steer_rate_radps * dt_s  # [rad] per step
-    k = np.arange(n)
     v0 = float(x0[StateIndex.V])
-    v_ub = np.minimum(veh.v_max_mps, v0 + np.arange(n + 1) * dt_s * veh.a_max_mps2)
-    tan_min = np.tan(np.maximum(abs(float(u_prev[InputIndex.DELTA])) - (k + 1) * r, 0.0))
-    # 1e-9 relative: the feasible point itself must not sit outside by a rounding error
-    lat_start = np.maximum(limits.lat_accel_mps2,
-                           v_ub[:-1] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
-    lat_end = np.maximum(limits.lat_accel_mps2,
-                         v_ub[1:] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
     a_prev = float(u_prev[InputIndex.A])
     up = _release_rate(v0, a_prev, limits.jerk_up_mps3, veh, n, dt_s, +1.0)
     down = _release_rate(v0, a_prev, limits.jerk_down_mps3, veh, n, dt_s, -1.0)
-    lo = np.empty((n, N_PATH))
+    row = [0.0] * N_PATH
+    row[PathRow.JERK], row[PathRow.STEER_RATE] = up, limits.steer_rate_radps
+    row[PathRow.LAT_START] = row[PathRow.LAT_END] = limits.lat_accel_mps2
     hi = np.empty((n, N_PATH))
-    lo[:, PathRow.JERK], hi[:, PathRow.JERK] = -down, up
-    lo[:, PathRow.STEER_RATE], hi[:, PathRow.STEER_RATE] = (-limits.steer_rate_radps,
-                                                            limits.steer_rate_radps)
-    lo[:, PathRow.LAT_START], hi[:, PathRow.LAT_START] = -lat_start, lat_start
-    lo[:, PathRow.LAT_END], hi[:, PathRow.LAT_END] = -lat_end, lat_end
+    hi[:] = row  # every bound is symmetric but the jerk's
+    unwound = abs(float(u_prev[InputIndex.DELTA])) - r  # [rad] |delta_0| at the rate limit
+    if unwound > 0.0 or not math.isfinite(v0):
+        # The steering can still be turned when the stages start: the lateral bounds may
+        # need relaxing. (Otherwise tan_min is tan(0) = 0 at every stage and the bounds are
+        # the limit itself, which the short cut above writes without the arithmetic.)
+        k = np.arange(n)
+        v_ub = np.minimum(veh.v_max_mps, v0 + np.arange(n + 1) * dt_s * veh.a_max_mps2)
+        tan_min = np.tan(np.maximum(abs(float(u_prev[InputIndex.DELTA])) - (k + 1) * r, 0.0))
+        # 1e-9 relative: the feasible point itself must not sit outside by a rounding error
+        hi[:, PathRow.LAT_START] = np.maximum(
+            limits.lat_accel_mps2, v_ub[:-1] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
+        hi[:, PathRow.LAT_END] = np.maximum(
+            limits.lat_accel_mps2, v_ub[1:] ** 2 * tan_min / veh.wheelbase_m * (1.0 + 1e-9))
+    lo = -hi
+    lo[:, PathRow.JERK] = -down
     return lo, hi
 
 
@@ -223,7 +228,7 @@ def _escape_path(x0: np.ndarray, u_prev: np.ndarray, sign: float, limits: Motion
         unwound = abs(float(u_prev[InputIndex.DELTA])) - (k + 1) * r
         cap = min(vehicle.delta_max_rad, max(lat_delta, unwound))
         delta = float(np.clip(delta + sign * r, -cap, cap))
-        x = dynamics.step(x, np.array([a, delta]), vehicle, dt_s)
+        x = dynamics.step_floats(x, (a, delta), vehicle, dt_s, 1)
         out.append(x)
     return out
 
@@ -315,6 +320,11 @@ class _Slots:
     obs_idx: np.ndarray  # (m, n) where obstacle j's constraint of stage k + 1 sits in g
     par_template: np.ndarray
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
+    # lbg and ubg with feasibility_tol folded in (Nmpc._feasible): the equalities' |g| < tol
+    # as strict bounds, the next floats inside -tol and tol; the inequalities' lbg - tol and
+    # ubg + tol (the path rows are filled per solve)
+    g_low_tol: np.ndarray
+    g_high_tol: np.ndarray
 
 
 def constraint_slots(n: int, m: int) -> np.ndarray:
@@ -362,6 +372,9 @@ class Nmpc:
         self._lbx_template = np.concatenate([np.concatenate([lo_x, lo_u])] * n + [lo_x])
         self._ubx_template = np.concatenate([np.concatenate([hi_x, hi_u])] * n + [hi_x])
         self._y_idx = np.arange(n + 1) * self._stride + StateIndex.Y
+        # the smallest solver that holds k obstacles, for k = 0..m
+        self._slot_for = [next(sl for sl in self._slots if sl.m >= k) for k in range(m + 1)]
+        self._default_limits = motion_limits(veh)
 
     def _nlp(self, m: int) -> dict:
         """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N."""
@@ -467,10 +480,14 @@ class Nmpc:
             self.n, N_PATH)
         slot_of = constraint_slots(self.n, m)
         obs_idx = np.array([np.flatnonzero(slot_of == j) for j in range(m)], dtype=int)
-        return _Slots(m, solver, backend, np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf),
+        lbg, ubg = np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf)
+        tol = self.params.feasibility_tol
+        return _Slots(m, solver, backend, lbg, ubg,
                       np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, obs_idx,
                       par_template,
-                      g_in_full)
+                      g_in_full,
+                      np.where(is_eq, np.nextafter(-tol, np.inf), lbg - tol),
+                      np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol))
 
     def _make_solver(self, m: int) -> tuple[ca.Function | NativeFunction, str]:
         """The solver function for m obstacles and the backend actually in use."""
@@ -548,7 +565,7 @@ class Nmpc:
         x, prev = x0[:N_STATES].copy(), x0[N_STATES:]
         for _ in range(self.n):
             w += [x, prev, np.zeros(N_INPUTS)]
-            x = dynamics.step(x, np.zeros(N_INPUTS), self.vehicle, self.params.step_s)
+            x = dynamics.step_floats(x, (0.0, 0.0), self.vehicle, self.params.step_s, 1)
             prev = np.zeros(N_INPUTS)
         w += [x, prev]
         return np.concatenate(w)
@@ -567,18 +584,18 @@ class Nmpc:
         obstacle the ego is already inside is bounded by ``obstacle_bounds`` instead of 0."""
         x0 = np.asarray(x0, dtype=float)
         u_prev = self._u_last if u_prev is None else np.asarray(u_prev, dtype=float)
-        limits = limits or motion_limits(self.vehicle)
-        count = min(len(obstacles), self.m)
-        slots = next(sl for sl in self._slots if sl.m >= count)
+        limits = limits or self._default_limits
+        slots = self._slot_for[min(len(obstacles), self.m)]
         x0_aug = np.concatenate([x0, u_prev])
         lbx, ubx = self._bounds(x0_aug, d_bounds)
         lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
-        lbg[slots.path_idx], ubg[slots.path_idx] = path_bounds(
-            x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
+        lo, hi = path_bounds(x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
+        lbg[slots.path_idx], ubg[slots.path_idx] = lo, hi
         used = obstacles[: slots.m]
-        if used:
-            lbg[slots.obs_idx[: len(used)]] = obstacle_bounds(
-                x0, u_prev, used, self.vehicle, self.params, limits)
+        lb_obs = obstacle_bounds(x0, u_prev, used, self.vehicle, self.params, limits) \
+            if used else None
+        if lb_obs is not None:
+            lbg[slots.obs_idx[: len(used)]] = lb_obs
         par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles)
         args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if self._warm is not None:
@@ -612,16 +629,7 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
-        # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
-        tol = self.params.feasibility_tol
-        ineq = slots.ineq_idx
-        feasible = bool(
-            np.isfinite(w).all()
-            and np.abs(g[slots.eq_idx]).max() < tol
-            and not (g[ineq] < lbg[ineq] - tol).any()
-            and not (g[ineq] > ubg[ineq] + tol).any()
-            and not (w < lbx - tol).any()
-            and not (w > ubx + tol).any())
+        feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg, lo, hi, lb_obs)
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
@@ -635,6 +643,32 @@ class Nmpc:
                       "lam_g_full": lam_g_full}
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
+
+    def _feasible(self, slots: _Slots, w: np.ndarray, g: np.ndarray, lbx: np.ndarray,
+                  ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray, lb_obs: np.ndarray | None) -> bool:
+        """Our own check of a returned solution, within ``feasibility_tol``: every entry of
+        w finite and within its bounds, |g| < tol on the equalities (dynamics), g within
+        its bounds on the inequalities (path, obstacles)."""
+        tol = self.params.feasibility_tol
+        # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
+        if not (np.isfinite(w).all() and not (w < lbx - tol).any()
+                and not (w > ubx + tol).any()):
+            return False
+        if not np.isfinite(g).all():  # the rare case, in the long form (NaN compares false)
+            ineq = slots.ineq_idx
+            return bool(np.abs(g[slots.eq_idx]).max() < tol
+                        and not (g[ineq] < lbg[ineq] - tol).any()
+                        and not (g[ineq] > ubg[ineq] + tol).any())
+        # One pass over g against bounds with the tolerance folded in (templates per solver):
+        # on the equalities |g| < tol, i.e. violated at g <= -tol or g >= tol, is a strict
+        # comparison with the next float beyond -tol and tol; the path and obstacle rows are
+        # this solve's bounds minus (plus) tol, exactly as the long form computes them.
+        low, high = slots.g_low_tol.copy(), slots.g_high_tol.copy()
+        low[slots.path_idx], high[slots.path_idx] = lo - tol, hi + tol
+        if lb_obs is not None:
+            low[slots.obs_idx[: lb_obs.shape[0]]] = lb_obs - tol
+        return not (g < low).any() and not (g > high).any()
 
     def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
         return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),
@@ -655,9 +689,10 @@ class Nmpc:
         # the new last state: the old one driven one more step with the last input, so the
         # guess closes every dynamics gap (repeating it cut FATROP's mean iterations on the
         # paper scenario's problems only to 5.6, this to 5.4)
+        # (step_floats: dynamics.step's arithmetic on floats, bit-identical, a tenth the cost)
         u_last = w[-self._stride:-N_AUG]
-        shifted[-N_AUG:-N_INPUTS] = dynamics.step(w[-N_AUG:][:N_STATES], u_last, self.vehicle,
-                                                  self.params.step_s)
+        shifted[-N_AUG:-N_INPUTS] = dynamics.step_floats(
+            w[-N_AUG:][:N_STATES], (u_last[0], u_last[1]), self.vehicle, self.params.step_s, 1)
         return shifted
 
 
