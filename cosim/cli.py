@@ -424,7 +424,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if result.startup is not None:
         samples = ", ".join(f"{t:.2f}" for t in result.startup.samples)
         print(f"start-up: a whole `overtake run --set scenario.duration_s=0.1` subprocess: "
-              f"{result.startup.run_s:.2f} s median ({samples} s)")
+              f"{result.startup.run_s:.2f} s median ({samples} s); a whole run "
+              f"{result.startup.whole_s:.2f} s; start-up / whole = {result.startup.ratio:.2f}")
+    if (lp := result.loop) is not None:
+        print(f"loop with the planner {lp.planner_s:.3f} s, with ego.driver=sumo "
+              f"{lp.sumo_s:.3f} s (medians of {len(lp.planner_samples)}, in turn): "
+              f"planner / sumo = {lp.ratio:.1f}")
     if (sw := result.sweep) is not None:
         print(f"sweep of {sw.runs} runs on {sw.workers} workers ({sw.isolate} mode): "
               f"{sw.wall_s:.2f} s wall, {sw.loop_s:.2f} s in run loops; wall / (loops / "

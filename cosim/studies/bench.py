@@ -14,11 +14,17 @@ Figures are printed and optionally written as JSON:
 ``stages_ms.<stage>.median`` (and ``p95``), ``realtime_factor``.
 
 3. Start-up: a whole ``overtake run --set scenario.duration_s=0.1`` subprocess (interpreter,
-   imports, SUMO start, net, solver load; 1 loop step), median of a few: ``startup.run_s``.
+   imports, SUMO start, net, solver load; 1 loop step), median of a few: ``startup.run_s``;
+   interleaved with whole ``overtake run`` subprocesses of the scenario (``startup.whole_s``),
+   and ``startup.ratio`` = run_s / whole_s, the share of a whole run that is start-up.
 4. Per-run overhead of a sweep: a small sweep of the same scenario (seeds 0..n-1, the same
    --set overrides) on the local pool: ``sweep.overhead_ratio`` = wall / (sum of the runs'
    own ``wall_time_s`` / workers) (1.0: the workers did nothing but run loops) and
    ``sweep.overhead_per_run_s`` = (wall x workers - sum of the loops) / runs.
+5. What the planner costs beside SUMO: the scenario's loop (``wall_time_s``) with the planner
+   and with ``ego.driver = "sumo"`` (the same loop, recording and safety bookkeeping, SUMO
+   driving the ego), in turn in this process, medians: ``loop.planner_s``, ``loop.sumo_s``
+   and ``loop.ratio`` = planner_s / sumo_s.
 """
 
 from __future__ import annotations
@@ -80,6 +86,18 @@ class BackendFigures:
 class StartupFigures:
     run_s: float  # [s] median wall time of a whole 0.1 s `overtake run` subprocess
     samples: tuple[float, ...]  # [s] each subprocess's wall time
+    whole_s: float  # [s] median wall time of a whole `overtake run` of the scenario
+    whole_samples: tuple[float, ...]  # [s]
+    ratio: float  # run_s / whole_s: the share of a whole run that is start-up
+
+
+@dataclass(frozen=True)
+class LoopRatio:
+    planner_s: float  # [s] median loop wall time (summary wall_time_s) with the planner
+    sumo_s: float  # [s] the same with ego.driver = "sumo"
+    ratio: float  # planner_s / sumo_s
+    planner_samples: tuple[float, ...]  # [s]
+    sumo_samples: tuple[float, ...]  # [s]
 
 
 @dataclass(frozen=True)
@@ -102,6 +120,7 @@ class BenchResult:
     realtime_factor: float | None
     startup: StartupFigures | None = None
     sweep: SweepOverhead | None = None
+    loop: LoopRatio | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -116,12 +135,19 @@ class BenchResult:
             "stages_ms": self.stages_ms,
             "realtime_factor": self.realtime_factor,
             "startup": None if self.startup is None else {
-                "run_s": self.startup.run_s, "samples_s": list(self.startup.samples)},
+                "run_s": self.startup.run_s, "samples_s": list(self.startup.samples),
+                "whole_s": self.startup.whole_s,
+                "whole_samples_s": list(self.startup.whole_samples),
+                "ratio": self.startup.ratio},
             "sweep": None if self.sweep is None else {
                 "runs": self.sweep.runs, "workers": self.sweep.workers,
                 "isolate": self.sweep.isolate, "wall_s": self.sweep.wall_s,
                 "loop_s": self.sweep.loop_s, "overhead_ratio": self.sweep.overhead_ratio,
                 "overhead_per_run_s": self.sweep.overhead_per_run_s},
+            "loop": None if self.loop is None else {
+                "planner_s": self.loop.planner_s, "sumo_s": self.loop.sumo_s,
+                "ratio": self.loop.ratio, "planner_samples_s": list(self.loop.planner_samples),
+                "sumo_samples_s": list(self.loop.sumo_samples)},
         }
 
 
@@ -170,19 +196,41 @@ def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str) -> 
 def measure_startup(scenario_path: Path, overrides: list[str], samples: int = 3
                     ) -> StartupFigures:
     """Wall time of whole ``overtake run ... --set scenario.duration_s=0.1`` subprocesses:
-    what every fresh process pays before its first loop step (and after its last)."""
-    cmd = [sys.executable, "-m", "cosim", "run", str(scenario_path),
-           *(f"--set={o}" for o in overrides), "--set", "scenario.duration_s=0.1"]
+    what every fresh process pays before its first loop step (and after its last); in turn
+    with whole ``overtake run`` subprocesses of the scenario, so that both see the same
+    machine."""
+    whole = [sys.executable, "-m", "cosim", "run", str(scenario_path),
+             *(f"--set={o}" for o in overrides)]
+    short = [*whole, "--set", "scenario.duration_s=0.1"]
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])  # the checkout holding cosim/
     env["PYTHONPATH"] = os.pathsep.join(filter(None, (root, env.get("PYTHONPATH"))))
-    walls = []
+    walls: dict[int, list[float]] = {0: [], 1: []}
+    with tempfile.TemporaryDirectory(prefix="overtake-bench-") as tmp:
+        for i in range(samples):
+            for which, cmd in enumerate((short, whole)):
+                t0 = time.perf_counter()
+                subprocess.run([*cmd, "--out", str(Path(tmp) / f"{which}-{i}")], env=env,
+                               check=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+                walls[which].append(time.perf_counter() - t0)
+    run_s, whole_s = statistics.median(walls[0]), statistics.median(walls[1])
+    return StartupFigures(run_s, tuple(walls[0]), whole_s, tuple(walls[1]), run_s / whole_s)
+
+
+def measure_loop_ratio(scenario_path: Path, overrides: list[str], samples: int = 3
+                       ) -> LoopRatio:
+    """The scenario's loop with the planner against the same loop with SUMO driving the ego
+    (``ego.driver = "sumo"``), run in turn in this process: what the planner adds."""
+    planned = apply_overrides(load_scenario(scenario_path), overrides)
+    sumo = apply_overrides(planned, ["ego.driver=sumo"])
+    walls: dict[str, list[float]] = {"planner": [], "sumo": []}
     for _ in range(samples):
-        t0 = time.perf_counter()
-        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.DEVNULL)
-        walls.append(time.perf_counter() - t0)
-    return StartupFigures(statistics.median(walls), tuple(walls))
+        walls["planner"].append(run_scenario(planned).wall_time_s)
+        walls["sumo"].append(run_scenario(sumo).wall_time_s)
+    planner_s, sumo_s = statistics.median(walls["planner"]), statistics.median(walls["sumo"])
+    return LoopRatio(planner_s, sumo_s, planner_s / sumo_s, tuple(walls["planner"]),
+                     tuple(walls["sumo"]))
 
 
 def measure_sweep_overhead(scenario_path: Path, overrides: list[str], runs: int = 4,
@@ -205,8 +253,8 @@ def measure_sweep_overhead(scenario_path: Path, overrides: list[str], runs: int 
 
 def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = None,
               backends: tuple[str, ...] = NMPC_BACKENDS, startup_samples: int = 3,
-              sweep_runs: int = 8) -> BenchResult:
-    """``startup_samples`` / ``sweep_runs``: 0 skips that measurement."""
+              sweep_runs: int = 8, loop_samples: int = 3) -> BenchResult:
+    """``startup_samples`` / ``sweep_runs`` / ``loop_samples``: 0 skips that measurement."""
     path = scenario_path or default_scenario_path()
     overrides = list(overrides or [])
     problems, summary = record_problems(path, overrides)
@@ -222,8 +270,9 @@ def run_bench(scenario_path: Path | None = None, overrides: list[str] | None = N
     startup = measure_startup(path, overrides, startup_samples) if startup_samples else None
     sweep = (measure_sweep_overhead(path, overrides, sweep_runs, min(2, sweep_runs))
              if sweep_runs else None)
+    loop = measure_loop_ratio(path, overrides, loop_samples) if loop_samples else None
     return BenchResult(len(problems), figures, speedup, stages, summary["realtime_factor"],
-                       startup, sweep)
+                       startup, sweep, loop)
 
 
 def write_bench_json(result: BenchResult, path: Path) -> None:

@@ -58,6 +58,16 @@ def test_bench_replays_every_recorded_problem_through_each_backend_and_writes_js
     startup = data["startup"]
     assert len(startup["samples_s"]) == 3 and min(startup["samples_s"]) > 0.0
     assert startup["run_s"] == sorted(startup["samples_s"])[1]
+    # interleaved with whole runs of the benched (3 s) scenario, which take longer
+    assert len(startup["whole_samples_s"]) == 3
+    assert startup["whole_s"] == sorted(startup["whole_samples_s"])[1]
+    assert startup["ratio"] == pytest.approx(startup["run_s"] / startup["whole_s"])
+    # the loop with the planner against the same loop with SUMO driving the ego
+    loop = data["loop"]
+    assert len(loop["planner_samples_s"]) == len(loop["sumo_samples_s"]) == 3
+    assert loop["planner_s"] == sorted(loop["planner_samples_s"])[1]
+    assert loop["sumo_s"] == sorted(loop["sumo_samples_s"])[1] > 0.0
+    assert loop["ratio"] == pytest.approx(loop["planner_s"] / loop["sumo_s"])
     sweep = data["sweep"]
     assert (sweep["runs"], sweep["workers"], sweep["isolate"]) == (8, 2, "worker")
     # the loops ran inside the wall time, at most two at once: the ratio cannot be below 1
@@ -69,6 +79,7 @@ def test_bench_replays_every_recorded_problem_through_each_backend_and_writes_js
     printed = capsys.readouterr().out
     assert "start-up: a whole `overtake run" in printed
     assert "wall / (loops / workers)" in printed
+    assert "start-up / whole = " in printed and "planner / sumo = " in printed
     assert f"NMPC: {STEPS} problems recorded" in printed
     assert any(line.startswith("fatrop_c ") for line in printed.splitlines())
 
