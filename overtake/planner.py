@@ -37,6 +37,10 @@ class Planner:
         reachability.prepare(self.config.vehicle, self.config.nmpc.horizon_steps,
                              self.config.nmpc.step_s)
         self._clearance_m = obstacle_clearance_m(self.config.risk)
+        veh = self.config.vehicle
+        # the motion limits of L/F/O, of A and of the emergency re-solve (made once)
+        self._limits = {False: motion_limits(veh), True: motion_limits(veh, abort=True)}
+        self._emergency_limits = motion_limits(veh, emergency=True)
         self.state = fsm.INITIAL_STATE
         self._lead_id: str | None = None
         self._last: NmpcResult | None = None  # last successful solve
@@ -131,7 +135,7 @@ class Planner:
         obstacles = [ellipse_for(v, veh, cfg.nmpc) for _, _, v in near]
         half_w = 0.5 * veh.width_m
         d_bounds = (road.right_edge_d + half_w, road.left_edge_d - half_w)
-        limits = motion_limits(veh, abort=new_state is fsm.Maneuver.ABORT)
+        limits = self._limits[new_state is fsm.Maneuver.ABORT]
         result = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
                                  limits=limits)
         emergency = False
@@ -140,7 +144,7 @@ class Planner:
             # steering faster may still avoid a collision): solve once more within the
             # vehicle's bounds and the tyre's lateral limit only.
             retry = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
-                                    limits=motion_limits(veh, emergency=True))
+                                    limits=self._emergency_limits)
             if retry.ok:
                 log.info("t=%.1f s: no plan within the motion limits (%s); emergency plan",
                          snap.time_s, result.solver_message)
@@ -173,7 +177,7 @@ class Planner:
         self._u_applied = inputs[0].copy()
         timings["total"] = _ms(t_start)
 
-        px, py = road.to_world(states[:, StateIndex.X], states[:, StateIndex.Y])
+        predicted_xy = road.to_world_xy(states[:, StateIndex.X], states[:, StateIndex.Y])
         ref_xy = road.to_world_point(ref.s_m, ref.d_m)
         int_xy = road.to_world_point(interim[0], interim[1])
         return Plan(
@@ -183,7 +187,7 @@ class Planner:
             accel_mps2=float(inputs[0, 0]),
             steer_rad=float(inputs[0, 1]),
             control_source=source,
-            predicted_xy=np.column_stack([px, py]),
+            predicted_xy=predicted_xy,
             predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_rad,
             predicted_v_mps=states[:, StateIndex.V].copy(),
             p_ref_xy=ref_xy,

@@ -151,4 +151,18 @@ def reachable_set(
         bin_index, p, steps, dt_s)
     c, s = math.cos(psi_rad), math.sin(psi_rad)
     world = ring @ np.array([[c, s], [-s, c]]) + np.array([x_m, y_m])
-    return shapely.polygons(world)  # the Polygon constructor builds the same, slower
+    pool = _POOLS.get(len(world))
+    if pool is None:
+        polygon = shapely.polygons(world)  # the Polygon constructor builds the same, slower
+        if shapely.get_num_coordinates(polygon) == len(world):  # a closed ring, as stored
+            _POOLS[len(world)] = np.array([polygon])
+        return polygon
+    # The same polygon as shapely.polygons(world) at half the cost: set_coordinates puts a
+    # new polygon with these coordinates in the pool (the ones it held before stay as they
+    # are, so earlier plans keep their sets).
+    shapely.set_coordinates(pool, world)
+    return pool[0]
+
+
+# ring length -> an array of one polygon with a ring of that many points (reachable_set)
+_POOLS: dict[int, np.ndarray] = {}

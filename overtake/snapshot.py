@@ -97,6 +97,15 @@ class Road:
         s_arr, d_arr = np.asarray(s_m), np.asarray(d_m)
         return self.origin_x_m + c * s_arr - s * d_arr, self.origin_y_m + s * s_arr + c * d_arr
 
+    def to_world_xy(self, s_m: np.ndarray, d_m: np.ndarray) -> np.ndarray:
+        """``to_world`` of 1-D arrays as one (n, 2) array of (x, y) rows: the same
+        arithmetic, written into the columns instead of stacked afterwards."""
+        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        out = np.empty((len(s_m), 2))
+        out[:, 0] = self.origin_x_m + c * s_m - s * d_m
+        out[:, 1] = self.origin_y_m + s * s_m + c * d_m
+        return out
+
     # One point on Python floats: the same operations as above, so the same values, without
     # numpy's per-call cost on scalars (several calls every step).
     def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:

@@ -313,12 +313,13 @@ def run_scenario(
                               scenario.ego.start_speed_mps])
         monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
         ws = world.read()
-        step_safety = monitor.update(ws.time_s, _ego(state), ws.vehicles,
+        ego = _ego(state)  # the state's EgoState: made once, for the safety monitor and planner
+        step_safety = monitor.update(ws.time_s, ego, ws.vehicles,
                                      sumo_collisions=ws.collisions, count_time=False)
         loop_start = time.perf_counter()
         for _ in range(n_steps):
             t_begin = time.perf_counter()
-            s_ego, _ = road.to_road_point(state[0], state[1])
+            s_ego, _ = road.to_road_point(ego.x_m, ego.y_m)
             if s_ego >= road.length_m - sc.road_end_margin_m:
                 end_reason = "road_end"
                 break
@@ -334,7 +335,6 @@ def run_scenario(
                 applied = (plan.accel_mps2, plan.steer_rad)
                 stages = {"sumo_step": t_stepped - t_begin}
             else:
-                ego = _ego(state)
                 visible = faults.perceive(perceive(ws, (ego.x_m, ego.y_m),
                                                    scenario.perception.range_m))
                 snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road, vehicles=visible,
@@ -349,15 +349,16 @@ def run_scenario(
 
                 applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
                 next_state = plant.step(state, applied, step_s)
-                world.move_ego(*(float(v) for v in next_state))
+                world.move_ego(*next_state.tolist())
                 world.step()
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
                 stages = {"snapshot": t_perceived - t_begin,  # visibility filter, faults
                           "sumo_step": t_stepped - t_planned}
 
+            next_ego = _ego(next_state)
             next_safety = monitor.update(
-                next_ws.time_s, _ego(next_state), next_ws.vehicles,
+                next_ws.time_s, next_ego, next_ws.vehicles,
                 applied[0], applied[1], next_ws.collisions,
             )
             recorder.record(ws, state, plan, applied, step_safety)
@@ -367,7 +368,7 @@ def run_scenario(
             recorder.timing((t_end - t_begin) * 1e3, {k: v * 1e3 for k, v in stages.items()},
                             getattr(plan, "timings_ms", None) or {})
             recorder.record_sets(plan)  # outside the timed step: only for plotting
-            state, ws, step_safety = next_state, next_ws, next_safety
+            state, ws, step_safety, ego = next_state, next_ws, next_safety, next_ego
         wall_s = time.perf_counter() - loop_start
         sim_time_s = ws.time_s
         if world.move_mismatches or world.edge_mismatches:
@@ -597,7 +598,7 @@ class _Recorder:
             "gap_nearest_m": safety.gap_nearest_m,
             "gap_lead_m": safety.gap_lead_m,
             "gap_oncoming_m": safety.gap_oncoming_m,
-            "control_source": str(getattr(source, "value", source)),
+            "control_source": name,
             "v_ref_mps": math.nan if v_ref is None else float(v_ref),
         })
         self.vehicle_rows.append((time_s, EGO_ID, *state, self.vehicle.length_m,

@@ -158,6 +158,7 @@ class SumoWorld:
         self.net: NetInfo = scenario.net_info()
         self.step_s = scenario.scenario.step_s
         self._t0_s = 0.0  # SUMO time that is scenario time 0
+        self._now_s: float | None = None  # time_s until the next SUMO step (None: ask SUMO)
         self._started = False
         self._targets: dict[str, float] = {}  # vehicle id -> commanded speed [m/s]
         self._pending: dict[str, _Planned] = {}  # planned, not yet inserted
@@ -331,6 +332,7 @@ class SumoWorld:
         # and everything departing at 0; that moment is scenario time 0.
         self._sim.simulationStep()
         self._t0_s = self._sim.simulation.getTime()
+        self._now_s = None
         self._after_step()
         if EGO_ID not in self._sim.vehicle.getIDList():
             raise RuntimeError("SUMO did not insert the ego at its start position")
@@ -412,7 +414,9 @@ class SumoWorld:
     @property
     def time_s(self) -> float:
         """Scenario time of the current state (0 when the ego appears)."""
-        return round(self._sim.simulation.getTime() - self._t0_s, 9)
+        if self._now_s is None:  # asked several times a step; it changes only in a step
+            self._now_s = round(self._sim.simulation.getTime() - self._t0_s, 9)
+        return self._now_s
 
     def move_ego(self, x_m: float, y_m: float, psi_rad: float, v_mps: float) -> None:
         """Place the ego (centre pose) for the next step; followers see speed ``v_mps``."""
@@ -439,6 +443,7 @@ class SumoWorld:
                 except self._sim.TraCIException:
                     logger.debug("speed change for %s skipped: it has left", vehicle_id)
         self._sim.simulationStep()
+        self._now_s = None
         self._after_step()
 
     def _after_step(self) -> None:
