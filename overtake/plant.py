@@ -209,7 +209,100 @@ def step(state: tuple[float, ...], control: tuple[float, float], vp: VehiclePara
     """RK4 over dt_s, substeps of at most ``max_substep_s``; the acceleration is held, the
     steering ramps from ``delta_prev_rad`` (None: no ramp) to the command over
     ``steering_ramp_s``. The speed is kept in [v_min, v_max] as in ``dynamics.step`` (a
-    braking car stops, it never reverses)."""
+    braking car stops, it never reverses).
+
+    This is RK4 over ``rates`` (``reference_step``), written out on local floats: the same
+    operations in the same order, so bit-identical (tests/overtake/test_plant.py pins the
+    two on random states), at about half the cost. The parameters' products, the axle loads
+    and the cosine of each stage's steering angle are computed once instead of per call."""
+    n = max(1, math.ceil(dt_s / pp.max_substep_s - 1e-9))
+    h = dt_s / n
+    a_in, delta_cmd = float(control[0]), float(control[1])
+    delta_0 = delta_cmd if delta_prev_rad is None else float(delta_prev_rad)
+    ramp_s = min(pp.steering_ramp_s, dt_s)
+
+    def steer(t_s: float) -> float:
+        if ramp_s <= 0.0 or t_s >= ramp_s:
+            return delta_cmd
+        return delta_0 + (delta_cmd - delta_0) * (t_s / ramp_s)
+
+    rate = _Rates(vp, pp)
+    x, y, psi, v, beta, r = (float(c) for c in state)
+    max_slip = abs(beta)
+    max_util = 0.0
+    v_min, v_max = vp.v_min_mps, vp.v_max_mps
+    half, sixth = 0.5 * h, h / 6.0
+    for i in range(n):
+        a = min(max(a_in, (v_min - v) / h), (v_max - v) / h)
+        t0 = i * h
+        d0, d_half, d1 = steer(t0), steer(t0 + 0.5 * h), steer(t0 + h)
+        c0, c_half, c1 = math.cos(d0), math.cos(d_half), math.cos(d1)
+        x1, y1, p1, b1, r1 = rate(psi, v, beta, r, d0, c0)
+        v2, p2, b2, r2 = v + half * a, psi + half * p1, beta + half * b1, r + half * r1
+        x2, y2, p2d, b2d, r2d = rate(p2, v2, b2, r2, d_half, c_half)
+        v3, p3, b3, r3 = v + half * a, psi + half * p2d, beta + half * b2d, r + half * r2d
+        x3, y3, p3d, b3d, r3d = rate(p3, v3, b3, r3, d_half, c_half)
+        v4, p4, b4, r4 = v + h * a, psi + h * p3d, beta + h * b3d, r + h * r3d
+        x4, y4, p4d, b4d, r4d = rate(p4, v4, b4, r4, d1, c1)
+        x = x + sixth * (x1 + 2.0 * x2 + 2.0 * x3 + x4)
+        y = y + sixth * (y1 + 2.0 * y2 + 2.0 * y3 + y4)
+        psi = psi + sixth * (p1 + 2.0 * p2d + 2.0 * p3d + p4d)
+        v = v + sixth * (a + 2.0 * a + 2.0 * a + a)
+        beta = beta + sixth * (b1 + 2.0 * b2d + 2.0 * b3d + b4d)
+        r = r + sixth * (r1 + 2.0 * r2d + 2.0 * r3d + r4d)
+        v = min(max(v, v_min), v_max)
+        max_slip = max(max_slip, abs(beta))
+        if blend_weight(v, pp) > 0.0:
+            _, _, fy_f, fy_r, lim_f, lim_r = _tyre_forces(v, beta, r, d1, vp, pp)
+            max_util = max(max_util, abs(fy_f) / lim_f, abs(fy_r) / lim_r)
+    return (x, y, psi, v, beta, r), StepStats(max_slip, max_util)
+
+
+class _Rates:
+    """``rates`` as a callable with the parameters' products made once: (x', y', psi',
+    beta', r') at (psi, v, beta, r) for steering delta (and its cosine); v' is a."""
+
+    def __init__(self, vp: VehicleParams, pp: DynamicPlantParams) -> None:
+        fz_f, fz_r = axle_loads_n(vp, pp)
+        mu = pp.friction_coefficient
+        self.lim_f, self.lim_r = mu * fz_f, mu * fz_r
+        self.cf_fz = pp.cornering_stiffness_front_per_rad * fz_f
+        self.cr_fz = pp.cornering_stiffness_rear_per_rad * fz_r
+        self.l_f, self.l_r, self.wheelbase = vp.l_f_m, vp.l_r_m, vp.wheelbase_m
+        self.lr_wb = vp.l_r_m / vp.wheelbase_m
+        self.mass, self.inertia = pp.mass_kg, pp.yaw_inertia_kgm2
+        self.blend_low, self.blend_span = pp.blend_low_mps, pp.blend_high_mps - pp.blend_low_mps
+        self.relax = pp.kinematic_relax_s
+
+    def __call__(self, psi: float, v: float, beta: float, r: float, delta: float,
+                 cos_delta: float) -> tuple[float, float, float, float, float]:
+        s = (v - self.blend_low) / self.blend_span  # blend_weight
+        w = 0.0 if s <= 0.0 else 1.0 if s >= 1.0 else s * s * (3.0 - 2.0 * s)
+        beta_dot = r_dot = 0.0
+        if w > 0.0:
+            cos_b = math.cos(beta)
+            vx = v * cos_b
+            vy = v * math.sin(beta)
+            alpha_f = delta - math.atan2(vy + self.l_f * r, vx)
+            alpha_r = -math.atan2(vy - self.l_r * r, vx)
+            fy_f = min(max(self.cf_fz * alpha_f, -self.lim_f), self.lim_f)
+            fy_r = min(max(self.cr_fz * alpha_r, -self.lim_r), self.lim_r)
+            beta_dot = (fy_f * math.cos(delta - beta) + fy_r * cos_b) / (self.mass * v) - r
+            r_dot = (self.l_f * fy_f * cos_delta - self.l_r * fy_r) / self.inertia
+        if w < 1.0:
+            tan_d = math.tan(delta)  # kinematic_slip
+            beta_k = math.atan(self.lr_wb * tan_d)
+            r_k = v / self.wheelbase * math.cos(beta_k) * tan_d
+            k = (1.0 - w) / self.relax
+            beta_dot = w * beta_dot + k * (beta_k - beta)
+            r_dot = w * r_dot + k * (r_k - r)
+        return v * math.cos(psi + beta), v * math.sin(psi + beta), r, beta_dot, r_dot
+
+
+def reference_step(state: tuple[float, ...], control: tuple[float, float], vp: VehicleParams,
+                   pp: DynamicPlantParams, dt_s: float, delta_prev_rad: float | None = None
+                   ) -> tuple[tuple[float, ...], StepStats]:
+    """``step`` as plain RK4 over ``rates``: the definition the fast ``step`` must match."""
     n = max(1, math.ceil(dt_s / pp.max_substep_s - 1e-9))
     h = dt_s / n
     a_in, delta_cmd = float(control[0]), float(control[1])

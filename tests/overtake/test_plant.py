@@ -19,6 +19,7 @@ from overtake.plant import (
     lateral_accel_mps2,
     make_plant,
     rates,
+    reference_step,
     step,
     tyres,
 )
@@ -225,6 +226,30 @@ def test_the_kinematic_plant_is_dynamics_step_floats():
     got = kin.step(x, (0.5, -0.1), DT)
     assert np.array_equal(got, dynamics.step_floats(x, (0.5, -0.1), VP, DT, 4))
     assert kin.max_side_slip_rad is None and kin.peak_tyre_utilisation is None
+
+
+def test_the_fast_dynamic_step_is_rk4_over_rates_bit_for_bit():
+    """step is reference_step (plain RK4 over rates) written out on floats: every state,
+    and the side slip and tyre figures, equal to the last bit, through the blend region,
+    at and beyond the friction limit, with and without a steering ramp."""
+    rng = np.random.default_rng(7)
+    pp_ramp0 = DynamicPlantParams(steering_ramp_s=0.0)
+    for i in range(1500):
+        v = float(rng.choice([0.0, 1.0, PP.blend_low_mps, PP.blend_high_mps, VP.v_max_mps,
+                              rng.uniform(0.0, 6.0), rng.uniform(0.0, VP.v_max_mps)]))
+        state = (rng.uniform(-100.0, 3000.0), rng.uniform(-4.0, 4.0), rng.uniform(-3.5, 3.5),
+                 v, rng.uniform(-0.3, 0.3), rng.uniform(-1.0, 1.0))
+        control = (float(rng.choice([VP.a_min_mps2, VP.a_max_mps2, 0.0,
+                                     rng.uniform(VP.a_min_mps2, VP.a_max_mps2)])),
+                   float(rng.choice([0.0, -0.0, VP.delta_max_rad,
+                                     rng.uniform(-VP.delta_max_rad, VP.delta_max_rad)])))
+        delta_prev = None if i % 3 == 0 else float(rng.uniform(-0.5, 0.5))
+        pp = pp_ramp0 if i % 5 == 0 else PP
+        dt = DT if i % 7 else 0.013
+        want = reference_step(state, control, VP, pp, dt, delta_prev)
+        got = step(state, control, VP, pp, dt, delta_prev)
+        assert np.array(got[0]).tobytes() == np.array(want[0]).tobytes(), (state, control)
+        assert got[1] == want[1], (state, control)
 
 
 def test_the_dynamic_plant_integrates_at_200_hz():
