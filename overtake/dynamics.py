@@ -102,6 +102,7 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
     two together, so a change to the model that misses this copy fails."""
     x, y, psi, v = (float(c) for c in state)
     a_in, delta_in = float(control[0]), float(control[1])
+    cos, sin = np.cos, np.sin
     wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m
     v_min, v_max = p.v_min_mps, p.v_max_mps
     h = dt_s / substeps
@@ -118,23 +119,26 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
             cos_b = float(np.cos(beta))
             last_delta = delta
 
-        k1 = _bicycle_rates(psi, v, a, beta, cos_b, tan_d, wheelbase)
-        k2 = _bicycle_rates(psi + half * k1[2], v + half * k1[3], a, beta, cos_b, tan_d,
-                            wheelbase)
-        k3 = _bicycle_rates(psi + half * k2[2], v + half * k2[3], a, beta, cos_b, tan_d,
-                            wheelbase)
-        k4 = _bicycle_rates(psi + h * k3[2], v + h * k3[3], a, beta, cos_b, tan_d, wheelbase)
-        x, y, psi, v = (s + sixth * (((r1 + 2.0 * r2) + 2.0 * r3) + r4)
-                        for s, r1, r2, r3, r4 in zip((x, y, psi, v), k1, k2, k3, k4))
+        # continuous's four rates at each RK4 stage, written out (the steering terms made
+        # above): x' = v cos(psi + beta), y' = v sin(psi + beta), psi' = v / L cos(beta)
+        # tan(delta), v' = a + 0 v
+        x1, y1 = v * float(cos(psi + beta)), v * float(sin(psi + beta))
+        p1, q1 = v / wheelbase * cos_b * tan_d, a + 0.0 * v
+        psi2, v2 = psi + half * p1, v + half * q1
+        x2, y2 = v2 * float(cos(psi2 + beta)), v2 * float(sin(psi2 + beta))
+        p2, q2 = v2 / wheelbase * cos_b * tan_d, a + 0.0 * v2
+        psi3, v3 = psi + half * p2, v + half * q2
+        x3, y3 = v3 * float(cos(psi3 + beta)), v3 * float(sin(psi3 + beta))
+        p3, q3 = v3 / wheelbase * cos_b * tan_d, a + 0.0 * v3
+        psi4, v4 = psi + h * p3, v + h * q3
+        x4, y4 = v4 * float(cos(psi4 + beta)), v4 * float(sin(psi4 + beta))
+        p4, q4 = v4 / wheelbase * cos_b * tan_d, a + 0.0 * v4
+        x = x + sixth * (((x1 + 2.0 * x2) + 2.0 * x3) + x4)
+        y = y + sixth * (((y1 + 2.0 * y2) + 2.0 * y3) + y4)
+        psi = psi + sixth * (((p1 + 2.0 * p2) + 2.0 * p3) + p4)
+        v = v + sixth * (((q1 + 2.0 * q2) + 2.0 * q3) + q4)
         v = min(max(v, v_min), v_max)
     return np.array([x, y, psi, v])
-
-
-def _bicycle_rates(psi: float, v: float, a: float, beta: float, cos_b: float, tan_d: float,
-                   wheelbase: float) -> tuple[float, float, float, float]:
-    """``continuous`` with the steering terms precomputed."""
-    return (v * float(np.cos(psi + beta)), v * float(np.sin(psi + beta)),
-            v / wheelbase * cos_b * tan_d, a + 0.0 * v)
 
 
 def casadi_discrete(p: VehicleParams, dt_s: float) -> ca.Function:
