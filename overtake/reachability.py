@@ -158,4 +158,18 @@ def reachable_set(
     if curvature_1pm != 0.0:
         ds = world[:, 0] - x_m
         world[:, 1] -= 0.5 * curvature_1pm * ds * ds
-    return shapely.polygons(world)  # the Polygon constructor builds the same, slower
+    pool = _POOLS.get(len(world))
+    if pool is None:
+        polygon = shapely.polygons(world)  # the Polygon constructor builds the same, slower
+        if shapely.get_num_coordinates(polygon) == len(world):  # a closed ring, as stored
+            _POOLS[len(world)] = np.array([polygon])
+        return polygon
+    # The same polygon as shapely.polygons(world) at half the cost: set_coordinates puts a
+    # new polygon with these coordinates in the pool (the ones it held before stay as they
+    # are, so earlier plans keep their sets).
+    shapely.set_coordinates(pool, world)
+    return pool[0]
+
+
+# ring length -> an array of one polygon with a ring of that many points (reachable_set)
+_POOLS: dict[int, np.ndarray] = {}
