@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import numpy as np
 
 from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
+from overtake.risk.potential import obstacle_clearance_m
 from overtake.snapshot import Direction, Road
 
 
@@ -36,6 +40,7 @@ class Scene:
     request_overtake: bool = False
     request_abort: bool = False
     visibility_m: float = math.inf  # [m] perception limit (Snapshot.visibility_m)
+    clearance_m: float = 0.0  # [m] the risk map's clearance to an obstacle hexagon
 
 
 @dataclass(frozen=True)
@@ -75,7 +80,12 @@ def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
     return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
-                 visibility_m)
+                 visibility_m, _clearance_m(risk_p))
+
+
+@lru_cache(maxsize=64)
+def _clearance_m(risk_p: RiskMapParams) -> float:
+    return obstacle_clearance_m(risk_p)
 
 
 def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
@@ -124,14 +134,81 @@ def lane_change_time_s(width_m: float, v_mps: float, lat_accel_max_mps2: float,
     return 4.0 * (width_m / (2.0 * jerk)) ** (1.0 / 3.0)
 
 
+def lane_change_progress_time_s(width_m: float, moved_m: float, v_mps: float,
+                                lat_accel_max_mps2: float, veh_p: VehicleParams) -> float:
+    """When the rest-to-rest move of ``lane_change_time_s`` over ``width_m`` has covered
+    ``moved_m`` sideways (e.g. the footprint has left the opposite lane, before the move
+    ends on the lane centre)."""
+    if moved_m <= 0.0:
+        return 0.0
+    if moved_m >= width_m:
+        return lane_change_time_s(width_m, v_mps, lat_accel_max_mps2, veh_p)
+    if v_mps <= 0.0:
+        return math.inf
+    return _progress_time_s(width_m, moved_m, v_mps, lat_accel_max_mps2, veh_p.wheelbase_m,
+                            veh_p.delta_max_rad, veh_p.steer_rate_max_radps)
+
+
+@lru_cache(maxsize=4096)
+def _progress_time_s(width_m: float, moved_m: float, v_mps: float, acc_max_mps2: float,
+                     wheelbase_m: float, delta_max_rad: float, steer_rate_radps: float
+                     ) -> float:
+    curv = v_mps * v_mps / wheelbase_m
+    acc = min(acc_max_mps2, curv * math.tan(delta_max_rad))  # [m/s^2]
+    jerk = curv * steer_rate_radps  # [m/s^3]
+    w_peak = 0.5 * acc * (-acc / jerk + math.sqrt((acc / jerk) ** 2 + 4.0 * width_m / acc))
+    if w_peak >= acc * acc / jerk:
+        t_jerk, t_hold = acc / jerk, w_peak / acc - acc / jerk
+    else:  # triangular lateral acceleration
+        t_jerk, t_hold = math.sqrt(w_peak / jerk), 0.0
+        acc = jerk * t_jerk
+    half = 2.0 * t_jerk + t_hold
+    # the lateral acceleration of the first half (the second mirrors it, negated), sampled
+    n = 400
+    t = np.linspace(0.0, 2.0 * half, 2 * n + 1)
+    tau = np.where(t <= half, t, t - half)
+    a = np.minimum(np.minimum(jerk * tau, acc), jerk * np.maximum(half - tau, 0.0))
+    a = np.where(t <= half, a, -a)
+    dt = t[1] - t[0]
+    w = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+    y *= width_m / y[-1]  # the sampling's rounding: the move ends exactly on width_m
+    return float(np.interp(moved_m, y, t))
+
+
+def beside_offset_m(scene: Scene) -> float:
+    """[m] how far above its lane centre the ego's centre passes the lead: on the safe side
+    of the lead's hexagon, the risk clearance beyond it (the least intrusion the safe set
+    allows)."""
+    assert scene.lead is not None and scene.lead_shape is not None
+    top = float(np.max(scene.lead_shape.vertices[:, 1]))
+    return max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+
+
+def exit_offset_m(lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[m] above its lane centre the ego's centre is out of the opposite lane (sigma_5's
+    "in its own lane", heading straight)."""
+    return 0.5 * lane_width_m + b.lane_tolerance_m - 0.5 * veh_p.width_m
+
+
+def _exit_time_s(from_offset_m: float, v_mps: float, lat_accel_max_mps2: float,
+                 lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """Time for a move from ``from_offset_m`` above the lane centre back to it to take the
+    footprint out of the opposite lane."""
+    moved = from_offset_m - exit_offset_m(lane_width_m, veh_p, b)
+    return lane_change_progress_time_s(from_offset_m, moved, v_mps, lat_accel_max_mps2, veh_p)
+
+
 def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
-                 b: BehaviourParams) -> float:
-    """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else a
-    lane change (one lane width, O's lateral acceleration limit) at the pass speed."""
+                 b: BehaviourParams, offset_m: float | None = None) -> float:
+    """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else
+    the move back from ``offset_m`` above the lane centre (None: a whole lane width) at the
+    pass speed within O's lateral limit until the footprint has left the opposite lane."""
     if b.merge_time_s is not None:
         return b.merge_time_s
-    return lane_change_time_s(road.lane_width_m, pass_speed_mps(lead, b),
-                              veh_p.lat_accel_max_mps2, veh_p)
+    width = road.lane_width_m if offset_m is None else offset_m
+    return _exit_time_s(width, pass_speed_mps(lead, b), veh_p.lat_accel_max_mps2,
+                        road.lane_width_m, veh_p, b)
 
 
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
@@ -142,21 +219,32 @@ def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
     t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
                      pass_speed_mps(lead, b) - lead.vs_mps, b.pass_accel_mps2)
-    return t + merge_time_s(lead, scene.road, veh_p, b)
+    return t + merge_time_s(lead, scene.road, veh_p, b, _pass_offset_m(scene, b))
+
+
+def _pass_offset_m(scene: Scene, b: BehaviourParams) -> float | None:
+    """Where the pass's merge back starts from, above the lane centre: beside the lead's
+    hexagon (the O reference keeps it there until sigma_3), or a whole lane width for the
+    paper's reference (``merge_beyond_front_vertex`` off), which does not."""
+    if not b.merge_beyond_front_vertex:
+        return None
+    return max(beside_offset_m(scene), scene.ego.d_m - scene.road.ego_lane_center_d)
 
 
 def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: VehicleParams,
-                    b: BehaviourParams, lane_width_m: float, ego_a_mps2: float = 0.0) -> float:
+                    b: BehaviourParams, lane_width_m: float, ego_a_mps2: float = 0.0,
+                    offset_m: float | None = None) -> float:
     """Predicted time for A to bring the ego back into its lane behind the lead, as the
     limited NMPC drives it: the acceleration falls from ``ego_a_mps2`` (now) to
     -``fallback_decel_mps2`` at the abort's braking jerk (VehicleParams.jerk_brake_abort_mps3),
     then brakes towards v_LV - fallback_speed_drop until the ego's front is ``fallback_gap_m``
-    behind the lead's rear; then it moves back across one lane width (``return_time_s`` if
-    set, else ``lane_change_time_s`` with A's lateral limit, at the lead's speed, the speed
-    it has fallen back to, or the ego's if slower). Constant lead speed; inf if the ego
-    cannot drop behind (a stopped lead beside it)."""
+    behind the lead's rear; then it moves back (``return_time_s`` if set, else the move from
+    ``offset_m`` above its lane centre, None: a whole lane width, within A's lateral limit at
+    the lead's speed, the speed it has fallen back to, or the ego's if slower, until the
+    footprint has left the opposite lane). Constant lead speed; inf if the ego cannot drop
+    behind (a stopped lead beside it)."""
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
-    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b)
+    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b, offset_m)
     if to_lose <= 0.0:
         return t_return
     # the braking ramp: a(t) linear from a0 to -decel
@@ -172,10 +260,12 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
 
 
 def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
-                   b: BehaviourParams) -> float:
+                   b: BehaviourParams, offset_m: float | None = None) -> float:
     if b.return_time_s is not None:
         return b.return_time_s
-    return lane_change_time_s(lane_width_m, v_mps, veh_p.lat_accel_max_abort_mps2, veh_p)
+    if offset_m is None:
+        return lane_change_time_s(lane_width_m, v_mps, veh_p.lat_accel_max_abort_mps2, veh_p)
+    return _exit_time_s(offset_m, v_mps, veh_p.lat_accel_max_abort_mps2, lane_width_m, veh_p, b)
 
 
 def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
@@ -248,7 +338,8 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
         else:
             gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
         closing = max(ego.v_mps - ahead.vs_mps, 0.0)
-        if gap <= b.follow_trigger_gap_m + b.follow_trigger_headway_s * closing:
+        trigger = max(b.follow_trigger_gap_m, follow_gap_m(ahead, b))
+        if gap <= trigger + b.follow_trigger_headway_s * closing:
             out.add(Event.VEHICLE_AHEAD)
 
     if scene.request_overtake or (lead is not None and _overtake_favourable(scene, veh_p, b)):
@@ -313,7 +404,9 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
     t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
     dt = b.pass_prediction_step_s
-    t_merge = merge_time_s(lead, scene.road, veh_p, b)
+    offset = _pass_offset_m(scene, b)
+    t_merge = merge_time_s(lead, scene.road, veh_p, b, offset)
+    back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
         r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
@@ -321,12 +414,19 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
             a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
             if t_c > t_unseen and fallback_time_s(
-                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width, a_now) > t_unseen:
+                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width, a_now,
+                    back_from) > t_unseen:
                 return False
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
             u = u_next
     return True
+
+
+def fallback_offset_m(scene: Scene) -> float:
+    """[m] the fall back's move back starts this far above the lane centre: beside the
+    lead's hexagon, where the pass takes the ego, or further out if it is there now."""
+    return max(beside_offset_m(scene), scene.ego.d_m - scene.road.ego_lane_center_d)
 
 
 def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
@@ -345,18 +445,24 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     assert lead is not None
     dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2)
+    back_from = fallback_offset_m(scene)
+    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2, back_from)
     t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
                                     replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
-                                    width, ego.a_mps2)
+                                    width, ego.a_mps2, back_from)
     unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c
 
 
-def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0
-              ) -> Reference:
+def follow_gap_m(lead: RoadVehicle, b: BehaviourParams) -> float:
+    """F's bumper-to-bumper distance behind ``lead``: a standstill gap plus a time headway."""
+    return b.follow_gap_m + b.follow_headway_s * max(lead.vs_mps, 0.0)
+
+
+def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0,
+              ego_length_m: float = 0.0) -> Reference:
     """p_ref, psi_ref, v_ref of each manoeuvre (paper's list), in the road frame."""
     ego, road, lead, shape = scene.ego, scene.road, scene.lead, scene.lead_shape
     lane_d = road.ego_lane_center_d
@@ -370,8 +476,9 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
     behind_s = shape.rear_vertex[0] - clearance_m
     if state is Maneuver.FOLLOW:
         # The paper sets v_ref = v_LV. Its Q has no weight on x, so nothing would hold the
-        # gap; the speed is nudged towards the rear-vertex target to close/open it.
-        target_s = behind_s
+        # gap; the speed is nudged towards the rear-vertex target to close/open it. The
+        # target keeps the time-headway gap too (never nearer than the vertex).
+        target_s = min(behind_s, lead.rear_s_m - 0.5 * ego_length_m - follow_gap_m(lead, b))
         v = lead.vs_mps + b.follow_gap_gain_per_s * (target_s - ego.s_m)
         v = min(max(v, 0.0), b.desired_speed_mps)
         return Reference(target_s, lane_d, 0.0, v, True)
@@ -379,6 +486,13 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         # Paper: the target is ahead of the lead in the ego's lane, so eq. (13) yields the
         # least intrusion the safe set allows. Ablation: the classic full lane change.
         target_d = road.opposite_lane_center_d if b.full_lane_change else lane_d
+        if (b.merge_beyond_front_vertex and not b.full_lane_change
+                and shape.vertices[2, 0] < ego.s_m < shape.front_vertex[0]):
+            # Beside the lead: stay beside its hexagon until sigma_3. With the target in
+            # the lane, the intermediate reference reaches it as soon as the 1 s reachable
+            # set passes the front vertex, and the NMPC (which sees no hexagon) cut in in
+            # front of the lead at a quarter of a second's headway.
+            target_d = lane_d + beside_offset_m(scene)
         return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
                          pass_speed_mps(lead, b), False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further

@@ -34,7 +34,7 @@ class VehicleParams:
     a_max_mps2: float = 5.0  # [m/s^2] authors
     delta_max_rad: float = 3.0 * math.pi / 18.0  # [rad] +-30 deg, authors
     v_min_mps: float = 0.0  # [m/s] no reversing
-    v_max_mps: float = 30.0  # [m/s] (assumed)
+    v_max_mps: float = 36.0  # [m/s] (assumed: 130 km/h, above a 70 mph design speed)
     # Drivable motion: limits the NMPC plans within and the behaviour layer's predictions
     # assume (docs/design.md, "Drivable motion"). Lateral acceleration v^2 tan(delta) / L
     # (assumed: passengers accept about 2-3 m/s^2 in a planned manoeuvre, a tyre gives about
@@ -102,6 +102,10 @@ class VehicleParams:
         _within(self, "jerk_brake_abort_mps3", 0.0, 1000.0)  # [m/s^3]
 
 
+# Velocity-triangle laws of RiskMapParams.triangle_model (geometry.triangle_lengths_m)
+TRIANGLE_MODELS = ("speed", "paper")
+
+
 @dataclass(frozen=True)
 class RiskMapParams:
     """Potential-field risk map and safe set, Section III-B-1."""
@@ -119,11 +123,36 @@ class RiskMapParams:
     triangle_gamma_s_per_m: float = 0.1  # [s/m] gamma, authors
     triangle_max_m: float = 50.0  # [m] cap on the triangle length, authors
     triangle_min_m: float = 1.0  # [m] floor so a stopped ego still keeps a margin (assumed)
+    # Velocity-triangle law (docs/design.md, "Pass geometry that scales with speed"):
+    # "speed": the noses grow like time headways, so a pass at 30 m/s has the same shape in
+    # time as one at 5 m/s; "paper": the authors' min(Tf v_ego / d0 exp(gamma |v|), 50), whose
+    # noses reach the 50 m cap by ~20 m/s and leave no pass fitting the sight distances of
+    # the road standard (AASHTO's passing sight distance).
+    triangle_model: str = "speed"
+    # "speed" law. Rear nose of a same-direction vehicle: the relative distance the ego,
+    # closing at (v_ego - v), covers in this time; long enough for a lane change around it
+    # at the comfort lateral acceleration (assumed: 3 s, the authors' Tf)
+    triangle_closing_time_s: float = 3.0
+    # [s] front nose of a same-direction vehicle: the headway it has behind the ego when the
+    # ego merges back in front of it (1 s: the return headway of Glennon's passing model,
+    # AASHTO Green Book 2011 / NCHRP Report 605)
+    triangle_merge_headway_s: float = 1.0
+    # [s] front nose of an oncoming vehicle (pointing at the ego): closing speed times this
+    # (1 s: the clearance to the opposing vehicle of the same model)
+    triangle_oncoming_headway_s: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
+        if self.triangle_model not in TRIANGLE_MODELS:
+            raise ParamError("triangle_model", f"triangle_model must be one of "
+                             f"{list(TRIANGLE_MODELS)}, got {self.triangle_model!r}")
+        _non_negative(self, "triangle_closing_time_s", "triangle_merge_headway_s",
+                      "triangle_oncoming_headway_s")
+        for name in ("triangle_closing_time_s", "triangle_merge_headway_s",
+                     "triangle_oncoming_headway_s"):
+            _within(self, name, 0.0, 60.0)  # [s]
         _positive(
             self,
             "sensing_radius_m",
@@ -172,6 +201,12 @@ class BehaviourParams:
     follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to LV rear vertex (paper: fixed)
     follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
+    # F holds at least follow_gap_m + follow_headway_s * v_LV bumper to bumper behind the
+    # lead (and never nearer than the rear triangle allows); 0 and 0: the rear vertex alone,
+    # the paper's target. Assumed: 1.5 s, the low end of the 1.5-2 s a careful driver keeps
+    # (German "half the speedometer" rule: 1.8 s), 2 m at standstill
+    follow_headway_s: float = 1.5  # [s]
+    follow_gap_m: float = 2.0  # [m]
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
     overtake_speed_gain_mps: float = 3.0  # [m/s] O: v_ref >= v_LV + this (paper: v_ref > v_LV)
     abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
@@ -209,11 +244,18 @@ class BehaviourParams:
     # [m/s] its speed; None: the opposite lane's speed limit (Road.speed_limit_mps)
     unseen_oncoming_speed_mps: float | None = None
     unseen_oncoming_length_m: float = 4.5  # [m] passenger car (assumed)
-    max_pass_speed_mps: float = 25.0  # [m/s] sigma_2 never plans a pass faster than this
+    # [m/s] sigma_2 never plans a pass faster than this (assumed: 35, above a 75 mph design
+    # speed; the vehicle's own bound is VehicleParams.v_max_mps)
+    max_pass_speed_mps: float = 35.0
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
     follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
     lane_band_m: float = 0.3  # [m] L and F pick p_interim within this of the lane centre
     full_lane_change: bool = False  # True: O targets the opposite lane centre (ablation)
+    # O: from beside the lead until sigma_3, p_ref stays beside its hexagon, so that the ego
+    # merges back beyond the front vertex (the return headway the front triangle stands for)
+    # as sigma_2 and sigma_4 predict it. False: the paper's p_ref in the lane ahead, which the
+    # 1 s intermediate reference reaches while the ego is still beside the lead
+    merge_beyond_front_vertex: bool = True
     abort: bool = True  # False: sigma_4 never fires (ablation)
 
     def __post_init__(self) -> None:
@@ -242,6 +284,8 @@ class BehaviourParams:
             "desired_speed_mps",
             "follow_trigger_headway_s",
             "follow_gap_gain_per_s",
+            "follow_headway_s",
+            "follow_gap_m",
             "lane_band_m",
             "d_safe_overtake_zone_m",
             "abort_speed_drop_mps",
@@ -261,10 +305,12 @@ class BehaviourParams:
                      "fallback_speed_drop_mps", "max_pass_speed_mps",
                      "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
             _within(self, name, 0.0, 100.0)  # [m/s]
-        for name in ("lanekeep_lookahead_s", "follow_trigger_headway_s", "overtake_margin_s",
+        for name in ("lanekeep_lookahead_s", "follow_trigger_headway_s", "follow_headway_s",
+                     "overtake_margin_s",
                      "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s"):
             _within(self, name, 0.0, 60.0)  # [s]
-        for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "d_safe_overtake_zone_m",
+        for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
+                     "d_safe_overtake_zone_m",
                      "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m"):

@@ -86,6 +86,30 @@ def triangle_length_m(v_ego_mps: float, v_obstacle_mps: float, p: RiskMapParams)
     return float(min(max(raw, p.triangle_min_m), p.triangle_max_m))
 
 
+def triangle_lengths_m(veh: RoadVehicle, ego_v_mps: float, p: RiskMapParams
+                       ) -> tuple[float, float]:
+    """(front, rear) nose lengths [m] of ``veh``'s velocity triangles, front = along its
+    heading, each within [triangle_min_m, triangle_max_m].
+
+    "paper": both ``triangle_length_m``. "speed": a same-direction vehicle's rear nose is
+    the ground the ego closes on it in ``triangle_closing_time_s`` (a lane change around it
+    fits), its front nose its own headway ``triangle_merge_headway_s`` behind an ego that
+    merges in front of it; an oncoming vehicle's front nose (towards the ego) is the closing
+    speed times ``triangle_oncoming_headway_s``, its rear nose the floor."""
+    if p.triangle_model == "paper":
+        tri = triangle_length_m(ego_v_mps, veh.v_mps, p)
+        return tri, tri
+    v_along = veh.vs_mps  # negative for oncoming traffic
+    if veh.direction is Direction.ONCOMING:
+        front = p.triangle_oncoming_headway_s * max(ego_v_mps - v_along, 0.0)
+        rear = 0.0
+    else:
+        front = p.triangle_merge_headway_s * max(v_along, 0.0)
+        rear = p.triangle_closing_time_s * max(ego_v_mps - v_along, 0.0)
+    return (float(min(max(front, p.triangle_min_m), p.triangle_max_m)),
+            float(min(max(rear, p.triangle_min_m), p.triangle_max_m)))
+
+
 @dataclass(frozen=True)
 class ObstacleShape:
     """A vehicle's configuration-space hexagon for the ego's centre (road frame)."""
@@ -103,19 +127,22 @@ class ObstacleShape:
 
 def hexagon_half_sizes(veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams,
                        p: RiskMapParams) -> tuple[float, float, float]:
-    """(half length, half width, triangle nose) of the vehicle's hexagon: the inflated
-    rectangle grown by the ego's half size, and the velocity triangles' length."""
+    """(half length, half width, longer triangle nose) of the vehicle's hexagon: the
+    inflated rectangle grown by the ego's half size, and the velocity triangles' length."""
     hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
     hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
-    return hl, hw, triangle_length_m(ego_v_mps, veh.v_mps, p)
+    return hl, hw, max(triangle_lengths_m(veh, ego_v_mps, p))
 
 
 def obstacle_shape(
     veh: RoadVehicle, ego_v_mps: float, ego: VehicleParams, p: RiskMapParams
 ) -> ObstacleShape:
-    hl, hw, tri = hexagon_half_sizes(veh, ego_v_mps, ego, p)
+    hl = 0.5 * p.polygon_inflation * veh.length_m + 0.5 * ego.length_m
+    hw = 0.5 * p.polygon_inflation * veh.width_m + 0.5 * ego.width_m
+    front, rear = triangle_lengths_m(veh, ego_v_mps, p)
+    tri = max(front, rear)
     local = np.array(
-        [[hl + tri, 0.0], [hl, hw], [-hl, hw], [-hl - tri, 0.0], [-hl, -hw], [hl, -hw]]
+        [[hl + front, 0.0], [hl, hw], [-hl, hw], [-hl - rear, 0.0], [-hl, -hw], [hl, -hw]]
     )
     c, s = math.cos(veh.psi_rad), math.sin(veh.psi_rad)
     rot = np.array([[c, -s], [s, c]])
@@ -124,7 +151,7 @@ def obstacle_shape(
     # from degenerate, so rounding cannot blur inside from outside
     convex = 1e-2 <= hl <= 1e3 and 1e-2 <= hw <= 1e3 and 0.0 <= tri <= 1e3 and math.isfinite(
         veh.s_m + veh.d_m + veh.psi_rad)
-    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), tri, tri, convex)
+    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), front, rear, convex)
 
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:

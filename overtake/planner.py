@@ -82,7 +82,7 @@ class Planner:
         if new_state is fsm.Maneuver.FOLLOW or new_state is fsm.Maneuver.LANE_KEEP:
             self._lead_id = scene.lead.vehicle_id if scene.lead is not None else None
         self.state = new_state
-        ref = behaviour.reference(new_state, scene, b, self._clearance_m)
+        ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
         timings["fsm"] = _ms(t)
 
         # -- safe and reachable set ---------------------------------------------------

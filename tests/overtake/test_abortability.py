@@ -8,6 +8,7 @@ from overtake.behaviour import (
     EgoRoadState,
     build_scene,
     events,
+    fallback_offset_m,
     fallback_time_s,
     lane_change_time_s,
     phantom_arrival_s,
@@ -105,7 +106,7 @@ def test_sigma_4_keeps_going_when_finishing_is_quicker_than_falling_back():
 
 def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
     lead = _lead(0.0, v=5.0)
-    visibility = 160.0
+    visibility = 140.0  # the pass's critical position needs ~150 m
     fired = []
     for i in range(300):
         ego = EgoRoadState(-12.0 + 0.1 * i, 0.6, 0.0, 9.0)
@@ -117,7 +118,10 @@ def test_sigma_4_aborts_against_an_unseen_car_while_the_fall_back_still_fits():
     first = fired[0]
     scene = _scene(O, first, [lead], visibility)
     assert first.s_m > -12.0  # it did not abort at once: falling back was possible at first
-    assert (_fallback(first.s_m, first.v_mps, lead)
+    # the fall back as sigma_4 predicts it: back from where the ego is, until its footprint
+    # has left the opposite lane
+    assert (fallback_time_s(first.s_m, first.v_mps, lead, VEH, B, W,
+                            offset_m=fallback_offset_m(scene))
             <= phantom_arrival_s(scene, first.v_mps, VEH, B))
     # without a visibility limit nothing unseen can come: no abort anywhere along the pass
     assert Event.COLLISION_PREDICTED not in _events(O, first, [lead])

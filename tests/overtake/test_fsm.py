@@ -162,9 +162,13 @@ def test_the_overtaken_vehicle_stays_the_lead_while_the_ego_is_beside_it():
 
 
 def test_each_state_has_the_papers_reference():
+    """With the paper's geometry (its triangle law, the rear vertex as F's target, the O
+    target in the lane throughout)."""
     lead = _lead(20.0)
-    scene = build_scene(F, "lead", FOLLOWING, ROAD, (lead,), VEH, RISK)
-    ref = {s: behaviour.reference(s, scene, B) for s in Maneuver}
+    risk = replace(RISK, triangle_model="paper")
+    b = replace(B, follow_headway_s=0.0, follow_gap_m=0.0, merge_beyond_front_vertex=False)
+    scene = build_scene(F, "lead", FOLLOWING, ROAD, (lead,), VEH, risk)
+    ref = {s: behaviour.reference(s, scene, b) for s in Maneuver}
     shape = scene.lead_shape
     assert ref[L].s_m == pytest.approx(FOLLOWING.s_m + FOLLOWING.v_mps * B.lanekeep_lookahead_s)
     assert ref[L].v_mps == B.desired_speed_mps
@@ -174,3 +178,24 @@ def test_each_state_has_the_papers_reference():
     assert ref[A].s_m == pytest.approx(shape.rear_vertex[0])
     assert ref[A].v_mps < lead.v_mps
     assert all(r.d_m == ROAD.ego_lane_center_d and r.psi_rad == 0.0 for r in ref.values())
+
+
+def test_the_speed_scaled_geometry_follows_at_a_time_headway_and_merges_beyond_the_front():
+    """F keeps follow_gap_m + follow_headway_s * v_LV bumper to bumper whatever the speed;
+    O keeps the ego beside the lead's hexagon until its centre is past the front vertex."""
+    for v in (5.0, 17.0, 26.0):
+        lead = _lead(200.0, v=v)
+        ego = EgoRoadState(100.0, -1.75, 0.0, v)
+        scene = build_scene(F, "lead", ego, ROAD, (lead,), VEH, RISK)
+        ref = behaviour.reference(F, scene, B, 0.5, VEH.length_m)
+        gap = lead.rear_s_m - (ref.s_m + 0.5 * VEH.length_m)
+        assert gap == pytest.approx(B.follow_gap_m + B.follow_headway_s * v)
+        # beside the lead: p_ref beside its hexagon; past the front vertex: in the lane
+        beside = EgoRoadState(200.0, 0.8, 0.0, v + 5.0)
+        scene = build_scene(O, "lead", beside, ROAD, (lead,), VEH, RISK)
+        ref_o = behaviour.reference(O, scene, B, scene.clearance_m)
+        assert ref_o.d_m == pytest.approx(ROAD.ego_lane_center_d + behaviour.beside_offset_m(scene))
+        assert ref_o.d_m > max(scene.lead_shape.vertices[:, 1])
+        past = replace(beside, s_m=scene.lead_shape.front_vertex[0] + 0.1)
+        scene = build_scene(O, "lead", past, ROAD, (lead,), VEH, RISK)
+        assert behaviour.reference(O, scene, B).d_m == ROAD.ego_lane_center_d
