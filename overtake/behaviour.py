@@ -41,6 +41,22 @@ class Scene:
     request_abort: bool = False
     visibility_m: float = math.inf  # [m] perception limit (Snapshot.visibility_m)
     clearance_m: float = 0.0  # [m] the risk map's clearance to an obstacle hexagon
+    # [s] sigma_2's margin on the unseen car beyond unseen_margin_s: the no-repeat rule's
+    # after a pass of this lead was aborted with nothing in view (overtake.passes)
+    extra_unseen_margin_s: float = 0.0
+    # The last vehicle the pass overtakes: the lead, or the front of a column when the gaps
+    # ahead of the lead are too short to merge into (``pass_target``). O's target, sigma_3
+    # and the pass predictions use it; A still falls back behind the lead.
+    target: RoadVehicle | None = None
+    target_shape: ObstacleShape | None = None
+
+    @property
+    def pass_vehicle(self) -> RoadVehicle | None:
+        return self.target if self.target is not None else self.lead
+
+    @property
+    def pass_shape(self) -> ObstacleShape | None:
+        return self.target_shape if self.target_shape is not None else self.lead_shape
 
 
 @dataclass(frozen=True)
@@ -76,11 +92,71 @@ def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
 def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road: Road,
                 vehicles: tuple[RoadVehicle, ...], veh_p: VehicleParams, risk_p: RiskMapParams,
                 request_overtake: bool = False, request_abort: bool = False,
-                visibility_m: float = math.inf) -> Scene:
+                visibility_m: float = math.inf, b: BehaviourParams | None = None,
+                target_id: str | None = None) -> Scene:
+    """The scene with its lead and pass target: in O and A the latched ``target_id``; else,
+    given ``b``, the column's end ``pass_target`` finds (without ``b``: the lead)."""
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
-    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
-                 visibility_m, _clearance_m(risk_p))
+    scene = Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
+                  visibility_m, _clearance_m(risk_p))
+    if lead is None:
+        return scene
+    target: RoadVehicle | None = None
+    if state in (Maneuver.OVERTAKE, Maneuver.ABORT):
+        target = next((v for v in vehicles if v.vehicle_id == target_id), None)
+    elif b is not None:
+        target = pass_target(scene, veh_p, risk_p, b)
+    if target is None or target.vehicle_id == lead.vehicle_id:
+        return scene
+    return replace(scene, target=target,
+                   target_shape=obstacle_shape(target, ego.v_mps, veh_p, risk_p))
+
+
+def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
+                b: BehaviourParams) -> RoadVehicle | None:
+    """The last vehicle of the column a pass of ``scene.lead`` must overtake: starting at the
+    lead, the first vehicle in front of which the ego can merge back (``merge_room_ok``,
+    checked over the time the pass would take to get there); None when no such gap is within
+    ``max_column_vehicles``."""
+    assert scene.lead is not None
+    ego = scene.ego
+    column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
+                     and in_ego_lane(v, scene.road) and v.s_m >= scene.lead.s_m),
+                    key=lambda v: v.s_m)
+    for k, vehicle in enumerate(column[:b.max_column_vehicles]):
+        shape = scene.lead_shape if k == 0 else obstacle_shape(vehicle, ego.v_mps, veh_p,
+                                                                risk_p)
+        assert shape is not None
+        ahead = column[k + 1] if k + 1 < len(column) else None
+        if ahead is None:
+            return vehicle
+        horizon = _time_to_pass_s(ego, vehicle, shape, scene, veh_p, b) + b.overtake_margin_s
+        if merge_room_ok(shape, vehicle, ahead, horizon, veh_p, b):
+            return vehicle
+    return None
+
+
+def merge_room_ok(shape: ObstacleShape, passed: RoadVehicle, ahead: RoadVehicle,
+                  horizon_s: float, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    """The gap in front of ``passed`` (its hexagon's front vertex, O's target beyond it) up to
+    the rear of ``ahead`` holds the ego with its headway ``merge_ahead_headway_s`` at the
+    pass speed (at least ``merge_clear_gap_m``), now and when the pass ends ``horizon_s``
+    from now (a slower ``ahead`` closes it meanwhile)."""
+    merge_s = shape.front_vertex[0] + b.d_safe_overtake_zone_m
+    room = 0.5 * veh_p.length_m + max(b.merge_clear_gap_m,
+                                      b.merge_ahead_headway_s * pass_speed_mps(passed, b))
+    closing_m = max(passed.vs_mps - ahead.vs_mps, 0.0) * horizon_s
+    return ahead.rear_s_m - closing_m >= merge_s + room
+
+
+def _time_to_pass_s(ego: EgoRoadState, target: RoadVehicle, shape: ObstacleShape,
+                    scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """Predicted time until the ego is out of the opposite lane in front of ``target``."""
+    v_pass = pass_speed_mps(target, b)
+    t = time_to_gain(shape.front_vertex[0] - ego.s_m, ego.v_mps - target.vs_mps,
+                     v_pass - target.vs_mps, b.pass_accel_mps2)
+    return t + merge_time_s(target, scene.road, veh_p, b, _pass_offset_m(scene, b))
 
 
 @lru_cache(maxsize=64)
@@ -180,8 +256,9 @@ def beside_offset_m(scene: Scene) -> float:
     """[m] how far above its lane centre the ego's centre passes the lead: on the safe side
     of the lead's hexagon, the risk clearance beyond it (the least intrusion the safe set
     allows)."""
-    assert scene.lead is not None and scene.lead_shape is not None
-    top = float(np.max(scene.lead_shape.vertices[:, 1]))
+    assert scene.lead_shape is not None
+    shapes = [scene.lead_shape] + ([scene.target_shape] if scene.target_shape else [])
+    top = max(float(np.max(sh.vertices[:, 1])) for sh in shapes)
     return max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
 
 
@@ -214,12 +291,9 @@ def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego's centre passes the lead's configuration-space front
     vertex (sigma_3) plus the merge back into the lane."""
-    assert scene.lead is not None and scene.lead_shape is not None
-    lead = scene.lead
-    dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
-    t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
-                     pass_speed_mps(lead, b) - lead.vs_mps, b.pass_accel_mps2)
-    return t + merge_time_s(lead, scene.road, veh_p, b, _pass_offset_m(scene, b))
+    target, shape = scene.pass_vehicle, scene.pass_shape
+    assert target is not None and shape is not None
+    return _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
 
 
 def _pass_offset_m(scene: Scene, b: BehaviourParams) -> float | None:
@@ -293,9 +367,9 @@ def oncoming_conflicts(scene: Scene, horizon_s: float, veh_p: VehicleParams) -> 
     """For each visible oncoming vehicle ahead, the gap [m] left between it and the ego's
     front when the pass is predicted to complete ``horizon_s`` from now (negative: they
     would meet before)."""
-    assert scene.lead is not None and scene.lead_shape is not None
-    ego_front_at_end = (scene.lead_shape.front_vertex[0] + scene.lead.vs_mps * horizon_s
-                        + 0.5 * veh_p.length_m)
+    target, shape = scene.pass_vehicle, scene.pass_shape
+    assert target is not None and shape is not None
+    ego_front_at_end = shape.front_vertex[0] + target.vs_mps * horizon_s + 0.5 * veh_p.length_m
     gaps = []
     for v in oncoming_not_passed(scene, veh_p):
         # an oncoming vehicle drives towards -s; its leading end is its rear_s in our frame
@@ -345,9 +419,9 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
     if scene.request_overtake or (lead is not None and _overtake_favourable(scene, veh_p, b)):
         out.add(Event.OVERTAKE_FAVOURABLE)
 
-    if lead is None or ego.s_m >= shape.front_vertex[0]:  # type: ignore[union-attr]
+    if lead is None or ego.s_m >= scene.pass_shape.front_vertex[0]:  # type: ignore[union-attr]
         # nothing left to pass, or the ego's centre is past the C-space front vertex, i.e.
-        # its rear is past the lead's (inflated) front triangle vertex
+        # its rear is past the (last) passed vehicle's (inflated) front triangle vertex
         out.add(Event.PASSED_LEAD)
 
     if b.abort and (scene.request_abort or (lead is not None and _collision_predicted(
@@ -361,23 +435,24 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
 
 
 def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
-    lead = scene.lead
-    assert lead is not None and scene.lead_shape is not None  # a lead always has a shape
+    lead, target, shape = scene.lead, scene.pass_vehicle, scene.pass_shape
+    assert lead is not None and target is not None and shape is not None
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
-    if pass_speed_mps(lead, b) > b.max_pass_speed_mps:
+    if pass_speed_mps(target, b) > b.max_pass_speed_mps:
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
-    # Room to merge back in front of the lead, now and when the pass ends: a slower car ahead
-    # of the lead closes the gap meanwhile (campaign sample 306: the ego, having passed, found
-    # the lane ahead taken and stayed in the opposite lane for 8 s).
-    merge_end = scene.lead_shape.front_vertex[0] + b.d_safe_overtake_zone_m + b.merge_clear_gap_m
-    for v in scene.vehicles:
-        if (v.vehicle_id != lead.vehicle_id and v.direction is Direction.SAME
-                and in_ego_lane(v, scene.road) and v.s_m > lead.s_m):
-            closing_m = max(lead.vs_mps - v.vs_mps, 0.0) * horizon
-            if v.s_m < merge_end or v.rear_s_m - closing_m < merge_end:
-                return False
+    # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
+    # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
+    # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a
+    # column were judged too short (pass_target); the ego never merges into one.
+    ahead = [v for v in scene.vehicles if v.direction is Direction.SAME
+             and in_ego_lane(v, scene.road) and v.s_m > target.s_m]
+    if ahead and not merge_room_ok(shape, target, min(ahead, key=lambda v: v.s_m), horizon,
+                                   veh_p, b):
+        return False
+    if target is not lead and any(v.vehicle_id == lead.vehicle_id for v in ahead):
+        return False
     if not all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p)):
         return False
     return _abortable_throughout(scene, veh_p, b)
@@ -395,31 +470,38 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     the hysteresis over sigma_4's point of no return, which uses none."""
     if math.isinf(scene.visibility_m):
         return True
-    lead, shape, ego = scene.lead, scene.lead_shape, scene.ego
-    assert lead is not None and shape is not None
-    v_pass = pass_speed_mps(lead, b)
-    dv_max = v_pass - lead.vs_mps
+    lead, target, shape, ego = scene.lead, scene.pass_vehicle, scene.pass_shape, scene.ego
+    assert lead is not None and target is not None and shape is not None
+    v_pass = pass_speed_mps(target, b)
+    dv_max = v_pass - target.vs_mps
     if dv_max <= 0.0:
         return False
-    front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
-    t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
+    # relative to the (last) passed vehicle: the ego's centre offset from it at sigma_3
+    front_rel = shape.front_vertex[0] - target.s_m
+    t_unseen = (phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
+                - scene.extra_unseen_margin_s)
     dt = b.pass_prediction_step_s
     offset = _pass_offset_m(scene, b)
-    t_merge = merge_time_s(lead, scene.road, veh_p, b, offset)
+    t_merge = merge_time_s(target, scene.road, veh_p, b, offset)
     back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
-        r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
+        # relative position / speed, and the time into the pass (the fall back is behind
+        # the lead, which for a column is not the vehicle the pass is measured against)
+        r, u, tau = ego.s_m - target.s_m, ego.v_mps - target.vs_mps, 0.0
         while r < front_rel:
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
             a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
-            if t_c > t_unseen and fallback_time_s(
-                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width, a_now,
-                    back_from) > t_unseen:
-                return False
+            if t_c > t_unseen:
+                lead_then = lead if tau == 0.0 else replace(
+                    lead, s_m=lead.s_m + lead.vs_mps * tau)
+                if fallback_time_s(target.s_m + target.vs_mps * tau + r, target.vs_mps + u,
+                                   lead_then, veh_p, b, width, a_now, back_from) > t_unseen:
+                    return False
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
             u = u_next
+            tau += dt
     return True
 
 
@@ -433,16 +515,27 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     """sigma_4: an oncoming vehicle (seen, or unseen beyond the visibility limit) meets the
     ego before the pass completes, and falling back is the quicker way out of the opposite
     lane. When finishing is quicker, aborting would only keep the ego there longer."""
-    ego = scene.ego
-    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_c, t_unseen, t_f, t_f_next = _unseen_terms(scene, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
-    # Unseen: abort only at the point of no return, i.e. when the fall back would take too
-    # long one step from now (the ego and the lead moved on: the fall back's time jumps once
-    # the ego has ground to lose); before that, falling back is still possible and the pass
-    # goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one.
-    lead = scene.lead
+    unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
+    if not (seen_conflict or unseen_conflict):
+        return False
+    return t_f <= t_c
+
+
+def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
+                  ) -> tuple[float, float, float, float]:
+    """sigma_4's times [s]: remaining pass, the unseen car's arrival, the fall back now and
+    one step from now.
+
+    Unseen: abort only at the point of no return, i.e. when the fall back would take too
+    long one step from now (the ego and the lead moved on: the fall back's time jumps once
+    the ego has ground to lose); before that, falling back is still possible and the pass
+    goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one."""
+    ego, lead = scene.ego, scene.lead
     assert lead is not None
+    t_c = remaining_pass_time_s(scene, veh_p, b)
     dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     back_from = fallback_offset_m(scene)
@@ -450,10 +543,16 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
                                     replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
                                     width, ego.a_mps2, back_from)
-    unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
-    if not (seen_conflict or unseen_conflict):
-        return False
-    return t_f <= t_c
+    return t_c, t_unseen, t_f, t_f_next
+
+
+def unseen_shortfall_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[s] by how much the quicker way out of the opposite lane (finish, or fall back one
+    step from now) misses sigma_2's budget against the unseen car (its arrival less
+    ``unseen_margin_s``) now: what a failed abortability prediction missed, when sigma_4 has
+    fired with nothing in view."""
+    t_c, t_unseen, _, t_f_next = _unseen_terms(scene, veh_p, b)
+    return max(min(t_c, t_f_next) - (t_unseen - b.unseen_margin_s), 0.0)
 
 
 def follow_gap_m(lead: RoadVehicle, b: BehaviourParams) -> float:
@@ -486,15 +585,17 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         # Paper: the target is ahead of the lead in the ego's lane, so eq. (13) yields the
         # least intrusion the safe set allows. Ablation: the classic full lane change.
         target_d = road.opposite_lane_center_d if b.full_lane_change else lane_d
+        front = scene.pass_shape
+        assert front is not None and scene.pass_vehicle is not None
         if (b.merge_beyond_front_vertex and not b.full_lane_change
-                and shape.vertices[2, 0] < ego.s_m < shape.front_vertex[0]):
+                and shape.vertices[2, 0] < ego.s_m < front.front_vertex[0]):
             # Beside the lead: stay beside its hexagon until sigma_3. With the target in
             # the lane, the intermediate reference reaches it as soon as the 1 s reachable
             # set passes the front vertex, and the NMPC (which sees no hexagon) cut in in
             # front of the lead at a quarter of a second's headway.
             target_d = lane_d + beside_offset_m(scene)
-        return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
-                         pass_speed_mps(lead, b), False)
+        return Reference(front.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
+                         pass_speed_mps(scene.pass_vehicle, b), False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
     # ahead of the rear target the ego still is, the slower: a fixed small drop left the
     # ego beside the lead, in the opposite lane, for several seconds.

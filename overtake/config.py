@@ -226,6 +226,14 @@ class BehaviourParams:
     # width at the lead's speed, lat_accel_max_abort_mps2)
     return_time_s: float | None = None
     unseen_margin_s: float = 0.5  # [s] sigma_2's margin on the unseen car's arrival (hysteresis)
+    # No repeat of a failed prediction (overtake.passes): after an abort with no oncoming
+    # vehicle in view, the next pass of that lead needs what the prediction missed (at least
+    # retry_margin_min_s) on top of unseen_margin_s, until the lead's speed has changed by
+    # retry_speed_change_mps or the sight distance has grown by retry_visibility_change_m
+    # (all assumed: a change a driver would notice)
+    retry_margin_min_s: float = 0.5  # [s]
+    retry_speed_change_mps: float = 1.0  # [m/s]
+    retry_visibility_change_m: float = 20.0  # [m]
     # [m/s^2] relative acceleration of sigma_2's abortability prediction: below the 1.5-1.8
     # m/s^2 mean the jerk-limited NMPC reaches over its first 2 s in O (measured, paper
     # scenario), so that a pass judged abortable does not meet sigma_4's point of no return
@@ -248,6 +256,14 @@ class BehaviourParams:
     # speed; the vehicle's own bound is VehicleParams.v_max_mps)
     max_pass_speed_mps: float = 35.0
     merge_clear_gap_m: float = 10.0  # [m] sigma_2: free ego-lane gap needed ahead of the LV
+    # [s] sigma_2: the gap the ego merges into holds it with this headway, at the pass speed,
+    # to the vehicle ahead (at least merge_clear_gap_m); a shorter gap ahead of the lead makes
+    # the lead and the vehicles ahead of it a column, passed in one manoeuvre (assumed: 1 s,
+    # the return headway of Glennon's passing model)
+    merge_ahead_headway_s: float = 1.0
+    # [-] a column longer than this (lead included) is not passed (assumed: a truck and the
+    # three cars stuck behind it)
+    max_column_vehicles: int = 4
     follow_settled_speed_mps: float = 1.5  # [m/s] sigma_2 only once |v_ego - v_LV| is below this
     lane_band_m: float = 0.3  # [m] L and F pick p_interim within this of the lane centre
     full_lane_change: bool = False  # True: O targets the opposite lane centre (ablation)
@@ -274,6 +290,10 @@ class BehaviourParams:
             "pass_accel_mps2",
             "pass_prediction_step_s",
         )
+        if not isinstance(self.max_column_vehicles, int) or isinstance(
+                self.max_column_vehicles, bool) or not 1 <= self.max_column_vehicles <= 20:
+            raise ParamError("max_column_vehicles", f"max_column_vehicles must be an integer "
+                             f"in [1, 20], got {self.max_column_vehicles!r}")
         if self.unseen_oncoming_speed_mps is not None:
             _positive(self, "unseen_oncoming_speed_mps")
         for name in ("merge_time_s", "return_time_s"):
@@ -286,6 +306,7 @@ class BehaviourParams:
             "follow_gap_gain_per_s",
             "follow_headway_s",
             "follow_gap_m",
+            "merge_ahead_headway_s",
             "lane_band_m",
             "d_safe_overtake_zone_m",
             "abort_speed_drop_mps",
@@ -295,6 +316,9 @@ class BehaviourParams:
             "fallback_gap_m",
             "fallback_speed_drop_mps",
             "unseen_margin_s",
+            "retry_margin_min_s",
+            "retry_speed_change_mps",
+            "retry_visibility_change_m",
             "unseen_oncoming_length_m",
             "lane_tolerance_m",
         )
@@ -302,16 +326,19 @@ class BehaviourParams:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
         # experiments); rates and gains bounded likewise.
         for name in ("desired_speed_mps", "overtake_speed_gain_mps", "abort_speed_drop_mps",
-                     "fallback_speed_drop_mps", "max_pass_speed_mps",
+                     "fallback_speed_drop_mps", "max_pass_speed_mps", "retry_speed_change_mps",
                      "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
             _within(self, name, 0.0, 100.0)  # [m/s]
         for name in ("lanekeep_lookahead_s", "follow_trigger_headway_s", "follow_headway_s",
+                     "merge_ahead_headway_s",
                      "overtake_margin_s",
-                     "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s"):
+                     "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s",
+                     "retry_margin_min_s"):
             _within(self, name, 0.0, 60.0)  # [s]
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
-                     "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m"):
+                     "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m",
+                     "retry_visibility_change_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width

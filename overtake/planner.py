@@ -20,6 +20,7 @@ from overtake.config import PlannerConfig
 from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for, motion_limits
+from overtake.passes import PassRecord, PassTracker
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
 from overtake.reachability import reachable_set
 from overtake.risk.potential import obstacle_clearance_m, safe_reachable_area
@@ -39,18 +40,29 @@ class Planner:
         self._clearance_m = obstacle_clearance_m(self.config.risk)
         self.state = fsm.INITIAL_STATE
         self._lead_id: str | None = None
+        self._target_id: str | None = None  # the last vehicle of the pass in O and A
         self._last: NmpcResult | None = None  # last successful solve
         self._steps_since_solve = 0
         # [m/s^2, rad] the input this planner commanded last step: the NMPC's rate limits
         # start from it (after a reset: at rest, straight)
         self._u_applied = np.zeros(2)
+        self.passes = PassTracker(self.config.vehicle, self.config.behaviour)
+        self._scene: behaviour.Scene | None = None  # the last step's, for pass_records
+        self._time_s = 0.0
+
+    def pass_records(self) -> list[PassRecord]:
+        """Every pass started so far, predicted and as driven (one still open: unfinished)."""
+        return self.passes.finish(self._time_s, self._scene)
 
     def reset(self) -> None:
         self.state = fsm.INITIAL_STATE
         self._lead_id = None
+        self._target_id = None
         self._last = None
         self._steps_since_solve = 0
         self._u_applied = np.zeros(2)
+        self.passes.reset()
+        self._scene, self._time_s = None, 0.0
         self.nmpc.reset()
 
     def step(self, snap: Snapshot, discard_solve: bool = False) -> Plan:
@@ -73,14 +85,23 @@ class Planner:
         t = time.perf_counter()
         scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
                                       cfg.risk, snap.request_overtake, snap.request_abort,
-                                      snap.visibility_m)
+                                      snap.visibility_m, b, self._target_id)
+        if self.state is fsm.Maneuver.FOLLOW:
+            extra = self.passes.extra_margin_s(scene)
+            if extra > 0.0:
+                scene = replace(scene, extra_unseen_margin_s=extra)
         holding = behaviour.events(scene, veh, b)
         new_state = fsm.transition(self.state, holding)
+        self._track_pass(snap.time_s, new_state, scene)
         if new_state is not self.state:
             log.info("t=%.1f s: %s -> %s (%s)", snap.time_s, self.state.value, new_state.value,
                      ",".join(sorted(e.value for e in holding)))
         if new_state is fsm.Maneuver.FOLLOW or new_state is fsm.Maneuver.LANE_KEEP:
             self._lead_id = scene.lead.vehicle_id if scene.lead is not None else None
+        if new_state is fsm.Maneuver.OVERTAKE and self.state is not new_state:
+            # the pass's last vehicle (a column's front) stays its target until it ends
+            target = scene.pass_vehicle
+            self._target_id = target.vehicle_id if target is not None else None
         self.state = new_state
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
         timings["fsm"] = _ms(t)
@@ -197,6 +218,20 @@ class Planner:
             nmpc=result,
             timings_ms=timings,
         )
+
+
+    def _track_pass(self, time_s: float, new_state: fsm.Maneuver, scene: behaviour.Scene
+                    ) -> None:
+        veh, b = self.config.vehicle, self.config.behaviour
+        old = self.state
+        predicted = missed = None
+        if scene.lead is not None and old is not new_state:
+            if new_state is fsm.Maneuver.OVERTAKE:
+                predicted = behaviour.remaining_pass_time_s(scene, veh, b)
+            elif new_state is fsm.Maneuver.ABORT:
+                missed = behaviour.unseen_shortfall_s(scene, veh, b)
+        self.passes.update(time_s, old, new_state, scene, predicted, missed)
+        self._scene, self._time_s = scene, time_s
 
 
 def _ms(t0: float) -> float:

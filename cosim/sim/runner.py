@@ -193,6 +193,9 @@ class RunSummary:
     emergency_plan_steps: int  # control_source "nmpc_emergency"
     safety: SafetySummary = field(repr=False)  # details (contacts), not in summary.json
     out_dir: Path | None = None
+    # the planner's pass records (overtake.passes.PassRecord.to_dict); SUMO driver: none
+    passes: tuple[dict[str, Any], ...] = ()
+    aborts_without_visible_conflict: int | None = None  # None: SUMO drove the ego
 
     def to_dict(self) -> dict[str, Any]:
         """The summary.json dict (exact keys; None for undefined values)."""
@@ -254,6 +257,8 @@ class RunSummary:
             },
             "emergency_brake_steps": self.emergency_brake_steps,
             "emergency_plan_steps": self.emergency_plan_steps,
+            "passes": list(self.passes),
+            "aborts_without_visible_conflict": self.aborts_without_visible_conflict,
         }
         return _json_safe(out)
 
@@ -379,6 +384,11 @@ def run_scenario(
     summary = recorder.summary(scenario, seed, backend, sim_time_s, wall_s, end_reason,
                                monitor.summary(), faults.counts(), out_path,
                                None if sumo_driven else plant)
+    records = getattr(planner, "pass_records", None)  # test planners may have none
+    if callable(records):
+        passes = tuple(r.to_dict() for r in records())
+        summary = replace(summary, passes=passes, aborts_without_visible_conflict=sum(
+            1 for r in passes if r["outcome"] == "aborted" and not r["conflict_visible"]))
     logger.info("%s seed %d: %s after %.1f s, %d collisions, %d overtakes, %d aborts",
                 sc.name, seed, end_reason, sim_time_s, summary.collisions,
                 summary.overtakes_completed, summary.aborts)

@@ -22,7 +22,8 @@ SUMMARY_KEYS = {
     "max_intrusion_m", "intrusion_integral_m_s", "max_abs_accel_mps2", "max_abs_steer_rad",
     "nmpc", "step_ms", "driver", "lane_passes", "max_abs_jerk_mps3", "max_lat_accel_mps2",
     "faults", "collisions_at_fault", "max_steer_rate_radps", "plant", "max_side_slip_rad",
-    "peak_tyre_utilisation", "emergency_brake_steps", "emergency_plan_steps",
+    "peak_tyre_utilisation", "emergency_brake_steps", "emergency_plan_steps", "passes",
+    "aborts_without_visible_conflict",
 }
 
 
