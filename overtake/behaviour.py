@@ -588,12 +588,15 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         front = scene.pass_shape
         assert front is not None and scene.pass_vehicle is not None
         if (b.merge_beyond_front_vertex and not b.full_lane_change
-                and shape.vertices[2, 0] < ego.s_m < front.front_vertex[0]):
-            # Beside the lead: stay beside its hexagon until sigma_3. With the target in
+                and shape.rear_vertex[0] < ego.s_m < front.front_vertex[0]):
+            # Past the lead's rear vertex: beside its hexagon until sigma_3. With the target in
             # the lane, the intermediate reference reaches it as soon as the 1 s reachable
             # set passes the front vertex, and the NMPC (which sees no hexagon) cut in in
-            # front of the lead at a quarter of a second's headway.
-            target_d = lane_d + beside_offset_m(scene)
+            # front of the lead at a quarter of a second's headway. Never nearer the lead than
+            # the ego is now: pulled down onto the boundary beside it, the NMPC met the lead's
+            # ellipse with its steering still turning in (an emergency plan on the dynamic
+            # plant, paper scenario).
+            target_d = max(lane_d + beside_offset_m(scene), ego.d_m)
         return Reference(front.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
                          pass_speed_mps(scene.pass_vehicle, b), False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
