@@ -28,12 +28,18 @@ def test_the_ego_follows_overtakes_aborts_follows_overtakes_again_and_keeps_its_
     # the scripted timeline (sumo_scenarios/paper_overtake_abort.toml): the abort comes while
     # the ego is still mostly in its lane, the second pass after onc_hold has gone by
     starts = {(m["state"], i): m["t_start"] for i, m in enumerate(paper_run["maneuvers"])}
-    assert starts[("O", 2)] == pytest.approx(10.9, abs=0.5)
+    assert starts[("O", 2)] == pytest.approx(10.4, abs=0.5)
     assert 0.3 <= starts[("A", 3)] - starts[("O", 2)] <= 1.5
-    assert starts[("O", 5)] == pytest.approx(23.3, abs=1.0)
+    assert starts[("O", 5)] == pytest.approx(23.5, abs=1.0)
     assert paper_run["overtakes_started"] == 2
     assert paper_run["overtakes_completed"] == 1
     assert paper_run["aborts"] == 1
+    # the abort came from perception (onc_abort in view), the completed pass as predicted
+    first, second = paper_run["passes"]
+    assert (first["outcome"], first["conflict_visible"]) == ("aborted", True)
+    assert paper_run["aborts_without_visible_conflict"] == 0
+    assert second["outcome"] == "completed" and second["vehicles_overtaken"] == 1
+    assert second["actual_duration_s"] == pytest.approx(second["predicted_duration_s"], rel=0.1)
 
 
 def test_the_paper_scenario_has_no_collision_and_keeps_a_gap(paper_run):
