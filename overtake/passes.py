@@ -104,6 +104,8 @@ class PassTracker:
         starts a pass; ``missed_s``: when this step aborts one, by how much sigma_4 found the
         unseen car's arrival short of the quicker way out (see ``behaviour.unseen_shortfall_s``)."""
         if old is Maneuver.FOLLOW and new is Maneuver.OVERTAKE:
+            if self._open is not None:  # the last one was still merging: done all the same
+                self._close(time_s, COMPLETED if self._open.merging else UNFINISHED, scene)
             ego_s = scene.ego.s_m
             ahead = frozenset(v.vehicle_id for v in scene.vehicles
                               if v.direction is Direction.SAME and v.s_m > ego_s)
