@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import numpy as np
 
 from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
+from overtake.risk.potential import obstacle_clearance_m
 from overtake.snapshot import Direction, Road
 
 
@@ -36,6 +40,23 @@ class Scene:
     request_overtake: bool = False
     request_abort: bool = False
     visibility_m: float = math.inf  # [m] perception limit (Snapshot.visibility_m)
+    clearance_m: float = 0.0  # [m] the risk map's clearance to an obstacle hexagon
+    # [s] sigma_2's margin on the unseen car beyond unseen_margin_s: the no-repeat rule's
+    # after a pass of this lead was aborted with nothing in view (overtake.passes)
+    extra_unseen_margin_s: float = 0.0
+    # The last vehicle the pass overtakes: the lead, or the front of a column when the gaps
+    # ahead of the lead are too short to merge into (``pass_target``). O's target, sigma_3
+    # and the pass predictions use it; A still falls back behind the lead.
+    target: RoadVehicle | None = None
+    target_shape: ObstacleShape | None = None
+
+    @property
+    def pass_vehicle(self) -> RoadVehicle | None:
+        return self.target if self.target is not None else self.lead
+
+    @property
+    def pass_shape(self) -> ObstacleShape | None:
+        return self.target_shape if self.target_shape is not None else self.lead_shape
 
 
 @dataclass(frozen=True)
@@ -71,11 +92,76 @@ def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
 def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road: Road,
                 vehicles: tuple[RoadVehicle, ...], veh_p: VehicleParams, risk_p: RiskMapParams,
                 request_overtake: bool = False, request_abort: bool = False,
-                visibility_m: float = math.inf) -> Scene:
+                visibility_m: float = math.inf, b: BehaviourParams | None = None,
+                target_id: str | None = None) -> Scene:
+    """The scene with its lead and pass target: in O and A the latched ``target_id``; else,
+    given ``b``, the column's end ``pass_target`` finds (without ``b``: the lead)."""
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
-    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
-                 visibility_m)
+    scene = Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
+                  visibility_m, _clearance_m(risk_p))
+    if lead is None:
+        return scene
+    target: RoadVehicle | None = None
+    if state in (Maneuver.OVERTAKE, Maneuver.ABORT):
+        target = next((v for v in vehicles if v.vehicle_id == target_id), None)
+    elif b is not None:
+        target = pass_target(scene, veh_p, risk_p, b)
+    if target is None or target.vehicle_id == lead.vehicle_id:
+        return scene
+    return replace(scene, target=target,
+                   target_shape=obstacle_shape(target, ego.v_mps, veh_p, risk_p))
+
+
+def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
+                b: BehaviourParams) -> RoadVehicle | None:
+    """The last vehicle of the column a pass of ``scene.lead`` must overtake: starting at the
+    lead, the first vehicle in front of which the ego can merge back (``merge_room_ok``,
+    checked over the time the pass would take to get there); None when no such gap is within
+    ``max_column_vehicles``."""
+    assert scene.lead is not None
+    ego = scene.ego
+    column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
+                     and in_ego_lane(v, scene.road) and v.s_m >= scene.lead.s_m),
+                    key=lambda v: v.s_m)
+    for k, vehicle in enumerate(column[:b.max_column_vehicles]):
+        shape = scene.lead_shape if k == 0 else obstacle_shape(vehicle, ego.v_mps, veh_p,
+                                                                risk_p)
+        assert shape is not None
+        ahead = column[k + 1] if k + 1 < len(column) else None
+        if ahead is None:
+            return vehicle
+        horizon = _time_to_pass_s(ego, vehicle, shape, scene, veh_p, b) + b.overtake_margin_s
+        if merge_room_ok(shape, vehicle, ahead, horizon, veh_p, b):
+            return vehicle
+    return None
+
+
+def merge_room_ok(shape: ObstacleShape, passed: RoadVehicle, ahead: RoadVehicle,
+                  horizon_s: float, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    """The gap in front of ``passed`` (its hexagon's front vertex, O's target beyond it) up to
+    the rear of ``ahead`` holds the ego with its headway ``merge_ahead_headway_s`` at the
+    pass speed (at least ``merge_clear_gap_m``), now and when the pass ends ``horizon_s``
+    from now (a slower ``ahead`` closes it meanwhile)."""
+    merge_s = shape.front_vertex[0] + b.d_safe_overtake_zone_m
+    room = 0.5 * veh_p.length_m + max(b.merge_clear_gap_m,
+                                      b.merge_ahead_headway_s * pass_speed_mps(passed, b))
+    closing_m = max(passed.vs_mps - ahead.vs_mps, 0.0) * horizon_s
+    return ahead.rear_s_m - closing_m >= merge_s + room
+
+
+def _time_to_pass_s(ego: EgoRoadState, target: RoadVehicle, shape: ObstacleShape,
+                    scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """Predicted time until the ego is out of the opposite lane in front of ``target``."""
+    v_pass = pass_speed_mps(target, b)
+    t = time_to_gain(shape.front_vertex[0] - ego.s_m, ego.v_mps - target.vs_mps,
+                     v_pass - target.vs_mps, b.pass_accel_mps2)
+    return t + merge_time_s(target, scene.road, veh_p, b, _pass_offset_m(scene, b))
+
+
+@lru_cache(maxsize=64)
+def _clearance_m(risk_p: RiskMapParams) -> float:
+    return obstacle_clearance_m(risk_p)
 
 
 def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
@@ -124,39 +210,115 @@ def lane_change_time_s(width_m: float, v_mps: float, lat_accel_max_mps2: float,
     return 4.0 * (width_m / (2.0 * jerk)) ** (1.0 / 3.0)
 
 
+def lane_change_progress_time_s(width_m: float, moved_m: float, v_mps: float,
+                                lat_accel_max_mps2: float, veh_p: VehicleParams) -> float:
+    """When the rest-to-rest move of ``lane_change_time_s`` over ``width_m`` has covered
+    ``moved_m`` sideways (e.g. the footprint has left the opposite lane, before the move
+    ends on the lane centre)."""
+    if moved_m <= 0.0:
+        return 0.0
+    if moved_m >= width_m:
+        return lane_change_time_s(width_m, v_mps, lat_accel_max_mps2, veh_p)
+    if v_mps <= 0.0:
+        return math.inf
+    return _progress_time_s(width_m, moved_m, v_mps, lat_accel_max_mps2, veh_p.wheelbase_m,
+                            veh_p.delta_max_rad, veh_p.steer_rate_max_radps)
+
+
+@lru_cache(maxsize=4096)
+def _progress_time_s(width_m: float, moved_m: float, v_mps: float, acc_max_mps2: float,
+                     wheelbase_m: float, delta_max_rad: float, steer_rate_radps: float
+                     ) -> float:
+    curv = v_mps * v_mps / wheelbase_m
+    acc = min(acc_max_mps2, curv * math.tan(delta_max_rad))  # [m/s^2]
+    jerk = curv * steer_rate_radps  # [m/s^3]
+    w_peak = 0.5 * acc * (-acc / jerk + math.sqrt((acc / jerk) ** 2 + 4.0 * width_m / acc))
+    if w_peak >= acc * acc / jerk:
+        t_jerk, t_hold = acc / jerk, w_peak / acc - acc / jerk
+    else:  # triangular lateral acceleration
+        t_jerk, t_hold = math.sqrt(w_peak / jerk), 0.0
+        acc = jerk * t_jerk
+    half = 2.0 * t_jerk + t_hold
+    # the lateral acceleration of the first half (the second mirrors it, negated), sampled
+    n = 400
+    t = np.linspace(0.0, 2.0 * half, 2 * n + 1)
+    tau = np.where(t <= half, t, t - half)
+    a = np.minimum(np.minimum(jerk * tau, acc), jerk * np.maximum(half - tau, 0.0))
+    a = np.where(t <= half, a, -a)
+    dt = t[1] - t[0]
+    w = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+    y *= width_m / y[-1]  # the sampling's rounding: the move ends exactly on width_m
+    return float(np.interp(moved_m, y, t))
+
+
+def beside_offset_m(scene: Scene) -> float:
+    """[m] how far above its lane centre the ego's centre passes the lead: on the safe side
+    of the lead's hexagon, the risk clearance beyond it (the least intrusion the safe set
+    allows)."""
+    assert scene.lead_shape is not None
+    shapes = [scene.lead_shape] + ([scene.target_shape] if scene.target_shape else [])
+    top = max(float(np.max(sh.vertices[:, 1])) for sh in shapes)
+    return max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+
+
+def exit_offset_m(lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[m] above its lane centre the ego's centre is out of the opposite lane (sigma_5's
+    "in its own lane", heading straight)."""
+    return 0.5 * lane_width_m + b.lane_tolerance_m - 0.5 * veh_p.width_m
+
+
+def _exit_time_s(from_offset_m: float, v_mps: float, lat_accel_max_mps2: float,
+                 lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """Time for a move from ``from_offset_m`` above the lane centre back to it to take the
+    footprint out of the opposite lane."""
+    moved = from_offset_m - exit_offset_m(lane_width_m, veh_p, b)
+    return lane_change_progress_time_s(from_offset_m, moved, v_mps, lat_accel_max_mps2, veh_p)
+
+
 def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
-                 b: BehaviourParams) -> float:
-    """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else a
-    lane change (one lane width, O's lateral acceleration limit) at the pass speed."""
+                 b: BehaviourParams, offset_m: float | None = None) -> float:
+    """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else
+    the move back from ``offset_m`` above the lane centre (None: a whole lane width) at the
+    pass speed within O's lateral limit until the footprint has left the opposite lane."""
     if b.merge_time_s is not None:
         return b.merge_time_s
-    return lane_change_time_s(road.lane_width_m, pass_speed_mps(lead, b),
-                              veh_p.lat_accel_max_mps2, veh_p)
+    width = road.lane_width_m if offset_m is None else offset_m
+    return _exit_time_s(width, pass_speed_mps(lead, b), veh_p.lat_accel_max_mps2,
+                        road.lane_width_m, veh_p, b)
 
 
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego's centre passes the lead's configuration-space front
     vertex (sigma_3) plus the merge back into the lane."""
-    assert scene.lead is not None and scene.lead_shape is not None
-    lead = scene.lead
-    dist = scene.lead_shape.front_vertex[0] - scene.ego.s_m
-    t = time_to_gain(dist, scene.ego.v_mps - lead.vs_mps,
-                     pass_speed_mps(lead, b) - lead.vs_mps, b.pass_accel_mps2)
-    return t + merge_time_s(lead, scene.road, veh_p, b)
+    target, shape = scene.pass_vehicle, scene.pass_shape
+    assert target is not None and shape is not None
+    return _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
+
+
+def _pass_offset_m(scene: Scene, b: BehaviourParams) -> float | None:
+    """Where the pass's merge back starts from, above the lane centre: beside the lead's
+    hexagon (the O reference keeps it there until sigma_3), or a whole lane width for the
+    paper's reference (``merge_beyond_front_vertex`` off), which does not."""
+    if not b.merge_beyond_front_vertex:
+        return None
+    return max(beside_offset_m(scene), scene.ego.d_m - scene.road.ego_lane_center_d)
 
 
 def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: VehicleParams,
-                    b: BehaviourParams, lane_width_m: float, ego_a_mps2: float = 0.0) -> float:
+                    b: BehaviourParams, lane_width_m: float, ego_a_mps2: float = 0.0,
+                    offset_m: float | None = None) -> float:
     """Predicted time for A to bring the ego back into its lane behind the lead, as the
     limited NMPC drives it: the acceleration falls from ``ego_a_mps2`` (now) to
     -``fallback_decel_mps2`` at the abort's braking jerk (VehicleParams.jerk_brake_abort_mps3),
     then brakes towards v_LV - fallback_speed_drop until the ego's front is ``fallback_gap_m``
-    behind the lead's rear; then it moves back across one lane width (``return_time_s`` if
-    set, else ``lane_change_time_s`` with A's lateral limit, at the lead's speed, the speed
-    it has fallen back to, or the ego's if slower). Constant lead speed; inf if the ego
-    cannot drop behind (a stopped lead beside it)."""
+    behind the lead's rear; then it moves back (``return_time_s`` if set, else the move from
+    ``offset_m`` above its lane centre, None: a whole lane width, within A's lateral limit at
+    the lead's speed, the speed it has fallen back to, or the ego's if slower, until the
+    footprint has left the opposite lane). Constant lead speed; inf if the ego cannot drop
+    behind (a stopped lead beside it)."""
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
-    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b)
+    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b, offset_m)
     if to_lose <= 0.0:
         return t_return
     # the braking ramp: a(t) linear from a0 to -decel
@@ -172,10 +334,12 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
 
 
 def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
-                   b: BehaviourParams) -> float:
+                   b: BehaviourParams, offset_m: float | None = None) -> float:
     if b.return_time_s is not None:
         return b.return_time_s
-    return lane_change_time_s(lane_width_m, v_mps, veh_p.lat_accel_max_abort_mps2, veh_p)
+    if offset_m is None:
+        return lane_change_time_s(lane_width_m, v_mps, veh_p.lat_accel_max_abort_mps2, veh_p)
+    return _exit_time_s(offset_m, v_mps, veh_p.lat_accel_max_abort_mps2, lane_width_m, veh_p, b)
 
 
 def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
@@ -203,9 +367,9 @@ def oncoming_conflicts(scene: Scene, horizon_s: float, veh_p: VehicleParams) -> 
     """For each visible oncoming vehicle ahead, the gap [m] left between it and the ego's
     front when the pass is predicted to complete ``horizon_s`` from now (negative: they
     would meet before)."""
-    assert scene.lead is not None and scene.lead_shape is not None
-    ego_front_at_end = (scene.lead_shape.front_vertex[0] + scene.lead.vs_mps * horizon_s
-                        + 0.5 * veh_p.length_m)
+    target, shape = scene.pass_vehicle, scene.pass_shape
+    assert target is not None and shape is not None
+    ego_front_at_end = shape.front_vertex[0] + target.vs_mps * horizon_s + 0.5 * veh_p.length_m
     gaps = []
     for v in oncoming_not_passed(scene, veh_p):
         # an oncoming vehicle drives towards -s; its leading end is its rear_s in our frame
@@ -248,15 +412,16 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
         else:
             gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
         closing = max(ego.v_mps - ahead.vs_mps, 0.0)
-        if gap <= b.follow_trigger_gap_m + b.follow_trigger_headway_s * closing:
+        trigger = max(b.follow_trigger_gap_m, follow_gap_m(ahead, b))
+        if gap <= trigger + b.follow_trigger_headway_s * closing:
             out.add(Event.VEHICLE_AHEAD)
 
     if scene.request_overtake or (lead is not None and _overtake_favourable(scene, veh_p, b)):
         out.add(Event.OVERTAKE_FAVOURABLE)
 
-    if lead is None or ego.s_m >= shape.front_vertex[0]:  # type: ignore[union-attr]
+    if lead is None or ego.s_m >= scene.pass_shape.front_vertex[0]:  # type: ignore[union-attr]
         # nothing left to pass, or the ego's centre is past the C-space front vertex, i.e.
-        # its rear is past the lead's (inflated) front triangle vertex
+        # its rear is past the (last) passed vehicle's (inflated) front triangle vertex
         out.add(Event.PASSED_LEAD)
 
     if b.abort and (scene.request_abort or (lead is not None and _collision_predicted(
@@ -270,23 +435,24 @@ def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[
 
 
 def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
-    lead = scene.lead
-    assert lead is not None and scene.lead_shape is not None  # a lead always has a shape
+    lead, target, shape = scene.lead, scene.pass_vehicle, scene.pass_shape
+    assert lead is not None and target is not None and shape is not None
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
-    if pass_speed_mps(lead, b) > b.max_pass_speed_mps:
+    if pass_speed_mps(target, b) > b.max_pass_speed_mps:
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
-    # Room to merge back in front of the lead, now and when the pass ends: a slower car ahead
-    # of the lead closes the gap meanwhile (campaign sample 306: the ego, having passed, found
-    # the lane ahead taken and stayed in the opposite lane for 8 s).
-    merge_end = scene.lead_shape.front_vertex[0] + b.d_safe_overtake_zone_m + b.merge_clear_gap_m
-    for v in scene.vehicles:
-        if (v.vehicle_id != lead.vehicle_id and v.direction is Direction.SAME
-                and in_ego_lane(v, scene.road) and v.s_m > lead.s_m):
-            closing_m = max(lead.vs_mps - v.vs_mps, 0.0) * horizon
-            if v.s_m < merge_end or v.rear_s_m - closing_m < merge_end:
-                return False
+    # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
+    # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
+    # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a
+    # column were judged too short (pass_target); the ego never merges into one.
+    ahead = [v for v in scene.vehicles if v.direction is Direction.SAME
+             and in_ego_lane(v, scene.road) and v.s_m > target.s_m]
+    if ahead and not merge_room_ok(shape, target, min(ahead, key=lambda v: v.s_m), horizon,
+                                   veh_p, b):
+        return False
+    if target is not lead and any(v.vehicle_id == lead.vehicle_id for v in ahead):
+        return False
     if not all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p)):
         return False
     return _abortable_throughout(scene, veh_p, b)
@@ -304,59 +470,98 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     the hysteresis over sigma_4's point of no return, which uses none."""
     if math.isinf(scene.visibility_m):
         return True
-    lead, shape, ego = scene.lead, scene.lead_shape, scene.ego
-    assert lead is not None and shape is not None
-    v_pass = pass_speed_mps(lead, b)
-    dv_max = v_pass - lead.vs_mps
+    lead, target, shape, ego = scene.lead, scene.pass_vehicle, scene.pass_shape, scene.ego
+    assert lead is not None and target is not None and shape is not None
+    v_pass = pass_speed_mps(target, b)
+    dv_max = v_pass - target.vs_mps
     if dv_max <= 0.0:
         return False
-    front_rel = shape.front_vertex[0] - lead.s_m  # ego centre offset from the lead at sigma_3
-    t_unseen = phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
+    # relative to the (last) passed vehicle: the ego's centre offset from it at sigma_3
+    front_rel = shape.front_vertex[0] - target.s_m
+    t_unseen = (phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
+                - scene.extra_unseen_margin_s)
     dt = b.pass_prediction_step_s
-    t_merge = merge_time_s(lead, scene.road, veh_p, b)
+    offset = _pass_offset_m(scene, b)
+    t_merge = merge_time_s(target, scene.road, veh_p, b, offset)
+    back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
-        r, u = ego.s_m - lead.s_m, ego.v_mps - lead.vs_mps  # relative position / speed
+        # relative position / speed, and the time into the pass (the fall back is behind
+        # the lead, which for a column is not the vehicle the pass is measured against)
+        r, u, tau = ego.s_m - target.s_m, ego.v_mps - target.vs_mps, 0.0
         while r < front_rel:
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
             a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
-            if t_c > t_unseen and fallback_time_s(
-                    lead.s_m + r, lead.vs_mps + u, lead, veh_p, b, width, a_now) > t_unseen:
-                return False
+            if t_c > t_unseen:
+                lead_then = lead if tau == 0.0 else replace(
+                    lead, s_m=lead.s_m + lead.vs_mps * tau)
+                if fallback_time_s(target.s_m + target.vs_mps * tau + r, target.vs_mps + u,
+                                   lead_then, veh_p, b, width, a_now, back_from) > t_unseen:
+                    return False
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
             u = u_next
+            tau += dt
     return True
+
+
+def fallback_offset_m(scene: Scene) -> float:
+    """[m] the fall back's move back starts this far above the lane centre: beside the
+    lead's hexagon, where the pass takes the ego, or further out if it is there now."""
+    return max(beside_offset_m(scene), scene.ego.d_m - scene.road.ego_lane_center_d)
 
 
 def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
     """sigma_4: an oncoming vehicle (seen, or unseen beyond the visibility limit) meets the
     ego before the pass completes, and falling back is the quicker way out of the opposite
     lane. When finishing is quicker, aborting would only keep the ego there longer."""
-    ego = scene.ego
-    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_c, t_unseen, t_f, t_f_next = _unseen_terms(scene, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
-    # Unseen: abort only at the point of no return, i.e. when the fall back would take too
-    # long one step from now (the ego and the lead moved on: the fall back's time jumps once
-    # the ego has ground to lose); before that, falling back is still possible and the pass
-    # goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one.
-    lead = scene.lead
-    assert lead is not None
-    dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
-    t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2)
-    t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
-                                    replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
-                                    width, ego.a_mps2)
     unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c
 
 
-def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0
-              ) -> Reference:
+def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
+                  ) -> tuple[float, float, float, float]:
+    """sigma_4's times [s]: remaining pass, the unseen car's arrival, the fall back now and
+    one step from now.
+
+    Unseen: abort only at the point of no return, i.e. when the fall back would take too
+    long one step from now (the ego and the lead moved on: the fall back's time jumps once
+    the ego has ground to lose); before that, falling back is still possible and the pass
+    goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one."""
+    ego, lead = scene.ego, scene.lead
+    assert lead is not None
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
+    t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
+    back_from = fallback_offset_m(scene)
+    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2, back_from)
+    t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
+                                    replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
+                                    width, ego.a_mps2, back_from)
+    return t_c, t_unseen, t_f, t_f_next
+
+
+def unseen_shortfall_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[s] by how much the quicker way out of the opposite lane (finish, or fall back one
+    step from now) misses sigma_2's budget against the unseen car (its arrival less
+    ``unseen_margin_s``) now: what a failed abortability prediction missed, when sigma_4 has
+    fired with nothing in view."""
+    t_c, t_unseen, _, t_f_next = _unseen_terms(scene, veh_p, b)
+    return max(min(t_c, t_f_next) - (t_unseen - b.unseen_margin_s), 0.0)
+
+
+def follow_gap_m(lead: RoadVehicle, b: BehaviourParams) -> float:
+    """F's bumper-to-bumper distance behind ``lead``: a standstill gap plus a time headway."""
+    return b.follow_gap_m + b.follow_headway_s * max(lead.vs_mps, 0.0)
+
+
+def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0,
+              ego_length_m: float = 0.0) -> Reference:
     """p_ref, psi_ref, v_ref of each manoeuvre (paper's list), in the road frame."""
     ego, road, lead, shape = scene.ego, scene.road, scene.lead, scene.lead_shape
     lane_d = road.ego_lane_center_d
@@ -370,8 +575,9 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
     behind_s = shape.rear_vertex[0] - clearance_m
     if state is Maneuver.FOLLOW:
         # The paper sets v_ref = v_LV. Its Q has no weight on x, so nothing would hold the
-        # gap; the speed is nudged towards the rear-vertex target to close/open it.
-        target_s = behind_s
+        # gap; the speed is nudged towards the rear-vertex target to close/open it. The
+        # target keeps the time-headway gap too (never nearer than the vertex).
+        target_s = min(behind_s, lead.rear_s_m - 0.5 * ego_length_m - follow_gap_m(lead, b))
         v = lead.vs_mps + b.follow_gap_gain_per_s * (target_s - ego.s_m)
         v = min(max(v, 0.0), b.desired_speed_mps)
         return Reference(target_s, lane_d, 0.0, v, True)
@@ -379,8 +585,20 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         # Paper: the target is ahead of the lead in the ego's lane, so eq. (13) yields the
         # least intrusion the safe set allows. Ablation: the classic full lane change.
         target_d = road.opposite_lane_center_d if b.full_lane_change else lane_d
-        return Reference(shape.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
-                         pass_speed_mps(lead, b), False)
+        front = scene.pass_shape
+        assert front is not None and scene.pass_vehicle is not None
+        if (b.merge_beyond_front_vertex and not b.full_lane_change
+                and shape.rear_vertex[0] < ego.s_m < front.front_vertex[0]):
+            # Past the lead's rear vertex: beside its hexagon until sigma_3. With the target in
+            # the lane, the intermediate reference reaches it as soon as the 1 s reachable
+            # set passes the front vertex, and the NMPC (which sees no hexagon) cut in in
+            # front of the lead at a quarter of a second's headway. Never nearer the lead than
+            # the ego is now: pulled down onto the boundary beside it, the NMPC met the lead's
+            # ellipse with its steering still turning in (an emergency plan on the dynamic
+            # plant, paper scenario).
+            target_d = max(lane_d + beside_offset_m(scene), ego.d_m)
+        return Reference(front.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
+                         pass_speed_mps(scene.pass_vehicle, b), False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
     # ahead of the rear target the ego still is, the slower: a fixed small drop left the
     # ego beside the lead, in the opposite lane, for several seconds.
