@@ -2,7 +2,8 @@
 ``cosim.sim``, ``cosim.studies`` and ``cosim.figures``.
 
 Commands: ``run`` (one scenario; ``--plot`` figures, ``--fcd`` SUMO FCD output, ``--gui``
-live in sumo-gui), ``replay`` (a run's FCD output in SUMO, ``--gui`` with the planner's
+live in sumo-gui), ``attach`` (a user's own .sumocfg, the planner driving one of its
+vehicles), ``replay`` (a run's FCD output in SUMO, ``--gui`` with the planner's
 view), ``plot`` (figures of a run directory), ``sweep`` (seeded batch over a
 grid), ``compare`` (the planner, its ablations and SUMO's own driver on a sweep spec),
 ``report`` (regenerate docs/results.md), ``bench`` (NMPC backends), ``campaign``
@@ -128,6 +129,8 @@ def _parser() -> argparse.ArgumentParser:
 
     _add_run_arguments(command("run", _cmd_run,
                                "run one scenario (default: the paper scenario)"))
+    _add_attach_arguments(command(
+        "attach", _cmd_attach, "run your own SUMO simulation, the planner driving one vehicle"))
     _add_replay_arguments(command(
         "replay", _cmd_replay, "replay a run recorded with --fcd in SUMO (--gui: in sumo-gui)"))
     _add_plot_arguments(command("plot", _cmd_plot,
@@ -163,6 +166,19 @@ def _add_run_arguments(run: argparse.ArgumentParser) -> None:
                           "(overtake replay OUT --gui, or sumo-gui -c OUT/replay.sumocfg)")
     _add_gui_arguments(run, "run live in sumo-gui through TraCI (needs a display), "
                             "following the ego, with the planner's view drawn")
+
+
+def _add_attach_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sumocfg", type=Path, metavar="SIM.sumocfg", help="your SUMO configuration")
+    p.add_argument("--ego", required=True, metavar="VEHICLE_ID",
+                   help="the vehicle the planner drives from its departure on")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: runs/<sumocfg name>)")
+    p.add_argument("--seed", type=int, default=None, help="SUMO's seed (default: the file's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE",
+                   help="a scenario key that applies to the vehicle (scenario.duration_s, "
+                        "ego.*, perception.*, planner.*; repeatable)")
 
 
 def _add_gui_arguments(p: argparse.ArgumentParser, help: str) -> None:
@@ -308,6 +324,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.plot:
             paths = plot_run(out_dir, animation=True)
             print(f"figures     {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def _cmd_attach(args: argparse.Namespace) -> int:
+    from cosim.sim.attach import attach_settings, run_attached
+    from cosim.sim.scenario import check_seed
+
+    if args.seed is not None:
+        check_seed(args.seed, key="--seed")
+    settings = attach_settings(None, args.overrides, "--set")  # before anything is made
+    if not args.sumocfg.is_file():
+        raise ScenarioError("no such file", file=args.sumocfg)
+    name = settings.name or args.sumocfg.name.removesuffix(".sumocfg")
+    out_dir = args.out or Path("runs") / name
+    with _output_dir(out_dir):
+        summary = run_attached(args.sumocfg, args.ego, overrides=args.overrides,
+                               seed=args.seed, out_dir=out_dir)
+    print(_format_summary(summary.to_dict(), out_dir))
     return 0
 
 

@@ -405,11 +405,7 @@ def run_scenario(
     summary = recorder.summary(scenario, seed, backend, sim_time_s, wall_s, end_reason,
                                monitor.summary(), faults.counts(), out_path,
                                None if sumo_driven else plant)
-    records = getattr(planner, "pass_records", None)  # test planners may have none
-    if callable(records):
-        passes = tuple(r.to_dict() for r in records())
-        summary = replace(summary, passes=passes, aborts_without_visible_conflict=sum(
-            1 for r in passes if r["outcome"] == "aborted" and not r["conflict_visible"]))
+    summary = with_pass_records(summary, planner)
     logger.info("%s seed %d: %s after %.1f s, %d collisions, %d overtakes, %d aborts",
                 sc.name, seed, end_reason, sim_time_s, summary.collisions,
                 summary.overtakes_completed, summary.aborts)
@@ -421,6 +417,16 @@ def run_scenario(
             if fcd_file is not None:
                 fcd_file.unlink(missing_ok=True)  # moved into place, or the write failed
     return summary
+
+
+def with_pass_records(summary: RunSummary, planner: Any) -> RunSummary:
+    """The summary with the planner's pass records (a test planner may have none)."""
+    records = getattr(planner, "pass_records", None)
+    if not callable(records):
+        return summary
+    passes = tuple(r.to_dict() for r in records())
+    return replace(summary, passes=passes, aborts_without_visible_conflict=sum(
+        1 for r in passes if r["outcome"] == "aborted" and not r["conflict_visible"]))
 
 
 def _ego(state: np.ndarray) -> EgoState:

@@ -1,0 +1,710 @@
+"""The planner attached to a user's own SUMO simulation: one of its vehicles is handed over.
+
+``OvertakeController(sim, vehicle_id, config)`` steps inside the user's loop (``sim`` is the
+libsumo or traci module, or a TraCI connection)::
+
+    ctl = OvertakeController(traci, "ego", {"perception": {"range_m": 300.0}})
+    while traci.simulation.getMinExpectedNumber() > 0 and not ctl.done:
+        traci.simulationStep()
+        ctl.step()
+    summary = ctl.summary()  # the RunSummary of ``overtake run``; ctl.write(dir) its files
+
+Until the vehicle departs ``step`` only looks for it. When it appears the controller reads
+its route, builds the road model from it (``cosim.sim.netinfo``: every edge one lane each way
+with an opposite lane, else ``ScenarioError`` naming the edge), takes its footprint from its
+vType and its desired speed as the lower of its maximum speed and the lowest lane limit
+along the route (unless ``ego.*`` is set), and from then on drives it as ``overtake run``
+drives its ego (``cosim.sim.runner``): speed mode 0, lane changes off, each step the
+planner's plan integrated by the plant and the pose pushed with ``moveToXY``. Its state is
+the integrated one, never read back. ``time_s`` in the outputs is 0 at the departure (the
+SUMO time of it is in scenario.json). Control ends at the route's end (``road_end``), after
+``scenario.duration_s`` (``duration``), when SUMO removes the vehicle (``arrived``) or when
+the caller finishes it (``finish``; the CLI at the sumocfg's end: ``duration``); the
+vehicle is then handed back to SUMO's driver.
+
+The world is read with plain getters, not subscriptions, so the user's own subscriptions
+stay as they are; only vehicles on the road (within two lane widths of the centre line) are
+read in full. Settings are the scenario file's keys that apply to a vehicle of someone
+else's simulation: ``scenario.name``, ``scenario.duration_s``, ``scenario.road_end_margin_m``,
+``ego.length_m``, ``ego.width_m``, ``ego.desired_speed_mps``, ``ego.plant``, ``[perception]``
+and ``[planner]``; the traffic sections are refused (the traffic is the simulation's own).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sumolib
+
+from cosim.sim.geometry import centre_from_front, front_from_centre
+from cosim.sim.netinfo import NetError, NetInfo, load_net_info
+from cosim.sim.rundir import RunRecord, trajectory_from_rows, vehicles_from_rows, write_run
+from cosim.sim.runner import (
+    FaultCounts,
+    PlannerFactory,
+    PlannerLike,
+    RunSummary,
+    _ego,
+    _json_safe,
+    _Recorder,
+    default_planner_factory,
+    with_pass_records,
+)
+from cosim.sim.safety import SafetyMonitor, StepSafety
+from cosim.sim.scenario import (
+    DURATION_MAX_S,
+    LENGTH_MAX_M,
+    PERCEPTION_MAX_M,
+    EgoSection,
+    LeadSection,
+    PerceptionSection,
+    PlannerSection,
+    Scenario,
+    ScenarioError,
+    ScenarioSection,
+    _build_planner,
+    parse_literal,
+    planner_config,
+)
+from cosim.sim.schema import ConfigError, build, check_name, check_range, suggest
+from cosim.sim.world import EGO_ID, SumoCollision, WorldState, perceive
+from overtake.plant import PLANTS, DynamicPlant, KinematicPlant, Plant
+from overtake.snapshot import Direction, PerceivedVehicle, Snapshot
+
+logger = logging.getLogger(__name__)
+
+# The keys of a scenario file that apply to an attached vehicle.
+_ALLOWED = {
+    "scenario": ("name", "duration_s", "road_end_margin_m"),
+    "ego": ("length_m", "width_m", "desired_speed_mps", "desired_speed", "plant"),
+}
+_OWN_SECTIONS = ("scenario", "ego", "perception", "planner")
+# SUMO's defaults, restored when the vehicle is handed back
+_SUMO_SPEED_MODE = 31
+_SUMO_LANE_CHANGE_MODE = 1621
+_CORRIDOR_LANES = 2.0  # a vehicle is on the road within this many lane widths of the centre
+_MOVE_TOL_M = 1e-3  # [m] SUMO must put the vehicle's front bumper where it was pushed
+OTHER_EGO_ID = "ego.sim"  # a simulation vehicle named "ego" that is not the attached one
+
+
+@dataclass(frozen=True)
+class AttachSettings:
+    """What the user may set; None: from the vehicle (its vType) or the simulation."""
+
+    name: str | None = None  # None: the caller's (the CLI: the sumocfg's name)
+    duration_s: float | None = None  # [s] of control after the departure; None: no limit
+    road_end_margin_m: float = ScenarioSection.road_end_margin_m  # [m] before the route end
+    length_m: float | None = None  # [m] None: the vehicle's length
+    width_m: float | None = None  # [m]
+    desired_speed_mps: float | None = None  # [m/s] None: vType maxSpeed / lane limit
+    plant: str = "kinematic"
+    perception: PerceptionSection = field(default_factory=PerceptionSection)
+    planner: PlannerSection = field(default_factory=PlannerSection)
+
+
+def attach_settings(config: Mapping[str, Any] | None = None, overrides: Iterable[str] = (),
+                    where: str = "config") -> AttachSettings:
+    """Settings from a TOML-shaped dict and ``section.key=value`` overrides (``--set``);
+    ``ScenarioError`` naming ``where`` and the key for anything wrong."""
+    raw: dict[str, Any] = {k: dict(v) if isinstance(v, Mapping) else v
+                           for k, v in (config or {}).items()}
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"{item!r}: expected section.key=value", file=where)
+        dotted, text = (p.strip() for p in item.split("=", 1))
+        keys = dotted.split(".")
+        if len(keys) < 2 or not all(keys):
+            raise ScenarioError(f"{item!r}: expected section.key=value", file=where)
+        node = raw.setdefault(keys[0], {})
+        for key in keys[1:-1]:
+            if not isinstance(node, dict):
+                break
+            node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise ScenarioError(f"{'.'.join(keys[:-1])!r} is not a table", file=where)
+        node[keys[-1]] = parse_literal(text)
+    try:
+        return _settings(raw)
+    except ConfigError as exc:
+        raise exc.located(where, ScenarioError) from None
+
+
+def _settings(raw: Mapping[str, Any]) -> AttachSettings:
+    for name, table in raw.items():
+        if name not in _OWN_SECTIONS:
+            raise ConfigError(
+                "does not apply to an attached vehicle (the traffic, routes and vTypes are "
+                f"the simulation's own); sections: {', '.join(_OWN_SECTIONS)}"
+                f"{suggest(name, _OWN_SECTIONS)}", key=name)
+        if not isinstance(table, Mapping):
+            raise ConfigError("expected a table", key=name)
+    for name, keys in _ALLOWED.items():
+        for key in raw.get(name, {}):
+            if key not in keys:
+                raise ConfigError(f"does not apply to an attached vehicle; keys: "
+                                  f"{', '.join(k for k in keys if k != 'desired_speed')}"
+                                  f"{suggest(key, keys)}", key=f"{name}.{key}")
+    sc_table = raw.get("scenario", {})
+    sc = build(ScenarioSection, sc_table, "scenario")
+    ego_table = raw.get("ego", {})
+    ego = build(EgoSection, ego_table, "ego", aliases={"desired_speed": "desired_speed_mps"})
+    perception = build(PerceptionSection, raw.get("perception", {}), "perception")
+    planner = _build_planner(raw.get("planner", {}))
+    given = {("desired_speed_mps" if k == "desired_speed" else k) for k in ego_table}
+    settings = AttachSettings(
+        name=sc.name if "name" in sc_table else None,
+        duration_s=sc.duration_s if "duration_s" in sc_table else None,
+        road_end_margin_m=sc.road_end_margin_m,
+        length_m=ego.length_m if "length_m" in given else None,
+        width_m=ego.width_m if "width_m" in given else None,
+        desired_speed_mps=ego.desired_speed_mps if "desired_speed_mps" in given else None,
+        plant=ego.plant, perception=perception, planner=planner)
+    if settings.name is not None:
+        check_name(settings.name, "scenario.name")
+    if settings.duration_s is not None:
+        _positive(settings.duration_s, "scenario.duration_s")
+        check_range(settings.duration_s, "scenario.duration_s", 0.0, DURATION_MAX_S)
+    if settings.road_end_margin_m < 0:
+        raise ConfigError(f"must be >= 0, got {settings.road_end_margin_m!r}",
+                          key="scenario.road_end_margin_m")
+    for key in ("length_m", "width_m"):
+        value = getattr(settings, key)
+        if value is not None:
+            _positive(value, f"ego.{key}")
+            check_range(value, f"ego.{key}", 0.0, LENGTH_MAX_M)
+    if settings.desired_speed_mps is not None:
+        _positive(settings.desired_speed_mps, "ego.desired_speed_mps")
+    if settings.plant not in PLANTS:
+        raise ConfigError(f"expected one of {list(PLANTS)}, got {settings.plant!r}",
+                          key="ego.plant")
+    _positive(perception.range_m, "perception.range_m")
+    check_range(perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
+    return settings
+
+
+def _positive(value: float, key: str) -> None:
+    if not value > 0:
+        raise ConfigError(f"must be > 0, got {value!r}", key=key)
+
+
+@dataclass(frozen=True)
+class Departure:
+    """The attached vehicle as it appeared in the simulation."""
+
+    vehicle_id: str
+    sumo_time_s: float  # [s] SUMO time of its first step (outputs' time_s 0)
+    vtype: str
+    route: tuple[str, ...]  # its edges from the one it departed on
+    net_file: Path
+
+
+class _UserWorld:
+    """Reads a user's simulation (plain getters) and places the attached vehicle."""
+
+    def __init__(self, sim: Any, vehicle_id: str, net: NetInfo, t0_s: float) -> None:
+        self.sim = sim
+        self.vehicle_id = vehicle_id
+        self.net = net
+        self.t0_s = t0_s
+        self._sizes: dict[str, tuple[float, float]] = {}
+        self._pushed_front: tuple[float, float] | None = None
+        self.move_mismatches = 0
+        road = net.road
+        pts = [p for e in net.route for p in (*e.lane_shape, *e.opposite_shape)]
+        pad = _CORRIDOR_LANES * max(e.lane_width_m for e in net.route)
+        self._bbox = (min(p[0] for p in pts) - pad, min(p[1] for p in pts) - pad,
+                      max(p[0] for p in pts) + pad, max(p[1] for p in pts) + pad)
+        self._corridor_m = pad
+        self._road = road
+
+    def time_s(self) -> float:
+        return round(float(self.sim.simulation.getTime()) - self.t0_s, 9)
+
+    def present(self) -> bool:
+        return self.vehicle_id in self.sim.vehicle.getIDList()
+
+    def read(self) -> WorldState:
+        v_api = self.sim.vehicle
+        road = self._road
+        x0, y0, x1, y1 = self._bbox
+        vehicles = []
+        ego_sumo = None
+        for vid in sorted(v_api.getIDList()):
+            fx, fy = v_api.getPosition(vid)
+            if not (x0 <= fx <= x1 and y0 <= fy <= y1):
+                continue
+            size = self._sizes.get(vid)
+            if size is None:
+                size = self._sizes[vid] = (float(v_api.getLength(vid)),
+                                           float(v_api.getWidth(vid)))
+            length, width = size
+            cx, cy, psi = centre_from_front(fx, fy, v_api.getAngle(vid), length)
+            s, d = road.to_road_point(cx, cy)
+            if vid != self.vehicle_id and (abs(d) > self._corridor_m or s < 0.0
+                                           or s > road.length_m):
+                continue  # near the road, not on it (a crossing road, a parking lot)
+            heading = road.heading_rad if road.path is None else road.heading_at_point(s)
+            direction = (Direction.SAME if math.cos(psi - heading) >= 0.0
+                         else Direction.ONCOMING)
+            vehicle = PerceivedVehicle(
+                vehicle_id=_run_id(vid, self.vehicle_id), x_m=cx, y_m=cy, psi_rad=psi,
+                v_mps=float(v_api.getSpeed(vid)), length_m=length, width_m=width,
+                direction=direction)
+            if vid == self.vehicle_id:
+                ego_sumo = vehicle
+            else:
+                vehicles.append(vehicle)
+        collisions = tuple(
+            SumoCollision(_run_id(c.collider, self.vehicle_id), _run_id(c.victim,
+                          self.vehicle_id), c.type, c.lane, c.pos)
+            for c in self.sim.simulation.getCollisions())
+        return WorldState(time_s=self.time_s(), road=road, vehicles=tuple(vehicles),
+                          ego_sumo=ego_sumo, ego_edge_id="", collisions=collisions)
+
+    def take_over(self, length_m: float, width_m: float) -> None:
+        v_api = self.sim.vehicle
+        v_api.setSpeedMode(self.vehicle_id, 0)  # no SUMO safety checks, no limits
+        v_api.setLaneChangeMode(self.vehicle_id, 0)
+        if self._sizes[self.vehicle_id] != (length_m, width_m):  # ego.length_m / width_m set
+            v_api.setLength(self.vehicle_id, length_m)
+            v_api.setWidth(self.vehicle_id, width_m)
+        self._sizes[self.vehicle_id] = (length_m, width_m)
+
+    def move(self, x_m: float, y_m: float, psi_rad: float, v_mps: float) -> None:
+        v_api = self.sim.vehicle
+        length = self._sizes[self.vehicle_id][0]
+        fx, fy, angle = front_from_centre(x_m, y_m, psi_rad, length)
+        v_api.moveToXY(self.vehicle_id, "", -1, fx, fy, angle, keepRoute=2)
+        v_api.setSpeed(self.vehicle_id, v_mps)  # followers see the true speed
+        v_api.setPreviousSpeed(self.vehicle_id, v_mps)
+        self._pushed_front = (fx, fy)
+
+    def check_move(self, ego_sumo: PerceivedVehicle | None) -> None:
+        if self._pushed_front is None or ego_sumo is None:
+            return
+        fx, fy = self.sim.vehicle.getPosition(self.vehicle_id)
+        if math.hypot(fx - self._pushed_front[0], fy - self._pushed_front[1]) > _MOVE_TOL_M:
+            self.move_mismatches += 1
+        self._pushed_front = None
+
+    def release(self) -> None:
+        v_api = self.sim.vehicle
+        with contextlib.suppress(Exception):  # it may have left already
+            if self.present():
+                v_api.setSpeedMode(self.vehicle_id, _SUMO_SPEED_MODE)
+                v_api.setLaneChangeMode(self.vehicle_id, _SUMO_LANE_CHANGE_MODE)
+                v_api.setSpeed(self.vehicle_id, -1.0)  # back to SUMO's car-following
+
+
+def _run_id(vid: str, attached: str) -> str:
+    """The attached vehicle is "ego" in the outputs; another vehicle of that name is renamed."""
+    if vid == attached:
+        return EGO_ID
+    return OTHER_EGO_ID if vid == EGO_ID else vid
+
+
+@dataclass
+class _Pending:
+    """The step planned at the last call, finished at the next (after SUMO's step)."""
+
+    ws: WorldState
+    state: np.ndarray
+    plan: Any
+    applied: tuple[float, float]
+    safety: StepSafety
+    next_state: np.ndarray
+    t_begin: float  # perf_counter at the step's start
+    stages: dict[str, float]
+    own_s: float  # [s] wall time spent in the controller for this step so far
+
+
+class OvertakeController:
+    """The planner driving ``vehicle_id`` of a user's simulation; ``step()`` after each
+    ``simulationStep()`` (see the module docstring)."""
+
+    def __init__(self, sim: Any, vehicle_id: str, config: Mapping[str, Any] | None = None,
+                 *, overrides: Iterable[str] = (), name: str | None = None,
+                 net_file: str | Path | None = None,
+                 planner_factory: PlannerFactory | None = None,
+                 where: str = "config") -> None:
+        self.sim = sim
+        self.vehicle_id = vehicle_id
+        self.settings = attach_settings(config, overrides, where)
+        self.where = where
+        self.name = self.settings.name or name or "attach"
+        self._net_file = Path(net_file) if net_file is not None else None
+        self._factory = planner_factory or default_planner_factory
+        self.departure: Departure | None = None
+        self.scenario: Scenario | None = None  # the resolved settings, at the departure
+        self.end_reason: str | None = None
+        self._world: _UserWorld | None = None
+        self._planner: PlannerLike | None = None
+        self._plant: Plant | None = None
+        self._monitor: SafetyMonitor | None = None
+        self._recorder: _Recorder | None = None
+        self._pending: _Pending | None = None
+        self._state: np.ndarray | None = None
+        self._ws: WorldState | None = None
+        self._safety: StepSafety | None = None
+        self._loop_start = 0.0
+        self._wall_s = 0.0
+        self._summary: RunSummary | None = None
+
+    @property
+    def departed(self) -> bool:
+        return self.departure is not None
+
+    @property
+    def done(self) -> bool:
+        return self.end_reason is not None
+
+    # --- stepping ----------------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One control step, after the simulation's step: the state SUMO shows now finishes
+        the last step, and the next one is planned and pushed."""
+        if self.done:
+            return
+        t_begin = time.perf_counter()
+        if self._world is None:
+            if self.vehicle_id not in self.sim.vehicle.getIDList():
+                return
+            self._depart()
+            t_begin = time.perf_counter()  # the set-up (planner, road model) is not a step
+            assert self._world is not None and self._state is not None
+            self._ws = self._world.read()
+            assert self._monitor is not None
+            self._safety = self._monitor.update(self._ws.time_s, _ego(self._state),
+                                                self._ws.vehicles,
+                                                sumo_collisions=self._ws.collisions,
+                                                count_time=False)
+            self._loop_start = t_begin
+        else:
+            if not self._finish_pending(t_begin):
+                return
+        self._plan(t_begin)
+
+    def _finish_pending(self, t_resumed: float) -> bool:
+        """Record the step planned last time; False when control has ended."""
+        world, monitor, recorder, p = self._world, self._monitor, self._recorder, self._pending
+        assert world is not None and monitor is not None and recorder is not None
+        assert p is not None
+        if not world.present():  # SUMO removed it (arrived, or the user did)
+            recorder.record(p.ws, p.state, p.plan, p.applied, p.safety)
+            self._end("arrived")
+            return False
+        ws = world.read()
+        t_read = time.perf_counter()
+        world.check_move(ws.ego_sumo)
+        next_ego = _ego(p.next_state)
+        safety = monitor.update(ws.time_s, next_ego, ws.vehicles, p.applied[0], p.applied[1],
+                                ws.collisions)
+        recorder.record(p.ws, p.state, p.plan, p.applied, p.safety)
+        t_end = time.perf_counter()
+        stages = {**p.stages, "snapshot": p.stages["snapshot"] + (t_read - t_resumed),
+                  "safety": t_end - t_read}
+        step_s = p.own_s + (t_end - t_resumed)
+        recorder.timing(step_s * 1e3, {k: v * 1e3 for k, v in stages.items()},
+                        getattr(p.plan, "timings_ms", None) or {})
+        recorder.record_sets(p.plan)
+        self._pending = None
+        self._state, self._ws, self._safety = p.next_state, ws, safety
+        duration = self.settings.duration_s
+        if duration is not None and ws.time_s >= duration - 1e-9:
+            self._end("duration")
+            return False
+        return True
+
+    def _plan(self, t_begin: float) -> None:
+        world, planner, plant = self._world, self._planner, self._plant
+        state, ws, scenario = self._state, self._ws, self.scenario
+        assert world is not None and planner is not None and plant is not None
+        assert state is not None and ws is not None and scenario is not None
+        assert self._safety is not None
+        road = ws.road
+        ego = _ego(state)
+        s_ego, _ = road.to_road_point(ego.x_m, ego.y_m)
+        if s_ego >= road.length_m - scenario.scenario.road_end_margin_m:
+            self._end("road_end")
+            return
+        visible = perceive(ws, (ego.x_m, ego.y_m), scenario.perception.range_m)
+        snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road.at(s_ego), vehicles=visible,
+                            visibility_m=scenario.perception.range_m)
+        t_perceived = time.perf_counter()
+        plan = planner.step(snapshot)
+        t_planned = time.perf_counter()
+        applied = (float(plan.accel_mps2), float(plan.steer_rad))
+        next_state = plant.step(state, applied, scenario.scenario.step_s)
+        world.move(*next_state.tolist())
+        t_moved = time.perf_counter()
+        self._pending = _Pending(ws, state, plan, applied, self._safety, next_state, t_begin,
+                                 {"snapshot": t_perceived - t_begin,
+                                  "push": t_moved - t_planned},
+                                 t_moved - t_begin)
+
+    def _depart(self) -> None:
+        """Set everything up from the vehicle as it appeared."""
+        sim, vid = self.sim, self.vehicle_id
+        v_api = sim.vehicle
+        route = tuple(v_api.getRoute(vid))[int(v_api.getRouteIndex(vid)):]
+        net_file = self._net_file or _option_path(sim, "net-file")
+        where = self.where
+        try:
+            net = load_net_info(net_file, route[0], route)
+        except NetError as exc:
+            raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
+                                file=where) from None
+        t0 = float(sim.simulation.getTime())
+        self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file))
+        world = _UserWorld(sim, vid, net, t0)
+        ws = world.read()
+        me = ws.ego_sumo
+        assert me is not None  # present, and on its route
+        st = self.settings
+        length = st.length_m if st.length_m is not None else me.length_m
+        width = st.width_m if st.width_m is not None else me.width_m
+        lane_limit = min(float(sim.lane.getMaxSpeed(e.lane_id)) for e in net.route)
+        desired = (st.desired_speed_mps if st.desired_speed_mps is not None
+                   else min(float(v_api.getMaxSpeed(vid)), lane_limit))
+        lane_width = min(e.lane_width_m for e in net.route)
+        if width > lane_width:
+            raise ScenarioError(f"{width:g} m (vehicle {vid!r}) is wider than its lane "
+                                f"({lane_width:g} m): the planner keeps it inside the lane",
+                                file=where, key="ego.width_m")
+        step_s = float(sim.simulation.getDeltaT())
+        s0, _ = net.road.to_road_point(me.x_m, me.y_m)
+        seed = _seed(sim)
+        scenario = Scenario(
+            scenario=ScenarioSection(
+                name=self.name, duration_s=st.duration_s or math.inf, step_s=step_s,
+                seed=seed, net_file=Path(net_file).resolve(), ego_edge=route[0],
+                ego_route=route, road_end_margin_m=st.road_end_margin_m),
+            ego=EgoSection(desired_speed_mps=desired, start_s_m=float(s0),
+                           start_speed_mps=me.v_mps, length_m=length, width_m=width,
+                           plant=st.plant),
+            lead=LeadSection(enabled=False),
+            perception=st.perception, planner=st.planner)
+        config = planner_config(scenario)  # ScenarioError naming the key
+        if not math.isclose(config.nmpc.step_s, step_s):
+            logger.warning("the simulation's step %.3f s differs from the NMPC step %.3f s",
+                           step_s, config.nmpc.step_s)
+        self.scenario = replace(scenario, source=None)
+        self._planner = self._factory(config)
+        self._plant = (DynamicPlant(config.vehicle) if st.plant == "dynamic"
+                       else KinematicPlant(config.vehicle))
+        self._monitor = SafetyMonitor(net.road, length, width, step_s)
+        self._recorder = _Recorder(config.vehicle)
+        self._recorder.road = net.road
+        self._state = np.array([me.x_m, me.y_m, me.psi_rad, me.v_mps], dtype=float)
+        world.take_over(length, width)
+        self._world = world
+        logger.info("t = %.1f s: %s departed; the planner drives it along %s", t0, vid,
+                    list(route))
+
+    # --- ending ------------------------------------------------------------------------------
+
+    def finish(self, reason: str = "stopped") -> None:
+        """End the control (if still running) and hand the vehicle back to SUMO's driver."""
+        if not self.done:  # a step planned but never stepped by SUMO is not recorded
+            self._end(reason)
+
+    def _end(self, reason: str) -> None:
+        self.end_reason = reason
+        self._pending = None
+        if self._world is not None:
+            self._wall_s = time.perf_counter() - self._loop_start
+            self._world.release()
+            if self._world.move_mismatches:
+                logger.warning("SUMO did not put %s where it was pushed on %d steps",
+                               self.vehicle_id, self._world.move_mismatches)
+
+    def summary(self, out_dir: Path | None = None) -> RunSummary:
+        """The run's summary (``overtake run``'s); ends the control if it is still running.
+        ``ScenarioError`` if the vehicle never departed."""
+        self.finish()
+        if self._summary is not None and out_dir is None:
+            return self._summary
+        if self._recorder is None or self.scenario is None:
+            raise ScenarioError(f"vehicle {self.vehicle_id!r} never departed", file=self.where)
+        assert self._monitor is not None and self._ws is not None
+        backend = str(getattr(getattr(self._planner, "nmpc", None), "backend",
+                              planner_config(self.scenario).nmpc.backend))
+        summary = self._recorder.summary(
+            self.scenario, self.scenario.scenario.seed, backend, self._ws.time_s,
+            self._wall_s, self.end_reason or "stopped", self._monitor.summary(),
+            FaultCounts(0, 0, 0, 0), out_dir, self._plant)
+        self._summary = with_pass_records(summary, self._planner)
+        return self._summary
+
+    def write(self, out_dir: str | Path) -> Path:
+        """The run directory of ``overtake run`` (``cosim.sim.rundir``) for this run;
+        scenario.json holds the settings and the departure."""
+        path = Path(out_dir)
+        summary = self.summary(path)
+        recorder, scenario, dep = self._recorder, self.scenario, self.departure
+        assert recorder is not None and scenario is not None and dep is not None
+        assert recorder.road is not None
+        full = scenario.to_dict()
+        record = {
+            "attach": {"vehicle_id": dep.vehicle_id, "vtype": dep.vtype,
+                       "depart_sumo_time_s": dep.sumo_time_s, "route": list(dep.route),
+                       "net_file": str(dep.net_file.resolve())},
+            "scenario": {k: full["scenario"][k] for k in (
+                "name", "duration_s", "step_s", "seed", "net_file", "ego_route",
+                "road_end_margin_m")},
+            "ego": {k: full["ego"][k] for k in (
+                "desired_speed_mps", "start_s_m", "start_speed_mps", "length_m", "width_m",
+                "plant")},
+            "perception": full["perception"],
+            "planner": full["planner"],
+        }
+        return write_run(path, RunRecord(
+            summary=summary.to_dict(),
+            scenario=_json_safe(record),
+            trajectory=trajectory_from_rows(recorder.rows),
+            vehicles=vehicles_from_rows(recorder.vehicle_rows),
+            plans=recorder.plans_record(),
+            road=recorder.road,
+            limits=recorder.limits(),
+        ))
+
+
+def _option_path(sim: Any, option: str) -> Path:
+    """A file option of the running SUMO (as SUMO resolved it: relative to the cwd)."""
+    value = str(sim.simulation.getOption(option)).split(",")[0].strip()
+    if not value:
+        raise ScenarioError(f"the simulation has no --{option}")
+    return Path(value)
+
+
+def _seed(sim: Any) -> int:
+    with contextlib.suppress(Exception):
+        return int(sim.simulation.getOption("seed"))
+    return 0
+
+
+# --- the CLI's loop ----------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _stderr_to(buffer: list[str]) -> Iterator[None]:
+    """SUMO's own messages on fd 2 (libsumo prints there) go into ``buffer`` instead."""
+    fd = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 2)
+            os.close(fd)
+            tmp.seek(0)
+            buffer.append(tmp.read().decode("utf-8", "replace"))
+
+
+def _sumo_errors(text: str) -> str:
+    lines = [" ".join(line.split()) for line in text.splitlines() if line.strip()]
+    errors = [line.removeprefix("Error: ") for line in lines if line.startswith("Error")]
+    return "; ".join(errors or lines[:1]) or "no reason given"
+
+
+def declared_ids(sim: Any) -> tuple[set[str], set[str]] | None:
+    """(vehicle and trip ids, flow ids) of the simulation's route and additional files;
+    None if a file cannot be read here (then only the run shows whether the id departs)."""
+    vehicles: set[str] = set()
+    flows: set[str] = set()
+    for option in ("route-files", "additional-files"):
+        for name in str(sim.simulation.getOption(option)).split(","):
+            if not name.strip():
+                continue
+            try:
+                for _, el in ET.iterparse(name.strip()):
+                    if el.tag in ("vehicle", "trip"):
+                        vehicles.add(el.get("id", ""))
+                    elif el.tag == "flow":
+                        flows.add(el.get("id", ""))
+                    el.clear()
+            except (ET.ParseError, OSError, UnicodeDecodeError):
+                return None
+    return vehicles, flows
+
+
+def _check_declared(sim: Any, vehicle_id: str, cfg: Path) -> None:
+    ids = declared_ids(sim)
+    if ids is None:
+        return
+    vehicles, flows = ids
+    flow = vehicle_id.rsplit(".", 1)[0] if "." in vehicle_id else None
+    if vehicle_id in vehicles or (flow in flows and vehicle_id.rsplit(".", 1)[1].isdigit()):
+        return
+    shown = sorted(vehicles)[:8] + [f"{f}.N" for f in sorted(flows)[:4]]
+    raise ScenarioError(f"--ego {vehicle_id!r}: no such vehicle in its route files"
+                        f"{suggest(vehicle_id, vehicles)} (vehicles: {', '.join(shown)})",
+                        file=cfg)
+
+
+def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, Any] | None = None,
+                 overrides: Iterable[str] = (), seed: int | None = None,
+                 out_dir: str | Path | None = None,
+                 planner_factory: PlannerFactory | None = None) -> RunSummary:
+    """``overtake attach``: run the user's ``sumocfg`` through libsumo to its end time (or
+    until the vehicle's control ends), the planner driving ``vehicle_id`` once it departs;
+    with ``out_dir`` write the run directory. Bad input is a ``ScenarioError`` (one line)
+    before anything is written."""
+    cfg = Path(sumocfg)
+    if not cfg.is_file():
+        raise ScenarioError("no such file", file=cfg)
+    settings_where = "--set"
+    attach_settings(config, overrides, settings_where)  # bad settings before SUMO starts
+    import libsumo
+
+    if libsumo.simulation.isLoaded():
+        raise RuntimeError("libsumo runs one simulation per process; close the other first")
+    cmd = [sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    messages: list[str] = []
+    try:
+        with _stderr_to(messages):
+            libsumo.start(cmd)
+    except libsumo.TraCIException:
+        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages))}",
+                            file=cfg) from None
+    try:
+        _check_declared(libsumo, vehicle_id, cfg)
+        ctl = OvertakeController(libsumo, vehicle_id, config, overrides=overrides,
+                                 name=cfg.name.removesuffix(".sumocfg"),
+                                 planner_factory=planner_factory, where=settings_where)
+        end_s = float(libsumo.simulation.getEndTime())  # < 0: no end time
+        sim = libsumo.simulation
+        while not ctl.done:
+            if (end_s >= 0 and sim.getTime() >= end_s - 1e-9) or (
+                    sim.getMinExpectedNumber() <= 0):
+                break
+            try:
+                libsumo.simulationStep()
+            except libsumo.TraCIException as exc:
+                raise ScenarioError(f"SUMO stopped at t = {sim.getTime():g} s: {exc}",
+                                    file=cfg) from None
+            ctl.step()
+        if not ctl.departed:
+            raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
+                                f"to t = {sim.getTime():g} s)", file=cfg)
+        ctl.finish("duration")
+        out = Path(out_dir) if out_dir is not None else None
+        summary = ctl.summary(out)
+        if out is not None:
+            ctl.write(out)
+        return summary
+    finally:
+        libsumo.close()
