@@ -1,0 +1,184 @@
+"""``overtake attach`` and ``OvertakeController``: the planner drives one vehicle of a user's
+own SUMO simulation (cosim.sim.attach), and the refusals of input it cannot drive."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+import sumolib
+
+from cosim.cli import main
+from cosim.sim.attach import OvertakeController, attach_settings
+from cosim.sim.rundir import read_run
+from cosim.sim.scenario import ScenarioError
+
+pytestmark = pytest.mark.sumo
+
+# the pass needs more sight than the 150 m default on this 25 m/s road (no abortable pass of
+# the 12 m/s truck fits); 25 s of control covers it (O at ~10 s, L at ~16 s)
+SETTINGS = ["perception.range_m=300", "scenario.duration_s=25"]
+
+
+@pytest.fixture(scope="module")
+def example(shipped_dir: Path) -> Path:
+    return shipped_dir / "attach_example" / "attach_example.sumocfg"
+
+
+@pytest.fixture(scope="module")
+def attached(example: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("attach") / "run"
+    args = ["attach", str(example), "--ego", "ego", "--out", str(out)]
+    assert main([*args, *(a for s in SETTINGS for a in ("--set", s))]) == 0
+    return out
+
+
+def test_the_planner_passes_the_truck_among_the_users_traffic(attached: Path) -> None:
+    summary = json.loads((attached / "summary.json").read_text())
+    assert [m["state"] for m in summary["maneuvers"]] == list("LFOL")
+    assert summary["collisions"] == 0 and summary["collisions_at_fault"] == 0
+    assert summary["max_off_road_m"] <= 0.0
+    assert summary["end_reason"] == "duration" and summary["driver"] == "planner"
+    (record,) = summary["passes"]
+    assert record["outcome"] == "completed" and record["lead_id"] == "truck"
+    run = read_run(attached)
+    ids = set(run.tracks)
+    assert {"ego", "truck"} <= ids
+    # the simulation's own flows, both ways, are in the outputs
+    assert any(i.startswith("west.") for i in ids) and any(i.startswith("east_late.")
+                                                          for i in ids)
+    oncoming = [t for i, t in run.tracks.items() if i.startswith("west.")]
+    assert all((t.direction == "oncoming").all() for t in oncoming)
+
+
+def test_rows_start_when_the_vehicle_departs(attached: Path, example: Path) -> None:
+    run = read_run(attached)
+    meta = run.scenario["attach"]
+    assert meta["vehicle_id"] == "ego" and meta["route"] == ["eastbound"]
+    # the routes file departs it at 100 s; SUMO shows it after that step
+    assert 100.0 <= meta["depart_sumo_time_s"] <= 100.2
+    assert run.time_s[0] == 0.0 and run.time_s[-1] == pytest.approx(24.9)
+    # where SUMO inserted it: the rear at the start of the edge (4.8 m car, centre 2.4 m on)
+    assert run.trajectory.x_m[0] == pytest.approx(2.4, abs=0.3)
+    assert run.trajectory.y_m[0] == pytest.approx(-1.75, abs=1e-6)
+    assert run.scenario["ego"]["length_m"] == 4.8  # from its vType car_ego
+    assert run.scenario["ego"]["desired_speed_mps"] == 25.0  # its maxSpeed = the lane limit
+
+
+def test_summary_has_the_keys_of_overtake_run(attached: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["run", "--set", "scenario.duration_s=0.5", "--out", str(out)]) == 0
+    ours = json.loads((attached / "summary.json").read_text())
+    theirs = json.loads((out / "summary.json").read_text())
+    assert ours.keys() == theirs.keys()
+    assert set(json.loads((attached / "run.json").read_text())["files"]) == set(
+        json.loads((out / "run.json").read_text())["files"])
+
+
+def test_a_controller_in_a_hand_written_loop_drives_the_same(attached: Path, example: Path,
+                                                             tmp_path: Path) -> None:
+    import libsumo
+
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(example), "--no-step-log", "true"])
+    try:
+        ctl = OvertakeController(libsumo, "ego", {"perception": {"range_m": 300.0},
+                                                  "scenario": {"duration_s": 25.0}})
+        steps_before = 0
+        while not ctl.done:
+            libsumo.simulationStep()
+            ctl.step()
+            steps_before += not ctl.departed
+        # the vehicle is SUMO's again: it drives on after the control ended
+        assert libsumo.vehicle.getSpeedMode("ego") == 31
+        summary = ctl.summary()
+        ctl.write(tmp_path / "loop")
+    finally:
+        libsumo.close()
+    assert steps_before == 1000  # 100 s of the simulation before the vehicle departed
+    assert summary.end_reason == "duration"
+    for name in ("trajectory.csv", "vehicles.csv"):
+        assert (tmp_path / "loop" / name).read_bytes() == (attached / name).read_bytes()
+
+
+def test_a_controller_whose_vehicle_never_departs_says_so(example: Path) -> None:
+    import libsumo
+
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(example), "--no-step-log", "true",
+                   "--end", "5"])
+    try:
+        ctl = OvertakeController(libsumo, "nobody")
+        while libsumo.simulation.getTime() < 5.0:
+            libsumo.simulationStep()
+            ctl.step()
+        with pytest.raises(ScenarioError, match="'nobody' never departed"):
+            ctl.summary()
+    finally:
+        libsumo.close()
+
+
+def test_settings_refuse_what_does_not_apply() -> None:
+    with pytest.raises(ScenarioError, match="lead: does not apply"):
+        attach_settings({"lead": {"speed_mps": 3.0}})
+    with pytest.raises(ScenarioError, match="ego.start_s_m: does not apply"):
+        attach_settings(None, ["ego.start_s_m=3"])
+    with pytest.raises(ScenarioError, match="perception.range_m: must be > 0"):
+        attach_settings(None, ["perception.range_m=-1"])
+    s = attach_settings({"planner": {"risk_threshold": 0.4}}, ["ego.length_m=5.0"])
+    assert s.length_m == 5.0 and s.width_m is None  # the width stays the vType's
+    assert ("risk", "risk_threshold", 0.4) in s.planner.fields
+
+
+# --- bad input: one error line, exit 2, nothing written ----------------------------------------
+
+
+def _refused(argv: list[str], out: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert not out.exists()
+    return err
+
+
+def test_unknown_vehicle(example: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                         ) -> None:
+    err = _refused(["attach", str(example), "--ego", "egg"], tmp_path / "o", capsys)
+    assert "'egg'" in err and "did you mean 'ego'" in err
+    # a flow's vehicle that would only depart after the end time: found out by running
+    err = _refused(["attach", str(example), "--ego", "west.5000"], tmp_path / "o", capsys)
+    assert "'west.5000' never departed" in err
+
+
+def test_missing_and_refused_sumocfg(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                     ) -> None:
+    err = _refused(["attach", str(tmp_path / "none.sumocfg"), "--ego", "ego"], tmp_path / "o",
+                   capsys)
+    assert "none.sumocfg: no such file" in err
+    bad = tmp_path / "bad.sumocfg"
+    bad.write_text('<configuration><input><net-file value="gone.net.xml"/></input>'
+                   '</configuration>')
+    err = _refused(["attach", str(bad), "--ego", "ego"], tmp_path / "o", capsys)
+    assert "bad.sumocfg: SUMO refused it" in err and "gone.net.xml" in err
+
+
+def test_route_edge_without_an_opposite_lane(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "n.nod.xml").write_text(
+        '<nodes><node id="a" x="0" y="0"/><node id="b" x="500" y="0"/></nodes>')
+    (tmp_path / "n.edg.xml").write_text(
+        '<edges><edge id="ab" from="a" to="b" numLanes="1" speed="20"/>'
+        '<edge id="ba" from="b" to="a" numLanes="1" speed="20"/></edges>')
+    # no --opposites.guess: the lanes have no <neigh>
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "n.nod.xml",
+                    "--edge-files", "n.edg.xml", "-o", "n.net.xml"], cwd=tmp_path, check=True,
+                   capture_output=True)
+    (tmp_path / "r.rou.xml").write_text(
+        '<routes><vehicle id="car" depart="1" departSpeed="10"><route edges="ab"/></vehicle>'
+        '</routes>')
+    cfg = tmp_path / "s.sumocfg"
+    cfg.write_text('<configuration><input><net-file value="n.net.xml"/>'
+                   '<route-files value="r.rou.xml"/></input><time><end value="20"/>'
+                   '<step-length value="0.1"/></time></configuration>')
+    err = _refused(["attach", str(cfg), "--ego", "car"], tmp_path / "o", capsys)
+    assert "edge 'ab' has no opposite lane" in err
