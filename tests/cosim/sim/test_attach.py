@@ -4,7 +4,9 @@ own SUMO simulation (cosim.sim.attach), and the refusals of input it cannot driv
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -182,3 +184,83 @@ def test_route_edge_without_an_opposite_lane(tmp_path: Path,
                    '<step-length value="0.1"/></time></configuration>')
     err = _refused(["attach", str(cfg), "--ego", "car"], tmp_path / "o", capsys)
     assert "edge 'ab' has no opposite lane" in err
+
+
+# --- the controller in a user's loop ----------------------------------------------------------
+
+
+def test_the_users_own_subscriptions_stay_and_removing_the_vehicle_ends_control(
+        example: Path, tmp_path: Path) -> None:
+    import libsumo
+    from traci import constants as tc
+
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(example), "--no-step-log", "true"])
+    try:
+        ctl = OvertakeController(libsumo, "ego", overrides=["ego.length_m=5.2"])
+        speeds = []
+        while libsumo.simulation.getTime() < 106.0:
+            libsumo.simulationStep()
+            if "truck" in libsumo.vehicle.getIDList():
+                libsumo.vehicle.subscribe("truck", [tc.VAR_SPEED])  # the user's own
+                speeds.append(libsumo.vehicle.getSubscriptionResults("truck")[tc.VAR_SPEED])
+            ctl.step()
+        assert ctl.departed and not ctl.done
+        assert libsumo.vehicle.getLength("ego") == 5.2  # SUMO has the planner's footprint
+        libsumo.vehicle.remove("ego")  # the user takes it away
+        libsumo.simulationStep()
+        ctl.step()
+        assert ctl.end_reason == "arrived"
+        ctl.write(tmp_path / "out")
+    finally:
+        libsumo.close()
+    assert len(speeds) > 100 and speeds[-1] > 11.0  # the truck's subscription kept working
+    run = read_run(tmp_path / "out")
+    assert run.summary["end_reason"] == "arrived"
+    assert run.tracks["ego"].length_m[0] == 5.2
+    assert 55 <= len(run.time_s) <= 60  # 100.1 s to ~106 s
+
+
+def test_the_shipped_example_script_runs(example: Path, tmp_path: Path) -> None:
+    script = example.parent / "attach_example.py"
+    env = {**os.environ, "PYTHONPATH": str(example.parents[2])}
+    done = subprocess.run([sys.executable, str(script), "--libsumo", "--out",
+                           str(tmp_path / "out")], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [m["state"] for m in summary["maneuvers"]] == list("LFOL")
+    assert summary["collisions"] == 0
+
+
+def test_a_curved_route_of_several_edges(shipped_dir: Path, tmp_path: Path) -> None:
+    # the shipped winding road (three edges each way, imported from OSM): a slow truck ahead
+    (tmp_path / "c.rou.xml").write_text("""<routes>
+        <vType id="car" length="4.5" width="1.8" maxSpeed="16" speedDev="0" lcOpposite="0"/>
+        <vType id="truck" vClass="truck" length="10" width="2.4" maxSpeed="7" sigma="0"
+               lcOpposite="0"/>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
+        <route id="fwd" edges="100 101 102"/>
+        <route id="bwd" edges="-102 -101 -100"/>
+        <flow id="onc" type="car" route="bwd" begin="0" end="3600" vehsPerHour="150"
+              departSpeed="max"/>
+        <vehicle id="truck" type="truck" route="fwd" depart="50" departSpeed="max"
+                 departPos="120"/>
+        <vehicle id="mine" type="mine" route="fwd" depart="52" departSpeed="10"
+                 departPos="60"/>
+    </routes>""")
+    cfg = tmp_path / "c.sumocfg"
+    cfg.write_text(f"""<configuration><input>
+        <net-file value="{shipped_dir / 'curvy_road.net.xml'}"/>
+        <route-files value="c.rou.xml"/></input>
+        <time><end value="150"/><step-length value="0.1"/></time>
+        <processing><collision.action value="warn"/></processing></configuration>""")
+    out = tmp_path / "out"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out), "--set",
+                 "perception.range_m=200", "--set",
+                 "planner.unseen_oncoming_speed_mps=17"]) == 0
+    run = read_run(out)
+    assert run.scenario["attach"]["route"] == ["100", "101", "102"]
+    s = run.summary
+    assert s["end_reason"] == "road_end"  # it drove all three edges
+    assert [m["state"] for m in s["maneuvers"]] == list("LFOL")
+    assert s["collisions"] == 0 and s["max_off_road_m"] <= 0.0
