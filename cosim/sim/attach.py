@@ -36,6 +36,7 @@ import contextlib
 import logging
 import math
 import os
+import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -324,7 +325,6 @@ class _Pending:
     applied: tuple[float, float]
     safety: StepSafety
     next_state: np.ndarray
-    t_begin: float  # perf_counter at the step's start
     stages: dict[str, float]
     own_s: float  # [s] wall time spent in the controller for this step so far
 
@@ -448,7 +448,7 @@ class OvertakeController:
         next_state = plant.step(state, applied, scenario.scenario.step_s)
         world.move(*next_state.tolist())
         t_moved = time.perf_counter()
-        self._pending = _Pending(ws, state, plan, applied, self._safety, next_state, t_begin,
+        self._pending = _Pending(ws, state, plan, applied, self._safety, next_state,
                                  {"snapshot": t_perceived - t_begin,
                                   "push": t_moved - t_planned},
                                  t_moved - t_begin)
@@ -462,9 +462,10 @@ class OvertakeController:
         where = self.where
         try:
             net = load_net_info(net_file, route[0], route)
-        except NetError as exc:
+        except NetError as exc:  # the simulation's input, not the settings: name its file
+            source = str(sim.simulation.getOption("configuration-file")) or None
             raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
-                                file=where) from None
+                                file=source) from None
         t0 = float(sim.simulation.getTime())
         self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file))
         world = _UserWorld(sim, vid, net, t0)
@@ -680,6 +681,8 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     except libsumo.TraCIException:
         raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages))}",
                             file=cfg) from None
+    if "".join(messages).strip():  # SUMO's warnings about the user's files stay visible
+        sys.stderr.write("".join(messages))
     try:
         _check_declared(libsumo, vehicle_id, cfg)
         ctl = OvertakeController(libsumo, vehicle_id, config, overrides=overrides,
