@@ -264,3 +264,16 @@ def test_a_curved_route_of_several_edges(shipped_dir: Path, tmp_path: Path) -> N
     assert s["end_reason"] == "road_end"  # it drove all three edges
     assert [m["state"] for m in s["maneuvers"]] == list("LFOL")
     assert s["collisions"] == 0 and s["max_off_road_m"] <= 0.0
+
+
+@pytest.mark.slow
+def test_a_traci_loop_drives_the_same_as_the_cli(example: Path, tmp_path: Path) -> None:
+    script = example.parent / "attach_example.py"
+    env = {**os.environ, "PYTHONPATH": str(example.parents[2])}
+    done = subprocess.run([sys.executable, str(script), "--out", str(tmp_path / "traci")],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert main(["attach", str(example), "--ego", "ego", "--out", str(tmp_path / "cli"),
+                 "--set", "perception.range_m=300"]) == 0
+    for name in ("trajectory.csv", "vehicles.csv"):
+        assert (tmp_path / "traci" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes()
