@@ -39,7 +39,10 @@ class Scene:
     lead_shape: ObstacleShape | None
     request_overtake: bool = False
     request_abort: bool = False
-    visibility_m: float = math.inf  # [m] perception limit (Snapshot.visibility_m)
+    # [m] an unseen oncoming vehicle's centre may be this far ahead of the ego's centre: the
+    # perception limit, or nearer where the sight along the opposite lane ends first
+    # (``planner._unseen_centre_m``)
+    visibility_m: float = math.inf
     clearance_m: float = 0.0  # [m] the risk map's clearance to an obstacle hexagon
     # [s] sigma_2's margin on the unseen car beyond unseen_margin_s: the no-repeat rule's
     # after a pass of this lead was aborted with nothing in view (overtake.passes)

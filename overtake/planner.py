@@ -16,7 +16,7 @@ import numpy as np
 
 from overtake import behaviour, fsm, reachability
 from overtake.behaviour import EgoRoadState
-from overtake.config import PlannerConfig
+from overtake.config import BehaviourParams, PlannerConfig
 from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for, motion_limits
@@ -89,7 +89,7 @@ class Planner:
         t = time.perf_counter()
         scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
                                       cfg.risk, snap.request_overtake, snap.request_abort,
-                                      snap.visibility_m, b, self._target_id)
+                                      _unseen_centre_m(snap, b), b, self._target_id)
         if self.state is fsm.Maneuver.FOLLOW:
             extra = self.passes.extra_margin_s(scene)
             if extra > 0.0:
@@ -246,3 +246,12 @@ class Planner:
 
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
+
+
+def _unseen_centre_m(snap: Snapshot, b: BehaviourParams) -> float:
+    """[m] where sigma_2 / sigma_4 place an unseen oncoming vehicle's centre, ahead of the
+    ego's centre: just beyond the perception limit, or, where the sight along the opposite
+    lane ends first, with its near end at the end of the sight."""
+    if math.isinf(snap.sight_distance_m):
+        return snap.visibility_m
+    return min(snap.visibility_m, snap.sight_distance_m + 0.5 * b.unseen_oncoming_length_m)

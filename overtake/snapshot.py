@@ -184,3 +184,7 @@ class Snapshot:
     # [m] centre distance beyond which vehicles are not perceived (crest, bend). sigma_2 and
     # sigma_4 assume an unseen oncoming vehicle may be just beyond it; inf: no such limit.
     visibility_m: float = math.inf
+    # [m] how far ahead of the ego's centre, along the road, the opposite lane's centre line
+    # is in sight (the roadside, vehicles ahead); an unseen oncoming vehicle's near end may be
+    # just beyond it. The simulator's "range" perception sets it to visibility_m.
+    sight_distance_m: float = math.inf

@@ -41,7 +41,7 @@ logger = logging.getLogger(__name__)
 
 _T = TypeVar("_T")
 
-FORMAT_VERSION = 1  # of the directory as a whole; bump when a file's layout changes
+FORMAT_VERSION = 2  # of the directory as a whole; bump when a file's layout changes
 MANIFEST_FILE = "run.json"
 SUMMARY_FILE = "summary.json"
 SCENARIO_FILE = "scenario.json"
@@ -77,6 +77,9 @@ class Trajectory:
     gap_oncoming_m: np.ndarray
     control_source: np.ndarray  # str
     v_ref_mps: np.ndarray
+    # [m] the sight distance along the opposite lane the planner got (Snapshot.
+    # sight_distance_m; empty for a SUMO-driven ego)
+    sight_m: np.ndarray
 
     def __len__(self) -> int:
         return len(self.time_s)

@@ -91,8 +91,9 @@ from cosim.sim.rundir import (  # the file columns are re-exported: runner's pub
 )
 from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
 from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
+from cosim.sim.sight import perception_for
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld
-from cosim.sim.world import EGO_ID, WorldState, perceive
+from cosim.sim.world import EGO_ID, WorldState
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.files import FILE_MODE
 from overtake.plant import DynamicPlant, KinematicPlant, Plant
@@ -328,6 +329,7 @@ def run_scenario(
             state = np.array([float(x0), float(y0), road.heading_at_point(scenario.ego.start_s_m),
                               scenario.ego.start_speed_mps])
         monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
+        see = perception_for(scenario.perception, road, config.vehicle.length_m)
         ws = world.read()
         ego = _ego(state)  # the state's EgoState: made once, for the safety monitor and planner
         step_safety = monitor.update(ws.time_s, ego, ws.vehicles,
@@ -353,12 +355,13 @@ def run_scenario(
                 applied = (plan.accel_mps2, plan.steer_rad)
                 stages = {"sumo_step": t_stepped - t_begin}
             else:
-                visible = faults.perceive(perceive(ws, (ego.x_m, ego.y_m),
-                                                   scenario.perception.range_m))
+                seen, sight_m = see(ws, ego, s_ego)  # range, or sight lines (cosim.sim.sight)
+                visible = faults.perceive(seen)
                 # a curved road's lane width and speed limit where the ego is
                 snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road.at(s_ego),
                                     vehicles=visible,
-                                    visibility_m=scenario.perception.range_m)
+                                    visibility_m=scenario.perception.range_m,
+                                    sight_distance_m=sight_m)
                 t_perceived = time.perf_counter()
 
                 if faults.discard_solve():
@@ -386,7 +389,8 @@ def run_scenario(
                 next_ws.time_s, next_ego, next_ws.vehicles,
                 applied[0], applied[1], next_ws.collisions,
             )
-            recorder.record(ws, state, plan, applied, step_safety)
+            recorder.record(ws, state, plan, applied, step_safety,
+                            math.nan if planner is None else sight_m)
             t_end = time.perf_counter()
             stages["safety"] = t_end - t_stepped
 
@@ -589,7 +593,8 @@ class _Recorder:
         self.safe_points: list[np.ndarray] = []
 
     def record(self, ws: WorldState, state: np.ndarray, plan: Any,
-               applied: tuple[float, float], safety: StepSafety) -> None:
+               applied: tuple[float, float], safety: StepSafety,
+               sight_m: float = math.nan) -> None:
         time_s = ws.time_s
         maneuver = _maneuver_name(plan.maneuver)
         if maneuver != NO_MANEUVER:
@@ -631,6 +636,7 @@ class _Recorder:
             "gap_oncoming_m": safety.gap_oncoming_m,
             "control_source": name,
             "v_ref_mps": math.nan if v_ref is None else float(v_ref),
+            "sight_m": sight_m,
         })
         self.vehicle_rows.append((time_s, EGO_ID, *state, self.vehicle.length_m,
                                   self.vehicle.width_m, Direction.SAME.value))

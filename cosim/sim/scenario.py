@@ -14,7 +14,7 @@ Sections and keys (defaults in the dataclasses below)::
                       ignores_traffic
     [oncoming]        flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
     [same_direction]  flow_veh_per_hour, speed_mean_mps, speed_std_mps, type, prefill
-    [perception]      range_m
+    [perception]      range_m, model ("range" | "geometric"), roadside_offset_m
     [faults]          nmpc_failure_rate, position_noise_m, speed_noise_mps, dropout_rate,
                       actuation_delay_steps (all off by default; planner-driven ego only)
     [planner]         abort, intermediate_reference, and any PlannerConfig field by its
@@ -151,6 +151,7 @@ class EgoSection:
 
 
 EGO_DRIVERS = ("planner", "sumo")
+PERCEPTION_MODELS = ("range", "geometric")
 
 
 @dataclass(frozen=True)
@@ -203,6 +204,13 @@ class FlowSection:
 @dataclass(frozen=True)
 class PerceptionSection:
     range_m: float = 150.0  # [m] visibility: vehicles farther (centre distance) are unseen
+    # "range": everything within range_m is seen, the sight distance is range_m. "geometric":
+    # also only what the driver's sight lines reach past the roadside and other vehicles
+    # (cosim.sim.sight), and the sight distance along the opposite lane is measured.
+    model: str = "range"
+    # [m] geometric model: a sight obstruction (forest edge) this far beyond both road edges;
+    # absent: open land
+    roadside_offset_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -659,6 +667,15 @@ def _validate(sc: Scenario) -> None:
 
     _positive(sc.perception.range_m, "perception.range_m")
     check_range(sc.perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
+    pe = sc.perception
+    _require(pe.model in PERCEPTION_MODELS, "perception.model",
+             f"expected one of {list(PERCEPTION_MODELS)}, got {pe.model!r}")
+    if pe.roadside_offset_m is not None:
+        _non_negative(pe.roadside_offset_m, "perception.roadside_offset_m")
+        check_range(pe.roadside_offset_m, "perception.roadside_offset_m", 0.0,
+                    PERCEPTION_MAX_M)
+        _require(pe.model == "geometric", "perception.roadside_offset_m",
+                 'applies to perception.model = "geometric"')
     f = sc.faults
     for name in ("nmpc_failure_rate", "dropout_rate"):
         value = getattr(f, name)
