@@ -509,7 +509,9 @@ def _plain(value: Any) -> Any:
 
 
 def _section_to_dict(section: Any) -> dict[str, Any]:
-    return {f.name: _plain(getattr(section, f.name)) for f in fields(section)}
+    # an absent optional key is None here and left out (TOML has no null)
+    return {f.name: _plain(getattr(section, f.name)) for f in fields(section)
+            if getattr(section, f.name) is not None}
 
 
 # --- validation ------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ the windscreen's slope; about 2/5 of a 4.5 m car). Heights are not modelled (2-D
 vehicle hides what is behind it whatever their heights, as a truck does for a car driver.
 
 Shapely 2 array functions test all sight lines of a step at once against an STR tree of the
-footprints and the prepared roadside lines (the cost per step: docs/performance.md).
+footprints and one of pieces of the roadside lines (the cost per step: docs/performance.md).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ EYE_LEFT_M = 0.35  # [m] driver's eye left of the ego's centre line (left-hand d
 SIGHT_STEP_M = 5.0  # [m] station spacing of the sight-distance samples
 SIGHT_TOL_M = 0.25  # [m] resolution of the refinement before the first blocked sample
 ROADSIDE_STEP_M = 2.0  # [m] vertex spacing of the roadside lines on a curved road
+ROADSIDE_PIECE = 10  # segments per piece of the roadside lines' tree
 _POINTS = 5  # sight targets per vehicle: four corners and the centre
 
 
@@ -89,8 +90,10 @@ def _corners(x: np.ndarray, y: np.ndarray, psi: np.ndarray, hl: np.ndarray, hw: 
     return out
 
 
-def roadside_lines(road: Road, offset_m: float) -> shapely.Geometry:
-    """The obstruction lines ``offset_m`` beyond both road edges, prepared for queries."""
+def roadside_lines(road: Road, offset_m: float) -> STRtree:
+    """The obstruction lines ``offset_m`` beyond both road edges, as a tree of pieces of
+    ``ROADSIDE_PIECE`` segments: a sight line is tested only against the pieces near it
+    (one prepared line along a 1.5 km road cost 0.17 ms per test of a step's lines)."""
     if road.path is None:
         s = np.array([0.0, road.length_m])
         width = np.full(2, road.lane_width_m)
@@ -98,13 +101,13 @@ def roadside_lines(road: Road, offset_m: float) -> shapely.Geometry:
         n = max(int(math.ceil(road.length_m / ROADSIDE_STEP_M)), 1) + 1
         s = np.linspace(0.0, road.length_m, n)
         width = np.asarray(road.path.lane_width_at(s), dtype=float)
-    lines = []
+    pieces = []
     for side in (1.0, -1.0):
         x, y = road.to_world(s, side * (width + offset_m))
-        lines.append(shapely.linestrings(np.column_stack([x, y])))
-    geom = shapely.multilinestrings(lines)
-    shapely.prepare(geom)
-    return geom
+        xy = np.column_stack([x, y])
+        for i in range(0, len(xy) - 1, ROADSIDE_PIECE):
+            pieces.append(shapely.linestrings(xy[i:i + ROADSIDE_PIECE + 1]))
+    return STRtree(pieces)
 
 
 class SightModel:
@@ -120,10 +123,11 @@ class SightModel:
         self.roadside = None if roadside_offset_m is None else roadside_lines(
             road, roadside_offset_m)
 
-    def _blocked(self, origin: tuple[float, float], targets: np.ndarray,
-                 polys: np.ndarray, tree: STRtree | None, exclude: np.ndarray) -> np.ndarray:
+    def _blocked(self, origin: tuple[float, float], targets: np.ndarray, tree: STRtree | None,
+                 ignore: np.ndarray, own: np.ndarray | None = None) -> np.ndarray:
         """For sight lines from ``origin`` to each target (m, 2): blocked by the roadside or by
-        a footprint other than ``exclude[i]`` (-1: none excluded)."""
+        a footprint of the tree that ``ignore`` does not mark and that is not the line's
+        ``own[i]`` (the target vehicle's)."""
         m = len(targets)
         coords = np.empty((m, 2, 2))
         coords[:, 0, :] = origin
@@ -131,10 +135,12 @@ class SightModel:
         lines = shapely.linestrings(coords)
         blocked = np.zeros(m, dtype=bool)
         if self.roadside is not None:
-            blocked |= shapely.intersects(lines, self.roadside)
-        if tree is not None and len(polys):
+            blocked[self.roadside.query(lines, predicate="intersects")[0]] = True
+        if tree is not None:
             line_i, poly_i = tree.query(lines, predicate="intersects")
-            hit = poly_i != exclude[line_i]
+            hit = ~ignore[poly_i]
+            if own is not None:
+                hit &= poly_i != own[line_i]
             blocked[line_i[hit]] = True
         return blocked
 
@@ -155,25 +161,25 @@ class SightModel:
                 pts[:, :4, :] = _corners(a[idx, 0], a[idx, 1], a[idx, 2], a[idx, 3], a[idx, 4])
                 pts[:, 4, 0] = a[idx, 0]
                 pts[:, 4, 1] = a[idx, 1]
-                blocked = self._blocked(eye, pts.reshape(-1, 2), polys, tree,
+                blocked = self._blocked(eye, pts.reshape(-1, 2), tree,
+                                        np.zeros(len(vehicles), dtype=bool),
                                         np.repeat(idx, _POINTS))
                 seen = ~blocked.reshape(-1, _POINTS).all(axis=1)
                 visible = tuple(vehicles[int(i)] for i in idx[seen])
-        same = [i for i, v in enumerate(vehicles) if v.direction is Direction.SAME]
-        sight = self._sight_distance(eye, ego_s_m, polys[same] if same else polys[:0])
-        return SightResult(visible, sight)
+        # oncoming footprints do not end the sight (module doc): excluded from the hits
+        oncoming = np.array([v.direction is Direction.ONCOMING for v in vehicles], dtype=bool)
+        return SightResult(visible, self._sight_distance(eye, ego_s_m, tree, oncoming))
 
-    def _sight_distance(self, eye: tuple[float, float], ego_s_m: float, polys: np.ndarray
-                        ) -> float:
+    def _sight_distance(self, eye: tuple[float, float], ego_s_m: float, tree: STRtree | None,
+                        ignore: np.ndarray) -> float:
         """[m] along the road from ``ego_s_m`` to the last visible point of the opposite
-        lane's centre line before the first blocked one (``range_m`` if none is)."""
-        tree = STRtree(polys) if len(polys) else None
-        if tree is None and self.roadside is None:
+        lane's centre line before the first blocked one (``range_m`` if none is), the
+        footprints ``ignore`` marks not counting."""
+        if (tree is None or ignore.all()) and self.roadside is None:
             return self.range_m
         ahead = np.arange(SIGHT_STEP_M, self.range_m + 0.5 * SIGHT_STEP_M, SIGHT_STEP_M)
         ahead[-1] = min(ahead[-1], self.range_m)
-        blocked = self._blocked(eye, self._lane_points(ego_s_m + ahead), polys, tree,
-                                np.full(len(ahead), -1))
+        blocked = self._blocked(eye, self._lane_points(ego_s_m + ahead), tree, ignore)
         if not blocked.any():
             return self.range_m
         k = int(np.argmax(blocked))
@@ -181,8 +187,7 @@ class SightModel:
         # refine between the last visible and the first blocked sample, in one call
         fine = np.arange(lo + SIGHT_TOL_M, float(ahead[k]), SIGHT_TOL_M)
         if len(fine):
-            hit = self._blocked(eye, self._lane_points(ego_s_m + fine), polys, tree,
-                                np.full(len(fine), -1))
+            hit = self._blocked(eye, self._lane_points(ego_s_m + fine), tree, ignore)
             if hit.any():
                 j = int(np.argmax(hit))
                 return lo if j == 0 else float(fine[j - 1])
