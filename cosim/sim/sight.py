@@ -196,9 +196,8 @@ class SightModel:
 
     def _lane_points(self, s_m: np.ndarray) -> np.ndarray:
         """(n, 2) world points on the opposite lane's centre line at stations ``s_m``."""
-        if self.road.path is None:
-            half = 0.5 * self.road.lane_width_m
-        else:
+        half: np.ndarray | float = 0.5 * self.road.lane_width_m
+        if self.road.path is not None:
             half = 0.5 * np.asarray(self.road.path.lane_width_at(s_m), dtype=float)
         x, y = self.road.to_world(s_m, half)
         return np.column_stack([np.broadcast_to(x, s_m.shape), np.broadcast_to(y, s_m.shape)])
