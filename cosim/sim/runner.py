@@ -2,7 +2,8 @@
 
 Each step (``scenario.step_s``, 0.1 s by default)::
 
-    world state at t -> perceive (visibility range) [-> injected perception faults]
+    world state at t -> perceive (visibility range; or sight lines, cosim.sim.sight)
+    [-> injected perception faults]
     -> Snapshot(t, ego, road, vehicles) -> planner.step [-> actuation delay]
     -> integrate the ego (``ego.plant``: the kinematic bicycle, overtake.dynamics.step's RK4
        with 4 substeps on floats; or overtake.plant's dynamic single-track model, RK4 at

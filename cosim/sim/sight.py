@@ -177,8 +177,7 @@ class SightModel:
         footprints ``ignore`` marks not counting."""
         if (tree is None or ignore.all()) and self.roadside is None:
             return self.range_m
-        ahead = np.arange(SIGHT_STEP_M, self.range_m + 0.5 * SIGHT_STEP_M, SIGHT_STEP_M)
-        ahead[-1] = min(ahead[-1], self.range_m)
+        ahead = np.append(np.arange(SIGHT_STEP_M, self.range_m, SIGHT_STEP_M), self.range_m)
         blocked = self._blocked(eye, self._lane_points(ego_s_m + ahead), tree, ignore)
         if not blocked.any():
             return self.range_m
