@@ -191,6 +191,11 @@ def _settings(raw: Mapping[str, Any]) -> AttachSettings:
                           key="ego.plant")
     _positive(perception.range_m, "perception.range_m")
     check_range(perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
+    if perception.model != "range":
+        # the sight lines need the road's roadside and every footprint each step; the
+        # attached loop reads the world with plain getters and perceives by range only
+        raise ConfigError(f"an attached vehicle perceives by range only, got "
+                          f"{perception.model!r}", key="perception.model")
     return settings
 
 
@@ -327,6 +332,7 @@ class _Pending:
     next_state: np.ndarray
     stages: dict[str, float]
     own_s: float  # [s] wall time spent in the controller for this step so far
+    sight_m: float  # [m] the sight the planner was given (range only: perception.range_m)
 
 
 class OvertakeController:
@@ -401,7 +407,7 @@ class OvertakeController:
         assert world is not None and monitor is not None and recorder is not None
         assert p is not None
         if not world.present():  # SUMO removed it (arrived, or the user did)
-            recorder.record(p.ws, p.state, p.plan, p.applied, p.safety)
+            recorder.record(p.ws, p.state, p.plan, p.applied, p.safety, p.sight_m)
             self._end("arrived")
             return False
         ws = world.read()
@@ -410,7 +416,7 @@ class OvertakeController:
         next_ego = _ego(p.next_state)
         safety = monitor.update(ws.time_s, next_ego, ws.vehicles, p.applied[0], p.applied[1],
                                 ws.collisions)
-        recorder.record(p.ws, p.state, p.plan, p.applied, p.safety)
+        recorder.record(p.ws, p.state, p.plan, p.applied, p.safety, p.sight_m)
         t_end = time.perf_counter()
         stages = {**p.stages, "snapshot": p.stages["snapshot"] + (t_read - t_resumed),
                   "safety": t_end - t_read}
@@ -451,7 +457,7 @@ class OvertakeController:
         self._pending = _Pending(ws, state, plan, applied, self._safety, next_state,
                                  {"snapshot": t_perceived - t_begin,
                                   "push": t_moved - t_planned},
-                                 t_moved - t_begin)
+                                 t_moved - t_begin, scenario.perception.range_m)
 
     def _depart(self) -> None:
         """Set everything up from the vehicle as it appeared."""
