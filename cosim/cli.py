@@ -285,7 +285,6 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from cosim.figures.plots import plot_run
     from cosim.sim.runner import run_scenario
 
     path = args.scenario or default_scenario_path()
@@ -306,6 +305,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"fcd         {out_dir / 'fcd.xml'}; replay: overtake replay {out_dir} "
                   f"--gui")
         if args.plot:
+            from cosim.figures.plots import plot_run
+
             paths = plot_run(out_dir, animation=True)
             print(f"figures     {', '.join(str(p) for p in paths)}")
     return 0
@@ -360,17 +361,27 @@ def _add_sweep_arguments(p: argparse.ArgumentParser) -> None:
                    help="no progress bar on stderr")
 
 
-def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
-    from cosim.studies.compare import VARIANT_NAMES  # light: no SUMO, no matplotlib
+class _VariantNames:
+    """compare's variant names in a help text, imported only when the help is printed:
+    every command builds the whole parser, and the studies' modules were ~9 ms of each
+    ``overtake run``'s start-up."""
 
+    def __str__(self) -> str:
+        from cosim.studies.compare import VARIANT_NAMES  # light: no SUMO, no matplotlib
+
+        return ", ".join(VARIANT_NAMES)
+
+
+def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, metavar="SPEC.toml",
                    help="a sweep spec (base scenario(s), [grid], seeds), e.g. "
                         "sumo_scenarios/compare_density.toml")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="output directory (compare.csv, compare.md, compare_*.png, "
                         "variants/)")
-    p.add_argument("--variants", default=None, metavar="A,B,...",
-                   help=f"only these variants (default: all of {', '.join(VARIANT_NAMES)})")
+    variants = p.add_argument("--variants", default=None, metavar="A,B,...",
+                              help="only these variants (default: all of %(variant_names)s)")
+    variants.variant_names = _VariantNames()  # type: ignore[attr-defined]  # argparse's %()s
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="local worker processes (default: the CPUs available)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
