@@ -130,7 +130,7 @@ class Planner:
             scene.lead_shape if v is scene.lead and scene.lead_shape is not None
             else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
             if may_be_near(v, ego.v_mps, veh, cfg.risk, bounds))
-        query = SafeSetQuery(area, road, shapes, veh, cfg.risk)
+        query = SafeSetQuery(area, road, shapes, veh, cfg.risk, bounds)
         fallback = False
         v_ref = ref.v_mps
         if not cfg.intermediate_reference:

@@ -114,13 +114,16 @@ class SafeSetQuery:
     shapes: tuple[ObstacleShape, ...]
     ego: VehicleParams
     params: RiskMapParams
+    # area.bounds if the caller has it already (the same tuple; None: computed here)
+    area_bounds: tuple[float, float, float, float] | None = None
 
     # cached by hand: functools.cached_property takes a lock per access on Python 3.11
     @property
     def _bounds(self) -> tuple[float, float, float, float]:
         cache = self.__dict__
         if "_bounds_value" not in cache:
-            cache["_bounds_value"] = self.area.bounds
+            cache["_bounds_value"] = (self.area.bounds if self.area_bounds is None
+                                      else self.area_bounds)
         return cache["_bounds_value"]
 
     @property
@@ -174,7 +177,7 @@ class SafeSetQuery:
         ts, td = float(target_s_m), float(target_d_m)
         if rows.dd.size > _WINDOW_ROWS:  # rings (r_prev, r] of the disc, not of its box
             farthest = max(math.hypot(x - ts, y - td) for x in (a0, a1) for y in (b0, b1))
-            lower = area.distance(shapely.Point(ts, td))
+            lower = float(shapely.distance(area, shapely.points(ts, td)))  # = area.distance(Point)
             excess, inner2 = _FIRST_SHELL_M, -1.0
             while True:
                 radius = lower + excess
@@ -291,11 +294,21 @@ class _Rows:
         return scaled[sel], finite[sel], bool(finite[sel].all()), reach
 
 
+# road, ego width, params and table of the last _row_table lookup: a frozen Road and
+# RiskMapParams hash all their fields, per query, to find the same table every step
+_last_table: list = [None, 0.0, None, None]
+
+
 def _open_rows(road: Road, ego_width_m: float, p: RiskMapParams, j0: int, j1: int
                ) -> _Rows | None:
     """The open rows among lattice rows j0..j1, or None if there are none (the same
     object for the same rows of the same table: a lane band's, every step)."""
-    table = _row_table(road, ego_width_m, p)
+    last = _last_table
+    if last[0] is road and last[2] is p and last[1] == ego_width_m:
+        table = last[3]  # the last query's objects: _row_table's answer without hashing them
+    else:
+        table = _row_table(road, ego_width_m, p)
+        _last_table[:] = (road, ego_width_m, p, table)
     key = (j0, j1)
     memo = table.rows
     if key not in memo:
@@ -561,7 +574,7 @@ class _Screen:
         self.grid, self.ss, self.rows, self.params = grid, ss, rows, p
         self.all_boxes, self.k, self.m = boxes, len(boxes[0].xs), m
         self._hexagons: _Hexagons | None = None
-        self.enabled = _shortcuts_hold(p) and all(sh.convex for sh in near.shapes)
+        self.enabled = _shortcuts_hold_for(p) and all(sh.convex for sh in near.shapes)
         if not self.enabled:
             return
         s0, s1, d0, d1 = float(ss[0]), float(ss[-1]), rows.d_list[0], rows.d_list[-1]
@@ -698,6 +711,17 @@ def _box_gap(box: HexagonBox, s0: float, s1: float, d0: float, d1: float) -> flo
     """Distance between a hexagon's vertex box and [s0, s1] x [d0, d1]."""
     x0, x1, y0, y1 = box.s_min_m, box.s_max_m, box.d_min_m, box.d_max_m
     return math.hypot(max(x0 - s1, s0 - x1, 0.0), max(y0 - d1, d0 - y1, 0.0))
+
+
+_last_shortcuts: list = [None, False]  # params and answer of the last _shortcuts_hold
+
+
+def _shortcuts_hold_for(p: RiskMapParams) -> bool:
+    """``_shortcuts_hold(p)``, the last answer again for the same object (no hashing)."""
+    last = _last_shortcuts
+    if last[0] is not p:
+        last[:] = (p, _shortcuts_hold(p))
+    return last[1]
 
 
 @lru_cache(maxsize=16)
