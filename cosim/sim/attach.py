@@ -375,6 +375,13 @@ class OvertakeController:
     def done(self) -> bool:
         return self.end_reason is not None
 
+    @property
+    def move_pending(self) -> bool:
+        """A move was pushed that SUMO has not carried out yet (no ``simulationStep()``
+        since): step once more before closing libsumo, or a later simulation in the same
+        process may crash."""
+        return self._pending is not None
+
     # --- stepping ----------------------------------------------------------------------------
 
     def step(self) -> None:
@@ -680,6 +687,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     cmd = [sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"]
     if seed is not None:
         cmd += ["--seed", str(seed)]
+    move_pending = False
     messages: list[str] = []
     try:
         with _stderr_to(messages):
@@ -709,6 +717,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
         if not ctl.departed:
             raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
                                 f"to t = {sim.getTime():g} s)", file=cfg)
+        move_pending = ctl.move_pending
         ctl.finish("duration")
         out = Path(out_dir) if out_dir is not None else None
         summary = ctl.summary(out)
@@ -716,4 +725,10 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
             ctl.write(out)
         return summary
     finally:
+        # A moveToXY that SUMO has not carried out stays in libsumo's process-wide list of
+        # remote-controlled vehicles past close(), and the next simulation in this process
+        # crashed (segfault) in its first step: let SUMO carry it out before closing.
+        if move_pending:
+            with contextlib.suppress(libsumo.TraCIException):
+                libsumo.simulationStep()
         libsumo.close()

@@ -15,7 +15,8 @@ import sumolib
 from cosim.cli import main
 from cosim.sim.attach import OvertakeController, attach_settings
 from cosim.sim.rundir import read_run
-from cosim.sim.scenario import ScenarioError
+from cosim.sim.runner import run_scenario
+from cosim.sim.scenario import ScenarioError, from_dict
 
 pytestmark = pytest.mark.sumo
 
@@ -277,3 +278,16 @@ def test_a_traci_loop_drives_the_same_as_the_cli(example: Path, tmp_path: Path) 
                  "--set", "perception.range_m=300"]) == 0
     for name in ("trajectory.csv", "vehicles.csv"):
         assert (tmp_path / "traci" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes()
+
+
+def test_another_simulation_runs_after_an_attached_run_to_the_end_time(
+        example: Path, tmp_path: Path) -> None:
+    # the last step pushes a move SUMO never carries out when the sumocfg's end time comes
+    # first; left pending, it crashed the next libsumo simulation in this process
+    assert main(["attach", str(example), "--ego", "ego", "--out", str(tmp_path / "a"),
+                 "--set", "perception.range_m=300"]) == 0
+    after = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert after["end_reason"] == "duration" and after["sim_time_s"] > 99.0
+    sc = from_dict({"scenario": {"name": "after", "duration_s": 3.0},
+                    "ego": {"driver": "sumo", "desired_speed_mps": 10.0}})
+    assert run_scenario(sc, out_dir=tmp_path / "b").to_dict()["sim_time_s"] == 3.0
