@@ -20,7 +20,7 @@ import pytest
 
 from cosim.cli import main
 from cosim.sim import rundir
-from cosim.sim.rundir import MANIFEST_FILE, TRAJECTORY_FILE
+from cosim.sim.rundir import FORMAT_VERSION, MANIFEST_FILE, TRAJECTORY_FILE
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import apply_overrides, default_scenario_path, load_scenario
 from overtake import files
@@ -212,9 +212,9 @@ def test_plot_in_a_fresh_interpreter_prints_no_traceback(tmp_path: Path) -> None
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / MANIFEST_FILE).write_text('{"version": 1, "files": ["summary.json", '
-                                     '"scenario.json", "trajectory.csv", "vehicles.csv", '
-                                     '"plans.npz"]}')
+    (run / MANIFEST_FILE).write_text(f'{{"version": {FORMAT_VERSION}, "files": '
+                                     '["summary.json", "scenario.json", "trajectory.csv", '
+                                     '"vehicles.csv", "plans.npz"]}')
     for name in ("summary.json", "scenario.json", "trajectory.csv", "vehicles.csv"):
         (run / name).write_text("")
     (run / "plans.npz").write_bytes(b"\x00garbage")
