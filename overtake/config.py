@@ -385,6 +385,9 @@ class NmpcParams:
     # missed by ~1 cm per step and more while the heading changes, and the next solve starts
     # inside (assumed: 0.2 m, a few steps of that error; 0 reproduces the authors' ellipse)
     tracking_margin_m: float = 0.2
+    # pad the ellipses for the ego's heading relative to each obstacle (ellipse_for); False:
+    # the authors' padding of an ego aligned with the obstacle
+    turned_footprint: bool = True
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)

@@ -49,7 +49,7 @@ from overtake.plan import NmpcResult, SolveStatus
 
 log = logging.getLogger(__name__)
 
-_OBSTACLE_FIELDS = 6  # s, d, psi, v, a, b
+_OBSTACLE_FIELDS = 8  # s, d, psi, v, a, b, a_turn, b_turn
 _WARNED_COMPILE = False  # warn once per process when the compiled backend falls back
 # Solvers are built for these obstacle counts (and for max_obstacles); each step uses the
 # smallest that holds its obstacles. Unused slots are parked far away, but their
@@ -202,7 +202,8 @@ def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle
     x_start = np.asarray(x0, dtype=float)[:N_STATES]
     inside = [j for j, o in enumerate(obstacles)
               if ellipse_value(o, 0, dt, x_start[StateIndex.X], x_start[StateIndex.Y],
-                               params.ellipse_order) < -params.feasibility_tol]
+                               params.ellipse_order, x_start[StateIndex.PSI])
+              < -params.feasibility_tol]
     if not inside:
         return lb
     paths = [_escape_path(x_start, u_prev, sign, limits, vehicle, n, dt)
@@ -210,7 +211,8 @@ def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle
     for j in inside:
         o = obstacles[j]
         gs = [np.array([ellipse_value(o, k, dt, path[k][StateIndex.X], path[k][StateIndex.Y],
-                                      params.ellipse_order) for k in range(1, n + 1)])
+                                      params.ellipse_order, path[k][StateIndex.PSI])
+                        for k in range(1, n + 1)])
               for path in paths]
         g = max(gs, key=lambda v: float(v[-1]))
         # 1e-3 below the escape path's value: room for the solver's tolerance
@@ -287,6 +289,10 @@ class Obstacle:
     v_mps: float
     a_m: float  # [m] semi-axis along the obstacle's heading, padded and inflated
     b_m: float  # [m] semi-axis across it
+    # [m] added to a_m / b_m per unit of |sin| of the ego's heading relative to the
+    # obstacle's (ellipse_for): a turned ego reaches farther than an aligned one
+    a_turn_m: float = 0.0
+    b_turn_m: float = 0.0
 
 
 def ellipse_for(veh: RoadVehicle, ego: VehicleParams, p: NmpcParams) -> Obstacle:
@@ -294,22 +300,50 @@ def ellipse_for(veh: RoadVehicle, ego: VehicleParams, p: NmpcParams) -> Obstacle
     the tracking margin (NmpcParams.tracking_margin_m) on both.
 
     2^(1/n) scales the rectangle's half sides so its corners lie on the super-ellipse.
+
+    The authors pad by the ego's half sides as if it were aligned with the obstacle. Turned
+    by phi against it, the ego's rectangle reaches (L/2)|sin phi| + (W/2)|cos phi| across
+    the obstacle's axis, at most (L/2)|sin phi| more than W/2 (and (W/2)|sin phi| more
+    along it). With ``NmpcParams.turned_footprint`` the semi-axes grow by that, inflated
+    alike: cutting in at -0.13 rad ahead of a car, a 5 m ego's corner reached 0.3 m past
+    the aligned padding.
     """
     k = 2.0 ** (1.0 / p.ellipse_order)
     pad = p.tracking_margin_m  # [m]
     a = (k * 0.5 * veh.length_m + 0.5 * ego.length_m) * p.ellipse_inflation + pad
     b = (k * 0.5 * veh.width_m + 0.5 * ego.width_m) * p.ellipse_inflation + pad
-    return Obstacle(veh.s_m, veh.d_m, veh.psi_rad, veh.v_mps, a, b)
+    if not p.turned_footprint:
+        return Obstacle(veh.s_m, veh.d_m, veh.psi_rad, veh.v_mps, a, b)
+    return Obstacle(veh.s_m, veh.d_m, veh.psi_rad, veh.v_mps, a, b,
+                    0.5 * ego.width_m * p.ellipse_inflation,
+                    0.5 * ego.length_m * p.ellipse_inflation)
 
 
-def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n: int) -> float:
-    """Root-form constraint value at stage k (>= 0 is outside), numpy, for checks."""
+# [-] smoothing of |sin phi| in the turned padding: sqrt(sin^2 + eps^2) - eps is 0 when
+# aligned, differentiable everywhere, and below |sin phi| by at most eps
+_TURN_EPS = 1e-3
+
+
+def turn_factor(phi_rad: float) -> float:
+    """The smoothed |sin phi| of the turned padding (numpy side of Nmpc._ellipse)."""
+    sn = math.sin(phi_rad)
+    return math.sqrt(sn * sn + _TURN_EPS * _TURN_EPS) - _TURN_EPS
+
+
+def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n: int,
+                  psi_rad: float = 0.0) -> float:
+    """Root-form constraint value at stage k (>= 0 is outside), numpy, for checks.
+    ``psi_rad``: the ego's heading (road frame), for the turned padding."""
     cs, sn = math.cos(obs.psi_rad), math.sin(obs.psi_rad)
     es = obs.s_m + obs.v_mps * cs * k * dt_s
     ed = obs.d_m + obs.v_mps * sn * k * dt_s
     dx = (s_m - es) * cs + (d_m - ed) * sn
     dy = -(s_m - es) * sn + (d_m - ed) * cs
-    return float(((dx / obs.a_m) ** n + (dy / obs.b_m) ** n) ** (1.0 / n) - 1.0)
+    a, b = obs.a_m, obs.b_m
+    if obs.a_turn_m or obs.b_turn_m:
+        t = turn_factor(psi_rad - obs.psi_rad)
+        a, b = a + obs.a_turn_m * t, b + obs.b_turn_m * t
+    return float(((dx / a) ** n + (dy / b) ** n) ** (1.0 / n) - 1.0)
 
 
 @dataclass
@@ -477,7 +511,11 @@ class Nmpc:
 
     def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
-        s0, d0, psi, v, a, b = (ob[i] for i in range(_OBSTACLE_FIELDS))
+        s0, d0, psi, v, a, b, a_turn, b_turn = (ob[i] for i in range(_OBSTACLE_FIELDS))
+        if self.params.turned_footprint:
+            sn_rel = ca.sin(x[StateIndex.PSI] - psi)
+            t = ca.sqrt(sn_rel * sn_rel + _TURN_EPS * _TURN_EPS) - _TURN_EPS
+            a, b = a + a_turn * t, b + b_turn * t
         cs, sn = ca.cos(psi), ca.sin(psi)
         es, ed = s0 + v * cs * t_s, d0 + v * sn * t_s
         dx = (x[StateIndex.X] - es) * cs + (x[StateIndex.Y] - ed) * sn
@@ -494,7 +532,7 @@ class Nmpc:
         g_in_full = np.flatnonzero(constraint_slots(self.n, self.m) < m)
         far = self.params.parked_obstacle_m
         par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0], m),
+            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
              np.zeros(self.n if curved else 0)])
         path_idx = np.flatnonzero(constraint_slots(self.n, m) == _PATH_SLOT).reshape(
             self.n, N_PATH)
@@ -581,7 +619,8 @@ class Nmpc:
             par[-self.n:] = curvature
         for j, o in enumerate(obstacles[: slots.m]):
             start = N_STATES + j * _OBSTACLE_FIELDS
-            par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m)
+            par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m,
+                                                   o.a_turn_m, o.b_turn_m)
         return par
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:

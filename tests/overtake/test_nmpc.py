@@ -305,3 +305,49 @@ def test_the_nlp_and_its_derivatives_stay_finite_outside_the_variable_bounds():
         out = fun(w, par, rng.normal(0.0, 1.0, nlp["g"].numel()))
         for value in out:
             assert np.all(np.isfinite(np.asarray(ca.DM(value)))), trial
+
+
+def _footprint(x_m: float, y_m: float, psi_rad: float, length_m: float, width_m: float):
+    import shapely
+
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    return shapely.Polygon([(x_m + c * dx - s * dy, y_m + s * dx + c * dy)
+                            for dx, dy in ((length_m / 2, width_m / 2),
+                                           (-length_m / 2, width_m / 2),
+                                           (-length_m / 2, -width_m / 2),
+                                           (length_m / 2, -width_m / 2))])
+
+
+def _touching_boundary_points(params: NmpcParams, veh: RoadVehicle, ego: VehicleParams,
+                              headings: tuple[float, ...]) -> int:
+    """Ego centres on the ellipse's boundary, one per ray from the obstacle centre and
+    heading: how many of those footprints touch the obstacle's?"""
+    obs = ellipse_for(veh, ego, params)
+    other = _footprint(veh.s_m, veh.d_m, veh.psi_rad, veh.length_m, veh.width_m)
+    touching = 0
+    for psi in headings:
+        for theta in np.linspace(0.0, 2.0 * math.pi, 120, endpoint=False):
+            lo, hi = 0.0, 40.0  # [m] along the ray: inside at lo, outside at hi
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                x, y = veh.s_m + mid * math.cos(theta), veh.d_m + mid * math.sin(theta)
+                if ellipse_value(obs, 0, 0.1, x, y, params.ellipse_order, psi) < 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+            x, y = veh.s_m + hi * math.cos(theta), veh.d_m + hi * math.sin(theta)
+            touching += _footprint(x, y, psi, ego.length_m, ego.width_m).intersects(other)
+    return touching
+
+
+@pytest.mark.parametrize("length_m, width_m", [(4.5, 1.8), (10.9, 2.19)])
+def test_an_ego_turned_against_an_obstacle_stays_off_it_anywhere_outside_its_ellipse(
+        length_m, width_m):
+    # cutting in ahead of a car or an abort back behind it turn the ego by 0.1-0.4 rad;
+    # the authors' padding assumes it aligned, and its corner reached into a truck
+    ego = replace(VEH, length_m=5.18, width_m=1.83)
+    veh = RoadVehicle("lead", 0.0, -1.75, 0.0, 8.0, length_m, width_m, Direction.SAME)
+    headings = (-0.4, -0.2, 0.2, 0.4)  # [rad]
+    assert _touching_boundary_points(PAR, veh, ego, headings) == 0
+    aligned = replace(PAR, turned_footprint=False)
+    assert _touching_boundary_points(aligned, veh, ego, headings) > 0
