@@ -48,7 +48,14 @@ from cosim.sim.schema import (
     quote_key,
     require,
 )
-from cosim.studies.sweep import SweepPlot, SweepResult, load_sweep_spec, run_sweep, toml_literal
+from cosim.studies.sweep import (
+    SweepPlot,
+    SweepResult,
+    load_sweep_spec,
+    run_sweep,
+    toml_literal,
+    toml_safe,
+)
 from overtake.files import atomic_write, atomic_write_text
 
 _SEP = "__"  # sample file names: <variant>__<index>
@@ -261,18 +268,9 @@ def write_samples(spec: CampaignSpec, out_dir: Path) -> list[Path]:
             data["scenario"]["name"] = f"{variant}{_SEP}{i:04d}"
             data["scenario"]["seed"] = i
             path = sample_dir / f"{variant}{_SEP}{i:04d}.toml"
-            atomic_write_text(path, tomli_w.dumps(_toml_safe(data)))
+            atomic_write_text(path, tomli_w.dumps(toml_safe(data)))
             paths.append(path)
     return paths
-
-
-def _toml_safe(value: Any) -> Any:
-    """TOML has no null: drop None entries (they are the scenario's defaults anyway)."""
-    if isinstance(value, dict):
-        return {k: _toml_safe(v) for k, v in value.items() if v is not None}
-    if isinstance(value, (list, tuple)):
-        return [_toml_safe(v) for v in value]
-    return value
 
 
 def write_sweep_spec(spec: CampaignSpec, sample_paths: list[Path], out_dir: Path) -> Path:

@@ -97,6 +97,7 @@ from cosim.studies.sweep.spec import (
     load_sweep_spec,
     plan_runs,
     toml_literal,
+    toml_safe,
 )
 
 __all__ = [
@@ -106,5 +107,6 @@ __all__ = [
     "SweepResult", "SweepSpec", "_child_main", "config_hash",
     "default_workers", "execute_in_worker", "execute_inline", "execute_run", "first_abort_t_s",
     "first_overtake_duration_s", "load_sweep_spec", "maneuver_string", "plan_runs",
-    "read_journal", "run_row", "run_sweep", "timing_column", "toml_literal", "write_csv_atomic",
+    "read_journal", "run_row", "run_sweep", "timing_column", "toml_literal", "toml_safe",
+    "write_csv_atomic",
 ]

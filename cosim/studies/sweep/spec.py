@@ -99,6 +99,16 @@ class RunTask:
 
 
 
+def toml_safe(value: Any) -> Any:
+    """``value`` ready for a TOML writer: TOML has no null, so None entries are dropped
+    (they are the scenario's defaults anyway)."""
+    if isinstance(value, dict):
+        return {k: toml_safe(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [toml_safe(v) for v in value]
+    return value
+
+
 def toml_literal(value: Any) -> str:
     """``value`` as a TOML literal, for ``apply_overrides`` ("key=<literal>")."""
     if isinstance(value, bool):
