@@ -1,11 +1,13 @@
 """The ego's route through a SUMO net: which edges, checked, and the centre line along them.
 
 A route is a list of edges in the ego's direction, each with exactly one lane whose
-opposite neighbour (``<neigh>``, written by ``netconvert --opposites.guess`` or for an OSM
-two-way road) is the other direction's single lane. Without ``scenario.ego_route`` it is
-found from ``scenario.ego_edge``: follow the successor as long as there is exactly one
-successor edge (the ego edge's own opposite, a U-turn, does not count) that has an opposite
-lane. Each refusal is a ``RouteError`` naming the edge and the reason.
+opposite neighbour is the other direction's single lane: its ``<neigh>`` (written by
+``netconvert --opposites.guess``), else the one-lane edge running back right beside it
+between the same junctions (an OSM two-way road imported with netconvert's defaults).
+Without ``scenario.ego_route`` it is found from ``scenario.ego_edge``: follow the successor
+as long as there is exactly one successor edge (the ego edge's own opposite, a U-turn, does
+not count) that has an opposite lane. Each refusal is a ``RouteError`` naming the edge and
+the reason.
 
 The centre line (the road frame's d = 0) is the ego lane's centre line moved half its width
 to the left, edge after edge; across a junction it runs straight from one edge's lane end to
@@ -17,6 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any
+
+import shapely
 
 
 class RouteError(ValueError):
@@ -80,11 +84,11 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             raise RouteError(f"edge {edge_id!r} has {lanes} lanes in the ego's direction; "
                              "one lane each way is needed")
         lane = edge.getLane(0)
-        neigh = lane.getNeigh()
-        if not neigh:
+        opp = _opposite_lane(net, edge)
+        if opp is None:
             raise RouteError(f"edge {edge_id!r} has no opposite lane (lane {lane.getID()!r} "
-                             "has no <neigh>; build the net with netconvert --opposites.guess)")
-        opp = net.getLane(neigh if isinstance(neigh, str) else neigh.getID())
+                             "has no <neigh> and no edge runs back beside it; build the net "
+                             "with netconvert --opposites.guess)")
         opp_edge = opp.getEdge()
         if opp_edge.getLaneNumber() != 1:
             raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} has "
@@ -147,11 +151,41 @@ def offset_left(shape: tuple[tuple[float, float], ...], offset_m: float
     return out
 
 
+def _opposite_lane(net: Any, edge: Any) -> Any | None:
+    """The lane beside ``edge``'s (one-lane) lane in the other direction: its ``<neigh>``,
+    else ``_lane_running_back``."""
+    neigh = edge.getLane(0).getNeigh()
+    if neigh:
+        return net.getLane(neigh if isinstance(neigh, str) else neigh.getID())
+    return _lane_running_back(edge)
+
+
+def _lane_running_back(edge: Any) -> Any | None:
+    """The lane of the one-lane edge that runs back between ``edge``'s two junctions right
+    beside its lane, if there is one. netconvert writes ``<neigh>`` only with
+    --opposites.guess; an OSM two-way road imported with the defaults is the same pair of
+    edges without it."""
+    lane = edge.getLane(0)
+    mine = shapely.LineString(lane.getShape())
+    for back in edge.getToNode().getOutgoing():
+        if back.getToNode() is not edge.getFromNode() or back.getLaneNumber() != 1:
+            continue
+        other = back.getLane(0)
+        theirs = shapely.LineString(other.getShape())
+        beside = 0.5 * (lane.getWidth() + other.getWidth())  # [m] centre line to centre line
+        # beside all along: nowhere nearer or farther than that by more than 5 %
+        if (shapely.hausdorff_distance(mine, theirs) <= 1.05 * beside
+                and mine.distance(theirs) >= 0.95 * beside):
+            return other
+    return None
+
+
 def _opposite_edge_id(edge: Any) -> str | None:
     if edge.getLaneNumber() != 1:
         return None
     neigh = edge.getLane(0).getNeigh()
-    if not neigh:
-        return None
-    lane_id = neigh if isinstance(neigh, str) else neigh.getID()
-    return str(lane_id.rsplit("_", 1)[0])
+    if neigh:
+        lane_id = neigh if isinstance(neigh, str) else neigh.getID()
+        return str(lane_id.rsplit("_", 1)[0])
+    back = _lane_running_back(edge)
+    return None if back is None else str(back.getEdge().getID())

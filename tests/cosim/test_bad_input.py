@@ -32,8 +32,12 @@ def bad_dir(tmp_path_factory) -> Path:
     (d / "garbage.net.xml").write_text("this is not a SUMO network")
     netconvert = shutil.which("netconvert") or str(Path(__import__("sumo").SUMO_HOME) / "bin" /
                                                     "netconvert")
+    # the shipped road's eastbound edge alone: one-way, nothing runs back beside it
+    edges = "".join(line for line in (SHIPPED / "road.edg.xml").read_text().splitlines(True)
+                    if 'id="westbound"' not in line)
+    (d / "oneway.edg.xml").write_text(edges)
     subprocess.run([netconvert, "--node-files", str(SHIPPED / "road.nod.xml"), "--edge-files",
-                    str(SHIPPED / "road.edg.xml"), "--no-turnarounds", "-o",
+                    str(d / "oneway.edg.xml"), "--no-turnarounds", "-o",
                     str(d / "noopp.net.xml")], check=True, capture_output=True)
     for i, (text, _) in enumerate(CASES.values()):
         (d / f"case{i}.toml").write_text(text)

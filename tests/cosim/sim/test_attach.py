@@ -170,9 +170,8 @@ def test_route_edge_without_an_opposite_lane(tmp_path: Path,
     (tmp_path / "n.nod.xml").write_text(
         '<nodes><node id="a" x="0" y="0"/><node id="b" x="500" y="0"/></nodes>')
     (tmp_path / "n.edg.xml").write_text(
-        '<edges><edge id="ab" from="a" to="b" numLanes="1" speed="20"/>'
-        '<edge id="ba" from="b" to="a" numLanes="1" speed="20"/></edges>')
-    # no --opposites.guess: the lanes have no <neigh>
+        '<edges><edge id="ab" from="a" to="b" numLanes="1" speed="20"/></edges>')
+    # a one-way road: nothing runs back beside "ab"
     subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "n.nod.xml",
                     "--edge-files", "n.edg.xml", "-o", "n.net.xml"], cwd=tmp_path, check=True,
                    capture_output=True)

@@ -5,6 +5,7 @@ nothing written."""
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 from pathlib import Path
 
@@ -31,7 +32,7 @@ def _bend(a: tuple[float, float], b: tuple[float, float], bulge_m: float) -> lis
     return pts
 
 
-def _write_net(directory: Path, lanes_fwd1: int = 1) -> Path:
+def _write_net(directory: Path, lanes_fwd1: int = 1, one_way_1: bool = False) -> Path:
     nodes = "\n".join(f'  <node id="{n}" x="{x}" y="{y}"/>' for n, x, y in _NODES)
     (directory / "c.nod.xml").write_text(f"<nodes>\n{nodes}\n</nodes>\n")
     edges = []
@@ -43,8 +44,9 @@ def _write_net(directory: Path, lanes_fwd1: int = 1) -> Path:
         lanes = lanes_fwd1 if i == 1 else 1
         edges.append(f'  <edge id="fwd{i}" from="{a}" to="{b}" numLanes="{lanes}" '
                      f'speed="{20.0 if i != 1 else 15.0}" shape="{fwd}"/>')
-        edges.append(f'  <edge id="bwd{i}" from="{b}" to="{a}" numLanes="1" '
-                     f'speed="{20.0 if i != 1 else 15.0}" shape="{bwd}"/>')
+        if not (one_way_1 and i == 1):
+            edges.append(f'  <edge id="bwd{i}" from="{b}" to="{a}" numLanes="1" '
+                         f'speed="{20.0 if i != 1 else 15.0}" shape="{bwd}"/>')
     (directory / "c.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     out = directory / "c.net.xml"
     subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "c.nod.xml",
@@ -110,14 +112,21 @@ def _refused(tmp_path: Path, net: Path, route: tuple[str, ...] | None, capsys) -
     return err
 
 
-def test_a_route_edge_without_opposite_lane_is_refused(curved_net: Path, tmp_path: Path,
-                                                      capsys) -> None:
-    bad = tmp_path / "noopp.net.xml"
-    text = curved_net.read_text()
-    assert '<neigh lane="bwd1_0"/>' in text
-    bad.write_text(text.replace('<neigh lane="bwd1_0"/>', ""))
+def test_a_route_edge_without_opposite_lane_is_refused(tmp_path: Path, capsys) -> None:
+    bad = _write_net(tmp_path, one_way_1=True)  # the middle edge is one-way
     err = _refused(tmp_path, bad, ("fwd0", "fwd1", "fwd2"), capsys)
     assert "edge 'fwd1' has no opposite lane" in err and "scenario.ego_route" in err
+
+
+def test_without_neigh_the_edge_running_back_beside_is_the_opposite(curved_net: Path,
+                                                                   tmp_path: Path) -> None:
+    # netconvert writes <neigh> only with --opposites.guess: the pair is the same without it
+    bare = tmp_path / "bare.net.xml"
+    bare.write_text(re.sub(r'<neigh lane="[^"]*"/>', "", curved_net.read_text()))
+    with_neigh, without = load_net_info(curved_net, "fwd0"), load_net_info(bare, "fwd0")
+    assert without.ego_edges == with_neigh.ego_edges == ("fwd0", "fwd1", "fwd2")
+    assert [e.opposite_lane_id for e in without.route] == [
+        e.opposite_lane_id for e in with_neigh.route] == ["bwd0_0", "bwd1_0", "bwd2_0"]
 
 
 def test_a_route_that_is_not_connected_is_refused(curved_net: Path, tmp_path: Path,
@@ -173,16 +182,21 @@ def _osm_net(directory: Path, shipped_dir: Path, *options: str) -> Path:
     return out
 
 
-def test_an_osm_import_with_default_options_is_refused_naming_the_fix(
-        tmp_path: Path, shipped_dir: Path, capsys) -> None:
-    """netconvert does not pair an OSM two-way road's directions by itself."""
+@pytest.mark.sumo
+def test_an_osm_import_with_default_options_drives(tmp_path: Path, shipped_dir: Path) -> None:
+    """netconvert does not pair an OSM two-way road's directions (no <neigh>) by itself; the
+    edges running back beside the route's are its opposites all the same."""
+    from cosim.sim.runner import run_scenario
+    from cosim.sim.scenario import apply_overrides, load_scenario
+
     net = _osm_net(tmp_path, shipped_dir)
-    toml = tmp_path / "s.toml"
-    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "100"\n')
-    assert main(["run", str(toml), "--out", str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err
-    assert "edge '100' has no opposite lane" in err and "--opposites.guess" in err
-    assert err.count("\n") == 1 and not (tmp_path / "out").exists()
+    assert "<neigh" not in net.read_text()
+    assert load_net_info(net, "100").ego_edges == ("100", "101", "102")
+    scenario = apply_overrides(load_scenario(shipped_dir / "curvy_overtake.toml"),
+                               [f'scenario.net_file="{net}"', "scenario.duration_s=15"])
+    summary = run_scenario(scenario).to_dict()
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert [m["state"] for m in summary["maneuvers"]] == ["L", "F", "O", "L"]
 
 
 @pytest.mark.sumo

@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import sumolib
 
 from cosim.sim import scenario as scn
 from cosim.sim.netinfo import load_net_info
@@ -257,9 +258,14 @@ def test_vtypes_file_without_the_ego_type(tmp_path: Path) -> None:
 
 
 def test_net_that_is_not_a_two_lane_road(tmp_path: Path) -> None:
-    net = tmp_path / "bad.net.xml"
-    text = (REPO / "sumo_scenarios" / "road.net.xml").read_text()
-    net.write_text(text.replace('<neigh lane="westbound_0"/>', ""))
+    # a one-way road: nothing runs back beside "eastbound"
+    (tmp_path / "n.nod.xml").write_text(
+        '<nodes><node id="w" x="0" y="0"/><node id="e" x="3000" y="0"/></nodes>')
+    (tmp_path / "n.edg.xml").write_text(
+        '<edges><edge id="eastbound" from="w" to="e" numLanes="1" speed="25"/></edges>')
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "n.nod.xml",
+                    "--edge-files", "n.edg.xml", "-o", "bad.net.xml"], cwd=tmp_path,
+                   check=True, capture_output=True)
     path = _write(tmp_path, '[scenario]\nnet_file = "bad.net.xml"\n')
     message = _error(load_scenario, path)
     assert "edge 'eastbound' has no opposite lane" in message
