@@ -175,3 +175,21 @@ def hanging_real_run(scenario: Scenario, seed: int | None = None,
     world.step()
     time.sleep(60.0)
     raise AssertionError("unreachable: killed by the timeout")
+
+
+def tiny_density_spec(duration_s: float) -> str:
+    """A sweep spec of the shipped density base, two seeds at 200 and 800 veh/h, started
+    where random oncoming traffic comes into view within ``duration_s``: short runs where
+    the seed and the planner matter (each run's files kept, to compare them byte for byte)."""
+    from cosim.sim.scenario import shipped_data_dir
+
+    return f"""
+base = "{shipped_data_dir() / 'density_base.toml'}"
+seeds = 2
+save_runs = true
+[grid]
+"oncoming.flow_veh_per_hour" = [200, 800]
+"ego.start_s_m" = [2700.0]
+"lead.start_gap_m" = [25.0]
+"scenario.duration_s" = [{duration_s}]
+"""

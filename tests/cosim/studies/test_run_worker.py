@@ -13,7 +13,6 @@ from typing import Any
 
 import pytest
 
-from cosim.sim.scenario import shipped_data_dir
 from cosim.studies.sweep import RunTask, execute_in_worker, execute_run, load_sweep_spec
 from cosim.studies.sweep import executors as ex
 from cosim.studies.sweep.spec import plan_runs
@@ -21,17 +20,7 @@ from tests.helpers import sweep_hooks as hooks
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
-# Short runs where random oncoming traffic is in view, so the seed and the planner matter.
-SPEC = f"""
-base = "{shipped_data_dir() / 'density_base.toml'}"
-seeds = 2
-save_runs = true
-[grid]
-"oncoming.flow_veh_per_hour" = [200, 800]
-"ego.start_s_m" = [2700.0]
-"lead.start_gap_m" = [25.0]
-"scenario.duration_s" = [6.0]
-"""
+SPEC = hooks.tiny_density_spec(6.0)  # the density base, 6 s runs
 # Fields of summary.json that measure the machine, not the run.
 TIMING = {"wall_time_s", "realtime_factor", "step_ms"}
 NMPC_TIMING = {"median_ms", "p95_ms", "max_ms"}

@@ -12,22 +12,11 @@ import pytest
 from cosim.figures.study_plots import plot_sweep
 from cosim.sim.scenario import shipped_data_dir
 from cosim.studies.sweep import SweepResult, load_sweep_spec, run_sweep, timing_column
+from tests.helpers import sweep_hooks as hooks
 
 DATA = shipped_data_dir()
 
-# The density base, shortened to 8 s and started where random oncoming traffic comes into
-# view within those 8 s, so the seed matters and determinism is tested on real randomness
-# (each run's files are kept, to compare them byte for byte).
-TINY_SPEC = f"""
-base = "{DATA / 'density_base.toml'}"
-seeds = 2
-save_runs = true
-[grid]
-"oncoming.flow_veh_per_hour" = [200, 800]
-"ego.start_s_m" = [2700.0]
-"lead.start_gap_m" = [25.0]
-"scenario.duration_s" = [8.0]
-"""
+TINY_SPEC = hooks.tiny_density_spec(8.0)  # the density base, 8 s runs
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
