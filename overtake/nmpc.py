@@ -324,10 +324,14 @@ def ellipse_for(veh: RoadVehicle, ego: VehicleParams, p: NmpcParams) -> Obstacle
 _TURN_EPS = 1e-3
 
 
-def turn_factor(phi_rad: float) -> float:
-    """The smoothed |sin phi| of the turned padding (numpy side of Nmpc._ellipse)."""
-    sn = math.sin(phi_rad)
-    return math.sqrt(sn * sn + _TURN_EPS * _TURN_EPS) - _TURN_EPS
+def turned_semi_axes(a: Any, b: Any, a_turn: Any, b_turn: Any, phi_rad: Any,
+                     sin: Any = math.sin, sqrt: Any = math.sqrt) -> tuple[Any, Any]:
+    """The semi-axes grown for an ego turned by ``phi_rad`` against the obstacle, by a
+    smoothed |sin phi|; floats with the default ``sin``/``sqrt``, CasADi symbols with
+    ``ca.sin``/``ca.sqrt`` (Nmpc._ellipse), so the check and the NLP share one formula."""
+    sn = sin(phi_rad)
+    t = sqrt(sn * sn + _TURN_EPS * _TURN_EPS) - _TURN_EPS
+    return a + a_turn * t, b + b_turn * t
 
 
 def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n: int,
@@ -341,8 +345,7 @@ def ellipse_value(obs: Obstacle, k: int, dt_s: float, s_m: float, d_m: float, n:
     dy = -(s_m - es) * sn + (d_m - ed) * cs
     a, b = obs.a_m, obs.b_m
     if obs.a_turn_m or obs.b_turn_m:
-        t = turn_factor(psi_rad - obs.psi_rad)
-        a, b = a + obs.a_turn_m * t, b + obs.b_turn_m * t
+        a, b = turned_semi_axes(a, b, obs.a_turn_m, obs.b_turn_m, psi_rad - obs.psi_rad)
     return float(((dx / a) ** n + (dy / b) ** n) ** (1.0 / n) - 1.0)
 
 
@@ -513,9 +516,8 @@ class Nmpc:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
         s0, d0, psi, v, a, b, a_turn, b_turn = (ob[i] for i in range(_OBSTACLE_FIELDS))
         if self.params.turned_footprint:
-            sn_rel = ca.sin(x[StateIndex.PSI] - psi)
-            t = ca.sqrt(sn_rel * sn_rel + _TURN_EPS * _TURN_EPS) - _TURN_EPS
-            a, b = a + a_turn * t, b + b_turn * t
+            a, b = turned_semi_axes(a, b, a_turn, b_turn, x[StateIndex.PSI] - psi,
+                                    ca.sin, ca.sqrt)
         cs, sn = ca.cos(psi), ca.sin(psi)
         es, ed = s0 + v * cs * t_s, d0 + v * sn * t_s
         dx = (x[StateIndex.X] - es) * cs + (x[StateIndex.Y] - ed) * sn

@@ -24,11 +24,7 @@ import shapely
 
 
 class RouteError(ValueError):
-    """A route the planner cannot drive; ``key`` is the scenario key to blame."""
-
-    def __init__(self, message: str, key: str = "scenario.ego_route") -> None:
-        super().__init__(message)
-        self.key = key
+    """A route the planner cannot drive (``load_net_info`` names the file and the key)."""
 
 
 @dataclass(frozen=True)
