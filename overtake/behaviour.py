@@ -52,6 +52,10 @@ class Scene:
     # and the pass predictions use it; A still falls back behind the lead.
     target: RoadVehicle | None = None
     target_shape: ObstacleShape | None = None
+    # [m] F peeks past the lead (``peek_wanted``): its reference this far above the lane
+    # centre, with at least ``peek_headway_s`` behind the lead (and O's, until the ego is
+    # past the lead's rear vertex, in a pass started from the peek); None: not peeking
+    peek_offset_m: float | None = None
 
     @property
     def pass_vehicle(self) -> RoadVehicle | None:
@@ -558,9 +562,42 @@ def unseen_shortfall_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -
     return max(min(t_c, t_f_next) - (t_unseen - b.unseen_margin_s), 0.0)
 
 
-def follow_gap_m(lead: RoadVehicle, b: BehaviourParams) -> float:
-    """F's bumper-to-bumper distance behind ``lead``: a standstill gap plus a time headway."""
-    return b.follow_gap_m + b.follow_headway_s * max(lead.vs_mps, 0.0)
+def follow_gap_m(lead: RoadVehicle, b: BehaviourParams, peeking: bool = False) -> float:
+    """F's bumper-to-bumper distance behind ``lead``: a standstill gap plus a time headway
+    (while peeking, at least ``peek_headway_s``)."""
+    headway = max(b.follow_headway_s, b.peek_headway_s) if peeking else b.follow_headway_s
+    return b.follow_gap_m + headway * max(lead.vs_mps, 0.0)
+
+
+def peek_offset_m(road: Road, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[m] F's peek reference above the lane centre: ``peek_offset_m``, at most as far as
+    keeps the footprint's left edge ``lane_tolerance_m`` inside the centre line (the NMPC's
+    residual tracking error, which the tolerance stands for, then stays in the lane)."""
+    bound = 0.5 * road.lane_width_m - 0.5 * veh_p.width_m - b.lane_tolerance_m
+    return min(b.peek_offset_m, max(bound, 0.0))
+
+
+def peek_enabled(b: BehaviourParams) -> bool:
+    return b.peek_offset_m > 0.0 or b.peek_headway_s > 0.0
+
+
+def peek_wanted(scene: Scene, unoccluded_m: float, veh_p: VehicleParams,
+                b: BehaviourParams) -> bool:
+    """The lead hides the opposite lane: the sight, not the sensor's reach, limits where
+    the unseen oncoming car may be (``scene.visibility_m`` short of ``unoccluded_m``), and a
+    pass of the lead that would be abortable throughout with the unseen car at
+    ``unoccluded_m`` is not with this sight. False for a pass that is not possible anyway
+    (no lead, a lead too fast to pass within ``max_pass_speed_mps``)."""
+    if scene.lead is None or scene.lead_shape is None:
+        return False
+    if not scene.visibility_m < unoccluded_m:
+        return False
+    target = scene.pass_vehicle
+    assert target is not None
+    if pass_speed_mps(target, b) > b.max_pass_speed_mps or _abortable_throughout(
+            scene, veh_p, b):
+        return False
+    return _abortable_throughout(replace(scene, visibility_m=unoccluded_m), veh_p, b)
 
 
 def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0,
@@ -580,14 +617,22 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         # The paper sets v_ref = v_LV. Its Q has no weight on x, so nothing would hold the
         # gap; the speed is nudged towards the rear-vertex target to close/open it. The
         # target keeps the time-headway gap too (never nearer than the vertex).
-        target_s = min(behind_s, lead.rear_s_m - 0.5 * ego_length_m - follow_gap_m(lead, b))
+        # Peeking: towards the centre line, within the lane, to see past the lead.
+        peeking = scene.peek_offset_m is not None
+        gap = follow_gap_m(lead, b, peeking)
+        target_s = min(behind_s, lead.rear_s_m - 0.5 * ego_length_m - gap)
         v = lead.vs_mps + b.follow_gap_gain_per_s * (target_s - ego.s_m)
         v = min(max(v, 0.0), b.desired_speed_mps)
-        return Reference(target_s, lane_d, 0.0, v, True)
+        target_d = lane_d + scene.peek_offset_m if scene.peek_offset_m else lane_d
+        return Reference(target_s, target_d, 0.0, v, True)
     if state is Maneuver.OVERTAKE:
         # Paper: the target is ahead of the lead in the ego's lane, so eq. (13) yields the
         # least intrusion the safe set allows. Ablation: the classic full lane change.
         target_d = road.opposite_lane_center_d if b.full_lane_change else lane_d
+        if scene.peek_offset_m and not b.full_lane_change:
+            # started from a peek: closing in on the lead, the ego stays there instead of
+            # moving back to the lane centre (and its sight back into the lead's shadow)
+            target_d = lane_d + scene.peek_offset_m
         front = scene.pass_shape
         assert front is not None and scene.pass_vehicle is not None
         if (b.merge_beyond_front_vertex and not b.full_lane_change

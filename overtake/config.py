@@ -207,6 +207,18 @@ class BehaviourParams:
     # (German "half the speedometer" rule: 1.8 s), 2 m at standstill
     follow_headway_s: float = 1.5  # [s]
     follow_gap_m: float = 2.0  # [m]
+    # Peeking (docs/design.md, "Looking past the lead"): in F, once the lead hides the
+    # opposite lane (the sight, not the sensor, limits the unseen car, and the pass that would
+    # be abortable with the sensor's reach is not with this sight), F's reference moves
+    # peek_offset_m towards the centre line (at most as far as keeps the footprint
+    # lane_tolerance_m inside it) and holds at least peek_headway_s behind the lead, until F
+    # ends or the lead changes. 0 and 0: off. Assumed: 0.7 m, the footprint's left edge
+    # lane_tolerance_m from the centre line in a 3.5 m lane with the 1.9 m car (as far left as
+    # the lane allows, where a driver looks past a truck); 0 s, F's headway as it is (a longer
+    # gap widens the view too, but the offset alone gave the sight a pass needs, behind a
+    # 2.55 m truck at 1.5 s headway)
+    peek_offset_m: float = 0.7  # [m]
+    peek_headway_s: float = 2.0  # [s]
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
     overtake_speed_gain_mps: float = 3.0  # [m/s] O: v_ref >= v_LV + this (paper: v_ref > v_LV)
     abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
@@ -321,6 +333,8 @@ class BehaviourParams:
             "retry_visibility_change_m",
             "unseen_oncoming_length_m",
             "lane_tolerance_m",
+            "peek_offset_m",
+            "peek_headway_s",
         )
         # Speeds up to 100 m/s (360 km/h), times up to a minute, distances up to a kilometre:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
@@ -330,7 +344,7 @@ class BehaviourParams:
                      "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
             _within(self, name, 0.0, 100.0)  # [m/s]
         for name in ("lanekeep_lookahead_s", "follow_trigger_headway_s", "follow_headway_s",
-                     "merge_ahead_headway_s",
+                     "merge_ahead_headway_s", "peek_headway_s",
                      "overtake_margin_s",
                      "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s",
                      "retry_margin_min_s"):
@@ -340,7 +354,7 @@ class BehaviourParams:
                      "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m",
                      "retry_visibility_change_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
-        for name in ("lane_tolerance_m", "lane_band_m"):
+        for name in ("lane_tolerance_m", "lane_band_m", "peek_offset_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width
         for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2"):
             _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g

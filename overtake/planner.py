@@ -45,6 +45,7 @@ class Planner:
         self.state = fsm.INITIAL_STATE
         self._lead_id: str | None = None
         self._target_id: str | None = None  # the last vehicle of the pass in O and A
+        self._peek_lead_id: str | None = None  # F peeks past this lead (``_peek``)
         self._last: NmpcResult | None = None  # last successful solve
         self._steps_since_solve = 0
         # [m/s^2, rad] the input this planner commanded last step: the NMPC's rate limits
@@ -62,6 +63,7 @@ class Planner:
         self.state = fsm.INITIAL_STATE
         self._lead_id = None
         self._target_id = None
+        self._peek_lead_id = None
         self._last = None
         self._steps_since_solve = 0
         self._u_applied = np.zeros(2)
@@ -107,6 +109,9 @@ class Planner:
             target = scene.pass_vehicle
             self._target_id = target.vehicle_id if target is not None else None
         self.state = new_state
+        peek = self._peek(new_state, scene, snap)
+        if peek is not None:
+            scene = replace(scene, peek_offset_m=peek)
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
         timings["fsm"] = _ms(t)
 
@@ -122,7 +127,8 @@ class Planner:
         # One stage: the risk map is evaluated lazily, only where the argmin search looks.
         t = time.perf_counter()
         area = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk,
-                                   b.lane_band_m if ref.in_lane_only else None)
+                                   b.lane_band_m if ref.in_lane_only else None,
+                                   ref.d_m if peek else None)
         # shapes only for the vehicles the query would not cull anyway (~10 us each); the
         # lead's was made for the behaviour layer already (same vehicle, same ego speed)
         bounds = area.bounds
@@ -229,6 +235,33 @@ class Planner:
             lead_shape=scene.lead_shape,
         )
 
+
+    def _peek(self, new_state: fsm.Maneuver, scene: behaviour.Scene, snap: Snapshot
+              ) -> float | None:
+        """F's peek offset [m] (None: not peeking). Once the lead hides the opposite lane
+        (``behaviour.peek_wanted``) the ego peeks until F ends or the lead changes (the sight
+        it gains would otherwise end the peek, and the ego swing back and forth), and a pass
+        started from the peek keeps it until it ends."""
+        cfg = self.config
+        b = cfg.behaviour
+        lead = scene.lead
+        if new_state not in (fsm.Maneuver.FOLLOW, fsm.Maneuver.OVERTAKE) or lead is None or (
+                not behaviour.peek_enabled(b)):
+            self._peek_lead_id = None
+            return None
+        if new_state is fsm.Maneuver.OVERTAKE:
+            # a pass started from the peek pulls out from there (``behaviour.reference``)
+            if self._peek_lead_id != lead.vehicle_id:
+                return None
+        elif self._peek_lead_id != lead.vehicle_id:
+            self._peek_lead_id = None
+            if behaviour.peek_wanted(scene, snap.visibility_m, cfg.vehicle, b):
+                self._peek_lead_id = lead.vehicle_id
+                log.info("t=%.1f s: peeking past %s (unseen car %.0f m ahead)", snap.time_s,
+                         lead.vehicle_id, scene.visibility_m)
+        if self._peek_lead_id is None:
+            return None
+        return behaviour.peek_offset_m(scene.road.at(scene.ego.s_m), cfg.vehicle, b)
 
     def _track_pass(self, time_s: float, new_state: fsm.Maneuver, scene: behaviour.Scene
                     ) -> None:

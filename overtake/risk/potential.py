@@ -136,9 +136,10 @@ def brute_force_nearest(area: shapely.Geometry, road: Road, shapes: list[Obstacl
 
 
 def safe_reachable_area(region: shapely.Geometry, ego_s_m: float, ego_d_m: float,
-                        road: Road, p: RiskMapParams, lane_band_m: float | None = None
-                        ) -> shapely.Geometry:
-    """R intersected with the sensing disc G, and with a band around the ego-lane centre."""
+                        road: Road, p: RiskMapParams, lane_band_m: float | None = None,
+                        band_top_d_m: float | None = None) -> shapely.Geometry:
+    """R intersected with the sensing disc G, and with a band around the ego-lane centre
+    (reaching up to ``band_top_d_m`` if that is higher: F's peek reference)."""
     bounds = region.bounds
     a0, b0, a1, b1 = bounds
     # R's box within G (with a margin far above rounding) puts every vertex within G: the
@@ -155,8 +156,9 @@ def safe_reachable_area(region: shapely.Geometry, ego_s_m: float, ego_d_m: float
             bounds = area.bounds
     if lane_band_m is not None:
         c, half = road.ego_lane_center_d, lane_band_m + 1e-6
+        top = c + half if band_top_d_m is None else max(c + half, band_top_d_m + 1e-6)
         a0, _, a1, _ = bounds
-        area = shapely.clip_by_rect(area, a0 - 1.0, c - half, a1 + 1.0, c + half)
+        area = shapely.clip_by_rect(area, a0 - 1.0, c - half, a1 + 1.0, top)
     return area
 
 
