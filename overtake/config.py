@@ -212,11 +212,12 @@ class BehaviourParams:
     # be abortable with the sensor's reach is not with this sight), F's reference moves
     # peek_offset_m towards the centre line (at most as far as keeps the footprint
     # lane_tolerance_m inside it) and holds at least peek_headway_s behind the lead, until F
-    # ends or the lead changes. 0 and 0: off. Assumed: 0.7 m, the footprint's left edge
-    # lane_tolerance_m from the centre line in a 3.5 m lane with the 1.9 m car (as far left as
-    # the lane allows, where a driver looks past a truck); 0 s, F's headway as it is (a longer
-    # gap widens the view too, but the offset alone gave the sight a pass needs, behind a
-    # 2.55 m truck at 1.5 s headway)
+    # ends or the lead changes. 0 and 0: off (range perception never peeks: its sight is its
+    # range). Assumed: 0.7 m, that bound for the 1.9 m car in a 3.5 m lane (as far left as
+    # the lane allows, where a driver looks past a truck); 2 s, the two-second gap of the UK
+    # Highway Code (rule 126), the upper end of the 1.5-2 s a careful driver keeps. Behind a
+    # 16.5 m, 2.55 m wide truck at 15 m/s they take the sight from 90 m to ~370 m (the offset
+    # alone ~300 m, the headway alone ~115 m)
     peek_offset_m: float = 0.7  # [m]
     peek_headway_s: float = 2.0  # [s]
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
