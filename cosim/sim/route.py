@@ -21,6 +21,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import shapely
+import shapely.ops
+
+# Looking for the lane beside one (_runs_beside): [m] left out at each end, and the relative
+# tolerance on the centre-line distance
+_JUNCTION_TRIM_M = 10.0
+_BESIDE_TOLERANCE = 0.15
 
 
 class RouteError(ValueError):
@@ -169,11 +175,22 @@ def _lane_running_back(edge: Any) -> Any | None:
         other = back.getLane(0)
         theirs = shapely.LineString(other.getShape())
         beside = 0.5 * (lane.getWidth() + other.getWidth())  # [m] centre line to centre line
-        # beside all along: nowhere nearer or farther than that by more than 5 %
-        if (shapely.hausdorff_distance(mine, theirs) <= 1.05 * beside
-                and mine.distance(theirs) >= 0.95 * beside):
+        if _runs_beside(mine, theirs, beside) and _runs_beside(theirs, mine, beside):
             return other
     return None
+
+
+def _runs_beside(line: shapely.LineString, other: shapely.LineString, beside_m: float) -> bool:
+    """Every point of ``line`` away from its ends is ``beside_m`` from ``other`` within
+    _BESIDE_TOLERANCE. The ends are left out: netconvert cuts the two directions' lanes back
+    by different lengths and angles at a junction (an OSM import of a two-way road: 3.75 m
+    apart at a junction, 3.20 m everywhere else, on 3.2 m lanes), and offsets them by
+    different amounts at a sharp node kink (3.45 m there)."""
+    trim = min(_JUNCTION_TRIM_M, 0.2 * line.length)
+    inner = shapely.ops.substring(line, trim, line.length - trim)
+    points = shapely.points(shapely.get_coordinates(shapely.segmentize(inner, 2.0)))
+    gap = shapely.distance(points, other) / beside_m
+    return bool(gap.max() <= 1.0 + _BESIDE_TOLERANCE and gap.min() >= 1.0 - _BESIDE_TOLERANCE)
 
 
 def _opposite_edge_id(edge: Any) -> str | None:

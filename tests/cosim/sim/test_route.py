@@ -215,3 +215,23 @@ def test_an_osm_import_with_opposites_and_its_u_turns_drives(tmp_path: Path,
     summary = run_scenario(scenario).to_dict()
     assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
     assert [m["state"] for m in summary["maneuvers"]] == ["L", "F", "O", "L"]
+
+
+def test_on_a_real_osm_road_with_junctions_every_edge_finds_the_one_running_back(
+        tmp_path: Path, repo_root: Path) -> None:
+    """Real OpenStreetMap data (tests/data/bergstrasse_junctions.osm: a secondary road with
+    the 16 roads that join it) imported with netconvert's defaults: no <neigh>, and at the
+    junctions netconvert cuts the two directions' lanes back differently (up to 4.9 m apart
+    at an end, 3.45 m at a node kink, 3.2 m elsewhere on 3.2 m lanes). Every edge of the
+    road still finds its opposite."""
+    net = tmp_path / "berg.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
+                    str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
+                    "-o", str(net)], check=True, capture_output=True)
+    text = net.read_text(encoding="utf-8")
+    assert "<neigh" not in text
+    edges = sorted(set(re.findall(r'<edge id="(2960#\d+)"', text)))
+    assert len(edges) >= 10  # split at the junctions
+    for edge in edges:
+        info = load_net_info(net, edge, (edge,))
+        assert info.opposite_edges == (f"-{edge}",), edge
