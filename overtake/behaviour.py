@@ -16,6 +16,7 @@ from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
 from overtake.risk.potential import obstacle_clearance_m
+from overtake.roadahead import limit_range_mps, varies
 from overtake.snapshot import Direction, Road
 
 
@@ -52,6 +53,9 @@ class Scene:
     # and the pass predictions use it; A still falls back behind the lead.
     target: RoadVehicle | None = None
     target_shape: ObstacleShape | None = None
+    # [m/s] the pass predictions' speed is at most this: the lowest speed limit along the
+    # pass (``pass_speed_cap_mps``; inf: the desired speed alone)
+    pass_speed_cap_mps: float = math.inf
 
     @property
     def pass_vehicle(self) -> RoadVehicle | None:
@@ -156,10 +160,11 @@ def merge_room_ok(shape: ObstacleShape, passed: RoadVehicle, ahead: RoadVehicle,
 def _time_to_pass_s(ego: EgoRoadState, target: RoadVehicle, shape: ObstacleShape,
                     scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego is out of the opposite lane in front of ``target``."""
-    v_pass = pass_speed_mps(target, b)
+    v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
     t = time_to_gain(shape.front_vertex[0] - ego.s_m, ego.v_mps - target.vs_mps,
                      v_pass - target.vs_mps, b.pass_accel_mps2)
-    return t + merge_time_s(target, scene.road, veh_p, b, _pass_offset_m(scene, b))
+    return t + merge_time_s(target, scene.road, veh_p, b, _pass_offset_m(scene, b),
+                            scene.pass_speed_cap_mps)
 
 
 @lru_cache(maxsize=64)
@@ -167,9 +172,31 @@ def _clearance_m(risk_p: RiskMapParams) -> float:
     return obstacle_clearance_m(risk_p)
 
 
-def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams) -> float:
-    """O's v_ref: the set speed, but always above the lead's (paper: v_ref > v_LV)."""
-    return max(b.desired_speed_mps, lead.vs_mps + b.overtake_speed_gain_mps)
+def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams, cap_mps: float = math.inf
+                   ) -> float:
+    """O's v_ref: the set speed, but always above the lead's (paper: v_ref > v_LV); at most
+    ``cap_mps`` (the speed limit along the pass)."""
+    return min(max(b.desired_speed_mps, lead.vs_mps + b.overtake_speed_gain_mps), cap_mps)
+
+
+def pass_speed_cap_mps(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[m/s] the lowest speed limit along the pass of ``scene``'s target: from the ego's rear
+    to where the ego is when the pass, predicted at the speed this caps (once more if that
+    cap lengthens it), ends ``overtake_margin_s`` later. The road's limit where it has one."""
+    road = scene.road
+    if not varies(road) or scene.pass_vehicle is None:
+        return road.speed_limit_mps
+    rear = scene.ego.s_m - 0.5 * veh_p.length_m
+    v_free = pass_speed_mps(scene.pass_vehicle, b)
+    cap = math.inf
+    for _ in range(2):  # a lower cap: a longer pass, over a longer stretch
+        t = remaining_pass_time_s(replace(scene, pass_speed_cap_mps=cap), veh_p, b)
+        reach = v_free * (t + b.overtake_margin_s) if math.isfinite(t) else math.inf
+        low = limit_range_mps(road, rear, scene.ego.s_m + reach)[0]
+        if low >= cap:
+            break
+        cap = low
+    return cap
 
 
 def time_to_gain(distance_m: float, dv0_mps: float, dv_max_mps: float,
@@ -280,14 +307,16 @@ def _exit_time_s(from_offset_m: float, v_mps: float, lat_accel_max_mps2: float,
 
 
 def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
-                 b: BehaviourParams, offset_m: float | None = None) -> float:
+                 b: BehaviourParams, offset_m: float | None = None,
+                 speed_cap_mps: float = math.inf) -> float:
     """Time to merge back in front of the lead after sigma_3: ``merge_time_s`` if set, else
     the move back from ``offset_m`` above the lane centre (None: a whole lane width) at the
-    pass speed within O's lateral limit until the footprint has left the opposite lane."""
+    pass speed (at most ``speed_cap_mps``) within O's lateral limit until the footprint has
+    left the opposite lane."""
     if b.merge_time_s is not None:
         return b.merge_time_s
     width = road.lane_width_m if offset_m is None else offset_m
-    return _exit_time_s(width, pass_speed_mps(lead, b), veh_p.lat_accel_max_mps2,
+    return _exit_time_s(width, pass_speed_mps(lead, b, speed_cap_mps), veh_p.lat_accel_max_mps2,
                         road.lane_width_m, veh_p, b)
 
 
@@ -353,8 +382,9 @@ def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
     if math.isinf(scene.visibility_m):
         return math.inf
     speed = b.unseen_oncoming_speed_mps
-    if speed is None:
-        speed = scene.road.speed_limit_mps
+    if speed is None:  # the highest limit it meets on its way to the ego
+        speed = limit_range_mps(scene.road, scene.ego.s_m,
+                                scene.ego.s_m + scene.visibility_m)[1]
     gap = scene.visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
     return max(gap, 0.0) / (ego_v_mps + speed)
 
@@ -442,7 +472,7 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     assert lead is not None and target is not None and shape is not None
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
-    if pass_speed_mps(target, b) > b.max_pass_speed_mps:
+    if pass_speed_mps(target, b, scene.pass_speed_cap_mps) > b.max_pass_speed_mps:
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
     # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
@@ -475,7 +505,7 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
         return True
     lead, target, shape, ego = scene.lead, scene.pass_vehicle, scene.pass_shape, scene.ego
     assert lead is not None and target is not None and shape is not None
-    v_pass = pass_speed_mps(target, b)
+    v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
     dv_max = v_pass - target.vs_mps
     if dv_max <= 0.0:
         return False
@@ -485,7 +515,7 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
                 - scene.extra_unseen_margin_s)
     dt = b.pass_prediction_step_s
     offset = _pass_offset_m(scene, b)
-    t_merge = merge_time_s(target, scene.road, veh_p, b, offset)
+    t_merge = merge_time_s(target, scene.road, veh_p, b, offset, scene.pass_speed_cap_mps)
     back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):

@@ -273,6 +273,19 @@ class BehaviourParams:
     # 1 s intermediate reference reaches while the ego is still beside the lead
     merge_beyond_front_vertex: bool = True
     abort: bool = True  # False: sigma_4 never fires (ablation)
+    # The road's speed limit (Road.speed_limit_mps, per station on a route whose limit
+    # changes) caps every v_ref, the pass speed too. A lower limit ahead is met in time: the
+    # cap falls along a constant-deceleration curve that reaches the new limit
+    # limit_margin_s (at the new limit) before the limit's start (the margin absorbs the
+    # NMPC's tracking lag); a higher limit counts from where the ego's front reaches it.
+    # False: the desired speed alone (a design-speed study on a net with a lower limit).
+    keep_speed_limit: bool = True
+    # [m/s^2] assumed: gentle braking, well below the 3.4 m/s^2 AASHTO takes as comfortable
+    # for most drivers (Green Book, stopping sight distance)
+    limit_decel_mps2: float = 1.5
+    # [s] measured (tests/overtake/test_road_ahead.py, 22 m/s at a 25 -> 15 m/s drop): the
+    # ego's speed at the drop is 15.31 m/s with 1 s, 15.08 with 2 s, 15.04 with 2.5 s
+    limit_margin_s: float = 2.5
 
     def __post_init__(self) -> None:
         self.validate()
@@ -289,6 +302,7 @@ class BehaviourParams:
             "abortable_check_accel_mps2",
             "pass_accel_mps2",
             "pass_prediction_step_s",
+            "limit_decel_mps2",
         )
         if not isinstance(self.max_column_vehicles, int) or isinstance(
                 self.max_column_vehicles, bool) or not 1 <= self.max_column_vehicles <= 20:
@@ -321,6 +335,7 @@ class BehaviourParams:
             "retry_visibility_change_m",
             "unseen_oncoming_length_m",
             "lane_tolerance_m",
+            "limit_margin_s",
         )
         # Speeds up to 100 m/s (360 km/h), times up to a minute, distances up to a kilometre:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
@@ -333,7 +348,7 @@ class BehaviourParams:
                      "merge_ahead_headway_s",
                      "overtake_margin_s",
                      "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s",
-                     "retry_margin_min_s"):
+                     "retry_margin_min_s", "limit_margin_s"):
             _within(self, name, 0.0, 60.0)  # [s]
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
@@ -342,7 +357,8 @@ class BehaviourParams:
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width
-        for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2"):
+        for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2",
+                     "limit_decel_mps2"):
             _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g
         _within(self, "follow_gap_gain_per_s", 0.0, 100.0)  # [1/s]
         # [s] sigma_2 steps along the whole pass at this: a tiny step would loop for hours

@@ -72,6 +72,10 @@ _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
 _PATH_SLOT = -2
 
 
+# y's (lower, upper) bounds [m]: one pair for all stages, or arrays over stages 0..N
+DBounds = tuple[float, float] | tuple[np.ndarray, np.ndarray]
+
+
 class AugIndex(IntEnum):
     """The NMPC's state: the bicycle's, then the input applied in the stage before."""
 
@@ -603,8 +607,9 @@ class Nmpc:
             "fatrop.bound_frac": p.fatrop_bound_push,
         }
 
-    def _bounds(self, x0: np.ndarray, d_bounds: tuple[float, float]) -> tuple:
-        """x0: the augmented initial state (measured state, last applied input)."""
+    def _bounds(self, x0: np.ndarray, d_bounds: DBounds) -> tuple:
+        """x0: the augmented initial state (measured state, last applied input); d_bounds:
+        y's (lower, upper), floats for every stage or arrays over stages 0..N."""
         lbx = self._lbx_template.copy()
         ubx = self._ubx_template.copy()
         lbx[self._y_idx] = d_bounds[0]
@@ -642,10 +647,12 @@ class Nmpc:
 
     # -- solve -------------------------------------------------------------------------
     def solve(self, x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
-              d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
+              d_bounds: DBounds, u_prev: np.ndarray | None = None,
               limits: MotionLimits | None = None,
               curvature: np.ndarray | None = None) -> NmpcResult:
-        """Plan from the measured state x0 (road frame) towards x_ref. ``curvature`` [1/m]:
+        """Plan from the measured state x0 (road frame) towards x_ref, y within ``d_bounds``
+        (one pair, or a value per stage 0..N: the road edges where each stage is; stage 0 is
+        x0 itself). ``curvature`` [1/m]:
         the reference path's at stages 0..N-1 (default 0: a straight road). ``u_prev``: the input
         applied over the last step (default: u_0 of the last successful solve, zero after a
         reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O). An

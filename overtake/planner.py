@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from overtake import behaviour, fsm, reachability
+from overtake import behaviour, fsm, reachability, roadahead
 from overtake.behaviour import EgoRoadState
 from overtake.config import BehaviourParams, PlannerConfig
 from overtake.dynamics import StateIndex
@@ -90,6 +90,8 @@ class Planner:
         scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
                                       cfg.risk, snap.request_overtake, snap.request_abort,
                                       _unseen_centre_m(snap, b), b, self._target_id)
+        if b.keep_speed_limit and scene.lead is not None:
+            scene = replace(scene, pass_speed_cap_mps=behaviour.pass_speed_cap_mps(scene, veh, b))
         if self.state is fsm.Maneuver.FOLLOW:
             extra = self.passes.extra_margin_s(scene)
             if extra > 0.0:
@@ -108,6 +110,10 @@ class Planner:
             self._target_id = target.vehicle_id if target is not None else None
         self.state = new_state
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
+        if b.keep_speed_limit:
+            cap = roadahead.speed_cap_mps(road, ego.s_m + 0.5 * veh.length_m, b)
+            if ref.v_mps > cap:
+                ref = replace(ref, v_mps=cap)
         timings["fsm"] = _ms(t)
 
         # -- safe and reachable set ---------------------------------------------------
@@ -156,8 +162,9 @@ class Planner:
                   for i, v in enumerate(vehicles))
         near = sorted(r for r in ranged if r[0] <= cfg.nmpc.obstacle_range_m)  # stable
         obstacles = [ellipse_for(v, veh, cfg.nmpc) for _, _, v in near]
-        half_w = 0.5 * veh.width_m
-        d_bounds = (road.right_edge_d + half_w, road.left_edge_d - half_w)
+        # the road edges at each stage's stations (a lane narrowing ahead)
+        d_bounds = roadahead.stage_d_bounds(road, ego.s_m, ego.v_mps, veh,
+                                            cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
         limits = self._limits[new_state is fsm.Maneuver.ABORT]
         # the path's curvature where each stage is predicted to be (at the current speed)
         kappa = None if road.straight else road.curvature_at(

@@ -54,7 +54,7 @@ from cosim.sim.scenario import (
 from cosim.studies.sweep import run_sweep, toml_literal
 from overtake.config import NMPC_BACKENDS, PlannerConfig
 from overtake.files import atomic_write
-from overtake.nmpc import MotionLimits, Nmpc, NmpcResult, Obstacle
+from overtake.nmpc import DBounds, MotionLimits, Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ class NmpcProblem:
     x0: np.ndarray
     x_ref: np.ndarray
     obstacles: tuple[Obstacle, ...]
-    d_bounds: tuple[float, float]
+    d_bounds: DBounds
     u_prev: np.ndarray | None  # the input applied the step before (rate limits start there)
     limits: MotionLimits | None  # the manoeuvre's motion limits
     curvature: np.ndarray | None = None  # [1/m] per stage on a curved road
@@ -163,12 +163,12 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
         solve = planner.nmpc.solve
 
         def recording_solve(x0: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
-                            d_bounds: tuple[float, float], u_prev: np.ndarray | None = None,
+                            d_bounds: DBounds, u_prev: np.ndarray | None = None,
                             limits: MotionLimits | None = None,
                             curvature: np.ndarray | None = None) -> NmpcResult:
             problems.append(NmpcProblem(
                 np.array(x0, dtype=float), np.array(x_ref, dtype=float), tuple(obstacles),
-                (d_bounds[0], d_bounds[1]), None if u_prev is None else np.array(u_prev),
+                d_bounds, None if u_prev is None else np.array(u_prev),
                 limits, None if curvature is None else np.array(curvature)))
             return solve(x0, x_ref, obstacles, d_bounds, u_prev, limits, curvature)
 

@@ -1,0 +1,114 @@
+"""The road ahead: lane width and speed limit where the planner's predictions take the ego.
+
+The Snapshot's ``Road`` has a lane width and a speed limit per station when they change
+along the route (``Road.path``; its scalars are the values at the ego's station). The
+planner reads them here, at the stations each prediction covers:
+
+- the NMPC's road-edge bounds on d, per stage, from the narrowest lane over the stretch the
+  ego's footprint can reach by that stage (``stage_d_bounds``);
+- the cap on v_ref: the limit where the ego's front is, and a lower limit ahead met in time
+  along a constant-deceleration curve (``speed_cap_mps``);
+- the limit range over a stretch (``limit_range_mps``): the pass speed's cap, and the speed
+  of an unseen oncoming car on its way to the ego.
+
+On a road with one width and one limit (straight, or a curved path that is uniform) every
+function returns what the road's scalars give, with the same arithmetic as before.
+"""
+
+from __future__ import annotations
+
+import bisect
+import functools
+import math
+
+import numpy as np
+
+from overtake.config import BehaviourParams, VehicleParams
+from overtake.refpath import RefPath
+from overtake.snapshot import Road
+
+
+def varies(road: Road) -> bool:
+    """The lane width or the speed limit changes along the road."""
+    return road.path is not None and not road.path.uniform
+
+
+def _segments(path: RefPath, s_from_m: float, s_to_m: float) -> slice:
+    """The path segments holding the stations in [s_from_m, s_to_m] (the end segments
+    beyond the ends), as a slice of the per-vertex arrays (segment i has vertex i's values,
+    as ``RefPath.lane_width_at`` reads them)."""
+    lo, hi = path.segment_index(s_from_m), path.segment_index(s_to_m)
+    return slice(lo, max(lo, hi) + 1)
+
+
+def lane_width_min_m(road: Road, s_from_m: float, s_to_m: float) -> float:
+    """[m] the narrowest lane width over the stations [s_from_m, s_to_m]."""
+    if not varies(road):
+        return road.lane_width_m
+    assert road.path is not None
+    return float(road.path.lane_width_m[_segments(road.path, s_from_m, s_to_m)].min())
+
+
+def limit_range_mps(road: Road, s_from_m: float, s_to_m: float) -> tuple[float, float]:
+    """[m/s] (lowest, highest) speed limit over the stations [s_from_m, s_to_m]."""
+    if not varies(road):
+        return road.speed_limit_mps, road.speed_limit_mps
+    assert road.path is not None
+    limits = road.path.speed_limit_mps[_segments(road.path, s_from_m, s_to_m)]
+    return float(limits.min()), float(limits.max())
+
+
+def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams, n: int,
+                   dt_s: float) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) bounds of the ego centre's d, the road edges less half the ego's
+    width: floats on a road of one width; else arrays over stages 0..n, each from the
+    narrowest lane over the stations the footprint can cover at that stage (its centre
+    between braking at a_min and accelerating at a_max from ``v_mps``, half its length
+    either side). Plan-independent, so no plan can drive a corner over a narrowing edge
+    that a later stage's station puts within reach."""
+    half_w = 0.5 * vehicle.width_m
+    if not varies(road):
+        return road.right_edge_d + half_w, road.left_edge_d - half_w
+    t = np.arange(n + 1) * dt_s
+    v = max(v_mps, 0.0)
+    a_min, a_max = vehicle.a_min_mps2, vehicle.a_max_mps2
+    # braking: the centre stops after v^2 / (2 |a_min|)
+    near = np.where(v + a_min * t > 0.0, v * t + 0.5 * a_min * t * t, v * v / (-2.0 * a_min))
+    far = v * t + 0.5 * a_max * t * t
+    half_l = 0.5 * vehicle.length_m
+    width = np.array([lane_width_min_m(road, s_m + lo - half_l, s_m + hi + half_l)
+                      for lo, hi in zip(near.tolist(), far.tolist())])
+    return half_w - width, width - half_w
+
+
+@functools.lru_cache(maxsize=8)
+def _limit_zones(path: RefPath) -> tuple[list[float], list[float], float]:
+    """Where each stretch of one limit starts [m] (the first at -inf), its limit [m/s], and
+    the highest limit."""
+    seg = path.speed_limit_mps[:-1]
+    change = np.flatnonzero(seg[1:] != seg[:-1]) + 1
+    starts = [-math.inf, *path.s_m[change].tolist()]
+    limits = [float(seg[0]), *seg[change].tolist()]
+    return starts, limits, max(limits)
+
+
+def speed_cap_mps(road: Road, s_front_m: float, b: BehaviourParams) -> float:
+    """[m/s] the highest v_ref the limits allow with the ego's front at ``s_front_m``: the
+    limit there, and for each lower limit ahead, the speed from which braking at
+    ``limit_decel_mps2`` reaches it ``limit_margin_s`` (at that limit) before its start. A
+    higher limit ahead does not count until the front reaches it."""
+    if not varies(road):
+        return road.speed_limit_mps
+    assert road.path is not None
+    starts, limits, highest = _limit_zones(road.path)
+    i = bisect.bisect_right(starts, s_front_m) - 1
+    cap = limits[i]
+    two_a = 2.0 * b.limit_decel_mps2
+    for start, limit in zip(starts[i + 1:], limits[i + 1:]):
+        room = start - s_front_m - b.limit_margin_s * highest  # [m] no farther one binds
+        if room * two_a >= cap * cap:
+            break
+        if limit < cap:
+            room = max(start - s_front_m - b.limit_margin_s * limit, 0.0)
+            cap = min(cap, math.sqrt(limit * limit + two_a * room))
+    return cap
