@@ -115,6 +115,9 @@ def centre_line(edges: tuple[RouteEdge, ...]) -> tuple[list[float], list[float],
     for e in edges:
         for x, y in offset_left(e.lane_shape, 0.5 * e.lane_width_m):
             if xs and math.hypot(x - xs[-1], y - ys[-1]) < 1e-6:
+                # one vertex where two lanes meet: a vertex's values are the segment's that
+                # starts there, this edge's (else the limit changed one edge late)
+                widths[-1], limits[-1] = e.lane_width_m, e.speed_limit_mps
                 continue
             xs.append(x)
             ys.append(y)

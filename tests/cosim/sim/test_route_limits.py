@@ -1,0 +1,124 @@
+"""A route whose speed limit or lane width changes from edge to edge, closed loop in SUMO: the
+planner reads both per station (overtake.roadahead), so the ego is down to a lower limit
+when its front reaches it and its footprint stays inside a lane that narrows."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import sumolib
+
+from cosim.sim.netinfo import load_net_info
+from cosim.sim.runner import run_scenario
+from cosim.sim.scenario import from_dict
+from overtake.config import PlannerConfig, VehicleParams
+from overtake.geometry import rectangle
+from overtake.planner import Planner
+
+pytestmark = pytest.mark.sumo
+
+
+def _net(directory: Path, speeds: tuple[float, ...], widths: tuple[float, ...]) -> Path:
+    """A straight road of 300 m edges, one lane each way, with these limits and widths."""
+    n = len(speeds)
+    nodes = "\n".join(f'  <node id="n{i}" x="{300.0 * i}" y="0.0"/>' for i in range(n + 1))
+    edges = []
+    for i, (speed, width) in enumerate(zip(speeds, widths)):
+        for name, a, b in ((f"fwd{i}", i, i + 1), (f"bwd{i}", i + 1, i)):
+            edges.append(f'  <edge id="{name}" from="n{a}" to="n{b}" numLanes="1" '
+                         f'speed="{speed}" width="{width}"/>')
+    (directory / "r.nod.xml").write_text(f"<nodes>\n{nodes}\n</nodes>\n")
+    (directory / "r.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    out = directory / "r.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "r.nod.xml",
+                    "--edge-files", "r.edg.xml", "--opposites.guess", "true",
+                    "--no-turnarounds", "true", "-o", out.name], cwd=directory, check=True,
+                   capture_output=True)
+    return out
+
+
+def _run(net: Path, ego: dict[str, Any], duration_s: float
+         ) -> tuple[dict[str, Any], list[tuple[Any, Any]]]:
+    """The planner alone on the route (no traffic); the summary and every (snapshot, plan)."""
+    steps: list[tuple[Any, Any]] = []
+
+    def factory(config: PlannerConfig) -> Planner:
+        planner = Planner(config)
+        inner = planner.step
+
+        def step(snapshot: Any, discard_solve: bool = False) -> Any:
+            plan = inner(snapshot, discard_solve)
+            steps.append((snapshot, plan))
+            return plan
+
+        planner.step = step  # type: ignore[method-assign]
+        return planner
+
+    scenario = from_dict({
+        "scenario": {"name": "route_limits", "duration_s": duration_s, "net_file": str(net),
+                     "ego_edge": "fwd0"},
+        "ego": ego,
+        "lead": {"enabled": False},
+        "oncoming": {"flow_veh_per_hour": 0.0},
+        "same_direction": {"flow_veh_per_hour": 0.0},
+    })
+    return run_scenario(scenario, planner_factory=factory).to_dict(), steps
+
+
+def test_the_ego_is_down_to_a_lower_limit_when_its_front_reaches_it(tmp_path: Path) -> None:
+    net = _net(tmp_path, (25.0, 15.0, 25.0), (3.5, 3.5, 3.5))
+    road = load_net_info(net, "fwd0").road
+    assert road.path is not None
+    limits = road.path.speed_limit_at(road.path.s_m)
+    drop = float(road.path.s_m[np.argmax(limits == 15.0)])  # [m] where fwd1 starts
+    rise = float(road.path.s_m[np.argmax((limits == 25.0) & (road.path.s_m > drop))])
+    assert 280.0 < drop < 320.0 and 580.0 < rise < 620.0
+    summary, steps = _run(net, {"desired_speed_mps": 22.0, "start_speed_mps": 22.0,
+                                "start_s_m": 30.0}, 40.0)
+    half_l = 0.5 * VehicleParams().length_m  # the scenario's default ego
+    front = np.array([snap.road.to_road_point(snap.ego.x_m, snap.ego.y_m)[0]
+                      for snap, _ in steps]) + half_l
+    v = np.array([snap.ego.v_mps for snap, _ in steps])
+    at_drop, at_rise = int(np.argmax(front >= drop)), int(np.argmax(front >= rise))
+    assert 0 < at_drop < at_rise
+    assert v[at_drop] <= 15.0 + 0.1
+    assert v[at_drop:at_rise].max() <= 15.0 + 0.1  # no speeding up before the higher limit
+    assert v[-1] > 20.0  # up to the desired speed again once there
+    assert v[:at_drop].min() >= 15.0 - 0.1  # slowed down to the limit, not below it
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert summary["max_lat_accel_mps2"] <= 3.0 + 1e-3
+    assert summary["max_abs_jerk_mps3"] <= 5.0 + 1e-6  # the comfort jerk limit
+    accel = np.array([plan.accel_mps2 for _, plan in steps])
+    assert accel[:at_drop].min() >= -2.5  # gently: about the cap's 1.5 m/s^2
+
+
+def test_the_footprint_stays_inside_a_lane_that_narrows(tmp_path: Path) -> None:
+    net = _net(tmp_path, (20.0, 20.0), (3.5, 2.5))
+    road = load_net_info(net, "fwd0").road
+    assert road.path is not None
+    summary, steps = _run(net, {"desired_speed_mps": 15.0, "start_speed_mps": 15.0,
+                                "start_s_m": 200.0}, 15.0)
+    assert summary["collisions"] == 0 and summary["nmpc"]["failures"] == 0
+    length_m, width_m = VehicleParams().length_m, VehicleParams().width_m  # the default ego
+
+    def off_lane_m(s_m: float, d_m: float, psi_rad: float) -> float:
+        """[m] the footprint's corners beyond the lane edges where each corner is."""
+        corners = rectangle(s_m, d_m, psi_rad, length_m, width_m).tolist()
+        return max(max(-road.at(cs).lane_width_m - cd, cd - road.at(cs).lane_width_m)
+                   for cs, cd in corners)
+
+    driven, planned = 0.0, 0.0
+    for snap, plan in steps:
+        s, d = snap.road.to_road_point(snap.ego.x_m, snap.ego.y_m)
+        driven = max(driven, off_lane_m(s, d, snap.ego.psi_rad - road.heading_at_point(s)))
+        for (x, y), psi in zip(plan.predicted_xy, plan.predicted_psi_rad):
+            s_k, d_k = road.to_road_point(x, y)
+            planned = max(planned, off_lane_m(s_k, d_k, psi - road.heading_at_point(s_k)))
+    # the bounds hold the centre half a width in; the heading adds L/2 |sin psi| (cm)
+    assert driven <= 0.02 and planned <= 0.02
+    s_end = steps[-1][0].road.to_road_point(steps[-1][0].ego.x_m, steps[-1][0].ego.y_m)[0]
+    assert s_end > 350.0  # well into the narrow edge
