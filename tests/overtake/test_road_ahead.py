@@ -10,13 +10,22 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from overtake.config import BehaviourParams, PlannerConfig, VehicleParams
+from overtake.behaviour import (
+    EgoRoadState,
+    Scene,
+    build_scene,
+    pass_speed_cap_mps,
+    phantom_arrival_s,
+    remaining_pass_time_s,
+)
+from overtake.config import BehaviourParams, PlannerConfig, RiskMapParams, VehicleParams
 from overtake.dynamics import step_floats
-from overtake.geometry import rectangle
+from overtake.fsm import Maneuver
+from overtake.geometry import RoadVehicle, rectangle
 from overtake.planner import Planner
 from overtake.refpath import RefPath
 from overtake.roadahead import speed_cap_mps, stage_d_bounds, varies
-from overtake.snapshot import EgoState, Road, Snapshot
+from overtake.snapshot import Direction, EgoState, Road, Snapshot
 
 VEH = VehicleParams()
 B = BehaviourParams()
@@ -149,3 +158,40 @@ def test_the_ego_is_at_the_lower_limit_when_its_front_reaches_it() -> None:
     free = replace(config, behaviour=replace(config.behaviour, keep_speed_limit=False))
     states_free, _ = _drive(road, free, 50.0, 22.0, 8.0)
     assert min(x[3] for x in states_free) > 21.5
+
+
+def _pass_scene(road: Road, ego_s: float, visibility_m: float = math.inf) -> Scene:
+    """The ego following a 12 m/s lead, settled, 30 m behind it."""
+    ego = EgoRoadState(ego_s, -1.75, 0.0, 12.0)
+    lead = RoadVehicle("lead", ego_s + 30.0, -1.75, 0.0, 12.0, 4.5, 1.8, Direction.SAME)
+    return build_scene(Maneuver.FOLLOW, "lead", ego, road.at(ego_s), (lead,), VEH,
+                       RiskMapParams(), visibility_m=visibility_m, b=B)
+
+
+def test_the_pass_prediction_takes_the_lowest_limit_along_the_pass() -> None:
+    fast = replace(B, desired_speed_mps=22.0)
+    road = _road([(0.0, 3.5)], [(0.0, 25.0), (600.0, 16.0)])
+    far = _pass_scene(road, 100.0)  # the pass ends long before the drop
+    assert pass_speed_cap_mps(far, VEH, fast) == 25.0
+    near = _pass_scene(road, 450.0)  # the drop is within the pass
+    cap = pass_speed_cap_mps(near, VEH, fast)
+    assert cap == 16.0
+    # a slower pass: longer than predicted at the desired speed
+    t_free = remaining_pass_time_s(near, VEH, fast)
+    t_capped = remaining_pass_time_s(replace(near, pass_speed_cap_mps=cap), VEH, fast)
+    assert t_capped > t_free
+    # where the limit is the ego's own the cap is that limit (as on a road of one limit)
+    assert pass_speed_cap_mps(_pass_scene(NARROWING, 100.0), VEH, fast) == 25.0
+
+
+def test_an_unseen_oncoming_car_drives_the_highest_limit_on_its_way() -> None:
+    # 15 m/s at the ego, 25 m/s from 150 m on: the car beyond 200 m of sight comes at 25
+    road = _road([(0.0, 3.5)], [(0.0, 15.0), (150.0, 25.0)])
+    scene = _pass_scene(road, 0.0, visibility_m=200.0)
+    assert scene.road.speed_limit_mps == 15.0
+    gap = 200.0 - 0.5 * B.unseen_oncoming_length_m - 0.5 * VEH.length_m
+    assert phantom_arrival_s(scene, 12.0, VEH, B) == pytest.approx(gap / (12.0 + 25.0))
+    # all of its way at 15 m/s: the limit there
+    short = _pass_scene(road, 0.0, visibility_m=100.0)
+    gap = 100.0 - 0.5 * B.unseen_oncoming_length_m - 0.5 * VEH.length_m
+    assert phantom_arrival_s(short, 12.0, VEH, B) == pytest.approx(gap / (12.0 + 15.0))
