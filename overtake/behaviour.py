@@ -188,6 +188,9 @@ def pass_speed_cap_mps(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -
         return road.speed_limit_mps
     rear = scene.ego.s_m - 0.5 * veh_p.length_m
     v_free = pass_speed_mps(scene.pass_vehicle, b)
+    lowest = limit_range_mps(road, rear, math.inf)[0]
+    if lowest >= v_free:  # no limit ahead is below the pass speed
+        return lowest
     cap = math.inf
     for _ in range(2):  # a lower cap: a longer pass, over a longer stretch
         t = remaining_pass_time_s(replace(scene, pass_speed_cap_mps=cap), veh_p, b)

@@ -33,6 +33,16 @@ def varies(road: Road) -> bool:
     return road.path is not None and not road.path.uniform
 
 
+@functools.lru_cache(maxsize=8)
+def _width_varies(path: RefPath) -> bool:
+    return bool(np.ptp(path.lane_width_m) > 0.0)
+
+
+def width_varies(road: Road) -> bool:
+    """The lane width changes along the road (a route may change only its limit)."""
+    return road.path is not None and not road.path.uniform and _width_varies(road.path)
+
+
 def _segments(path: RefPath, s_from_m: float, s_to_m: float) -> slice:
     """The path segments holding the stations in [s_from_m, s_to_m] (the end segments
     beyond the ends), as a slice of the per-vertex arrays (segment i has vertex i's values,
@@ -43,7 +53,7 @@ def _segments(path: RefPath, s_from_m: float, s_to_m: float) -> slice:
 
 def lane_width_min_m(road: Road, s_from_m: float, s_to_m: float) -> float:
     """[m] the narrowest lane width over the stations [s_from_m, s_to_m]."""
-    if not varies(road):
+    if not width_varies(road):
         return road.lane_width_m
     assert road.path is not None
     return float(road.path.lane_width_m[_segments(road.path, s_from_m, s_to_m)].min())
@@ -67,7 +77,7 @@ def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams,
     either side). Plan-independent, so no plan can drive a corner over a narrowing edge
     that a later stage's station puts within reach."""
     half_w = 0.5 * vehicle.width_m
-    if not varies(road):
+    if not width_varies(road):
         return road.right_edge_d + half_w, road.left_edge_d - half_w
     t = np.arange(n + 1) * dt_s
     v = max(v_mps, 0.0)

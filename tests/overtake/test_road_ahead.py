@@ -59,6 +59,9 @@ def test_a_road_of_one_width_keeps_the_single_pair_of_bounds() -> None:
     assert not varies(straight) and not varies(uniform)
     assert stage_d_bounds(straight, 50.0, 10.0, VEH, N, DT) == (-3.5 + HALF_W, 3.5 - HALF_W)
     assert stage_d_bounds(uniform, 50.0, 10.0, VEH, N, DT) == (-3.2 + HALF_W, 3.2 - HALF_W)
+    limits_only = _road([(0.0, 3.2)], [(0.0, 20.0), (60.0, 15.0)])  # as the curvy net
+    assert varies(limits_only)
+    assert stage_d_bounds(limits_only, 50.0, 10.0, VEH, N, DT) == (-3.2 + HALF_W, 3.2 - HALF_W)
 
 
 def test_the_bounds_of_each_stage_follow_the_width_where_the_footprint_can_be() -> None:
