@@ -262,7 +262,8 @@ class BehaviourParams:
     # lane; assumed: the NMPC keeps a residual lateral offset of a few cm after merging
     lane_tolerance_m: float = 0.1
     # An unseen oncoming vehicle may be just beyond the visibility limit (Snapshot.visibility_m)
-    # [m/s] its speed; None: the opposite lane's speed limit (Road.speed_limit_mps)
+    # [m/s] its speed; None: the opposite lane's speed limit (Road.speed_limit_mps; the
+    # highest between the ego and the sight limit where it changes along the road)
     unseen_oncoming_speed_mps: float | None = None
     unseen_oncoming_length_m: float = 4.5  # [m] passenger car (assumed)
     # [m/s] sigma_2 never plans a pass faster than this (assumed: 35, above a 75 mph design
@@ -286,6 +287,19 @@ class BehaviourParams:
     # 1 s intermediate reference reaches while the ego is still beside the lead
     merge_beyond_front_vertex: bool = True
     abort: bool = True  # False: sigma_4 never fires (ablation)
+    # The road's speed limit (Road.speed_limit_mps, per station on a route whose limit
+    # changes) caps every v_ref, the pass speed too. A lower limit ahead is met in time: the
+    # cap falls along a constant-deceleration curve that reaches the new limit
+    # limit_margin_s (at the new limit) before the limit's start (the margin absorbs the
+    # NMPC's tracking lag); a higher limit counts from where the ego's front reaches it.
+    # False: the desired speed alone (a design-speed study on a net with a lower limit).
+    keep_speed_limit: bool = True
+    # [m/s^2] assumed: gentle braking, well below the 3.4 m/s^2 AASHTO takes as comfortable
+    # for most drivers (Green Book, stopping sight distance)
+    limit_decel_mps2: float = 1.5
+    # [s] measured (tests/overtake/test_road_ahead.py, 22 m/s at a 25 -> 15 m/s drop): the
+    # ego's speed at the drop is 15.31 m/s with 1 s, 15.08 with 2 s, 15.04 with 2.5 s
+    limit_margin_s: float = 2.5
 
     def __post_init__(self) -> None:
         self.validate()
@@ -302,6 +316,7 @@ class BehaviourParams:
             "abortable_check_accel_mps2",
             "pass_accel_mps2",
             "pass_prediction_step_s",
+            "limit_decel_mps2",
         )
         if not isinstance(self.max_column_vehicles, int) or isinstance(
                 self.max_column_vehicles, bool) or not 1 <= self.max_column_vehicles <= 20:
@@ -336,6 +351,7 @@ class BehaviourParams:
             "lane_tolerance_m",
             "peek_offset_m",
             "peek_headway_s",
+            "limit_margin_s",
         )
         # Speeds up to 100 m/s (360 km/h), times up to a minute, distances up to a kilometre:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
@@ -348,7 +364,7 @@ class BehaviourParams:
                      "merge_ahead_headway_s", "peek_headway_s",
                      "overtake_margin_s",
                      "abort_margin_s", "merge_time_s", "return_time_s", "unseen_margin_s",
-                     "retry_margin_min_s"):
+                     "retry_margin_min_s", "limit_margin_s"):
             _within(self, name, 0.0, 60.0)  # [s]
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
@@ -357,7 +373,8 @@ class BehaviourParams:
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m", "peek_offset_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width
-        for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2"):
+        for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2",
+                     "limit_decel_mps2"):
             _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g
         _within(self, "follow_gap_gain_per_s", 0.0, 100.0)  # [1/s]
         # [s] sigma_2 steps along the whole pass at this: a tiny step would loop for hours
