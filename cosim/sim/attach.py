@@ -13,14 +13,15 @@ Until the vehicle departs ``step`` only looks for it. When it appears the contro
 its route, builds the road model from it (``cosim.sim.netinfo``: every edge one lane each way
 with an opposite lane, else ``ScenarioError`` naming the edge), takes its footprint from its
 vType and its desired speed as the lower of its maximum speed and the lowest lane limit
-along the route (unless ``ego.*`` is set), and from then on drives it as ``overtake run``
-drives its ego (``cosim.sim.runner``): speed mode 0, lane changes off, each step the
-planner's plan integrated by the plant and the pose pushed with ``moveToXY``. Its state is
-the integrated one, never read back. ``time_s`` in the outputs is 0 at the departure (the
-SUMO time of it is in scenario.json). Control ends at the route's end (``road_end``), after
-``scenario.duration_s`` (``duration``), when SUMO removes the vehicle (``arrived``) or when
-the caller finishes it (``finish``; the CLI at the sumocfg's end: ``duration``); the
-vehicle is then handed back to SUMO's driver.
+along the route (unless ``ego.*`` is set), and from then on drives it with the loop step of
+``overtake run`` (``cosim.sim.step``): speed mode 0, lane changes off, each step the
+perception of ``[perception]`` ("range", or "geometric": sight lines past the roadside and
+the other vehicles' footprints), the planner's plan integrated by the plant and the pose
+pushed with ``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in
+the outputs is 0 at the departure (the SUMO time of it is in scenario.json). Control ends
+at the route's end (``road_end``), after ``scenario.duration_s`` (``duration``), when SUMO
+removes the vehicle (``arrived``) or when the caller finishes it (``finish``; the CLI at the
+sumocfg's end: ``duration``); the vehicle is then handed back to SUMO's driver.
 
 The world is read with plain getters, not subscriptions, so the user's own subscriptions
 stay as they are; only vehicles on the road (within two lane widths of the centre line) are
@@ -52,21 +53,18 @@ from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetError, NetInfo, load_net_info
 from cosim.sim.rundir import RunRecord, trajectory_from_rows, vehicles_from_rows, write_run
 from cosim.sim.runner import (
-    FaultCounts,
     PlannerFactory,
     PlannerLike,
+    Recorder,
     RunSummary,
-    _ego,
-    _json_safe,
-    _Recorder,
     default_planner_factory,
+    json_safe,
     with_pass_records,
 )
-from cosim.sim.safety import SafetyMonitor, StepSafety
+from cosim.sim.safety import SafetyMonitor
 from cosim.sim.scenario import (
     DURATION_MAX_S,
     LENGTH_MAX_M,
-    PERCEPTION_MAX_M,
     EgoSection,
     LeadSection,
     PerceptionSection,
@@ -74,14 +72,17 @@ from cosim.sim.scenario import (
     Scenario,
     ScenarioError,
     ScenarioSection,
-    _build_planner,
+    build_planner,
+    check_perception,
     parse_literal,
     planner_config,
 )
 from cosim.sim.schema import ConfigError, build, check_name, check_range, suggest
-from cosim.sim.world import EGO_ID, SumoCollision, WorldState, perceive
+from cosim.sim.sight import perception_for
+from cosim.sim.step import FaultInjector, PlannerStep
+from cosim.sim.world import EGO_ID, SumoCollision, WorldState
 from overtake.plant import PLANTS, DynamicPlant, KinematicPlant, Plant
-from overtake.snapshot import Direction, PerceivedVehicle, Snapshot
+from overtake.snapshot import Direction, PerceivedVehicle
 
 logger = logging.getLogger(__name__)
 
@@ -161,7 +162,7 @@ def _settings(raw: Mapping[str, Any]) -> AttachSettings:
     ego_table = raw.get("ego", {})
     ego = build(EgoSection, ego_table, "ego", aliases={"desired_speed": "desired_speed_mps"})
     perception = build(PerceptionSection, raw.get("perception", {}), "perception")
-    planner = _build_planner(raw.get("planner", {}))
+    planner = build_planner(raw.get("planner", {}))
     given = {("desired_speed_mps" if k == "desired_speed" else k) for k in ego_table}
     settings = AttachSettings(
         name=sc.name if "name" in sc_table else None,
@@ -189,13 +190,7 @@ def _settings(raw: Mapping[str, Any]) -> AttachSettings:
     if settings.plant not in PLANTS:
         raise ConfigError(f"expected one of {list(PLANTS)}, got {settings.plant!r}",
                           key="ego.plant")
-    _positive(perception.range_m, "perception.range_m")
-    check_range(perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
-    if perception.model != "range":
-        # the sight lines need the road's roadside and every footprint each step; the
-        # attached loop reads the world with plain getters and perceives by range only
-        raise ConfigError(f"an attached vehicle perceives by range only, got "
-                          f"{perception.model!r}", key="perception.model")
+    check_perception(perception)
     return settings
 
 
@@ -320,19 +315,13 @@ def _run_id(vid: str, attached: str) -> str:
     return OTHER_EGO_ID if vid == EGO_ID else vid
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Pending:
-    """The step planned at the last call, finished at the next (after SUMO's step)."""
+    """The step planned and pushed at the last call, finished at the next (after SUMO's
+    step); the step itself is the PlannerStep's."""
 
-    ws: WorldState
-    state: np.ndarray
-    plan: Any
-    applied: tuple[float, float]
-    safety: StepSafety
-    next_state: np.ndarray
-    stages: dict[str, float]
+    stages: dict[str, float]  # [s] by stage so far
     own_s: float  # [s] wall time spent in the controller for this step so far
-    sight_m: float  # [m] the sight the planner was given (range only: perception.range_m)
 
 
 class OvertakeController:
@@ -358,11 +347,10 @@ class OvertakeController:
         self._planner: PlannerLike | None = None
         self._plant: Plant | None = None
         self._monitor: SafetyMonitor | None = None
-        self._recorder: _Recorder | None = None
+        self._recorder: Recorder | None = None
+        self._faults: FaultInjector | None = None  # none are injected here: counts 0
+        self._step: PlannerStep | None = None
         self._pending: _Pending | None = None
-        self._state: np.ndarray | None = None
-        self._ws: WorldState | None = None
-        self._safety: StepSafety | None = None
         self._loop_start = 0.0
         self._wall_s = 0.0
         self._summary: RunSummary | None = None
@@ -395,13 +383,6 @@ class OvertakeController:
                 return
             self._depart()
             t_begin = time.perf_counter()  # the set-up (planner, road model) is not a step
-            assert self._world is not None and self._state is not None
-            self._ws = self._world.read()
-            assert self._monitor is not None
-            self._safety = self._monitor.update(self._ws.time_s, _ego(self._state),
-                                                self._ws.vehicles,
-                                                sumo_collisions=self._ws.collisions,
-                                                count_time=False)
             self._loop_start = t_begin
         else:
             if not self._finish_pending(t_begin):
@@ -410,29 +391,19 @@ class OvertakeController:
 
     def _finish_pending(self, t_resumed: float) -> bool:
         """Record the step planned last time; False when control has ended."""
-        world, monitor, recorder, p = self._world, self._monitor, self._recorder, self._pending
-        assert world is not None and monitor is not None and recorder is not None
-        assert p is not None
+        world, step, p = self._world, self._step, self._pending
+        assert world is not None and step is not None and p is not None
         if not world.present():  # SUMO removed it (arrived, or the user did)
-            recorder.record(p.ws, p.state, p.plan, p.applied, p.safety, p.sight_m)
+            step.record_unfinished()
             self._end("arrived")
             return False
         ws = world.read()
         t_read = time.perf_counter()
         world.check_move(ws.ego_sumo)
-        next_ego = _ego(p.next_state)
-        safety = monitor.update(ws.time_s, next_ego, ws.vehicles, p.applied[0], p.applied[1],
-                                ws.collisions)
-        recorder.record(p.ws, p.state, p.plan, p.applied, p.safety, p.sight_m)
-        t_end = time.perf_counter()
-        stages = {**p.stages, "snapshot": p.stages["snapshot"] + (t_read - t_resumed),
-                  "safety": t_end - t_read}
-        step_s = p.own_s + (t_end - t_resumed)
-        recorder.timing(step_s * 1e3, {k: v * 1e3 for k, v in stages.items()},
-                        getattr(p.plan, "timings_ms", None) or {})
-        recorder.record_sets(p.plan)
+        stages = {**p.stages, "snapshot": p.stages["snapshot"] + (t_read - t_resumed)}
+        # the step's time: the controller's own, before SUMO's step and after it
+        step.finish(ws, stages, t_resumed - p.own_s, t_read)
         self._pending = None
-        self._state, self._ws, self._safety = p.next_state, ws, safety
         duration = self.settings.duration_s
         if duration is not None and ws.time_s >= duration - 1e-9:
             self._end("duration")
@@ -440,31 +411,17 @@ class OvertakeController:
         return True
 
     def _plan(self, t_begin: float) -> None:
-        world, planner, plant = self._world, self._planner, self._plant
-        state, ws, scenario = self._state, self._ws, self.scenario
-        assert world is not None and planner is not None and plant is not None
-        assert state is not None and ws is not None and scenario is not None
-        assert self._safety is not None
-        road = ws.road
-        ego = _ego(state)
-        s_ego, _ = road.to_road_point(ego.x_m, ego.y_m)
-        if s_ego >= road.length_m - scenario.scenario.road_end_margin_m:
+        world, step = self._world, self._step
+        assert world is not None and step is not None
+        if step.at_road_end():
             self._end("road_end")
             return
-        visible = perceive(ws, (ego.x_m, ego.y_m), scenario.perception.range_m)
-        snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road.at(s_ego), vehicles=visible,
-                            visibility_m=scenario.perception.range_m)
-        t_perceived = time.perf_counter()
-        plan = planner.step(snapshot)
+        step.plan()  # the scenario's perception (range, or sight lines), the planner
         t_planned = time.perf_counter()
-        applied = (float(plan.accel_mps2), float(plan.steer_rad))
-        next_state = plant.step(state, applied, scenario.scenario.step_s)
-        world.move(*next_state.tolist())
+        world.move(*step.actuate().tolist())
         t_moved = time.perf_counter()
-        self._pending = _Pending(ws, state, plan, applied, self._safety, next_state,
-                                 {"snapshot": t_perceived - t_begin,
-                                  "push": t_moved - t_planned},
-                                 t_moved - t_begin, scenario.perception.range_m)
+        self._pending = _Pending({"snapshot": step.perceived_at - t_begin,
+                                  "push": t_moved - t_planned}, t_moved - t_begin)
 
     def _depart(self) -> None:
         """Set everything up from the vehicle as it appeared."""
@@ -518,11 +475,18 @@ class OvertakeController:
         self._plant = (DynamicPlant(config.vehicle) if st.plant == "dynamic"
                        else KinematicPlant(config.vehicle))
         self._monitor = SafetyMonitor(net.road, length, width, step_s)
-        self._recorder = _Recorder(config.vehicle)
+        self._recorder = Recorder(config.vehicle)
         self._recorder.road = net.road
-        self._state = np.array([me.x_m, me.y_m, me.psi_rad, me.v_mps], dtype=float)
+        self._faults = FaultInjector(self.scenario.faults, seed)
+        self._step = PlannerStep(
+            self._planner, self._plant, perception_for(st.perception, net.road, length),
+            self._faults, self._monitor, self._recorder, net.road, step_s,
+            st.perception.range_m, st.road_end_margin_m)
         world.take_over(length, width)
         self._world = world
+        # its state is the integrated one from here on; the first is where SUMO put it
+        self._step.start(world.read(),
+                         np.array([me.x_m, me.y_m, me.psi_rad, me.v_mps], dtype=float))
         logger.info("t = %.1f s: %s departed; the planner drives it along %s", t0, vid,
                     list(route))
 
@@ -551,13 +515,14 @@ class OvertakeController:
             return self._summary
         if self._recorder is None or self.scenario is None:
             raise ScenarioError(f"vehicle {self.vehicle_id!r} never departed", file=self.where)
-        assert self._monitor is not None and self._ws is not None
+        assert self._monitor is not None and self._step is not None
+        assert self._faults is not None
         backend = str(getattr(getattr(self._planner, "nmpc", None), "backend",
                               planner_config(self.scenario).nmpc.backend))
         summary = self._recorder.summary(
-            self.scenario, self.scenario.scenario.seed, backend, self._ws.time_s,
+            self.scenario, self.scenario.scenario.seed, backend, self._step.ws.time_s,
             self._wall_s, self.end_reason or "stopped", self._monitor.summary(),
-            FaultCounts(0, 0, 0, 0), out_dir, self._plant)
+            self._faults.counts(), out_dir, self._plant)
         self._summary = with_pass_records(summary, self._planner)
         return self._summary
 
@@ -585,7 +550,7 @@ class OvertakeController:
         }
         return write_run(path, RunRecord(
             summary=summary.to_dict(),
-            scenario=_json_safe(record),
+            scenario=json_safe(record),
             trajectory=trajectory_from_rows(recorder.rows),
             vehicles=vehicles_from_rows(recorder.vehicle_rows),
             plans=recorder.plans_record(),

@@ -10,8 +10,9 @@ Each step (``scenario.step_s``, 0.1 s by default)::
        200 Hz)
     -> world.move_ego -> world.step -> safety monitor (footprints at t + dt) -> record row t
 
-The ego's state is the integrated one; it is never read back from SUMO (SUMO only mirrors it
-for the other vehicles). A row of trajectory.csv holds the state at t, the plan computed
+The step is ``cosim.sim.step.PlannerStep``, the one an attached vehicle (``cosim.sim.attach``)
+takes too. The ego's state is the integrated one; it is never read back from SUMO (SUMO only
+mirrors it for the other vehicles). A row of trajectory.csv holds the state at t, the plan computed
 from it, the control applied from t to t + dt and the gaps at t. The run ends at
 ``duration_s`` ("duration") or when the ego's centre is within ``road_end_margin_m`` of the
 road end ("road_end").
@@ -67,13 +68,12 @@ import math
 import os
 import tempfile
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -91,14 +91,20 @@ from cosim.sim.rundir import (  # the file columns are re-exported: runner's pub
     write_run,
 )
 from cosim.sim.safety import SafetyMonitor, SafetySummary, StepSafety
-from cosim.sim.scenario import FaultsSection, Scenario, planner_config, with_seed
+from cosim.sim.scenario import Scenario, planner_config, with_seed
 from cosim.sim.sight import perception_for
+from cosim.sim.step import (  # FaultCounts and PlannerLike are runner's public names too
+    FaultCounts,
+    FaultInjector,
+    PlannerLike,
+    PlannerStep,
+)
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld
 from cosim.sim.world import EGO_ID, WorldState
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.files import FILE_MODE
 from overtake.plant import DynamicPlant, KinematicPlant, Plant
-from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
+from overtake.snapshot import Direction, PerceivedVehicle, Road
 
 logger = logging.getLogger(__name__)
 
@@ -106,10 +112,6 @@ PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-kee
 SET_LATTICE_M = 0.5  # [m] recorded S_SR points are snapped to this lattice (small files)
 NO_MANEUVER = "-"  # the FSM columns of a SUMO-driven ego
 
-
-
-class PlannerLike(Protocol):
-    def step(self, snapshot: Snapshot) -> Any: ...  # returns an overtake.plan.Plan
 
 
 PlannerFactory = Callable[[PlannerConfig], PlannerLike]
@@ -150,14 +152,6 @@ class LanePasses:
     started: int
     completed: int
     aborted: int
-
-
-@dataclass(frozen=True)
-class FaultCounts:
-    nmpc_discarded: int  # planner steps whose NMPC result was discarded
-    noisy_observations: int  # perceived vehicle-steps with position/speed noise
-    dropouts: int  # perceived vehicle-steps removed from the snapshot
-    actuation_delay_steps: int  # the configured delay k
 
 
 @dataclass(frozen=True)
@@ -265,7 +259,7 @@ class RunSummary:
             "passes": list(self.passes),
             "aborts_without_visible_conflict": self.aborts_without_visible_conflict,
         }
-        return _json_safe(out)
+        return json_safe(out)
 
 
 def default_planner_factory(config: PlannerConfig) -> PlannerLike:
@@ -306,8 +300,8 @@ def run_scenario(
     planner = None if sumo_driven else (planner_factory or default_planner_factory)(config)
     plant: Plant = (DynamicPlant(config.vehicle) if scenario.ego.plant == "dynamic"
                     else KinematicPlant(config.vehicle))
-    faults = _FaultInjector(scenario.faults, seed)
-    recorder = _Recorder(config.vehicle, record_sets and not sumo_driven)
+    faults = FaultInjector(scenario.faults, seed)
+    recorder = Recorder(config.vehicle, record_sets and not sumo_driven)
 
     sc = scenario.scenario
     step_s = sc.step_s
@@ -330,21 +324,20 @@ def run_scenario(
             state = np.array([float(x0), float(y0), road.heading_at_point(scenario.ego.start_s_m),
                               scenario.ego.start_speed_mps])
         monitor = SafetyMonitor(road, config.vehicle.length_m, config.vehicle.width_m, step_s)
-        see = perception_for(scenario.perception, road, config.vehicle.length_m)
-        ws = world.read()
-        ego = _ego(state)  # the state's EgoState: made once, for the safety monitor and planner
-        step_safety = monitor.update(ws.time_s, ego, ws.vehicles,
-                                     sumo_collisions=ws.collisions, count_time=False)
+        step = PlannerStep(planner, plant,
+                           perception_for(scenario.perception, road, config.vehicle.length_m),
+                           faults, monitor, recorder, road, step_s,
+                           scenario.perception.range_m, sc.road_end_margin_m)
+        step.start(world.read(), state)
         loop_start = time.perf_counter()
         for _ in range(n_steps):
             t_begin = time.perf_counter()
-            s_ego, _ = road.to_road_point(ego.x_m, ego.y_m)
-            if s_ego >= road.length_m - sc.road_end_margin_m:
+            if step.at_road_end():
                 end_reason = "road_end"
                 break
             if planner is None:
                 if view is not None:
-                    view.update(ws.time_s, None, (state[0], state[1]))
+                    view.update(step.ws.time_s, None, (step.state[0], step.state[1]))
                 world.step()
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
@@ -352,55 +345,26 @@ def run_scenario(
                     end_reason = "road_end"
                     break
                 next_state = _sumo_ego_state(next_ws)
-                plan: Any = _sumo_plan(state, next_state, config.vehicle, step_s)
-                applied = (plan.accel_mps2, plan.steer_rad)
+                step.driven(_sumo_plan(step.state, next_state, config.vehicle, step_s),
+                            next_state)
                 stages = {"sumo_step": t_stepped - t_begin}
             else:
-                seen, sight_m = see(ws, ego, s_ego)  # range, or sight lines (cosim.sim.sight)
-                visible = faults.perceive(seen)
-                # a curved road's lane width and speed limit where the ego is
-                snapshot = Snapshot(time_s=ws.time_s, ego=ego, road=road.at(s_ego),
-                                    vehicles=visible,
-                                    visibility_m=scenario.perception.range_m,
-                                    sight_distance_m=sight_m)
-                t_perceived = time.perf_counter()
-
-                if faults.discard_solve():
-                    plan = planner.step(snapshot, discard_solve=True)  # type: ignore[call-arg]
-                else:
-                    plan = planner.step(snapshot)
+                plan = step.plan()  # range, or sight lines (cosim.sim.sight); faults
                 t_planned = time.perf_counter()
                 if view is not None:  # drawn before the step that shows it
-                    view.update(ws.time_s, plan, (state[0], state[1]))
+                    view.update(step.ws.time_s, plan, (step.state[0], step.state[1]))
                 t_viewed = time.perf_counter()
-
-                applied = faults.actuate(float(plan.accel_mps2), float(plan.steer_rad))
-                next_state = plant.step(state, applied, step_s)
-                world.move_ego(*next_state.tolist())
+                world.move_ego(*step.actuate().tolist())
                 world.step()
                 next_ws = world.read()
                 t_stepped = time.perf_counter()
-                stages = {"snapshot": t_perceived - t_begin,  # visibility filter, faults
+                stages = {"snapshot": step.perceived_at - t_begin,  # visibility, faults
                           "sumo_step": t_stepped - t_viewed}
                 if view is not None:  # drawing, and the wait for real time
                     stages["view"] = t_viewed - t_planned
-
-            next_ego = _ego(next_state)
-            next_safety = monitor.update(
-                next_ws.time_s, next_ego, next_ws.vehicles,
-                applied[0], applied[1], next_ws.collisions,
-            )
-            recorder.record(ws, state, plan, applied, step_safety,
-                            math.nan if planner is None else sight_m)
-            t_end = time.perf_counter()
-            stages["safety"] = t_end - t_stepped
-
-            recorder.timing((t_end - t_begin) * 1e3, {k: v * 1e3 for k, v in stages.items()},
-                            getattr(plan, "timings_ms", None) or {})
-            recorder.record_sets(plan)  # outside the timed step: only for plotting
-            state, ws, step_safety, ego = next_state, next_ws, next_safety, next_ego
+            step.finish(next_ws, stages, t_begin, t_stepped)
         wall_s = time.perf_counter() - loop_start
-        sim_time_s = ws.time_s
+        sim_time_s = step.ws.time_s
         if world.move_mismatches or world.edge_mismatches:
             logger.warning("ego placement mismatches: %d position, %d edge",
                            world.move_mismatches, world.edge_mismatches)
@@ -432,10 +396,6 @@ def with_pass_records(summary: RunSummary, planner: Any) -> RunSummary:
     passes = tuple(r.to_dict() for r in records())
     return replace(summary, passes=passes, aborts_without_visible_conflict=sum(
         1 for r in passes if r["outcome"] == "aborted" and not r["conflict_visible"]))
-
-
-def _ego(state: np.ndarray) -> EgoState:
-    return EgoState(float(state[0]), float(state[1]), float(state[2]), float(state[3]))
 
 
 def _sumo_ego_state(ws: WorldState) -> np.ndarray:
@@ -476,61 +436,6 @@ def _sumo_plan(state: np.ndarray, next_state: np.ndarray, p: VehicleParams, dt_s
 
 def _maneuver_name(maneuver: Any) -> str:
     return str(getattr(maneuver, "value", maneuver))
-
-
-class _FaultInjector:
-    """The ``[faults]`` of a run, each from its own stream of the run seed."""
-
-    def __init__(self, faults: FaultsSection, seed: int) -> None:
-        self.faults = faults
-        # Children 0-3 of the seed are the traffic's (cosim.sim.traffic); 4-7 are the faults'.
-        streams = np.random.SeedSequence(seed).spawn(8)[4:]
-        self._rng_nmpc, self._rng_pos, self._rng_speed, self._rng_drop = (
-            np.random.default_rng(s) for s in streams)
-        self.nmpc_discarded = 0
-        self.noisy_observations = 0
-        self.dropouts = 0
-        k = faults.actuation_delay_steps
-        # Before the first plan is due the plant holds a zero input (coasts).
-        self._pending: deque[tuple[float, float]] = deque([(0.0, 0.0)] * k)
-
-    def discard_solve(self) -> bool:
-        if self.faults.nmpc_failure_rate <= 0.0:
-            return False
-        hit = bool(self._rng_nmpc.random() < self.faults.nmpc_failure_rate)
-        self.nmpc_discarded += hit
-        return hit
-
-    def perceive(self, vehicles: tuple[PerceivedVehicle, ...]) -> tuple[PerceivedVehicle, ...]:
-        f = self.faults
-        if f.dropout_rate > 0.0 and vehicles:
-            keep = self._rng_drop.random(len(vehicles)) >= f.dropout_rate
-            self.dropouts += int(np.count_nonzero(~keep))
-            vehicles = tuple(v for v, k in zip(vehicles, keep) if k)
-        if (f.position_noise_m <= 0.0 and f.speed_noise_mps <= 0.0) or not vehicles:
-            return vehicles
-        n = len(vehicles)
-        dxy = self._rng_pos.normal(0.0, f.position_noise_m, (n, 2)) if f.position_noise_m \
-            else np.zeros((n, 2))
-        dv = self._rng_speed.normal(0.0, f.speed_noise_mps, n) if f.speed_noise_mps \
-            else np.zeros(n)
-        self.noisy_observations += n
-        return tuple(
-            replace(v, x_m=v.x_m + float(d[0]), y_m=v.y_m + float(d[1]),
-                    v_mps=max(0.0, v.v_mps + float(e)))
-            for v, d, e in zip(vehicles, dxy, dv)
-        )
-
-    def actuate(self, accel_mps2: float, steer_rad: float) -> tuple[float, float]:
-        """The control the plant gets this step: the planned one ``k`` steps ago."""
-        if self.faults.actuation_delay_steps == 0:
-            return (accel_mps2, steer_rad)
-        self._pending.append((accel_mps2, steer_rad))
-        return self._pending.popleft()
-
-    def counts(self) -> FaultCounts:
-        return FaultCounts(self.nmpc_discarded, self.noisy_observations, self.dropouts,
-                           self.faults.actuation_delay_steps)
 
 
 class _LanePassCounter:
@@ -576,7 +481,7 @@ class _LanePassCounter:
         return LanePasses(self.started, self.completed, self.aborted)
 
 
-class _Recorder:
+class Recorder:
     """Collects the per-step rows, plans, vehicles, sets and timings of one run."""
 
     def __init__(self, vehicle: VehicleParams, record_sets: bool = False) -> None:
@@ -841,12 +746,12 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """NaN / inf -> None, numpy scalars -> Python, recursively."""
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.floating, float)):
         f = float(value)
         return f if math.isfinite(f) else None
@@ -884,7 +789,7 @@ def _fcd_scratch(out_dir: Path | None) -> Iterator[Path | None]:
         raise
 
 
-def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: _Recorder,
+def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, recorder: Recorder,
                   fcd_file: Path | None = None, end_s: float = 0.0,
                   layers: Sequence[StepLayers] = ()) -> None:
     """The run directory (``cosim.sim.rundir``): summary.json, scenario.json (the resolved
@@ -907,7 +812,7 @@ def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, record
 
     write_run(out_dir, RunRecord(
         summary=summary.to_dict(),
-        scenario=_json_safe(scenario.to_dict()),
+        scenario=json_safe(scenario.to_dict()),
         trajectory=trajectory_from_rows(recorder.rows),
         vehicles=vehicles_from_rows(recorder.vehicle_rows),
         plans=recorder.plans_record(),

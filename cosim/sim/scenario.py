@@ -420,7 +420,7 @@ def _build(raw: Mapping[str, Any], base: Path, source: Path | None) -> Scenario:
         if not isinstance(table, Mapping):
             raise ConfigError("expected a table", key=name)
         if name == "planner":
-            kwargs[name] = _build_planner(table)
+            kwargs[name] = build_planner(table)
         else:
             kwargs[name] = build(cls, table, name, base, _ALIASES.get(name, {}))
     vehicles = raw.get("vehicles", [])
@@ -435,7 +435,22 @@ def _build(raw: Mapping[str, Any], base: Path, source: Path | None) -> Scenario:
     return Scenario(**kwargs, vehicles=tuple(specs), source=source)
 
 
-def _build_planner(table: Mapping[str, Any]) -> PlannerSection:
+def check_perception(pe: PerceptionSection) -> None:
+    """``ConfigError`` naming the ``perception.*`` key that is out of range."""
+    _positive(pe.range_m, "perception.range_m")
+    check_range(pe.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
+    _require(pe.model in PERCEPTION_MODELS, "perception.model",
+             f"expected one of {list(PERCEPTION_MODELS)}, got {pe.model!r}")
+    if pe.roadside_offset_m is not None:
+        _non_negative(pe.roadside_offset_m, "perception.roadside_offset_m")
+        check_range(pe.roadside_offset_m, "perception.roadside_offset_m", 0.0,
+                    PERCEPTION_MAX_M)
+        _require(pe.model == "geometric", "perception.roadside_offset_m",
+                 'applies to perception.model = "geometric"')
+
+
+def build_planner(table: Mapping[str, Any]) -> PlannerSection:
+    """The ``[planner]`` section from its table; ``ConfigError`` naming the key."""
     own = {f.name for f in fields(PlannerSection)} - {"fields"}
     values: dict[str, Any] = {}
     extra: dict[tuple[str, str], Any] = {}
@@ -667,17 +682,7 @@ def _validate(sc: Scenario) -> None:
                  f"mean + {FLOW_SPEED_SIGMAS:g} std = {top:.4g} m/s exceeds SUMO's maximum "
                  f"speed {high:.4g} m/s of vType {vtype!r}: some drawn cars would be refused")
 
-    _positive(sc.perception.range_m, "perception.range_m")
-    check_range(sc.perception.range_m, "perception.range_m", 0.0, PERCEPTION_MAX_M)
-    pe = sc.perception
-    _require(pe.model in PERCEPTION_MODELS, "perception.model",
-             f"expected one of {list(PERCEPTION_MODELS)}, got {pe.model!r}")
-    if pe.roadside_offset_m is not None:
-        _non_negative(pe.roadside_offset_m, "perception.roadside_offset_m")
-        check_range(pe.roadside_offset_m, "perception.roadside_offset_m", 0.0,
-                    PERCEPTION_MAX_M)
-        _require(pe.model == "geometric", "perception.roadside_offset_m",
-                 'applies to perception.model = "geometric"')
+    check_perception(sc.perception)
     f = sc.faults
     for name in ("nmpc_failure_rate", "dropout_rate"):
         value = getattr(f, name)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import sumolib
 
@@ -54,6 +55,27 @@ def test_the_planner_passes_the_truck_among_the_users_traffic(attached: Path) ->
                                                           for i in ids)
     oncoming = [t for i, t in run.tracks.items() if i.startswith("west.")]
     assert all((t.direction == "oncoming").all() for t in oncoming)
+
+
+def test_an_attached_vehicle_perceives_by_sight_lines(attached: Path, example: Path,
+                                                      tmp_path: Path) -> None:
+    out = tmp_path / "geometric"
+    settings = [*SETTINGS, 'perception.model="geometric"']
+    assert main(["attach", str(example), "--ego", "ego", "--out", str(out),
+                 *(a for s in settings for a in ("--set", s))]) == 0
+    run = read_run(out)
+    assert run.scenario["perception"]["model"] == "geometric"
+    summary = run.summary
+    assert summary["end_reason"] == "duration" and summary["collisions"] == 0
+    x, sight = run.trajectory.x_m, run.trajectory.sight_m
+    assert x[-1] - x[0] > 250.0  # it drove: 25 s at the truck's 12 m/s or faster
+    assert np.isfinite(sight).all() and (sight <= 300.0).all()
+    # closing up behind the truck, the driver sees less and less of the opposite lane past
+    # it (by range the sight is the whole 300 m every step), and no pass of it starts blind
+    assert (read_run(attached).trajectory.sight_m == 300.0).all()
+    assert sight[0] == 300.0 and sight.min() < 100.0
+    states = [m["state"] for m in summary["maneuvers"]]
+    assert "F" in states and "O" not in states
 
 
 def test_rows_start_when_the_vehicle_departs(attached: Path, example: Path) -> None:
