@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -57,25 +58,42 @@ def test_the_planner_passes_the_truck_among_the_users_traffic(attached: Path) ->
     assert all((t.direction == "oncoming").all() for t in oncoming)
 
 
-def test_an_attached_vehicle_perceives_by_sight_lines(attached: Path, example: Path,
-                                                      tmp_path: Path) -> None:
-    out = tmp_path / "geometric"
-    settings = [*SETTINGS, 'perception.model="geometric"']
+def _attach_geometric(example: Path, out: Path, *extra: str) -> Any:
+    settings = [*SETTINGS, 'perception.model="geometric"', *extra]
     assert main(["attach", str(example), "--ego", "ego", "--out", str(out),
                  *(a for s in settings for a in ("--set", s))]) == 0
-    run = read_run(out)
+    return read_run(out)
+
+
+def test_an_attached_vehicle_perceives_by_sight_lines(attached: Path, example: Path,
+                                                      tmp_path: Path) -> None:
+    # without peeking past the truck: closing up behind it, the driver sees less and less of
+    # the opposite lane (by range the sight is the whole 300 m every step), and no pass of
+    # it starts blind
+    run = _attach_geometric(example, tmp_path / "no_peek", "planner.behaviour.peek_offset_m=0",
+                            "planner.behaviour.peek_headway_s=0")
     assert run.scenario["perception"]["model"] == "geometric"
     summary = run.summary
     assert summary["end_reason"] == "duration" and summary["collisions"] == 0
     x, sight = run.trajectory.x_m, run.trajectory.sight_m
     assert x[-1] - x[0] > 250.0  # it drove: 25 s at the truck's 12 m/s or faster
     assert np.isfinite(sight).all() and (sight <= 300.0).all()
-    # closing up behind the truck, the driver sees less and less of the opposite lane past
-    # it (by range the sight is the whole 300 m every step), and no pass of it starts blind
     assert (read_run(attached).trajectory.sight_m == 300.0).all()
     assert sight[0] == 300.0 and sight.min() < 100.0
     states = [m["state"] for m in summary["maneuvers"]]
     assert "F" in states and "O" not in states
+
+
+def test_an_attached_vehicle_peeks_past_the_truck_and_passes(example: Path,
+                                                             tmp_path: Path) -> None:
+    run = _attach_geometric(example, tmp_path / "peek")
+    summary = run.summary
+    states = [m["state"] for m in summary["maneuvers"]]
+    assert states == ["L", "F", "O", "L"] and summary["collisions"] == 0
+    sight = run.trajectory.sight_m
+    started = next(m["t_start"] for m in summary["maneuvers"] if m["state"] == "O")
+    at_start = sight[np.searchsorted(run.time_s, started)]
+    assert at_start > 2.0 * 100.0  # more than twice what the unpeeked view shrinks to
 
 
 def test_rows_start_when_the_vehicle_departs(attached: Path, example: Path) -> None:
