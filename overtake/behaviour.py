@@ -16,7 +16,7 @@ from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
 from overtake.risk.potential import obstacle_clearance_m
-from overtake.roadahead import limit_range_mps, varies
+from overtake.roadahead import curve_speed_min_mps, limit_range_mps, varies
 from overtake.snapshot import Direction, Road
 
 
@@ -184,22 +184,30 @@ def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams, cap_mps: float = math.
 
 
 def pass_speed_cap_mps(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
-    """[m/s] the lowest speed limit along the pass of ``scene``'s target: from the ego's rear
-    to where the ego is when the pass, predicted at the speed this caps (once more if that
-    cap lengthens it), ends ``overtake_margin_s`` later. The road's limit where it has one."""
+    """[m/s] the lowest speed limit (``keep_speed_limit``) and curve speed
+    (``keep_curve_speed``, overtake.roadahead) along the pass of ``scene``'s target: from the
+    ego's rear to where the ego is when the pass, predicted at the speed this caps (once more
+    if that cap lengthens it), ends ``overtake_margin_s`` later. The road's limit where it
+    has one."""
     road = scene.road
-    if not varies(road) or scene.pass_vehicle is None:
-        return road.speed_limit_mps
+    limits, curves = b.keep_speed_limit, b.keep_curve_speed and road.path is not None
+    if (not varies(road) and not curves) or scene.pass_vehicle is None:
+        return road.speed_limit_mps if limits else math.inf
     rear = scene.ego.s_m - 0.5 * veh_p.length_m
+
+    def lowest_mps(s_to_m: float) -> float:
+        low = limit_range_mps(road, rear, s_to_m)[0] if limits else math.inf
+        return min(low, curve_speed_min_mps(road, rear, s_to_m, b)) if curves else low
+
     v_free = pass_speed_mps(scene.pass_vehicle, b)
-    lowest = limit_range_mps(road, rear, math.inf)[0]
-    if lowest >= v_free:  # no limit ahead is below the pass speed
+    lowest = lowest_mps(math.inf)
+    if lowest >= v_free:  # no limit or bend ahead is below the pass speed
         return lowest
     cap = math.inf
     for _ in range(2):  # a lower cap: a longer pass, over a longer stretch
         t = remaining_pass_time_s(replace(scene, pass_speed_cap_mps=cap), veh_p, b)
         reach = v_free * (t + b.overtake_margin_s) if math.isfinite(t) else math.inf
-        low = limit_range_mps(road, rear, scene.ego.s_m + reach)[0]
+        low = lowest_mps(scene.ego.s_m + reach)
         if low >= cap:
             break
         cap = low

@@ -300,6 +300,20 @@ class BehaviourParams:
     # [s] measured (tests/overtake/test_road_ahead.py, 22 m/s at a 25 -> 15 m/s drop): the
     # ego's speed at the drop is 15.31 m/s with 1 s, 15.08 with 2 s, 15.04 with 2.5 s
     limit_margin_s: float = 2.5
+    # The road's bends cap every v_ref too, the pass speed included (overtake.roadahead):
+    # each bend is met in time at its curve speed sqrt(curve_lat_accel / kappa), kappa the
+    # mean curvature over curve_window_m, with the limit's braking curve and margin. False:
+    # the desired speed through every bend (the paper's straight road has none).
+    keep_curve_speed: bool = True
+    # [m/s^2] assumed: below the NMPC's 3 m/s^2 comfort limit (VehicleParams), which must
+    # also absorb the tighter rounding the lane allows at a polyline's corners; AASHTO's
+    # side-friction factors for rural curves at 30-60 km/h, 0.15-0.17 g, are 1.5-1.7 m/s^2
+    # on a flat road (Green Book, Table 3-7)
+    curve_lat_accel_mps2: float = 2.0
+    # [m] assumed: about the stretch over which a car rounds an imported polyline's corner
+    # within its lane (a 27 degree node 45 m from its neighbours: 39 m radius over 20 m,
+    # 11 m as the path's 6 m rounding has it)
+    curve_window_m: float = 20.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -317,6 +331,8 @@ class BehaviourParams:
             "pass_accel_mps2",
             "pass_prediction_step_s",
             "limit_decel_mps2",
+            "curve_lat_accel_mps2",
+            "curve_window_m",
         )
         if not isinstance(self.max_column_vehicles, int) or isinstance(
                 self.max_column_vehicles, bool) or not 1 <= self.max_column_vehicles <= 20:
@@ -369,12 +385,12 @@ class BehaviourParams:
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
                      "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m",
-                     "retry_visibility_change_m"):
+                     "retry_visibility_change_m", "curve_window_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m", "peek_offset_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width
         for name in ("fallback_decel_mps2", "abortable_check_accel_mps2", "pass_accel_mps2",
-                     "limit_decel_mps2"):
+                     "limit_decel_mps2", "curve_lat_accel_mps2"):
             _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g
         _within(self, "follow_gap_gain_per_s", 0.0, 100.0)  # [1/s]
         # [s] sigma_2 steps along the whole pass at this: a tiny step would loop for hours

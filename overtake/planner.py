@@ -92,7 +92,7 @@ class Planner:
         scene = behaviour.build_scene(self.state, self._lead_id, ego, road, vehicles, veh,
                                       cfg.risk, snap.request_overtake, snap.request_abort,
                                       _unseen_centre_m(snap, b), b, self._target_id)
-        if b.keep_speed_limit and scene.lead is not None:
+        if (b.keep_speed_limit or b.keep_curve_speed) and scene.lead is not None:
             scene = replace(scene, pass_speed_cap_mps=behaviour.pass_speed_cap_mps(scene, veh, b))
         if self.state is fsm.Maneuver.FOLLOW:
             extra = self.passes.extra_margin_s(scene)
@@ -117,6 +117,10 @@ class Planner:
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
         if b.keep_speed_limit:
             cap = roadahead.speed_cap_mps(road, ego.s_m + 0.5 * veh.length_m, b)
+            if ref.v_mps > cap:
+                ref = replace(ref, v_mps=cap)
+        if b.keep_curve_speed:
+            cap = roadahead.curve_speed_cap_mps(road, ego.s_m, ego.v_mps, veh.length_m, b)
             if ref.v_mps > cap:
                 ref = replace(ref, v_mps=cap)
         timings["fsm"] = _ms(t)

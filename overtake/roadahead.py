@@ -122,3 +122,64 @@ def speed_cap_mps(road: Road, s_front_m: float, b: BehaviourParams) -> float:
             room = max(start - s_front_m - b.limit_margin_s * limit, 0.0)
             cap = min(cap, math.sqrt(limit * limit + two_a * room))
     return cap
+
+
+# -- curve speed ---------------------------------------------------------------------------
+@functools.lru_cache(maxsize=8)
+def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_mps2: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex of ``path``: the curve speed [m/s] sqrt(a_lat / |kappa|), kappa the mean
+    curvature over ``window_m`` centred there (the heading change across the window over its
+    length), and its braking envelope [m/s], the highest speed from which braking at
+    ``decel_mps2`` meets every curve speed ahead.
+
+    The window is what makes an imported polyline drivable: OpenStreetMap nodes are 10-45 m
+    apart on a rural road, each a corner the path rounds over a few metres only (11 m radius
+    at a 27 degree node of Malbunstrasse), while a car rounds it within its lane over a
+    longer stretch (a 20 m window: 39 m there)."""
+    s = path.s_m
+    half = 0.5 * window_m
+    lo, hi = np.maximum(s - half, s[0]), np.minimum(s + half, s[-1])
+    span = np.maximum(hi - lo, 1e-9)
+    kappa = np.abs(path.heading_at(hi) - path.heading_at(lo)) / span
+    with np.errstate(divide="ignore"):
+        v = np.minimum(np.sqrt(lat_accel_mps2 / kappa), _NO_CURVE_MPS)
+    env = v.copy()
+    two_a = 2.0 * decel_mps2
+    ds = np.diff(s).tolist()
+    out = env.tolist()
+    for i in range(len(out) - 2, -1, -1):
+        reach = math.sqrt(out[i + 1] * out[i + 1] + two_a * ds[i])
+        if reach < out[i]:
+            out[i] = reach
+    return v, np.array(out)
+
+
+_NO_CURVE_MPS = 1.0e3  # [m/s] a straight stretch's curve speed: no bound
+
+
+def curve_speed_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
+                        b: BehaviourParams) -> float:
+    """[m/s] the highest v_ref the road's bends allow with the ego's centre at ``s_m``: each
+    bend's curve speed (``curve_lat_accel_mps2`` over the ``curve_window_m`` mean curvature)
+    met ``limit_margin_s`` early along a ``limit_decel_mps2`` braking curve, and not left
+    before the ego's rear is out of it. inf on a straight road."""
+    if road.path is None:
+        return math.inf
+    path = road.path
+    _, env = _curve_speeds(path, b.curve_lat_accel_mps2, b.curve_window_m,
+                           b.limit_decel_mps2)
+    lo = path.segment_index(s_m - 0.5 * length_m)
+    hi = path.segment_index(s_m + b.limit_margin_s * max(v_mps, 0.0)) + 1
+    return float(env[lo:hi + 1].min())
+
+
+def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
+                        b: BehaviourParams) -> float:
+    """[m/s] the lowest curve speed over the stations [s_from_m, s_to_m] (inf on a straight
+    road): what a pass through them can drive at most."""
+    if road.path is None:
+        return math.inf
+    v, _ = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
+                         b.limit_decel_mps2)
+    return float(v[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())

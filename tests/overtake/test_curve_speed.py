@@ -1,0 +1,115 @@
+"""The bends' speed cap (overtake.roadahead.curve_speed_cap_mps): a curve is met in time at
+its curve speed, braking gently, and the planner drives a road built in code through it
+within the comfort limits (no SUMO)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from overtake.config import BehaviourParams, PlannerConfig, VehicleParams
+from overtake.dynamics import step_floats
+from overtake.planner import Planner
+from overtake.refpath import RefPath
+from overtake.roadahead import curve_speed_cap_mps, curve_speed_min_mps
+from overtake.snapshot import EgoState, Road, Snapshot
+
+VEH = VehicleParams()
+B = BehaviourParams()
+DT = 0.1
+
+
+def _road(x: np.ndarray, y: np.ndarray, limit_mps: float = 25.0) -> Road:
+    n = len(x)
+    path = RefPath.from_polyline(x, y, np.full(n, 3.5), np.full(n, limit_mps))
+    return Road(0.0, 0.0, 0.0, 3.5, path.length_m, limit_mps, path)
+
+
+def _arc_road(radius_m: float, straight_m: float = 300.0, angle_rad: float = math.pi / 2
+              ) -> Road:
+    """A straight, a left arc of ``radius_m`` turning ``angle_rad``, a straight."""
+    a = np.linspace(0.0, angle_rad, int(radius_m * angle_rad) + 2)
+    xs = np.concatenate([np.linspace(-straight_m, 0.0, 50)[:-1], radius_m * np.sin(a)])
+    ys = np.concatenate([np.zeros(49), radius_m * (1.0 - np.cos(a))])
+    ex, ey = xs[-1] + straight_m * np.cos(angle_rad), ys[-1] + straight_m * np.sin(angle_rad)
+    return _road(np.append(xs, ex), np.append(ys, ey))
+
+
+def test_a_straight_road_has_no_curve_speed() -> None:
+    straight = Road(0.0, 0.0, 0.0, 3.5, 1000.0, 25.0)
+    assert curve_speed_cap_mps(straight, 100.0, 20.0, VEH.length_m, B) == math.inf
+    assert curve_speed_min_mps(straight, 0.0, 500.0, B) == math.inf
+
+
+def test_inside_an_arc_the_cap_is_its_curve_speed() -> None:
+    road = _arc_road(50.0)
+    mid = 300.0 + 50.0 * math.pi / 4  # [m] station of the arc's middle
+    expected = math.sqrt(B.curve_lat_accel_mps2 * 50.0)  # 10 m/s
+    cap = curve_speed_cap_mps(road, mid, expected, VEH.length_m, B)
+    assert abs(cap - expected) < 0.02 * expected
+    assert abs(curve_speed_min_mps(road, 0.0, 1000.0, B) - expected) < 0.02 * expected
+
+
+def test_before_a_bend_the_cap_never_asks_for_harder_braking_than_the_limits() -> None:
+    road = _arc_road(40.0)
+    # the arc starts at 300 m: one station per path segment (1 m) up to half a window in
+    stations = np.arange(0.5, 300.0 + 0.5 * B.curve_window_m, 1.0)
+    caps = np.array([curve_speed_cap_mps(road, s, 0.0, VEH.length_m, B) for s in stations])
+    # falling towards the bend no faster than limit_decel_mps2 allows: v^2 drops by at most
+    # 2 a ds per metre
+    drop = -np.diff(caps ** 2) / 1.0
+    assert drop.max() <= 2.0 * B.limit_decel_mps2 + 1e-6
+    assert caps[0] > 20.0 and caps[-1] < 1.02 * math.sqrt(B.curve_lat_accel_mps2 * 40.0)
+
+
+def test_a_polyline_corner_is_rounded_over_the_window() -> None:
+    # a 27 degree node between 45 m legs, as on an imported rural road: the path's own
+    # rounding makes it an 11-13 m radius; the cap takes the window's mean curvature
+    turn = math.radians(27.0)
+    xs = np.array([-45.0, 0.0, 45.0 * math.cos(turn)])
+    ys = np.array([0.0, 0.0, 45.0 * math.sin(turn)])
+    road = _road(xs, ys)
+    radius = B.curve_window_m / turn  # [m] 42 m
+    expected = math.sqrt(B.curve_lat_accel_mps2 * radius)
+    assert abs(curve_speed_min_mps(road, 0.0, 90.0, B) - expected) < 0.05 * expected
+    assert np.abs(road.path.curvature_1pm).max() > 1.0 / 15.0  # what the frame itself has
+
+
+def _drive(road: Road, config: PlannerConfig, s0: float, v0: float, duration_s: float
+           ) -> tuple[np.ndarray, list]:
+    planner = Planner(config)
+    x0, y0 = road.to_world_point(s0, -1.75)
+    x = np.array([x0, y0, road.heading_at_point(s0), v0])
+    states, plans = [x], []
+    for k in range(int(round(duration_s / DT))):
+        s_ego, _ = road.to_road_point(float(x[0]), float(x[1]))
+        plan = planner.step(Snapshot(k * DT, EgoState(*map(float, x)), road.at(s_ego), ()))
+        plans.append(plan)
+        x = step_floats(x, (plan.accel_mps2, plan.steer_rad), VEH, DT, 4)
+        states.append(x)
+    return np.array(states), plans
+
+
+def _lat_accel(states: np.ndarray) -> np.ndarray:
+    return states[:-1, 3] * np.diff(states[:, 2]) / DT
+
+
+def test_the_planner_slows_for_a_tight_bend_within_the_comfort_limits() -> None:
+    road = _arc_road(40.0, straight_m=150.0)
+    config = replace(PlannerConfig(), behaviour=replace(B, desired_speed_mps=20.0))
+    states, plans = _drive(road, config, 20.0, 20.0, 18.0)
+    assert all(p.nmpc.ok for p in plans)
+    assert np.abs(_lat_accel(states)).max() <= VEH.lat_accel_max_mps2 + 0.05
+    assert min(p.accel_mps2 for p in plans) >= -2.0 * B.limit_decel_mps2
+    # through the bend at about its curve speed, 8.9 m/s, and out of it faster again
+    assert states[:, 3].min() < math.sqrt(B.curve_lat_accel_mps2 * 40.0) + 0.3
+    assert states[-1, 3] > 12.0
+    # without the cap the same bend is taken at 20 m/s: the NMPC's lateral limit alone
+    # cannot hold it, the plan leaves the comfort limits
+    free = replace(config, behaviour=replace(config.behaviour, keep_curve_speed=False))
+    states_free, plans_free = _drive(road, free, 20.0, 20.0, 18.0)
+    assert (np.abs(_lat_accel(states_free)).max() > VEH.lat_accel_max_mps2 + 0.05
+            or not all(p.nmpc.ok for p in plans_free)
+            or any(p.control_source.value != "nmpc" for p in plans_free))
