@@ -51,7 +51,7 @@ import sumolib
 
 from cosim.sim.geometry import centre_from_front, front_from_centre
 from cosim.sim.netinfo import NetError, NetInfo, load_net_info
-from cosim.sim.rundir import RunRecord, trajectory_from_rows, vehicles_from_rows, write_run
+from cosim.sim.rundir import write_run
 from cosim.sim.runner import (
     PlannerFactory,
     PlannerLike,
@@ -219,7 +219,8 @@ class _UserWorld:
         self.net = net
         self.t0_s = t0_s
         self._sizes: dict[str, tuple[float, float]] = {}
-        self._pushed_front: tuple[float, float] | None = None
+        self._mirror = net.mirror  # a left-hand net: SUMO's positions are reflected
+        self._pushed_front: tuple[float, float] | None = None  # [m] SUMO's coordinates
         self.move_mismatches = 0
         road = net.road
         pts = [p for e in net.route for p in (*e.lane_shape, *e.opposite_shape)]
@@ -239,10 +240,13 @@ class _UserWorld:
         v_api = self.sim.vehicle
         road = self._road
         x0, y0, x1, y1 = self._bbox
+        mirror = self._mirror
         vehicles = []
         ego_sumo = None
         for vid in sorted(v_api.getIDList()):
             fx, fy = v_api.getPosition(vid)
+            if mirror is not None:
+                fx, fy = mirror.point(fx, fy)
             if not (x0 <= fx <= x1 and y0 <= fy <= y1):
                 continue
             size = self._sizes.get(vid)
@@ -250,7 +254,10 @@ class _UserWorld:
                 size = self._sizes[vid] = (float(v_api.getLength(vid)),
                                            float(v_api.getWidth(vid)))
             length, width = size
-            cx, cy, psi = centre_from_front(fx, fy, v_api.getAngle(vid), length)
+            angle = v_api.getAngle(vid)
+            if mirror is not None:
+                _, _, angle = mirror.sumo(0.0, 0.0, angle)
+            cx, cy, psi = centre_from_front(fx, fy, angle, length)
             s, d = road.to_road_point(cx, cy)
             if vid != self.vehicle_id and (abs(d) > self._corridor_m or s < 0.0
                                            or s > road.length_m):
@@ -286,6 +293,8 @@ class _UserWorld:
         v_api = self.sim.vehicle
         length = self._sizes[self.vehicle_id][0]
         fx, fy, angle = front_from_centre(x_m, y_m, psi_rad, length)
+        if self._mirror is not None:
+            fx, fy, angle = self._mirror.sumo(fx, fy, angle)
         v_api.moveToXY(self.vehicle_id, "", -1, fx, fy, angle, keepRoute=2)
         v_api.setSpeed(self.vehicle_id, v_mps)  # followers see the true speed
         v_api.setPreviousSpeed(self.vehicle_id, v_mps)
@@ -477,6 +486,7 @@ class OvertakeController:
         self._monitor = SafetyMonitor(net.road, length, width, step_s)
         self._recorder = Recorder(config.vehicle)
         self._recorder.road = net.road
+        self._recorder.mirror = net.mirror
         self._faults = FaultInjector(self.scenario.faults, seed)
         self._step = PlannerStep(
             self._planner, self._plant, perception_for(st.perception, net.road, length),
@@ -548,15 +558,7 @@ class OvertakeController:
             "perception": full["perception"],
             "planner": full["planner"],
         }
-        return write_run(path, RunRecord(
-            summary=summary.to_dict(),
-            scenario=json_safe(record),
-            trajectory=trajectory_from_rows(recorder.rows),
-            vehicles=vehicles_from_rows(recorder.vehicle_rows),
-            plans=recorder.plans_record(),
-            road=recorder.road,
-            limits=recorder.limits(),
-        ))
+        return write_run(path, recorder.run_record(summary.to_dict(), json_safe(record)))
 
 
 def _option_path(sim: Any, option: str) -> Path:

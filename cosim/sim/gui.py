@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import sumolib
 
+from cosim.sim.geometry import Mirror
 from cosim.sim.world import EGO_ID
 
 LEAD_ID = "lead"  # cosim.sim.sumo_world's id of the lead (it imports this module)
@@ -98,6 +99,11 @@ class StepLayers:
         keep = frozenset(layers)
         return StepLayers(self.time_s, self.maneuver,
                           tuple(s for s in self.shapes if s.layer in keep))
+
+    def mirrored(self, mirror: Mirror) -> StepLayers:
+        """The shapes reflected: a left-hand net's planner frame -> the net's coordinates."""
+        return StepLayers(self.time_s, self.maneuver,
+                          tuple(replace(s, points=mirror.shape(s.points)) for s in self.shapes))
 
 
 @dataclass(frozen=True)
@@ -350,10 +356,13 @@ class LiveView:
     """What ``overtake run`` does for sumo-gui and for the replay's layers, once per step:
     ``update(time_s, plan)`` before the SUMO step. With ``options`` (sumo-gui) it paces the
     loop and draws the shapes; with ``record`` it keeps every step's shapes (all layers) for
-    the FCD replay."""
+    the FCD replay. ``mirror`` (a left-hand net's): the plan and the ego's position are in the
+    planner's mirrored frame; what is drawn and kept is in the net's coordinates."""
 
-    def __init__(self, sim: ModuleType | None, options: GuiOptions | None, record: bool) -> None:
+    def __init__(self, sim: ModuleType | None, options: GuiOptions | None, record: bool,
+                 mirror: Mirror | None = None) -> None:
         self.options = options
+        self._mirror = mirror
         self.recorded: list[StepLayers] | None = [] if record else None
         self._drawer = ShapeDrawer(sim, options.layers) if sim is not None and options \
             else None
@@ -368,6 +377,9 @@ class LiveView:
         if self._drawer is None and self.recorded is None:
             return
         step = step_layers(plan, time_s) if plan is not None else StepLayers(time_s, "-")
+        if self._mirror is not None:
+            step = step.mirrored(self._mirror)
+            ego_xy = self._mirror.point(*ego_xy)
         if self.recorded is not None:
             self.recorded.append(step)
         if self._drawer is not None:

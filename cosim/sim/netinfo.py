@@ -7,20 +7,28 @@ to 3000 m) gives a straight ``Road`` (origin on the centre line, heading, lane w
 length); any other a curved one, whose ``path`` is the centre line with the lane width and
 speed limit per station. Both lanes of every route edge are checked to lie half a lane
 either side of the centre line before anything relies on it.
+
+A left-hand-traffic net (``netconvert --lefthand``: ``lefthand="true"`` on its root element)
+is read in a mirror (``cosim.sim.geometry.Mirror``): its lane shapes reflected y -> -y, which
+makes it a right-hand road; ``NetInfo.mirror`` tells the rest of cosim to reflect what it
+reads from and writes to SUMO too.
 """
 
 from __future__ import annotations
 
 import functools
+import gzip
 import math
+import xml.etree.ElementTree as ET
 import xml.sax
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import sumolib
 from sumolib import geomhelper
 
+from cosim.sim.geometry import Mirror
 from cosim.sim.route import RouteEdge, RouteError, centre_line, check_route, default_route
 from overtake.refpath import RefPath
 from overtake.snapshot import Road
@@ -30,6 +38,9 @@ _TOL_M = 0.01  # [m] geometric tolerance for "straight" and "adjacent"
 # vertices as the lanes have them): at a corner of theta the lanes' mitred offset is
 # w/2 / cos(theta/2) there (0.25 m more at 60 degrees)
 _CURVED_TOL_M = 0.3
+_MIRROR = Mirror()
+# what SUMO reads as true in a boolean attribute (lower case)
+_SUMO_TRUE = frozenset({"true", "1", "yes", "on", "x", "t"})
 
 
 class NetError(ValueError):
@@ -56,6 +67,14 @@ class NetInfo:
     # lane in the order oncoming traffic drives them (the last route edge's first)
     ego_spans: tuple[tuple[float, float], ...] = ()
     opposite_spans: tuple[tuple[float, float], ...] = ()
+    # a left-hand-traffic net: everything above is its mirror image (module docstring)
+    lefthand: bool = False
+
+    @property
+    def mirror(self) -> Mirror | None:
+        """The reflection between the net and the planner's frame; None: right-hand traffic,
+        the net's own coordinates."""
+        return _MIRROR if self.lefthand else None
 
     @property
     def single_edge(self) -> bool:
@@ -184,6 +203,11 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         route = check_route(net, names, _TOL_M)
     except RouteError as exc:
         raise NetError(f"{net_file}: {exc}", key=key) from None
+    lefthand = _lefthand(net_file)
+    if lefthand:  # from here on the net's mirror image, a right-hand road
+        route = tuple(replace(e, lane_shape=_MIRROR.shape(e.lane_shape),
+                              opposite_shape=_MIRROR.shape(e.opposite_shape)) for e in route)
+    side = -1.0 if lefthand else 1.0  # d in the net's own frame (messages)
 
     xs, ys, widths, limits = centre_line(route)
     first = route[0]
@@ -210,10 +234,11 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
                 if abs(d - expected) > tol:
                     what = ("is not straight and parallel" if road.straight
                             else "does not run half a lane from the centre line")
+                    qx, qy = _MIRROR.point(px, py) if lefthand else (px, py)
                     raise NetError(
                         f"{net_file}: edge {e.edge_id!r}: {label} lane {lane_id!r} {what} "
-                        f"at d = {expected:+.2f} m (point {px:.2f},{py:.2f} is at "
-                        f"d = {d:+.3f} m)", key=key)
+                        f"at d = {side * expected:+.2f} m (point {qx:.2f},{qy:.2f} is at "
+                        f"d = {side * d:+.3f} m)", key=key)
     ego_spans = tuple((road.to_road_point(*e.lane_shape[0])[0],
                        road.to_road_point(*e.lane_shape[-1])[0]) for e in route)
     opp_spans = tuple((road.to_road_point(*e.opposite_shape[0])[0],
@@ -232,7 +257,18 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         lane_tolerance_m=_TOL_M if road.straight else off_m + _TOL_M,
         ego_spans=ego_spans,
         opposite_spans=opp_spans,
+        lefthand=lefthand,
     )
+
+
+def _lefthand(net_file: Path) -> bool:
+    """Whether the net is built for left-hand traffic (its root element's attribute)."""
+    with open(net_file, "rb") as f:
+        zipped = f.read(2) == b"\x1f\x8b"
+    with (gzip.open if zipped else open)(net_file, "rb") as f:
+        for _, root in ET.iterparse(f, events=("start",)):  # the first element only
+            return root.get("lefthand", "false").strip().lower() in _SUMO_TRUE
+    return False
 
 
 def load_net_info(net_file: str | Path, ego_edge_id: str = "eastbound",

@@ -77,6 +77,7 @@ from typing import Any
 
 import numpy as np
 
+from cosim.sim.geometry import Mirror
 from cosim.sim.gui import GuiOptions, LiveView, StepLayers, run_options
 from cosim.sim.replay import REPLAY_FILES, write_fcd_replay
 from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
@@ -312,10 +313,11 @@ def run_scenario(
             SumoWorld(scenario, config.vehicle, seed, sim=sim, gui=gui_options or False,
                       fcd_file=fcd_file) as world:
         # sumo-gui's picture of each plan and the replay's record of it (cosim.sim.gui)
-        view = LiveView(world.sim_module if world.gui else None, world.gui_options, fcd) \
-            if world.gui or fcd else None
+        view = LiveView(world.sim_module if world.gui else None, world.gui_options, fcd,
+                        world.net.mirror) if world.gui or fcd else None
         road = world.net.road
         recorder.road = road
+        recorder.mirror = world.net.mirror
         if sumo_driven:
             state = _sumo_ego_state(world.read())
         else:
@@ -487,6 +489,9 @@ class Recorder:
     def __init__(self, vehicle: VehicleParams, record_sets: bool = False) -> None:
         self.vehicle = vehicle
         self.road: Road | None = None
+        # a left-hand net's: everything is recorded in the planner's mirrored frame and
+        # written in the net's coordinates (``run_record``)
+        self.mirror: Mirror | None = None
         self.rows: list[dict[str, Any]] = []
         self.vehicle_rows: list[tuple[Any, ...]] = []
         self.plans: list[dict[str, Any]] = []
@@ -703,6 +708,21 @@ class Recorder:
             nmpc_ok=np.array([p["nmpc_ok"] for p in self.plans], dtype=bool),
         )
 
+    def run_record(self, summary: dict[str, Any], scenario: dict[str, Any]) -> RunRecord:
+        """The run directory's content, in the net's coordinates."""
+        assert self.road is not None  # set before the first step
+        record = RunRecord(
+            summary=summary,
+            scenario=scenario,
+            trajectory=trajectory_from_rows(self.rows),
+            vehicles=vehicles_from_rows(self.vehicle_rows),
+            plans=self.plans_record(),
+            road=self.road,
+            limits=self.limits(),
+            sets=self.sets_record(),
+        )
+        return record if self.mirror is None else self.mirror.run_record(record)
+
     def limits(self) -> VehicleLimits:
         vp = self.vehicle
         return VehicleLimits(vp.a_min_mps2, vp.a_max_mps2, vp.delta_max_rad, vp.v_max_mps,
@@ -810,13 +830,5 @@ def write_outputs(out_dir: Path, scenario: Scenario, summary: RunSummary, record
         write_fcd_replay(path, scenario, end_s, layers)
         return [FCD_FILE, *REPLAY_FILES]
 
-    write_run(out_dir, RunRecord(
-        summary=summary.to_dict(),
-        scenario=json_safe(scenario.to_dict()),
-        trajectory=trajectory_from_rows(recorder.rows),
-        vehicles=vehicles_from_rows(recorder.vehicle_rows),
-        plans=recorder.plans_record(),
-        road=recorder.road,
-        limits=recorder.limits(),
-        sets=recorder.sets_record(),
-    ), extra=None if fcd_file is None else fcd_files)
+    write_run(out_dir, recorder.run_record(summary.to_dict(), json_safe(scenario.to_dict())),
+              extra=None if fcd_file is None else fcd_files)

@@ -8,7 +8,8 @@ Both expose the same API, so the loop code is the same; the runs are identical.
 What SUMO does and what it does not (checked with SUMO 1.28, see tests/test_cosim_sumo.py):
 
 - Positions are FRONT-BUMPER middles and angles compass degrees; this module converts to
-  footprint centres and psi (``cosim.sim.geometry``) in both directions.
+  footprint centres and psi (``cosim.sim.geometry``) in both directions. On a left-hand net
+  it reflects them first (``NetInfo.mirror``): the planner's world is the net's mirror image.
 - The ego is a SUMO vehicle that SUMO never drives (speedMode 0, laneChangeMode 0): each
   step it is placed with ``moveToXY(..., keepRoute=2)``, which keeps the exact x, y, angle
   and maps the ego onto the nearest lane. Once its front bumper is across the centre line
@@ -156,6 +157,7 @@ class SumoWorld:
         self.vehicle_params = vehicle_params
         self.seed = scenario.scenario.seed if seed is None else seed
         self.net: NetInfo = scenario.net_info()
+        self._mirror = self.net.mirror  # None: a right-hand net, SUMO's coordinates as they are
         self.step_s = scenario.scenario.step_s
         self._t0_s = 0.0  # SUMO time that is scenario time 0
         self._now_s: float | None = None  # time_s until the next SUMO step (None: ask SUMO)
@@ -292,8 +294,9 @@ class SumoWorld:
         road = self.net.road
         sign = {lane: side for e in self.net.route
                 for lane, side in ((e.lane_id, -0.5), (e.opposite_lane_id, 0.5))}
+        mirror = self._mirror
         for lane, shape in self.lane_shapes().items():
-            for x, y in shape:
+            for x, y in (shape if mirror is None else mirror.shape(shape)):
                 s, d = road.to_road_point(x, y)
                 expected = sign[lane] * road.at(s).lane_width_m
                 if abs(d - expected) > self.net.lane_tolerance_m:
@@ -457,11 +460,13 @@ class SumoWorld:
         if self.sumo_driven:
             raise RuntimeError("the ego is driven by SUMO (ego.driver = 'sumo')")
         fx, fy, angle = front_from_centre(x_m, y_m, psi_rad, self.vehicle_params.length_m)
+        self._pushed_front = (fx, fy)  # the planner's frame, as ``_check_ego`` reads it
+        if self._mirror is not None:
+            fx, fy, angle = self._mirror.sumo(fx, fy, angle)
         self._sim.vehicle.moveToXY(EGO_ID, "", -1, fx, fy, angle, keepRoute=2)
         # moveToXY alone reports the speed implied by the displacement; set the true one.
         self._sim.vehicle.setSpeed(EGO_ID, v_mps)
         self._sim.vehicle.setPreviousSpeed(EGO_ID, v_mps)
-        self._pushed_front = (fx, fy)
 
     def step(self) -> None:
         """Advance SUMO by one step (scripted speed changes due now are applied first)."""
@@ -510,6 +515,8 @@ class SumoWorld:
         if self._pushed_front is not None:
             r = self._sim.vehicle.getSubscriptionResults(EGO_ID)
             front_x_m, front_y_m = r[tc.VAR_POSITION]
+            if self._mirror is not None:
+                front_x_m, front_y_m = self._mirror.point(front_x_m, front_y_m)
             self._check_ego(front_x_m, front_y_m, r[tc.VAR_ROAD_ID])
             self._pushed_front = None
         now = self.time_s
@@ -528,6 +535,7 @@ class SumoWorld:
         results = self._sim.vehicle.getAllSubscriptionResults()
         road = self.net.road
         sizes = self._sizes
+        mirror = self._mirror
         vehicles = []
         ego_sumo = None
         ego_edge = ""
@@ -535,7 +543,10 @@ class SumoWorld:
             r = results[vehicle_id]
             length, width = sizes[vehicle_id]
             fx, fy = r[tc.VAR_POSITION]
-            cx, cy, psi = centre_from_front(fx, fy, r[tc.VAR_ANGLE], length)
+            angle = r[tc.VAR_ANGLE]
+            if mirror is not None:
+                fx, fy, angle = mirror.sumo(fx, fy, angle)
+            cx, cy, psi = centre_from_front(fx, fy, angle, length)
             if road.path is None:
                 direction = (Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0
                              else Direction.ONCOMING)
