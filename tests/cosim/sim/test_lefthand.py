@@ -7,6 +7,7 @@ give the same run, mirrored."""
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -116,18 +117,39 @@ def test_a_lefthand_net_that_is_neither_is_refused_in_one_line(tmp_path: Path,
     assert "edge 'ab1' has no opposite lane" in err and not out.exists()
 
 
+def test_a_lefthand_lane_off_the_road_is_named_in_the_nets_coordinates(
+        nets: tuple[Path, Path], tmp_path: Path) -> None:
+    """The refusal names the point as the file has it, d in the net's own road frame (the
+    opposite lane to the right, d < 0)."""
+    from cosim.sim.netinfo import NetError
+
+    text = nets[1].read_text()
+    lane = re.search(r'<lane id="ba1_0"[^>]* shape="([^"]*)"', text)
+    assert lane is not None
+    points = lane.group(1).split()
+    x, y = (float(v) for v in points[10].split(","))
+    moved = f"{x:.2f},{y + 1.0:.2f}"  # 1 m off its place
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text(text.replace(lane.group(1), " ".join([*points[:10], moved, *points[11:]])))
+    with pytest.raises(NetError) as info:
+        load_net_info(bad, "ab1")
+    message = str(info.value)
+    assert "opposite lane 'ba1_0'" in message and f"point {moved} " in message
+    assert "at d = -1.60 m" in message
+
+
 # --- closed-loop runs on both nets ----------------------------------------------------------
 
 
-def _run(shipped_dir: Path, net: Path, out: Path) -> RunRecord:
+def _run(shipped_dir: Path, net: Path, out: Path, *overrides: str) -> RunRecord:
     from cosim.sim.runner import run_scenario
     from cosim.sim.scenario import apply_overrides, load_scenario
 
     # a 7 m/s lead and a 300 veh/h oncoming flow: the ego waits for a gap, then passes
     scenario = apply_overrides(load_scenario(shipped_dir / "curvy_oncoming.toml"), [
         f'scenario.net_file="{net}"', 'scenario.ego_edge="ab1"', "ego.start_s_m=100",
-        "scenario.duration_s=25"])
-    run_scenario(scenario, out_dir=out, record_sets=True, fcd=True)
+        "scenario.duration_s=25", *overrides])
+    run_scenario(scenario, out_dir=out, record_sets=not overrides, fcd=not overrides)
     return read_run(out)
 
 
@@ -185,6 +207,20 @@ def test_the_mirror_image_of_a_net_drives_the_mirror_image_of_the_run(
     assert np.max(np.abs(lh.sets.reach_xy * [1.0, -1.0] - rh.sets.reach_xy)) < 1e-3  # float32
     assert rh.road.path is not None and lh.road.path is not None
     np.testing.assert_allclose(lh.road.path.y_m, -rh.road.path.y_m, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_sight_lines_on_the_mirror_image_are_the_mirror_image(
+        nets: tuple[Path, Path], shipped_dir: Path, tmp_path: Path) -> None:
+    """Geometric perception: the bends hide the oncoming lane alike (the driver's eye, left
+    of the centre line in the planner's frame, is right of it in the left-hand net)."""
+    rh, lh = (_run(shipped_dir, net, tmp_path / name, 'perception.model="geometric"')
+              for net, name in zip(nets, ("rh", "lh")))
+    assert lh.summary["maneuvers"] == rh.summary["maneuvers"]
+    a, b = rh.trajectory, lh.trajectory
+    assert np.nanmin(a.sight_m) < 150.0  # the bends limit the sight
+    assert np.array_equal(a.sight_m, b.sight_m)
+    assert np.max(np.abs(b.y_m + a.y_m)) < _TOL and np.max(np.abs(b.psi_rad + a.psi_rad)) < _TOL
 
 
 def _fcd(path: Path) -> dict[tuple[str, str], tuple[float, float, float]]:
