@@ -342,3 +342,23 @@ def test_an_attached_vehicle_on_the_mirror_image_drives_the_mirror_image(
     assert np.max(np.abs(b.x_m - a.x_m)) < _TOL and np.max(np.abs(b.y_m + a.y_m)) < _TOL
     assert np.max(np.abs(b.psi_rad + a.psi_rad)) < _TOL
     _same_passes(lh.summary["passes"], rh.summary["passes"])
+
+
+@pytest.mark.slow
+def test_the_shipped_osm_road_imported_for_left_hand_traffic_drives(
+        shipped_dir: Path, tmp_path: Path) -> None:
+    """netconvert's OSM import with --lefthand (no <neigh>: the opposite lanes are found by
+    geometry, in the mirror): the same winding road with the traffic on its left."""
+    from cosim.sim.runner import run_scenario
+    from cosim.sim.scenario import apply_overrides, load_scenario
+
+    net = tmp_path / "osm_lh.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
+                    str(shipped_dir / "curvy_road.osm"), "--lefthand", "true", "-o", str(net)],
+                   check=True, capture_output=True)
+    assert load_net_info(net, "100").lefthand
+    scenario = apply_overrides(load_scenario(shipped_dir / "curvy_oncoming.toml"),
+                               [f'scenario.net_file="{net}"', "scenario.duration_s=30"])
+    summary = run_scenario(scenario).to_dict()
+    assert [m["state"] for m in summary["maneuvers"]] == ["L", "F", "O", "L"]
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
