@@ -25,7 +25,7 @@ from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
 # [m] the ego's integrated state on the two nets: the same up to the last bits of SUMO's
-# angles reflected (measured: 6e-14 m, 2e-15 rad)
+# angles reflected (measured on these nets: 2.8e-14 m, 7e-15 m in y, 1.4e-15 rad)
 _TOL = 1e-9
 
 
