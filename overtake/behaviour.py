@@ -490,6 +490,11 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     if pass_speed_mps(target, b, scene.pass_speed_cap_mps) > b.max_pass_speed_mps:
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
+    # The pass ends well before the road does: a route ends at a junction or the net's edge
+    # (netgenerate nets: 230 m edges between crossroads, where every pass ran into the end)
+    v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
+    if scene.ego.s_m + v_pass * horizon > scene.road.length_m - b.pass_end_clearance_m:
+        return False
     # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
     # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
     # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a

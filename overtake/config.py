@@ -314,6 +314,11 @@ class BehaviourParams:
     # within its lane (a 27 degree node 45 m from its neighbours: 39 m radius over 20 m,
     # 11 m as the path's 6 m rounding has it)
     curve_window_m: float = 20.0
+    # [m] a pass is finished (sigma_2's prediction plus overtake_margin_s) at least this far
+    # before the ego's route ends, at a junction or the net's edge. Assumed: the Highway Code
+    # (UK, rule 167) says not to overtake approaching a junction, without a distance; 100 m is
+    # 4 s at 90 km/h, and the co-simulation's scenario.road_end_margin_m
+    pass_end_clearance_m: float = 100.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -385,7 +390,7 @@ class BehaviourParams:
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
                      "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m",
-                     "retry_visibility_change_m", "curve_window_m"):
+                     "retry_visibility_change_m", "curve_window_m", "pass_end_clearance_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m", "peek_offset_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width

@@ -26,6 +26,11 @@ import shapely.ops
 # Looking for the lane beside one (_runs_beside): [m] left out at each end, and the relative
 # tolerance on the centre-line distance
 _JUNCTION_TRIM_M = 10.0
+# [deg] the largest heading change from one route edge to the next: a road through a junction
+# (a rural road's nodes turn it by up to ~30 deg), not a turn at a crossroads, which the
+# curvilinear frame cannot follow (a 119 deg corner of a netgenerate net put the opposite
+# lane 0.7 m off its place in the frame)
+MAX_TURN_DEG = 45.0
 _BESIDE_TOLERANCE = 0.15
 
 
@@ -49,8 +54,18 @@ class RouteEdge:
     opposite_length_m: float  # [m]
 
 
+def turn_deg(edge: Any, successor: Any) -> float:
+    """[deg] the heading change from ``edge``'s last shape segment to ``successor``'s first
+    (left positive)."""
+    a, b = edge.getShape(), successor.getShape()
+    h1 = math.atan2(a[-1][1] - a[-2][1], a[-1][0] - a[-2][0])
+    h2 = math.atan2(b[1][1] - b[0][1], b[1][0] - b[0][0])
+    return math.degrees((h2 - h1 + math.pi) % (2.0 * math.pi) - math.pi)
+
+
 def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
-    """``ego_edge`` and its unique successors that have an opposite lane."""
+    """``ego_edge`` and its unique successors that have an opposite lane, up to a corner
+    (a turn of more than ``MAX_TURN_DEG`` at a junction)."""
     route = [ego_edge]
     seen = {ego_edge}
     edge = net.getEdge(ego_edge)
@@ -58,7 +73,8 @@ def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
         opposite = _opposite_edge_id(edge)
         nexts = [e for e in edge.getOutgoing()
                  if e.getID() != opposite and _opposite_edge_id(e) is not None]
-        if len(nexts) != 1 or nexts[0].getID() in seen:
+        if (len(nexts) != 1 or nexts[0].getID() in seen
+                or abs(turn_deg(edge, nexts[0])) > MAX_TURN_DEG):
             return tuple(route)
         edge = nexts[0]
         route.append(edge.getID())
@@ -81,6 +97,11 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             if edge not in prev.getOutgoing():
                 raise RouteError(f"edge {edge_id!r} does not follow edge {route[i - 1]!r} "
                                  "(no connection between them): the route is not connected")
+            turn = turn_deg(prev, edge)
+            if abs(turn) > MAX_TURN_DEG:
+                raise RouteError(f"the route turns by {abs(turn):.0f} deg from edge "
+                                 f"{route[i - 1]!r} to edge {edge_id!r} (at most "
+                                 f"{MAX_TURN_DEG:.0f}: a road, not a corner at a junction)")
         lanes = edge.getLaneNumber()
         if lanes != 1:
             raise RouteError(f"edge {edge_id!r} has {lanes} lanes in the ego's direction; "

@@ -11,6 +11,7 @@ from overtake.behaviour import (
     fallback_offset_m,
     fallback_time_s,
     lane_change_time_s,
+    pass_speed_mps,
     phantom_arrival_s,
     remaining_pass_time_s,
 )
@@ -173,3 +174,25 @@ def test_an_unseen_car_drives_at_the_roads_limit_unless_the_planner_is_told_othe
     told = replace(B, unseen_oncoming_speed_mps=30.0)
     assert phantom_arrival_s(slow, 10.0, VEH, told) == phantom_arrival_s(fast, 10.0, VEH, B)
 
+
+
+def test_no_pass_starts_that_would_end_near_the_end_of_the_road() -> None:
+    """sigma_2 holds behind a settled 12 m/s lead with nothing oncoming on a long road, and
+    not where the predicted pass would end within pass_end_clearance_m of the road's end
+    (a route that ends at a junction)."""
+    veh, b = VehicleParams(), replace(BehaviourParams(), desired_speed_mps=20.0)
+    ego = EgoRoadState(100.0, -1.75, 0.0, 12.0)
+    lead = RoadVehicle("lead", 125.0, -1.75, 0.0, 12.0, 4.5, 1.8, Direction.SAME)
+
+    def scene(length_m: float):
+        road = Road(0.0, 0.0, 0.0, 3.5, length_m, 25.0)
+        return build_scene(Maneuver.FOLLOW, "lead", ego, road, (lead,), veh,
+                           RiskMapParams(), b=b)
+
+    long_road = scene(3000.0)
+    assert Event.OVERTAKE_FAVOURABLE in events(long_road, veh, b)
+    reach = pass_speed_mps(lead, b) * (remaining_pass_time_s(long_road, veh, b)
+                                       + b.overtake_margin_s)
+    just_enough = ego.s_m + reach + b.pass_end_clearance_m + 1.0
+    assert Event.OVERTAKE_FAVOURABLE in events(scene(just_enough), veh, b)
+    assert Event.OVERTAKE_FAVOURABLE not in events(scene(just_enough - 2.0), veh, b)

@@ -235,3 +235,38 @@ def test_on_a_real_osm_road_with_junctions_every_edge_finds_the_one_running_back
     for edge in edges:
         info = load_net_info(net, edge, (edge,))
         assert info.opposite_edges == (f"-{edge}",), edge
+
+
+def _corner_net(directory: Path) -> Path:
+    """Two-way edges a -> b -> c with a 90 degree corner at b, and b -> d straight on."""
+    (directory / "k.nod.xml").write_text(
+        '<nodes>\n  <node id="a" x="0" y="0"/>\n  <node id="b" x="300" y="0"/>\n'
+        '  <node id="c" x="300" y="300"/>\n</nodes>\n')
+    edges = [("ab", "a", "b"), ("ba", "b", "a"), ("bc", "b", "c"), ("cb", "c", "b")]
+    (directory / "k.edg.xml").write_text("<edges>\n" + "\n".join(
+        f'  <edge id="{i}" from="{f}" to="{t}" numLanes="1" speed="20"/>' for i, f, t in edges)
+        + "\n</edges>\n")
+    out = directory / "k.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "k.nod.xml",
+                    "--edge-files", "k.edg.xml", "--opposites.guess", "true",
+                    "--no-turnarounds", "true", "-o", out.name], cwd=directory, check=True,
+                   capture_output=True)
+    return out
+
+
+def test_the_default_route_stops_before_a_corner(tmp_path: Path) -> None:
+    # ab's only successor is bc, 90 degrees to the left: a turn, not the road going on
+    info = load_net_info(_corner_net(tmp_path), "ab")
+    assert info.ego_edges == ("ab",) and info.road.straight
+
+
+def test_a_route_round_a_corner_is_refused(tmp_path: Path, capsys) -> None:
+    net = _corner_net(tmp_path)
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "ab"\n'
+                    'ego_route = ["ab", "bc"]\n[lead]\nenabled = false\n')
+    out = tmp_path / "out"
+    assert main(["run", str(toml), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "scenario.ego_route" in err
+    assert "turns by 90 deg from edge 'ab' to edge 'bc'" in err and not out.exists()
