@@ -12,7 +12,7 @@ libsumo or traci module, or a TraCI connection)::
 Until the vehicle departs ``step`` only looks for it. When it appears the controller reads
 its route, builds the road model from it (``cosim.sim.netinfo``: every edge one lane each way
 with an opposite lane, else ``ScenarioError`` naming the edge), takes its footprint from its
-vType and its desired speed as the lower of its maximum speed and the lowest lane limit
+vType and its desired speed as the lower of its maximum speed and the highest lane limit
 along the route (unless ``ego.*`` is set), and from then on drives it with the loop step of
 ``overtake run`` (``cosim.sim.step``): speed mode 0, lane changes off, each step the
 perception of ``[perception]`` ("range", or "geometric": sight lines past the roadside and
@@ -454,7 +454,9 @@ class OvertakeController:
         st = self.settings
         length = st.length_m if st.length_m is not None else me.length_m
         width = st.width_m if st.width_m is not None else me.width_m
-        lane_limit = min(float(sim.lane.getMaxSpeed(e.lane_id)) for e in net.route)
+        # the route's highest limit: the planner keeps to each edge's own on the way
+        # (planner.keep_speed_limit); the lowest held the vehicle to it all along the route
+        lane_limit = max(float(sim.lane.getMaxSpeed(e.lane_id)) for e in net.route)
         desired = (st.desired_speed_mps if st.desired_speed_mps is not None
                    else min(float(v_api.getMaxSpeed(vid)), lane_limit))
         lane_width = min(e.lane_width_m for e in net.route)
@@ -477,8 +479,14 @@ class OvertakeController:
             perception=st.perception, planner=st.planner)
         config = planner_config(scenario)  # ScenarioError naming the key
         if not math.isclose(config.nmpc.step_s, step_s):
-            logger.warning("the simulation's step %.3f s differs from the NMPC step %.3f s",
-                           step_s, config.nmpc.step_s)
+            # the plans are for the NMPC's step: each input held a whole simulation step of
+            # another length drives somewhere else (SUMO's default 1 s: 34 m/s from 10 in 20 s
+            # with a 30 m/s vehicle)
+            source = str(sim.simulation.getOption("configuration-file")) or None
+            raise ScenarioError(
+                f"the simulation steps {step_s:g} s and the planner {config.nmpc.step_s:g} s: "
+                f"set <step-length value=\"{config.nmpc.step_s:g}\"/> in the configuration's "
+                "<time> (or --step-length)", file=source)
         self.scenario = replace(scenario, source=None)
         self._planner = self._factory(config)
         self._plant = (DynamicPlant(config.vehicle) if st.plant == "dynamic"

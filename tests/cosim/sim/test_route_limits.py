@@ -122,3 +122,50 @@ def test_the_footprint_stays_inside_a_lane_that_narrows(tmp_path: Path) -> None:
     assert driven <= 0.02 and planned <= 0.02
     s_end = steps[-1][0].road.to_road_point(steps[-1][0].ego.x_m, steps[-1][0].ego.y_m)[0]
     assert s_end > 350.0  # well into the narrow edge
+
+
+def test_an_attached_vehicle_keeps_each_edges_limit_not_the_lowest(tmp_path: Path) -> None:
+    """``overtake attach`` on a route of 25, 15 and 25 m/s edges: the planner-driven vehicle
+    wants its vType's 30 m/s capped by the route's highest limit, and keeps each edge's own:
+    faster than 15 m/s on the first edge, down to it on the second."""
+    from cosim.cli import main
+    from cosim.sim.rundir import read_run
+
+    net = _net(tmp_path, (25.0, 15.0, 25.0), (3.5, 3.5, 3.5))
+    (tmp_path / "r.rou.xml").write_text(
+        '<routes>\n  <vType id="me" vClass="passenger" maxSpeed="30" length="4.8" '
+        'width="1.9"/>\n  <vehicle id="ego" type="me" depart="0" departSpeed="10">\n'
+        '    <route edges="fwd0 fwd1 fwd2"/>\n  </vehicle>\n</routes>\n')
+    (tmp_path / "r.sumocfg").write_text(
+        '<configuration>\n  <input><net-file value="r.net.xml"/><route-files '
+        'value="r.rou.xml"/></input>\n  <time><begin value="0"/><end value="60"/>'
+        '<step-length value="0.1"/></time>\n</configuration>\n')
+    out = tmp_path / "att"
+    assert main(["attach", str(tmp_path / "r.sumocfg"), "--ego", "ego", "--out", str(out),
+                 "--set", "scenario.duration_s=40"]) == 0
+    run = read_run(out)
+    front = run.trajectory.x_m + 2.4
+    v = run.trajectory.v_mps
+    first, second = front < 300.0, (front >= 300.0) & (front < 600.0)
+    assert second.any() and v[first].max() > 18.0
+    assert v[second].max() <= 15.0 + 0.1
+    assert net.exists()
+
+
+def test_attach_refuses_a_simulation_that_steps_otherwise_than_the_planner(
+        tmp_path: Path, capsys) -> None:
+    """SUMO's default step is 1 s; the planner's plans are for 0.1 s steps."""
+    from cosim.cli import main
+
+    _net(tmp_path, (25.0,), (3.5,))
+    (tmp_path / "r.rou.xml").write_text(
+        '<routes>\n  <vehicle id="ego" depart="0">\n    <route edges="fwd0"/>\n'
+        '  </vehicle>\n</routes>\n')
+    cfg = tmp_path / "r.sumocfg"
+    cfg.write_text('<configuration>\n  <input><net-file value="r.net.xml"/><route-files '
+                   'value="r.rou.xml"/></input>\n</configuration>\n')
+    out = tmp_path / "att"
+    assert main(["attach", str(cfg), "--ego", "ego", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert "r.sumocfg" in err and 'step-length value="0.1"' in err and not out.exists()
