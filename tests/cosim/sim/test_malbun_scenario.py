@@ -70,3 +70,19 @@ def test_the_ego_passes_the_lead_in_the_bends_and_returns(malbun_run: tuple[dict
     with open(out / "trajectory.csv") as f:
         psi = np.array([float(r["psi_rad"]) for r in csv.DictReader(f) if r["maneuver"] == "O"])
     assert np.ptp(psi) > 0.3
+
+
+def test_the_oncoming_sweep_on_the_real_road_validates_and_its_densest_point_drives(
+        shipped_dir: Path) -> None:
+    from cosim.studies.sweep import load_sweep_spec
+
+    spec = load_sweep_spec(shipped_dir / "malbun_sweep.toml")
+    assert spec.bases == ((shipped_dir / "malbun_oncoming.toml").resolve(),)
+    flows = dict(spec.grid)["oncoming.flow_veh_per_hour"]
+    densest = next(p.scenario for p in spec.points
+                   if p.scenario.oncoming.flow_veh_per_hour == max(flows)
+                   and p.scenario.planner.abort)
+    assert densest.scenario.net_file.name == "malbun_road.net.xml"
+    summary = run_scenario(densest).to_dict()
+    assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
+    assert summary["max_lat_accel_mps2"] <= VehicleParams().lat_accel_max_mps2 + 0.01
