@@ -197,7 +197,9 @@ def pass_speed_cap_mps(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -
 
     def lowest_mps(s_to_m: float) -> float:
         low = limit_range_mps(road, rear, s_to_m)[0] if limits else math.inf
-        return min(low, curve_speed_min_mps(road, rear, s_to_m, b)) if curves else low
+        # the cap the ego drives by looks limit_margin_s ahead (roadahead)
+        ahead = s_to_m + b.limit_margin_s * v_free
+        return min(low, curve_speed_min_mps(road, rear, ahead, b)) if curves else low
 
     v_free = pass_speed_mps(scene.pass_vehicle, b)
     lowest = lowest_mps(math.inf)
@@ -691,8 +693,12 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
             # ellipse with its steering still turning in (an emergency plan on the dynamic
             # plant, paper scenario).
             target_d = max(lane_d + beside_offset_m(scene), ego.d_m)
+        # at the speed sigma_2 and sigma_4 predict the pass at (the lowest limit and bend
+        # speed along it): faster where a bend lies only later in the pass, the ego got ahead
+        # of its prediction and aborted with nothing in view (malbun_oncoming.toml, no flow)
         return Reference(front.front_vertex[0] + b.d_safe_overtake_zone_m, target_d, 0.0,
-                         pass_speed_mps(scene.pass_vehicle, b), False)
+                         pass_speed_mps(scene.pass_vehicle, b, scene.pass_speed_cap_mps),
+                         False)
     # ABORT: fall back behind the lead, slower than it (paper: v_ref < v_LV). The further
     # ahead of the rear target the ego still is, the slower: a fixed small drop left the
     # ego beside the lead, in the opposite lane, for several seconds.

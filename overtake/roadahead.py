@@ -176,10 +176,14 @@ def curve_speed_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
 
 def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
                         b: BehaviourParams) -> float:
-    """[m/s] the lowest curve speed over the stations [s_from_m, s_to_m] (inf on a straight
-    road): what a pass through them can drive at most."""
+    """[m/s] the lowest speed the bends allow over the stations [s_from_m, s_to_m], braking
+    for those beyond included (the envelope ``curve_speed_cap_mps`` drives by; inf on a
+    straight road): what a pass over them can drive at most. The curve speeds alone missed a
+    sharper bend just beyond a pass's end, which the ego was already slowing for: the pass
+    took longer than sigma_2 had predicted and ended in an abort with nothing in view
+    (malbun_oncoming.toml with no oncoming flow, unseen car at the 22 m/s limit)."""
     if road.path is None:
         return math.inf
-    v, _ = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
-                         b.limit_decel_mps2)
-    return float(v[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())
+    _, env = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
+                           b.limit_decel_mps2)
+    return float(env[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())

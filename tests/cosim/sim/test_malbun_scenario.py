@@ -86,3 +86,15 @@ def test_the_oncoming_sweep_on_the_real_road_validates_and_its_densest_point_dri
     summary = run_scenario(densest).to_dict()
     assert summary["collisions"] == 0 and summary["max_off_road_m"] == 0.0
     assert summary["max_lat_accel_mps2"] <= VehicleParams().lat_accel_max_mps2 + 0.01
+
+
+def test_a_pass_in_the_bends_runs_as_predicted_no_abort_with_nothing_in_view(
+        shipped_dir: Path) -> None:
+    """No oncoming traffic, the unseen car at the road's 22 m/s limit: the pass is driven at
+    the speed sigma_2 predicted it at (the bends' along it). Driven faster where the bend came
+    later, the ego got ahead of the prediction and aborted at the point of no return."""
+    scenario = apply_overrides(load_scenario(shipped_dir / "malbun_oncoming.toml"),
+                               ["oncoming.flow_veh_per_hour=0", "scenario.duration_s=25"])
+    summary = run_scenario(scenario).to_dict()
+    assert [m["state"] for m in summary["maneuvers"]] == ["L", "F", "O", "L"]
+    assert summary["aborts_without_visible_conflict"] == 0
