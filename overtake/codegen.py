@@ -83,6 +83,7 @@ class NativeFunction:
         self._w = (ctypes.c_double * max(sz_w, 1))()
         self._index = {n: i for i, n in enumerate(self.names_in)}
         self._named_outputs = tuple(zip(self.names_out, self._outputs))
+        self._output_of = dict(self._named_outputs)
 
     def _symbols(self, entry: str, c_int: type) -> dict[str, Any]:
         """The C API CasADi generates for a function ``entry``, with its types."""
@@ -122,6 +123,19 @@ class NativeFunction:
         if mem >= 0:
             self._release(mem)  # the slot (and its solver memory) is reused by the next one
             self._mem = -1
+
+    def input(self, name: str) -> np.ndarray:
+        """The buffer the C function reads input ``name`` from: filling it in place and then
+        calling ``run`` saves ``__call__``'s copies (the function never writes its inputs)."""
+        return self._inputs[self._index[name]]
+
+    def output(self, name: str) -> np.ndarray:
+        """The buffer ``run`` writes output ``name`` to (overwritten by the next call)."""
+        return self._output_of[name]
+
+    def run(self) -> int:
+        """Call the C function on its buffers as they are; its status flag (0 = ok)."""
+        return int(self._entry(self._arg, self._res, self._iw, self._w, self._mem))
 
     def __call__(self, **inputs: np.ndarray) -> tuple[int, dict[str, np.ndarray]]:
         """Returns the C function's status flag (0 = ok) and copies of the outputs."""

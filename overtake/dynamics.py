@@ -115,7 +115,8 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
     result is bit-identical (tests/overtake/test_speed_plant.py), at a tenth of the cost of numpy's
     4-element arrays. It repeats ``continuous``'s equations in scalar form; the test pins the
     two together, so a change to the model that misses this copy fails."""
-    x, y, psi, v = (float(c) for c in state)
+    # tolist: the same Python floats as float() of each element, in one call
+    x, y, psi, v = map(float, state.tolist() if isinstance(state, np.ndarray) else state)
     a_in, delta_in = float(control[0]), float(control[1])
     cos, sin = np.cos, np.sin
     wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m

@@ -373,6 +373,7 @@ class _Slots:
     # ubg + tol (the path rows are filled per solve)
     g_low_tol: np.ndarray
     g_high_tol: np.ndarray
+    is_eq: np.ndarray  # equality flags of g (constraint_layout)
 
 
 def constraint_slots(n: int, m: int) -> np.ndarray:
@@ -551,7 +552,7 @@ class Nmpc:
                       par_template,
                       g_in_full,
                       np.where(is_eq, np.nextafter(-tol, np.inf), lbg - tol),
-                      np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol))
+                      np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol), is_eq)
 
     def _make_solver(self, m: int, curved: bool = False
                      ) -> tuple[ca.Function | NativeFunction, str]:
@@ -607,11 +608,16 @@ class Nmpc:
             "fatrop.bound_frac": p.fatrop_bound_push,
         }
 
-    def _bounds(self, x0: np.ndarray, d_bounds: DBounds) -> tuple:
+    def _bounds(self, x0: np.ndarray, d_bounds: DBounds,
+                out: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
         """x0: the augmented initial state (measured state, last applied input); d_bounds:
-        y's (lower, upper), floats for every stage or arrays over stages 0..N."""
-        lbx = self._lbx_template.copy()
-        ubx = self._ubx_template.copy()
+        y's (lower, upper), floats for every stage or arrays over stages 0..N. ``out``:
+        the (lbx, ubx) arrays to fill (default: new ones)."""
+        lbx, ubx = out if out is not None else (np.empty_like(self._lbx_template),
+                                                np.empty_like(self._ubx_template))
+        lbx[:] = self._lbx_template
+        ubx[:] = self._ubx_template
         lbx[self._y_idx] = d_bounds[0]
         ubx[self._y_idx] = d_bounds[1]
         lbx[:N_AUG] = x0
@@ -619,8 +625,13 @@ class Nmpc:
         return lbx, ubx
 
     def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle],
-                curvature: np.ndarray | None = None) -> np.ndarray:
-        par = slots.par_template.copy()
+                curvature: np.ndarray | None = None, out: np.ndarray | None = None
+                ) -> np.ndarray:
+        if out is None:
+            par = slots.par_template.copy()
+        else:
+            par = out
+            par[:] = slots.par_template
         par[:N_STATES] = x_ref
         if curvature is not None:
             par[-self.n:] = curvature
@@ -668,8 +679,19 @@ class Nmpc:
                 self._curved_slots = [self._make_slots(t, curved=True) for t in self._tiers]
             slots = next(sl for sl in self._curved_slots if sl.m >= count)
         x0_aug = np.concatenate([x0, u_prev])
-        lbx, ubx = self._bounds(x0_aug, d_bounds)
-        lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
+        solver = slots.solver
+        native = solver if isinstance(solver, NativeFunction) else None
+        # A compiled solver's inputs are written straight into the buffers it reads (the
+        # same values as the arrays built for an interpreted one; copying those in and the
+        # outputs out cost a tenth of a small solve).
+        lbx, ubx = self._bounds(x0_aug, d_bounds, (native.input("lbx"), native.input("ubx"))
+                                if native is not None else None)
+        if native is not None:
+            lbg, ubg = native.input("lbg"), native.input("ubg")
+            lbg[:] = slots.lbg
+            ubg[:] = slots.ubg
+        else:
+            lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
         lo, hi = path_bounds(x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
         lbg[slots.path_idx], ubg[slots.path_idx] = lo, hi
         used = obstacles[: slots.m]
@@ -677,26 +699,35 @@ class Nmpc:
             if used else None
         if lb_obs is not None:
             lbg[slots.obs_idx[: len(used)]] = lb_obs
-        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles, curvature)
-        args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
-        if self._warm is not None:
-            args["x0"] = self._warm["x0"]
-            args["x0"][:N_AUG] = x0_aug
-            args["lam_x0"] = self._warm["lam_x0"]
-            args["lam_g0"] = self._warm["lam_g_full"][slots.g_in_full]
+        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles, curvature,
+                           native.input("p") if native is not None else None)
+        warm = self._warm
+        if warm is not None:
+            w0 = warm["x0"]
+            w0[:N_AUG] = x0_aug
+            lam_x0, lam_g0 = warm["lam_x0"], warm["lam_g_full"][slots.g_in_full]
         else:
-            args["x0"] = self._initial_guess(x0_aug)
-        solver = slots.solver
+            w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
         t0 = time.perf_counter()
         failure = None
-        if isinstance(solver, NativeFunction):
-            flag, sol = solver(**args)
+        sol: dict[str, Any] | None
+        if native is not None:
+            native.input("x0")[:] = w0
+            if lam_x0 is not None:
+                native.input("lam_x0")[:] = lam_x0
+                native.input("lam_g0")[:] = lam_g0
+            flag = native.run()
+            sol = {n: native.output(n) for n in ("x", "g", "lam_x", "lam_g", "f")}
             elapsed_ms = (time.perf_counter() - t0) * 1e3
             # A compiled solver reports no statistics beyond its flag: success is judged by
             # the flag and our own feasibility check below (dynamics, obstacles, bounds).
             stats: dict[str, Any] = {"success": flag == 0, "iter_count": -1,
                                      "return_status": f"compiled, flag {flag}"}
         else:
+            assert not isinstance(solver, NativeFunction)
+            args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "x0": w0}
+            if lam_x0 is not None:
+                args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
             try:
                 sol = solver(**args)
             except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
@@ -710,7 +741,7 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
-        feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg, lo, hi, lb_obs)
+        feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg)
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
             self._warm = None
@@ -720,36 +751,35 @@ class Nmpc:
         # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
         lam_g_full = np.zeros(self._g_full_size)
         lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
-        self._warm = {"x0": self._shift(w), "lam_x0": np.asarray(sol["lam_x"]).ravel(),
+        # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
+        self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
                       "lam_g_full": lam_g_full}
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
 
     def _feasible(self, slots: _Slots, w: np.ndarray, g: np.ndarray, lbx: np.ndarray,
-                  ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, lo: np.ndarray,
-                  hi: np.ndarray, lb_obs: np.ndarray | None) -> bool:
+                  ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> bool:
         """Our own check of a returned solution, within ``feasibility_tol``: every entry of
         w finite and within its bounds, |g| < tol on the equalities (dynamics), g within
         its bounds on the inequalities (path, obstacles)."""
         tol = self.params.feasibility_tol
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
-        if not (np.isfinite(w).all() and not (w < lbx - tol).any()
-                and not (w > ubx + tol).any()):
+        if not np.isfinite(w).all() or ((w < lbx - tol) | (w > ubx + tol)).any():
             return False
         if not np.isfinite(g).all():  # the rare case, in the long form (NaN compares false)
             ineq = slots.ineq_idx
             return bool(np.abs(g[slots.eq_idx]).max() < tol
                         and not (g[ineq] < lbg[ineq] - tol).any()
                         and not (g[ineq] > ubg[ineq] + tol).any())
-        # One pass over g against bounds with the tolerance folded in (templates per solver):
-        # on the equalities |g| < tol, i.e. violated at g <= -tol or g >= tol, is a strict
-        # comparison with the next float beyond -tol and tol; the path and obstacle rows are
-        # this solve's bounds minus (plus) tol, exactly as the long form computes them.
-        low, high = slots.g_low_tol.copy(), slots.g_high_tol.copy()
-        low[slots.path_idx], high[slots.path_idx] = lo - tol, hi + tol
-        if lb_obs is not None:
-            low[slots.obs_idx[: lb_obs.shape[0]]] = lb_obs - tol
-        return not (g < low).any() and not (g > high).any()
+        # One pass over g against bounds with the tolerance folded in: on the equalities
+        # |g| < tol, i.e. violated at g <= -tol or g >= tol, is a strict comparison with the
+        # next float beyond -tol and tol (the templates' entries there); the path and
+        # obstacle rows are this solve's bounds (lbg and ubg hold lo, hi and lb_obs there)
+        # minus (plus) tol, exactly as the long form computes them.
+        eq = slots.is_eq
+        low = np.where(eq, slots.g_low_tol, lbg - tol)
+        high = np.where(eq, slots.g_high_tol, ubg + tol)
+        return not ((g < low) | (g > high)).any()
 
     def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
         return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),
