@@ -58,6 +58,23 @@ def to_road_vehicle(v: PerceivedVehicle, road: Road) -> RoadVehicle:
     )
 
 
+try:  # the C function behind shapely.set_coordinates (shapely >= 2.0)
+    from shapely.lib import set_coordinates as _lib_set_coordinates
+except ImportError:  # pragma: no cover - a shapely that moved it: the public function
+    _lib_set_coordinates = None
+
+
+def set_pool_coordinates(pool: np.ndarray, coords: np.ndarray) -> None:
+    """``shapely.set_coordinates(pool, coords)`` for an object array of geometries and a
+    C-contiguous float64 (n, 2) array of exactly their n coordinates, as the callers' pools
+    hold: the same new geometries, without the public function's checks, its conversion
+    copy and its coordinate count (those cost more than the C call itself)."""
+    if _lib_set_coordinates is None:  # pragma: no cover
+        shapely.set_coordinates(pool, coords)
+    else:
+        _lib_set_coordinates(pool, coords)
+
+
 def wrap_angle(a_rad: float) -> float:
     return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 

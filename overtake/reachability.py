@@ -43,6 +43,7 @@ from overtake import dynamics
 from overtake.cache import cache_dir, write_atomically
 from overtake.config import VehicleParams
 from overtake.dynamics import StateIndex
+from overtake.geometry import set_pool_coordinates
 
 _MARGIN_M = 0.1  # [m] outward growth of the hull (see the module docstring)
 _SPEED_BIN_MPS = 0.5  # [m/s] width of the cached speed bins
@@ -167,7 +168,7 @@ def reachable_set(
     # The same polygon as shapely.polygons(world) at half the cost: set_coordinates puts a
     # new polygon with these coordinates in the pool (the ones it held before stay as they
     # are, so earlier plans keep their sets).
-    shapely.set_coordinates(pool, world)
+    set_pool_coordinates(pool, world)
     return pool[0]
 
 

@@ -161,7 +161,13 @@ class Road:
     def to_road_point(self, x_m: float, y_m: float) -> tuple[float, float]:
         if self.path is not None:
             return self.path.to_road_point(x_m, y_m)
-        c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        # cos and sin of the heading, computed once per road (a dozen calls every step); kept
+        # in the instance dict, outside the fields (eq, hash and repr ignore it)
+        cs = self.__dict__.get("_heading_cos_sin")
+        if cs is None:
+            cs = self.__dict__["_heading_cos_sin"] = (math.cos(self.heading_rad),
+                                                      math.sin(self.heading_rad))
+        c, s = cs
         dx, dy = float(x_m) - self.origin_x_m, float(y_m) - self.origin_y_m
         return c * dx + s * dy, -s * dx + c * dy
 

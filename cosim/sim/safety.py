@@ -38,6 +38,7 @@ import numpy as np
 import shapely
 
 from cosim.sim.world import EGO_ID, SumoCollision
+from overtake.geometry import set_pool_coordinates
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road
 
 
@@ -154,7 +155,7 @@ class _Footprints:
         elif self.m:
             self._rings_mv[:] = array("d", rings)
             # new polygon objects in the pool, with the rings shapely.polygons would build
-            shapely.set_coordinates(self._pool, self._rings)
+            set_pool_coordinates(self._pool, self._rings)
             self.polygons = self._pool
         return corners
 
@@ -301,7 +302,8 @@ class SafetyMonitor:
     def _to_road(self, corners: list[float]) -> tuple[list[float], list[float]]:
         """Road frame (s, d) of four corners (x0, y0, ..., x3, y3)."""
         to_road = self.road.to_road_point
-        a, b, c, d = (to_road(corners[k], corners[k + 1]) for k in (0, 2, 4, 6))
+        a, b = to_road(corners[0], corners[1]), to_road(corners[2], corners[3])
+        c, d = to_road(corners[4], corners[5]), to_road(corners[6], corners[7])
         return [a[0], b[0], c[0], d[0]], [a[1], b[1], c[1], d[1]]
 
     def _scan(self, ego: EgoState, ce: float, se: float, vehicles: Sequence[PerceivedVehicle],
