@@ -84,19 +84,31 @@ def raising_run(scenario: Scenario, seed: int | None = None, out_dir: Path | Non
 def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
     """Kills its process (a hard crash, as a segfault in libsumo would) for flow 100, seed 0.
 
-    It dies only once another process has started a run (or after 10 s), and the others take
-    1 s, so another run is in flight when it dies however loaded the machine is.
+    The first time, it dies only while another process is inside a run (or after 10 s): the
+    others mark themselves running for their 1 s, so another run is in flight when it dies
+    however loaded the machine is. (A mark of a finished run was not enough: the other worker
+    could be between two runs, and the crash was then convicted alone, not quarantined.) Run
+    again (alone, by the quarantine) it dies at once.
     """
     _mark(scenario, seed)
+    d = os.environ.get(COUNT_DIR_ENV)
+    running = Path(f"{d}.running") if d else None
     if scenario.oncoming.flow_veh_per_hour == 100 and seed == 0:
-        d = os.environ.get(COUNT_DIR_ENV)
+        first = d is not None and sum(p.name.startswith("100_0_") for p in Path(d).iterdir()) == 1
         deadline = time.monotonic() + 10.0
-        while d and time.monotonic() < deadline:
-            if any(f"_{os.getpid()}_" not in p.name for p in Path(d).iterdir()):
+        while first and running is not None and time.monotonic() < deadline:
+            if running.is_dir() and any(p.name != str(os.getpid()) for p in running.iterdir()):
                 break
             time.sleep(0.02)
         os._exit(7)
+    marker = None
+    if running is not None:
+        running.mkdir(exist_ok=True)
+        marker = running / str(os.getpid())
+        marker.touch()
     time.sleep(1.0)
+    if marker is not None:
+        marker.unlink(missing_ok=True)
     return fake_summary(scenario, seed)
 
 
