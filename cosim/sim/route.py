@@ -64,17 +64,22 @@ def turn_deg(edge: Any, successor: Any) -> float:
 
 
 def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
-    """``ego_edge`` and its unique successors that have an opposite lane, up to a corner
-    (a turn of more than ``MAX_TURN_DEG`` at a junction)."""
+    """``ego_edge`` and the road on from it through the junctions: each time the successor
+    with an opposite lane that turns by at most ``MAX_TURN_DEG``, if it is the only one or
+    the only one of the highest priority (netconvert's, from the OSM road class: a secondary
+    road's 11 against a side street's 3); it stops where that is not clear."""
     route = [ego_edge]
     seen = {ego_edge}
     edge = net.getEdge(ego_edge)
     while True:
         opposite = _opposite_edge_id(edge)
         nexts = [e for e in edge.getOutgoing()
-                 if e.getID() != opposite and _opposite_edge_id(e) is not None]
-        if (len(nexts) != 1 or nexts[0].getID() in seen
-                or abs(turn_deg(edge, nexts[0])) > MAX_TURN_DEG):
+                 if e.getID() != opposite and abs(turn_deg(edge, e)) <= MAX_TURN_DEG
+                 and _opposite_edge_id(e) is not None]
+        if len(nexts) > 1:
+            top = max(e.getPriority() for e in nexts)
+            nexts = [e for e in nexts if e.getPriority() == top]
+        if len(nexts) != 1 or nexts[0].getID() in seen:
             return tuple(route)
         edge = nexts[0]
         route.append(edge.getID())

@@ -270,3 +270,18 @@ def test_a_route_round_a_corner_is_refused(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "scenario.ego_route" in err
     assert "turns by 90 deg from edge 'ab' to edge 'bc'" in err and not out.exists()
+
+
+def test_the_default_route_follows_the_main_road_through_its_junctions(
+        tmp_path: Path, repo_root: Path) -> None:
+    """On the real secondary road with the 16 side streets that join it, the default route
+    from its first edge takes the road on at every junction (netconvert's priority from the
+    OSM class: 11 against the side streets' 1-3, which also turn off by 56-151 deg) and stops
+    where the road itself turns by 60 deg at a junction node."""
+    net = tmp_path / "berg.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
+                    str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
+                    "-o", str(net)], check=True, capture_output=True)
+    info = load_net_info(net, "2960#0")
+    assert info.ego_edges == tuple(f"2960#{i}" for i in range(10))
+    assert info.opposite_edges == tuple(f"-2960#{i}" for i in reversed(range(10)))
