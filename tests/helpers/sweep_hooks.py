@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -84,9 +85,10 @@ def raising_run(scenario: Scenario, seed: int | None = None, out_dir: Path | Non
 def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):
     """Kills its process (a hard crash, as a segfault in libsumo would) for flow 100, seed 0.
 
-    The first time, it dies only while another process is inside a run (or after 10 s): the
-    others mark themselves running for their 1 s, so another run is in flight when it dies
-    however loaded the machine is. (A mark of a finished run was not enough: the other worker
+    The first time, it dies only while another process is early in a run (started < 0.3 s
+    ago, or after 10 s): the others mark themselves running with their start for their 1 s,
+    so another run is still in flight when the pool sees the death, however loaded the machine
+    is. (A mark of a finished run was not enough: the other worker
     could be between two runs, and the crash was then convicted alone, not quarantined.) Run
     again (alone, by the quarantine) it dies at once.
     """
@@ -97,7 +99,9 @@ def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None 
         first = d is not None and sum(p.name.startswith("100_0_") for p in Path(d).iterdir()) == 1
         deadline = time.monotonic() + 10.0
         while first and running is not None and time.monotonic() < deadline:
-            if running.is_dir() and any(p.name != str(os.getpid()) for p in running.iterdir()):
+            if running.is_dir() and any(
+                    p.name != str(os.getpid()) and now_s() - _started_s(p) < 0.3
+                    for p in running.iterdir()):
                 break
             time.sleep(0.02)
         os._exit(7)
@@ -105,11 +109,22 @@ def dying_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None 
     if running is not None:
         running.mkdir(exist_ok=True)
         marker = running / str(os.getpid())
-        marker.touch()
+        marker.write_text(repr(now_s()))
     time.sleep(1.0)
     if marker is not None:
         marker.unlink(missing_ok=True)
     return fake_summary(scenario, seed)
+
+
+def now_s() -> float:
+    return time.monotonic()  # CLOCK_MONOTONIC: one clock for all processes on the machine
+
+
+def _started_s(marker: Path) -> float:
+    try:
+        return float(marker.read_text() or "-inf")
+    except (OSError, ValueError):  # unlinked, or not written yet
+        return -math.inf
 
 
 def slow_run(scenario: Scenario, seed: int | None = None, out_dir: Path | None = None):

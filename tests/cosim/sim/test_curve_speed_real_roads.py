@@ -50,6 +50,7 @@ def test_bergstrasse_at_80_kmh_with_oncoming_traffic(tmp_path: Path, repo_root: 
                     str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
                     "-o", str(net)], check=True, capture_output=True)
     overrides = [f'scenario.net_file="{net}"', 'scenario.ego_edge="2960#14"',
+                 'scenario.ego_route=["2960#14"]',
                  "scenario.duration_s=90", "ego.start_s_m=30", "ego.desired_speed_mps=22",
                  "ego.start_speed_mps=15", "lead.speed_mps=15", "lead.length_m=12",
                  "lead.width_m=2.5", "oncoming.speed_mean_mps=20",
