@@ -4,15 +4,14 @@ it, on the same runs, the ego takes the corners too fast for the NMPC's lateral 
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 
 import pytest
-import sumolib
 
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import apply_overrides, load_scenario
 from overtake.config import VehicleParams
+from tests.helpers.nets import osm_net
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
@@ -45,10 +44,8 @@ def test_bergstrasse_at_80_kmh_with_oncoming_traffic(tmp_path: Path, repo_root: 
                                                       shipped_dir: Path) -> None:
     # a 100 km/h secondary road with 16 junctions and a hairpin-like 6.6 m radius node;
     # the ego wants 22 m/s behind a 15 m/s truck, 200 oncoming veh/h
-    net = tmp_path / "berg.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
-                    str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
-                    "-o", str(net)], check=True, capture_output=True)
+    net = osm_net(repo_root / "tests" / "data" / "bergstrasse_junctions.osm",
+                  tmp_path / "berg.net.xml")
     overrides = [f'scenario.net_file="{net}"', 'scenario.ego_edge="2960#14"',
                  'scenario.ego_route=["2960#14"]',
                  "scenario.duration_s=90", "ego.start_s_m=30", "ego.desired_speed_mps=22",

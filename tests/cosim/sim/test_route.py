@@ -14,6 +14,7 @@ import sumolib
 
 from cosim.cli import main
 from cosim.sim.netinfo import load_net_info
+from tests.helpers.nets import osm_net, plain_net
 
 # A curved road of three edges per direction: a left bend, a right bend, a straight.
 _NODES = [("n0", 0.0, 0.0), ("n1", 200.0, 30.0), ("n2", 380.0, 20.0), ("n3", 520.0, 20.0)]
@@ -224,10 +225,8 @@ def test_on_a_real_osm_road_with_junctions_every_edge_finds_the_one_running_back
     junctions netconvert cuts the two directions' lanes back differently (up to 4.9 m apart
     at an end, 3.45 m at a node kink, 3.2 m elsewhere on 3.2 m lanes). Every edge of the
     road still finds its opposite."""
-    net = tmp_path / "berg.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
-                    str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
-                    "-o", str(net)], check=True, capture_output=True)
+    net = osm_net(repo_root / "tests" / "data" / "bergstrasse_junctions.osm",
+                  tmp_path / "berg.net.xml")
     text = net.read_text(encoding="utf-8")
     assert "<neigh" not in text
     edges = sorted(set(re.findall(r'<edge id="(2960#\d+)"', text)))
@@ -239,19 +238,13 @@ def test_on_a_real_osm_road_with_junctions_every_edge_finds_the_one_running_back
 
 def _corner_net(directory: Path) -> Path:
     """Two-way edges a -> b -> c with a 90 degree corner at b, and b -> d straight on."""
-    (directory / "k.nod.xml").write_text(
-        '<nodes>\n  <node id="a" x="0" y="0"/>\n  <node id="b" x="300" y="0"/>\n'
-        '  <node id="c" x="300" y="300"/>\n</nodes>\n')
     edges = [("ab", "a", "b"), ("ba", "b", "a"), ("bc", "b", "c"), ("cb", "c", "b")]
-    (directory / "k.edg.xml").write_text("<edges>\n" + "\n".join(
-        f'  <edge id="{i}" from="{f}" to="{t}" numLanes="1" speed="20"/>' for i, f, t in edges)
-        + "\n</edges>\n")
-    out = directory / "k.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "k.nod.xml",
-                    "--edge-files", "k.edg.xml", "--opposites.guess", "true",
-                    "--no-turnarounds", "true", "-o", out.name], cwd=directory, check=True,
-                   capture_output=True)
-    return out
+    return plain_net(
+        directory, "k",
+        '  <node id="a" x="0" y="0"/>\n  <node id="b" x="300" y="0"/>\n'
+        '  <node id="c" x="300" y="300"/>',
+        "\n".join(f'  <edge id="{i}" from="{f}" to="{t}" numLanes="1" speed="20"/>'
+                  for i, f, t in edges))
 
 
 def test_the_default_route_stops_before_a_corner(tmp_path: Path) -> None:
@@ -278,10 +271,8 @@ def test_the_default_route_follows_the_main_road_through_its_junctions(
     from its first edge takes the road on at every junction (netconvert's priority from the
     OSM class: 11 against the side streets' 1-3, which also turn off by 56-151 deg) and stops
     where the road itself turns by 60 deg at a junction node."""
-    net = tmp_path / "berg.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "--osm-files",
-                    str(repo_root / "tests" / "data" / "bergstrasse_junctions.osm"),
-                    "-o", str(net)], check=True, capture_output=True)
+    net = osm_net(repo_root / "tests" / "data" / "bergstrasse_junctions.osm",
+                  tmp_path / "berg.net.xml")
     info = load_net_info(net, "2960#0")
     assert info.ego_edges == tuple(f"2960#{i}" for i in range(10))
     assert info.opposite_edges == tuple(f"-2960#{i}" for i in reversed(range(10)))

@@ -4,13 +4,11 @@ when its front reaches it and its footprint stays inside a lane that narrows."""
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-import sumolib
 
 from cosim.sim.netinfo import load_net_info
 from cosim.sim.runner import run_scenario
@@ -18,6 +16,7 @@ from cosim.sim.scenario import from_dict
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.geometry import rectangle
 from overtake.planner import Planner
+from tests.helpers.nets import plain_net
 
 pytestmark = pytest.mark.sumo
 
@@ -31,14 +30,7 @@ def _net(directory: Path, speeds: tuple[float, ...], widths: tuple[float, ...]) 
         for name, a, b in ((f"fwd{i}", i, i + 1), (f"bwd{i}", i + 1, i)):
             edges.append(f'  <edge id="{name}" from="n{a}" to="n{b}" numLanes="1" '
                          f'speed="{speed}" width="{width}"/>')
-    (directory / "r.nod.xml").write_text(f"<nodes>\n{nodes}\n</nodes>\n")
-    (directory / "r.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
-    out = directory / "r.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "--node-files", "r.nod.xml",
-                    "--edge-files", "r.edg.xml", "--opposites.guess", "true",
-                    "--no-turnarounds", "true", "-o", out.name], cwd=directory, check=True,
-                   capture_output=True)
-    return out
+    return plain_net(directory, "r", nodes, "\n".join(edges))
 
 
 def _run(net: Path, ego: dict[str, Any], duration_s: float
