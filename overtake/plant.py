@@ -52,6 +52,7 @@ where numpy's per-call overhead would cost ten times more (as ``dynamics.step_fl
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -203,6 +204,24 @@ class StepStats:
     max_tyre_utilisation: float  # over both axles, where the tyre model is active (w > 0)
 
 
+def _substeps(control: tuple[float, float], pp: DynamicPlantParams, dt_s: float,
+              delta_prev_rad: float | None) -> tuple[int, float, float, Callable[[float], float]]:
+    """What both integrators of a plant step share: the substep count and length, the held
+    acceleration and the steering angle at time t_s into the step (ramped from
+    ``delta_prev_rad`` to the command over ``steering_ramp_s``)."""
+    n = max(1, math.ceil(dt_s / pp.max_substep_s - 1e-9))
+    a_in, delta_cmd = float(control[0]), float(control[1])
+    delta_0 = delta_cmd if delta_prev_rad is None else float(delta_prev_rad)
+    ramp_s = min(pp.steering_ramp_s, dt_s)
+
+    def steer(t_s: float) -> float:
+        if ramp_s <= 0.0 or t_s >= ramp_s:
+            return delta_cmd
+        return delta_0 + (delta_cmd - delta_0) * (t_s / ramp_s)
+
+    return n, dt_s / n, a_in, steer
+
+
 def step(state: tuple[float, ...], control: tuple[float, float], vp: VehicleParams,
          pp: DynamicPlantParams, dt_s: float, delta_prev_rad: float | None = None
          ) -> tuple[tuple[float, ...], StepStats]:
@@ -215,16 +234,7 @@ def step(state: tuple[float, ...], control: tuple[float, float], vp: VehiclePara
     operations in the same order, so bit-identical (tests/overtake/test_plant.py pins the
     two on random states), at about half the cost. The parameters' products, the axle loads
     and the cosine of each stage's steering angle are computed once instead of per call."""
-    n = max(1, math.ceil(dt_s / pp.max_substep_s - 1e-9))
-    h = dt_s / n
-    a_in, delta_cmd = float(control[0]), float(control[1])
-    delta_0 = delta_cmd if delta_prev_rad is None else float(delta_prev_rad)
-    ramp_s = min(pp.steering_ramp_s, dt_s)
-
-    def steer(t_s: float) -> float:
-        if ramp_s <= 0.0 or t_s >= ramp_s:
-            return delta_cmd
-        return delta_0 + (delta_cmd - delta_0) * (t_s / ramp_s)
+    n, h, a_in, steer = _substeps(control, pp, dt_s, delta_prev_rad)
 
     rate = _Rates(vp, pp)
     x, y, psi, v, beta, r = (float(c) for c in state)
@@ -303,16 +313,7 @@ def reference_step(state: tuple[float, ...], control: tuple[float, float], vp: V
                    pp: DynamicPlantParams, dt_s: float, delta_prev_rad: float | None = None
                    ) -> tuple[tuple[float, ...], StepStats]:
     """``step`` as plain RK4 over ``rates``: the definition the fast ``step`` must match."""
-    n = max(1, math.ceil(dt_s / pp.max_substep_s - 1e-9))
-    h = dt_s / n
-    a_in, delta_cmd = float(control[0]), float(control[1])
-    delta_0 = delta_cmd if delta_prev_rad is None else float(delta_prev_rad)
-    ramp_s = min(pp.steering_ramp_s, dt_s)
-
-    def steer(t_s: float) -> float:
-        if ramp_s <= 0.0 or t_s >= ramp_s:
-            return delta_cmd
-        return delta_0 + (delta_cmd - delta_0) * (t_s / ramp_s)
+    n, h, a_in, steer = _substeps(control, pp, dt_s, delta_prev_rad)
 
     x = tuple(float(c) for c in state)
     max_slip = abs(x[4])
