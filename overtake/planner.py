@@ -115,14 +115,9 @@ class Planner:
         if peek is not None:
             scene = replace(scene, peek_offset_m=peek)
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
-        if b.keep_speed_limit:
-            cap = roadahead.speed_cap_mps(road, ego.s_m + 0.5 * veh.length_m, b)
-            if ref.v_mps > cap:
-                ref = replace(ref, v_mps=cap)
-        if b.keep_curve_speed:
-            cap = roadahead.curve_speed_cap_mps(road, ego.s_m, ego.v_mps, veh.length_m, b)
-            if ref.v_mps > cap:
-                ref = replace(ref, v_mps=cap)
+        cap = roadahead.v_ref_cap_mps(road, ego.s_m, ego.v_mps, veh.length_m, b)
+        if ref.v_mps > cap:
+            ref = replace(ref, v_mps=cap)
         timings["fsm"] = _ms(t)
 
         # -- safe and reachable set ---------------------------------------------------

@@ -187,3 +187,14 @@ def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
     _, env = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
                            b.limit_decel_mps2)
     return float(env[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())
+
+
+def v_ref_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
+                  b: BehaviourParams) -> float:
+    """[m/s] the cap on every v_ref with the ego's centre at ``s_m``: the limits'
+    (``speed_cap_mps``, at its front) if ``keep_speed_limit``, the bends' (``curve_speed_cap_mps``)
+    if ``keep_curve_speed``; inf with neither."""
+    cap = speed_cap_mps(road, s_m + 0.5 * length_m, b) if b.keep_speed_limit else math.inf
+    if b.keep_curve_speed:
+        cap = min(cap, curve_speed_cap_mps(road, s_m, v_mps, length_m, b))
+    return cap

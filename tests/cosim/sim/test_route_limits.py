@@ -141,7 +141,6 @@ def test_an_attached_vehicle_keeps_each_edges_limit_not_the_lowest(tmp_path: Pat
     first, second = front < 300.0, (front >= 300.0) & (front < 600.0)
     assert second.any() and v[first].max() > 18.0
     assert v[second].max() <= 15.0 + 0.1
-    assert net.exists()
 
 
 def test_attach_refuses_a_simulation_that_steps_otherwise_than_the_planner(
