@@ -351,3 +351,31 @@ def test_an_ego_turned_against_an_obstacle_stays_off_it_anywhere_outside_its_ell
     assert _touching_boundary_points(PAR, veh, ego, headings) == 0
     aligned = replace(PAR, turned_footprint=False)
     assert _touching_boundary_points(aligned, veh, ego, headings) > 0
+
+
+def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries_over():
+    """What docs/performance.md relies on: FATROP (as CasADi ships it) initialises its
+    multipliers itself, so the warm start's lam_x0 / lam_g0 change nothing: a closed loop
+    solved with them zeroed before every solve takes the same iterations and plans. If this
+    fails, FATROP has learnt a dual warm start, and the solve's 3-iteration floor may go."""
+    params = replace(PAR, backend="fatrop")
+
+    def loop(zero_duals: bool) -> tuple[list[int], list[np.ndarray]]:
+        nm = Nmpc(VEH, params)
+        x = np.array([0.0, -0.6, 0.0, 10.0])
+        iterations, inputs = [], []
+        for _ in range(25):
+            if zero_duals and nm._warm is not None:
+                nm._warm["lam_x0"] = np.zeros_like(nm._warm["lam_x0"])
+                nm._warm["lam_g_full"] = np.zeros_like(nm._warm["lam_g_full"])
+            res = nm.solve(x, np.array([x[0] + 10.0, -1.75, 0.0, 10.0]), [], D_BOUNDS)
+            assert res.ok
+            iterations.append(res.iterations)
+            inputs.append(res.inputs[0])
+            x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
+        return iterations, inputs
+
+    warm_iterations, warm_inputs = loop(False)
+    cold_iterations, cold_inputs = loop(True)
+    assert min(warm_iterations) >= 3 and warm_iterations == cold_iterations
+    assert all(np.array_equal(a, b) for a, b in zip(warm_inputs, cold_inputs))
