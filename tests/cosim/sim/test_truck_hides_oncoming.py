@@ -5,61 +5,23 @@ comes into view."""
 
 from __future__ import annotations
 
-import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pytest
 
-from cosim.sim.runner import default_planner_factory, run_scenario
-from cosim.sim.scenario import apply_overrides, load_scenario
-from overtake.config import PlannerConfig
 from overtake.snapshot import Snapshot
+from tests.helpers.recording import RecordingPlanner, run_recorded
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
 HIDDEN = "hidden"  # the oncoming car's id in the scenario
 
 
-@dataclass
-class _Recording:
-    """The real planner, keeping every snapshot it was given and the state it chose."""
-
-    inner: Any
-    snapshots: list[Snapshot]
-    states: list[str]
-    unseen_centre_m: list[float]  # where the planner's scene put the unseen oncoming car
-
-    def step(self, snapshot: Snapshot, **kwargs: Any) -> Any:
-        plan = self.inner.step(snapshot, **kwargs)
-        self.snapshots.append(snapshot)
-        self.states.append(str(plan.maneuver.value))
-        self.unseen_centre_m.append(self.inner._scene.visibility_m)
-        return plan
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-
 def _run(shipped_dir: Path, out: Path, *overrides: str
-         ) -> tuple[dict, _Recording, list[dict], dict[float, tuple[float, float]]]:
-    scenario = apply_overrides(load_scenario(shipped_dir / "truck_hides_oncoming.toml"),
-                               ["scenario.duration_s=14", *overrides])
-    made: list[_Recording] = []
-
-    def factory(config: PlannerConfig) -> _Recording:
-        made.append(_Recording(default_planner_factory(config), [], [], []))
-        return made[0]
-
-    summary = run_scenario(scenario, out_dir=out, planner_factory=factory).to_dict()
-    with open(out / "trajectory.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    with open(out / "vehicles.csv", newline="") as f:  # the world: the hidden car every step
-        hidden = {float(r["time_s"]): (float(r["x_m"]), float(r["y_m"]))
-                  for r in csv.DictReader(f) if r["id"] == HIDDEN}
-    return summary, made[0], rows, hidden
+         ) -> tuple[dict, RecordingPlanner, list[dict], dict[float, tuple[float, float]]]:
+    return run_recorded(shipped_dir / "truck_hides_oncoming.toml", out, HIDDEN,
+                        ["scenario.duration_s=14", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +77,7 @@ def test_the_pass_started_with_the_sight_it_had(geometric) -> None:
     assert snap.sight_distance_m < 0.7 * snap.visibility_m
     # the planner's scene puts the unseen car's near end at the end of the sight
     unseen_length_m = rec.inner.config.behaviour.unseen_oncoming_length_m
-    assert rec.unseen_centre_m[first_o] == pytest.approx(
+    assert rec.scenes[first_o].visibility_m == pytest.approx(
         snap.sight_distance_m + 0.5 * unseen_length_m)
     # ... and the car really was beyond it (its near end; the sight is measured from the
     # ego's centre along the road)

@@ -6,19 +6,14 @@ completes it."""
 
 from __future__ import annotations
 
-import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pytest
 
-from cosim.sim.runner import default_planner_factory, run_scenario
-from cosim.sim.scenario import apply_overrides, load_scenario
 from overtake import behaviour
-from overtake.config import PlannerConfig
 from overtake.snapshot import Snapshot
+from tests.helpers.recording import RecordingPlanner, run_recorded
 
 pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
@@ -26,43 +21,10 @@ HIDDEN = "hidden"  # the oncoming car's id in the scenario
 OFF = ("planner.behaviour.peek_offset_m=0", "planner.behaviour.peek_headway_s=0")
 
 
-@dataclass
-class _Recording:
-    """The real planner, keeping every snapshot, the state it chose and its scene."""
-
-    inner: Any
-    snapshots: list[Snapshot]
-    states: list[str]
-    scenes: list[behaviour.Scene]
-
-    def step(self, snapshot: Snapshot, **kwargs: Any) -> Any:
-        plan = self.inner.step(snapshot, **kwargs)
-        self.snapshots.append(snapshot)
-        self.states.append(str(plan.maneuver.value))
-        self.scenes.append(self.inner._scene)
-        return plan
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-
 def _run(shipped_dir: Path, out: Path, *overrides: str
-         ) -> tuple[dict, _Recording, list[dict], dict[float, tuple[float, float]]]:
-    scenario = apply_overrides(load_scenario(shipped_dir / "truck_peek.toml"),
-                               ["scenario.duration_s=20", *overrides])
-    made: list[_Recording] = []
-
-    def factory(config: PlannerConfig) -> _Recording:
-        made.append(_Recording(default_planner_factory(config), [], [], []))
-        return made[0]
-
-    summary = run_scenario(scenario, out_dir=out, planner_factory=factory).to_dict()
-    with open(out / "trajectory.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    with open(out / "vehicles.csv", newline="") as f:
-        hidden = {float(r["time_s"]): (float(r["x_m"]), float(r["y_m"]))
-                  for r in csv.DictReader(f) if r["id"] == HIDDEN}
-    return summary, made[0], rows, hidden
+         ) -> tuple[dict, RecordingPlanner, list[dict], dict[float, tuple[float, float]]]:
+    return run_recorded(shipped_dir / "truck_peek.toml", out, HIDDEN,
+                        ["scenario.duration_s=20", *overrides])
 
 
 @pytest.fixture(scope="module")
