@@ -123,7 +123,7 @@ def test_an_attached_vehicle_keeps_each_edges_limit_not_the_lowest(tmp_path: Pat
     from cosim.cli import main
     from cosim.sim.rundir import read_run
 
-    net = _net(tmp_path, (25.0, 15.0, 25.0), (3.5, 3.5, 3.5))
+    _net(tmp_path, (25.0, 15.0, 25.0), (3.5, 3.5, 3.5))
     (tmp_path / "r.rou.xml").write_text(
         '<routes>\n  <vType id="me" vClass="passenger" maxSpeed="30" length="4.8" '
         'width="1.9"/>\n  <vehicle id="ego" type="me" depart="0" departSpeed="10">\n'
