@@ -27,11 +27,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-RESAMPLE_STEP_M = 1.0  # [m] vertex spacing of a path built by ``from_polyline``
-# [m] half window of the moving average that rounds the kinks of a net's lane polylines
-# (OSM geometry: a corner at every node): the path passes 0.1 m inside a 10 degree corner,
-# 0.2 m inside a 20 degree one, 0.44 m inside 45 degrees
-SMOOTH_HALF_WINDOW_M = 3.0
+RESAMPLE_STEP_M = 1.0  # [m] largest vertex spacing of a path built by ``from_polyline``
+# [m] half width of the moving average (in arc length) that rounds the kinks of a net's lane
+# polylines (OSM geometry: a corner at every node); 3.5 m is the stretch a 7-sample average of
+# 1 m samples covers. The path passes 0.1 m inside a 10 degree corner, 0.2 m inside a 20
+# degree one, 0.45 m inside 45 degrees (c a / 6, c = 2 sin(turn / 2))
+SMOOTH_HALF_WINDOW_M = 3.5
 _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex (arrays; fallback)
 # [m] cells of the grid that finds a point's nearest vertex without scanning them all: a cell
 # lists the vertices in it and its eight neighbours, which holds the nearest one of any point
@@ -117,29 +118,58 @@ class RefPath:
     def from_polyline(cls, x_m: np.ndarray, y_m: np.ndarray, lane_width_m: np.ndarray,
                       speed_limit_mps: np.ndarray, step_m: float = RESAMPLE_STEP_M,
                       smooth_half_window_m: float = SMOOTH_HALF_WINDOW_M) -> RefPath:
-        """A path through a polyline (e.g. a net's centre line with a corner at every node),
-        resampled every ``step_m`` and its corners rounded by a moving average; the width
-        and limit given per input vertex are carried over piecewise constant (the value of
-        the segment a new vertex falls in)."""
+        """A path through a polyline (e.g. a net's centre line with a corner at every node).
+
+        Each polyline segment is cut into equal parts of at most ``step_m``, so every node is
+        a vertex and a segment's vertices depend on that segment alone; each node's corner
+        is then rounded by the same fixed amount: the polyline (a function of its arc length
+        t, extended straight beyond its ends) is averaged over t +- ``smooth_half_window_m``
+        with twicing (the average plus the average of what it took away, which keeps a bend
+        of constant curvature at its radius). For a polyline that is exactly the polyline
+        plus, for each node k, (u_k - u_(k-1)) H(t - t_k), u the segments' unit tangents and
+        H a fixed bump 2 a wide each side, so a node's rounding depends only on the nodes
+        within 2 a of it, not on where the polyline starts: the same edge gives the same path
+        whichever route holds it (a resampling over the whole polyline put a node's corner
+        at a phase set by the route's start). The width and limit given per input vertex are
+        carried over piecewise constant (the value of the segment a new vertex falls in)."""
         x, y = np.asarray(x_m, float), np.asarray(y_m, float)
         seg = np.hypot(np.diff(x), np.diff(y))
         keep = np.concatenate([[True], seg > 1e-6])
         x, y = x[keep], y[keep]
         width, limit = np.asarray(lane_width_m, float)[keep], np.asarray(speed_limit_mps,
                                                                          float)[keep]
-        s_in = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
-        n = max(2, int(math.ceil(s_in[-1] / step_m)) + 1)
-        s_new = np.linspace(0.0, s_in[-1], n)
-        xs, ys = np.interp(s_new, s_in, x), np.interp(s_new, s_in, y)
-        k = int(round(smooth_half_window_m / (s_new[1] - s_new[0])))
-        if k > 0 and n > 2:
-            # "twicing": the average plus the average of what it took away, so a bend of
-            # constant curvature keeps its radius (a plain average moves it inwards by
-            # ~ kappa k^2 h^2 / 6: 2 cm on R = 100 m)
-            xs = _moving_average(xs, k) + _moving_average(xs - _moving_average(xs, k), k)
-            ys = _moving_average(ys, k) + _moving_average(ys - _moving_average(ys, k), k)
-        idx = np.clip(np.searchsorted(s_in, s_new, side="right") - 1, 0, len(s_in) - 2)
-        return cls.with_headings(xs, ys, width[idx], limit[idx])
+        if x.size < 2:
+            raise ValueError("a reference path needs at least two vertices")
+        ex, ey = np.diff(x), np.diff(y)
+        length = np.hypot(ex, ey)
+        s_in = np.concatenate([[0.0], np.cumsum(length)])
+        # every segment in equal parts; sample j at fraction frac of segment seg_of
+        parts = np.maximum(np.ceil(length / step_m - 1e-9).astype(int), 1)
+        seg_of = np.repeat(np.arange(length.size), parts)
+        first = np.concatenate([[0], np.cumsum(parts)[:-1]])
+        frac = (np.arange(seg_of.size) - first[seg_of]) / parts[seg_of]
+        xs = np.append(x[seg_of] + frac * ex[seg_of], x[-1])
+        ys = np.append(y[seg_of] + frac * ey[seg_of], y[-1])
+        t = np.append(s_in[seg_of] + frac * length[seg_of], s_in[-1])  # [m] polyline station
+        a = float(smooth_half_window_m)
+        if length.size > 1 and a > 0.0:
+            ux, uy = ex / length, ey / length
+            cx, cy = np.diff(ux), np.diff(uy)  # the tangent's change at the inner nodes
+            nodes = s_in[1:-1]
+            # the samples within 2 a of each node: (node k, sample j) pairs
+            lo = np.searchsorted(t, nodes - 2.0 * a, side="right")
+            hi = np.searchsorted(t, nodes + 2.0 * a, side="left")
+            count = hi - lo
+            k = np.repeat(np.arange(nodes.size), count)
+            j = np.arange(k.size) - np.repeat(np.cumsum(count) - count, count) + lo[k]
+            bump = _corner_bump(t[j] - nodes[k], a)
+            np.add.at(xs, j, cx[k] * bump)
+            np.add.at(ys, j, cy[k] * bump)
+        idx = np.clip(np.searchsorted(s_in, t, side="right") - 1, 0, len(s_in) - 2)
+        apart = np.concatenate([[True], np.hypot(np.diff(xs), np.diff(ys)) > 1e-6])
+        if not apart[-1] and apart.size > 2:  # a vertex within a micrometre of the one
+            apart[-1], apart[-2] = True, False  # before is dropped; the end stays
+        return cls.with_headings(xs[apart], ys[apart], width[idx][apart], limit[idx][apart])
 
     @classmethod
     def with_headings(cls, x_m: np.ndarray, y_m: np.ndarray, lane_width_m: np.ndarray,
@@ -351,11 +381,13 @@ def _runs(indices: list[int]) -> list[tuple[int, int]]:
     return out
 
 
-def _moving_average(v: np.ndarray, k: int) -> np.ndarray:
-    """Centred moving average over 2k + 1 samples; the window shrinks symmetrically towards
-    the ends, so the end points stay where they are."""
-    n = v.size
-    c = np.concatenate([[0.0], np.cumsum(v)])
-    i = np.arange(n)
-    half = np.minimum(np.minimum(i, n - 1 - i), k)
-    return (c[i + half + 1] - c[i - half]) / (2 * half + 1)
+def _corner_bump(v: np.ndarray, a: float) -> np.ndarray:
+    """[m per unit tangent change] H(v) of ``from_polyline``: what the twicing average over
+    +- a (kernel 2 B_a - B_a * B_a, B_a the box of half width a) adds at arc length v from a
+    node, per unit change of the tangent there: 2 (a - |v|)^2 / (4 a) inside a, less
+    (2 a - |v|)^3 / (6 (2 a)^2) inside 2 a; a / 6 at the node."""
+    w = np.abs(v)
+    box = np.where(w < a, (a - np.minimum(w, a)) ** 2 / (4.0 * a), 0.0)
+    b = 2.0 * a
+    tri = np.where(w < b, (b - np.minimum(w, b)) ** 3 / (6.0 * b * b), 0.0)
+    return 2.0 * box - tri

@@ -225,8 +225,13 @@ class SafetyMonitor:
         corners = footprints.compute(rows)
         ego_s, ego_d = self._to_road(corners[0])
         ego_d_max, ego_d_min = max(ego_d), min(ego_d)
-        road = self.road if self.road.path is None else self.road.at(sum(ego_s) / 4.0)
-        off_road = max(ego_d_max - road.left_edge_d, road.right_edge_d - ego_d_min)
+        path = self.road.path
+        if path is None or path.uniform:
+            off_road = max(ego_d_max - self.road.left_edge_d, self.road.right_edge_d - ego_d_min)
+        else:  # each corner against the road's width at its own station, not the centre's
+            widths = path.lane_width_m
+            off_road = max(abs(d) - float(widths[path.segment_index(s)])
+                           for s, d in zip(ego_s, ego_d))
         if off_road > self._max_off_road:
             self._max_off_road = off_road
 

@@ -54,12 +54,17 @@ def test_inside_an_arc_the_cap_is_its_curve_speed() -> None:
 
 def test_before_a_bend_the_cap_never_asks_for_harder_braking_than_the_limits() -> None:
     road = _arc_road(40.0)
-    # the arc starts at 300 m: one station per path segment (1 m) up to half a window in
-    stations = np.arange(0.5, 300.0 + 0.5 * B.curve_window_m, 1.0)
+    assert road.path is not None
+    # the arc starts at 300 m: one station per path segment (its middle; segments of at most
+    # 1 m) up to half a window in
+    s_v = road.path.s_m
+    stations = 0.5 * (s_v[:-1] + s_v[1:])
+    stations = stations[stations < 300.0 + 0.5 * B.curve_window_m]
     caps = np.array([curve_speed_cap_mps(road, s, 0.0, VEH.length_m, B) for s in stations])
-    # falling towards the bend no faster than limit_decel_mps2 allows: v^2 drops by at most
-    # 2 a ds per metre
-    drop = -np.diff(caps ** 2) / 1.0
+    # falling towards the bend no faster than limit_decel_mps2 allows: from one segment to
+    # the next, v^2 drops by at most 2 a ds, ds the length of the one the ego enters
+    ds = np.diff(s_v)[1:stations.size]
+    drop = -np.diff(caps ** 2) / ds
     assert drop.max() <= 2.0 * B.limit_decel_mps2 + 1e-6
     assert caps[0] > 20.0 and caps[-1] < 1.02 * math.sqrt(B.curve_lat_accel_mps2 * 40.0)
 

@@ -46,8 +46,10 @@ def test_circle_arc_curvature_heading_and_offsets() -> None:
     radius = 100.0
     path = _arc(radius, 1.5)
     assert path.length_m == pytest.approx(radius * 1.5, rel=1e-3)
-    # away from the ends (where the smoothing window shrinks): 1/R within 0.1 %
-    mid = path.curvature_1pm[10:-10]
+    # away from the ends (within 2 a = 7 m of one the rounding meets the polyline's straight
+    # extension): 1/R within 0.1 %
+    s_mid = 0.5 * (path.s_m[:-1] + path.s_m[1:])
+    mid = path.curvature_1pm[(s_mid > 7.0) & (s_mid < path.length_m - 7.0)]
     assert np.abs(mid - 1.0 / radius).max() < 1e-3 / radius
     s = np.array([20.0, 75.0, 130.0])
     assert path.heading_at(s) == pytest.approx(s / radius, abs=1e-3)
@@ -88,3 +90,62 @@ def test_per_station_width_and_limit() -> None:
     assert road.at(50.0).lane_width_m == 3.5 and road.at(150.0).lane_width_m == 3.0
     assert road.at(150.0).speed_limit_mps == 25.0 and road.at(250.0).speed_limit_mps == 16.0
     assert road.at(250.0).right_edge_d == -3.0
+
+
+def _kinked(rng: np.random.Generator, n: int, x0: float, y0: float, h0: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """A polyline like an OSM road: nodes 3-40 m apart, each turning by up to 45 degrees."""
+    seg = rng.uniform(3.0, 40.0, n)
+    heading = h0 + np.cumsum(rng.uniform(-0.8, 0.8, n))
+    return (np.concatenate([[x0], x0 + np.cumsum(seg * np.cos(heading))]),
+            np.concatenate([[y0], y0 + np.cumsum(seg * np.sin(heading))]))
+
+
+def test_an_edge_has_the_same_path_whichever_polyline_holds_it() -> None:
+    """An edge's stretch of the path (x, y, curvature) does not depend on where the polyline
+    starts: the path of the edge alone and of a route holding it (2.37 m of other road
+    first, so that no 1 m grid over the whole route falls on the edge's nodes) agree to
+    1e-9 m, away from the edge's ends by the rounding's reach (2 a)."""
+    rng = np.random.default_rng(3)
+    ex, ey = _kinked(rng, 30, 0.0, 0.0, 0.3)
+    before_x, before_y = np.array([-2.37 * math.cos(0.2) - 30.0, -2.37 * math.cos(0.2)]), \
+        np.array([-2.37 * math.sin(0.2) - 4.0, -2.37 * math.sin(0.2)])
+    ax, ay = _kinked(rng, 5, ex[-1], ey[-1], 1.0)
+    rx = np.concatenate([before_x, ex, ax[1:]])
+    ry = np.concatenate([before_y, ey, ay[1:]])
+    alone = RefPath.from_polyline(ex, ey, np.full(ex.size, 3.2), np.full(ex.size, 25.0))
+    route = RefPath.from_polyline(rx, ry, np.full(rx.size, 3.2), np.full(rx.size, 25.0))
+    reach = 2.0 * 3.5  # [m] 2 a: a node moves the path that far from it
+    inner = (alone.s_m > reach) & (alone.s_m < alone.length_m - reach)
+    # the route's vertices on that stretch: the first one inside, as many as the edge has
+    first = int(np.argmin(np.hypot(route.x_m - alone.x_m[inner][0],
+                                   route.y_m - alone.y_m[inner][0])))
+    count = int(inner.sum())
+    sl = slice(first, first + count)
+    assert np.abs(route.x_m[sl] - alone.x_m[inner]).max() < 1e-9
+    assert np.abs(route.y_m[sl] - alone.y_m[inner]).max() < 1e-9
+    # the curvature of a segment comes from its vertices' headings, which take in the
+    # segments beside it: those whose neighbours are on the stretch too
+    seg = np.flatnonzero(inner[:-1] & inner[1:])[1:-1]
+    assert np.abs(route.curvature_1pm[seg - seg[0] + first + 1]
+                  - alone.curvature_1pm[seg]).max() < 1e-9
+    assert np.abs(alone.curvature_1pm[seg]).max() > 0.1  # tight corners are on it
+    # the nodes are vertices (each one within its rounding of the polyline's corner)
+    for x, y in zip(ex[1:-1], ey[1:-1]):
+        assert np.hypot(alone.x_m - x, alone.y_m - y).min() < 0.6
+
+
+def test_a_lone_corner_is_rounded_by_a_sixth_of_the_window() -> None:
+    """A 45 degree node between long legs: the path passes c a / 6 inside it (c = 2 sin of
+    half the turn), whatever the length of the leg before it."""
+    turn = math.radians(45.0)
+    c = 2.0 * math.sin(0.5 * turn)
+    for leg in (50.0, 50.37, 51.5):
+        xs = np.array([-leg, 0.0, 40.0 * math.cos(turn)])
+        ys = np.array([0.0, 0.0, 40.0 * math.sin(turn)])
+        path = RefPath.from_polyline(xs, ys, np.full(3, 3.5), np.full(3, 25.0))
+        assert np.hypot(path.x_m, path.y_m).min() == pytest.approx(c * 3.5 / 6.0, abs=1e-12)
+        # the vertex at the node: inside the corner along its bisector
+        i = int(np.argmin(np.hypot(path.x_m, path.y_m)))
+        assert math.atan2(path.y_m[i], path.x_m[i]) == pytest.approx(
+            0.5 * (math.pi + turn), abs=1e-12)

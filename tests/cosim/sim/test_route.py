@@ -9,6 +9,7 @@ import re
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 import sumolib
 
@@ -276,3 +277,26 @@ def test_the_default_route_follows_the_main_road_through_its_junctions(
     info = load_net_info(net, "2960#0")
     assert info.ego_edges == tuple(f"2960#{i}" for i in range(10))
     assert info.opposite_edges == tuple(f"-2960#{i}" for i in reversed(range(10)))
+
+
+def test_an_edge_has_the_same_planner_path_alone_and_on_the_longer_default_route(
+        tmp_path: Path, repo_root: Path) -> None:
+    """Bergstrasse's 2960#14 (a hairpin-like stretch: nodes 6-9 m apart, one of them a
+    45 degree corner at 410 m) alone, and on the default route from it (on to 313#0 and
+    313#1): the same path on the edge, to 1e-9 m in x and y and 1e-9 /m in curvature, away
+    from the edge's end by the corners' rounding reach. Resampled over the whole route, the
+    two had their vertices at other places on the edge (vertex for vertex up to 0.41 m
+    apart), and each node's corner rounded at another phase."""
+    net = osm_net(repo_root / "tests" / "data" / "bergstrasse_junctions.osm",
+                  tmp_path / "berg.net.xml")
+    alone = load_net_info(net, "2960#14", ("2960#14",))
+    longer = load_net_info(net, "2960#14")
+    assert longer.ego_edges == ("2960#14", "313#0", "313#1")
+    a, b = alone.road.path, longer.road.path
+    assert a is not None and b is not None and b.length_m > a.length_m + 1000.0
+    n = int(np.searchsorted(a.s_m, a.length_m - 7.0))  # the vertices 7 m before its end
+    assert np.abs(b.x_m[:n] - a.x_m[:n]).max() < 1e-9
+    assert np.abs(b.y_m[:n] - a.y_m[:n]).max() < 1e-9
+    # a segment's curvature takes in the vertex after it (its end's heading)
+    assert np.abs(b.curvature_1pm[:n - 2] - a.curvature_1pm[:n - 2]).max() < 1e-9
+    assert np.abs(a.curvature_1pm[:n - 2]).max() > 1.0 / 8.0  # the tight corners are on it

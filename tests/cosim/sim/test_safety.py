@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from cosim.sim.safety import SafetyMonitor
@@ -161,3 +162,22 @@ def test_sumo_collisions_counted_per_distinct_contact() -> None:
     s = m.summary()
     assert s.sumo_collisions_ego == 2
     assert s.sumo_collisions_total == 3
+
+
+def test_off_road_counts_each_corner_against_the_width_at_its_station() -> None:
+    """A lane narrowing from 3.5 to 2.5 m at station 100: with the ego's centre 1 m before it
+    at d = -2.0, its front corners (2.4 m ahead, 2.95 m right of the centre line) are 0.45 m
+    beyond the narrow lane's edge, though inside the wide lane at the centre's station."""
+    from overtake.refpath import RefPath
+
+    x = np.array([0.0, 100.0, 300.0])
+    path = RefPath.from_polyline(x, np.zeros(3), np.array([3.5, 2.5, 2.5]),
+                                 np.full(3, 25.0))
+    road = Road(0.0, 0.0, 0.0, 3.5, 300.0, 25.0, path=path)
+    m = SafetyMonitor(road, L, W, DT)
+    m.update(0.0, EgoState(99.0, -2.0, 0.0, 10.0), [], count_time=False)
+    assert m.summary().max_off_road_m == pytest.approx(2.0 + 0.5 * W - 2.5, abs=1e-9)
+    # in the wide stretch, the same offset is on the road
+    wide = SafetyMonitor(road, L, W, DT)
+    wide.update(0.0, EgoState(50.0, -2.0, 0.0, 10.0), [], count_time=False)
+    assert wide.summary().max_off_road_m <= 0.0
