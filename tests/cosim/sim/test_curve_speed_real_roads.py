@@ -43,7 +43,9 @@ def test_malbunstrasse_end_to_end_within_the_comfort_limits(shipped_dir: Path) -
 def test_bergstrasse_at_80_kmh_with_oncoming_traffic(tmp_path: Path, repo_root: Path,
                                                       shipped_dir: Path) -> None:
     # a 100 km/h secondary road with 16 junctions and a hairpin-like 6.6 m radius node;
-    # the ego wants 22 m/s behind a 15 m/s truck, 200 oncoming veh/h
+    # the ego wants 22 m/s behind a 15 m/s truck, 200 oncoming veh/h. One edge: on the
+    # default route (to 313#1) two oncoming cars pass the ego inside the hairpin and push it
+    # 0.22 m off the road (docs/design.md, "Bergstrasse's hairpin on the longer route")
     net = osm_net(repo_root / "tests" / "data" / "bergstrasse_junctions.osm",
                   tmp_path / "berg.net.xml")
     overrides = [f'scenario.net_file="{net}"', 'scenario.ego_edge="2960#14"',
