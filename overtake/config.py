@@ -458,6 +458,20 @@ class NmpcParams:
     # [-] IPOPT's and FATROP's convergence tolerance (assumed: 100x looser than their 1e-8
     # default; the feasibility check below still guards every accepted solution)
     solver_tol: float = 1e-6
+    # The warm start after a jump (Nmpc.solve): when the reference moves across by more
+    # than guess_jump_d_m or in speed by more than guess_jump_v_mps since the last solve, or
+    # the motion limits or the obstacle count change, the shifted last plan is compared
+    # with a rollout of a simple feedback towards the new reference (by the NLP's cost plus
+    # a penalty on bound and obstacle violations) and the solve starts from the better one.
+    # Assumed values, tuned on the paper scenario's recorded problems: FATROP's iterations
+    # there, mean / p99 / max, 6.16 / 25 / 40 -> 5.82 / 18 / 26 (docs/performance.md)
+    guess_jump_d_m: float = 0.3  # [m]
+    guess_jump_v_mps: float = 0.6  # [m/s]
+    # the feedback: heading towards atan(-gain_d * (d - d_ref)), turned at gain_psi per second
+    # of heading error, accelerating at gain_v per m/s of speed error; clipped to every limit
+    guess_gain_d_per_m: float = 0.25  # [1/m]
+    guess_gain_psi_per_s: float = 1.0  # [1/s]
+    guess_gain_v_per_s: float = 1.0  # [1/s]
     # [-] (m, rad, m/s alike) largest constraint or bound violation of an accepted solution
     # (assumed: 10x solver_tol)
     feasibility_tol: float = 1e-5
@@ -484,7 +498,8 @@ class NmpcParams:
                   "fatrop_bound_push",
                   "solver_tol", "feasibility_tol", "parked_obstacle_m")
         _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain",
-                      "tracking_margin_m")
+                      "tracking_margin_m", "guess_jump_d_m", "guess_jump_v_mps",
+                      "guess_gain_d_per_m", "guess_gain_psi_per_s", "guess_gain_v_per_s")
         if self.ellipse_order < 2 or self.ellipse_order % 2:
             raise ParamError("ellipse_order", "ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:

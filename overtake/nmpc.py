@@ -272,7 +272,9 @@ def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: 
 _RUNTIME_NMPC = frozenset({"ellipse_inflation", "tracking_margin_m", "max_obstacles",
                            "obstacle_range_m", "backend",
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
-                           "brake_steer_gain"})
+                           "brake_steer_gain", "guess_jump_d_m", "guess_jump_v_mps",
+                           "guess_gain_d_per_m", "guess_gain_psi_per_s",
+                           "guess_gain_v_per_s"})
 
 
 def _defining(params: VehicleParams | NmpcParams, runtime: frozenset[str]
@@ -376,6 +378,15 @@ class _Slots:
     is_eq: np.ndarray  # equality flags of g (constraint_layout)
 
 
+@dataclass(frozen=True)
+class _Posed:
+    """What a solve was posed, for the next one's warm start (Nmpc._jumped)."""
+
+    x_ref: np.ndarray  # (x, y, psi, v) reference
+    limits: MotionLimits
+    n_obstacles: int  # obstacles constrained
+
+
 def constraint_slots(n: int, m: int) -> np.ndarray:
     """For each entry of g, its obstacle slot, -1 for the dynamics gaps, -2 for the path
     constraints (``PathRow``); stage by stage: gap k, stage k's path constraints, then its m
@@ -400,6 +411,9 @@ class Nmpc:
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
         self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
+        # what the last successful solve was posed (_jumped), None when there is no warm start
+        self._last_posed: _Posed | None = None
+        self._settled_fn: ca.Function | None = None  # _settled as a function, made on first use
 
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
@@ -652,8 +666,125 @@ class Nmpc:
         w += [x, prev]
         return np.concatenate(w)
 
+    def _jumped(self, x_ref: np.ndarray, limits: MotionLimits, n_obstacles: int) -> bool:
+        """Whether the problem changed since the last solve by more than the shifted plan
+        can follow in a few iterations: the reference moved across or in speed
+        (``NmpcParams.guess_jump_d_m``, ``guess_jump_v_mps``), the limits changed (A from
+        L/F/O or back) or an obstacle appeared or went."""
+        last, p = self._last_posed, self.params
+        if last is None:
+            return False
+        return bool(abs(x_ref[StateIndex.Y] - last.x_ref[StateIndex.Y]) > p.guess_jump_d_m
+                    or abs(x_ref[StateIndex.V] - last.x_ref[StateIndex.V]) > p.guess_jump_v_mps
+                    or limits != last.limits or n_obstacles != last.n_obstacles)
+
+    def _guess_after_jump(self, shifted: np.ndarray, x0_aug: np.ndarray, x_ref: np.ndarray,
+                          obstacles: list[Obstacle], lo: np.ndarray, hi: np.ndarray,
+                          lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None
+                          ) -> np.ndarray:
+        """The better start of two after a jump (``_jumped``): the shifted plan's inputs,
+        or a feedback towards the new reference (``_towards``), each rolled out from x0
+        through the model within this solve's limits (``_rollout``), whichever has the lower
+        ``_guess_merit``. Both close every dynamics gap and keep the input, rate and
+        lateral-acceleration bounds.
+
+        FATROP takes no multipliers (docs/performance.md), so its start is the primal guess
+        alone, and after the pull-out, the abort or the return the shifted plan is far from
+        the new optimum: 35-40 iterations instead of 3-5. The feedback rollout cut those to
+        6-16; on the problems where the reference moves smoothly the shifted plan is better,
+        hence the choice (on every solve, not only after a jump, it chose the rollout 93 times
+        in 400 for the same tail)."""
+        planned = shifted[: self.n * self._stride].reshape(self.n, self._stride)[:, N_AUG:]
+        candidates = [self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
+                      self._rollout(x0_aug, lambda k, x: self._towards(x, x_ref), lo, hi)]
+        merits = [self._guess_merit(w, x_ref, obstacles, lbx, ubx, lb_obs) for w in candidates]
+        return candidates[int(np.argmin(merits))]  # a tie keeps the shifted plan
+
+    def _towards(self, x: np.ndarray, x_ref: np.ndarray) -> tuple[float, float]:
+        """The guess's feedback (``NmpcParams.guess_gain_*``): accelerate towards v_ref and
+        steer for a heading towards d_ref (the steering that turns the heading error out at
+        ``guess_gain_psi_per_s`` per second); the limits are applied by ``_rollout``."""
+        p, veh = self.params, self.vehicle
+        v = max(float(x[StateIndex.V]), 0.5)  # [m/s] the steering for 0.5 m/s at a standstill
+        a = p.guess_gain_v_per_s * (float(x_ref[StateIndex.V]) - float(x[StateIndex.V]))
+        psi_des = float(x_ref[StateIndex.PSI]) + math.atan(
+            -p.guess_gain_d_per_m * (float(x[StateIndex.Y]) - float(x_ref[StateIndex.Y])))
+        delta = p.guess_gain_psi_per_s * (psi_des - float(x[StateIndex.PSI])) \
+            * veh.wheelbase_m / v
+        return a, delta
+
+    def _rollout(self, x0_aug: np.ndarray, policy: Any, lo: np.ndarray, hi: np.ndarray
+                 ) -> np.ndarray:
+        """Decision variables x_0 u_0 ... x_N from the augmented x0 driven through the NMPC's
+        (straight-road) model by ``policy(k, x_k) -> (a, delta)``, each input clipped to
+        stage k's path bounds ``lo``, ``hi`` (``path_bounds``: jerk, steering rate, lateral
+        acceleration at both ends), to the input bounds and to the speed bounds at k + 1."""
+        veh, dt = self.vehicle, self.params.step_s
+        x = x0_aug[:N_STATES].copy()
+        a_prev, d_prev = float(x0_aug[AugIndex.A_PREV]), float(x0_aug[AugIndex.DELTA_PREV])
+        w = np.empty(self.n * self._stride + N_AUG)
+        for k in range(self.n):
+            a, delta = (float(u) for u in policy(k, x))
+            v = float(x[StateIndex.V])
+            a = min(max(a, a_prev + lo[k, PathRow.JERK] * dt), a_prev + hi[k, PathRow.JERK] * dt)
+            # the speed bounds last: they are the state's (the jerk rows are relaxed to allow
+            # them, path_bounds)
+            a = min(max(a, veh.a_min_mps2, (veh.v_min_mps - v) / dt), veh.a_max_mps2,
+                    (veh.v_max_mps - v) / dt)
+            rate = hi[k, PathRow.STEER_RATE] * dt  # [rad] per step
+            delta = min(max(delta, d_prev - rate), d_prev + rate)
+            v_end = v + a * dt
+            tan_cap = min(hi[k, PathRow.LAT_START] * veh.wheelbase_m / max(v * v, 1e-9),
+                          hi[k, PathRow.LAT_END] * veh.wheelbase_m / max(v_end * v_end, 1e-9))
+            cap = min(math.atan(tan_cap), veh.delta_max_rad)
+            delta = min(max(delta, -cap), cap)
+            at = k * self._stride
+            w[at:at + N_STATES] = x
+            w[at + N_STATES:at + N_AUG] = (a_prev, d_prev)
+            w[at + N_AUG:at + self._stride] = (a, delta)
+            x = dynamics.step_floats(x, (a, delta), veh, dt, 1)
+            a_prev, d_prev = a, delta
+        w[-N_AUG:] = (*x, a_prev, d_prev)
+        return w
+
+    def _guess_merit(self, w: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
+                     lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None) -> float:
+        """The NLP's cost at ``w`` (``_guess_cost``) plus 1e4 per unit of violated bound
+        (road edges, speed, inputs) and obstacle constraint: a guess through a car is not
+        a better start however well it tracks."""
+        p = self.params
+        violation = float(np.maximum(lbx - w, 0.0).sum() + np.maximum(w - ubx, 0.0).sum())
+        if obstacles:
+            states, _ = self._unpack(w)
+            for j, o in enumerate(obstacles):
+                for k in range(1, self.n + 1):
+                    g = ellipse_value(o, k, p.step_s, states[k, StateIndex.X],
+                                      states[k, StateIndex.Y], p.ellipse_order,
+                                      states[k, StateIndex.PSI])
+                    bound = 0.0 if lb_obs is None else float(lb_obs[j, k - 1])
+                    violation += max(bound - g, 0.0)
+        return self._guess_cost(w, x_ref) + 1e4 * violation
+
+    def _guess_cost(self, w: np.ndarray, x_ref: np.ndarray) -> float:
+        """The NLP's cost (``_nlp``) at the decision variables ``w``, in numpy."""
+        p = self.params
+        states, inputs = self._unpack(w)
+        q = np.array([p.q_diag[min(k, len(p.q_diag) - 1)] for k in range(self.n + 1)])
+        e = x_ref - states[: self.n]
+        cost = float((q[: self.n] * e * e).sum() + (np.asarray(p.r_diag) * inputs * inputs).sum())
+        if p.settled_terminal_cost:
+            if self._settled_fn is None:
+                x = ca.SX.sym("x", N_AUG)
+                self._settled_fn = ca.Function("settled", [x], [self._settled(x)])
+            terminal = np.asarray(self._settled_fn(w[-N_AUG:])).ravel()
+        else:
+            terminal = states[self.n]
+        e_n = x_ref - terminal
+        return cost + float((q[self.n] * e_n * e_n).sum())
+
     def reset(self) -> None:
         self._warm = None
+        self._last_posed = None
         self._u_last = np.zeros(N_INPUTS)
 
     # -- solve -------------------------------------------------------------------------
@@ -699,12 +830,16 @@ class Nmpc:
             if used else None
         if lb_obs is not None:
             lbg[slots.obs_idx[: len(used)]] = lb_obs
-        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles, curvature,
+        x_ref = np.asarray(x_ref, dtype=float)
+        par = self._params(slots, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
         warm = self._warm
         if warm is not None:
             w0 = warm["x0"]
             w0[:N_AUG] = x0_aug
+            # (a curved road's rollout would need its model: it keeps the shifted plan)
+            if curvature is None and self._jumped(x_ref, limits, len(used)):
+                w0 = self._guess_after_jump(w0, x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
             lam_x0, lam_g0 = warm["lam_x0"], warm["lam_g_full"][slots.g_in_full]
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
@@ -737,14 +872,14 @@ class Nmpc:
         message = failure or str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         if sol is None:
-            self._warm = None
+            self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg)
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
-            self._warm = None
+            self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
         self._u_last = inputs[0].copy()
@@ -754,6 +889,7 @@ class Nmpc:
         # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
         self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
                       "lam_g_full": lam_g_full}
+        self._last_posed = _Posed(x_ref.copy(), limits, len(used))
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
 
