@@ -7,9 +7,20 @@ import numpy as np
 import pytest
 
 from overtake.config import NmpcParams, PlannerConfig, VehicleParams
-from overtake.dynamics import StateIndex, step
+from overtake.dynamics import InputIndex, StateIndex, step, step_floats
 from overtake.geometry import RoadVehicle
-from overtake.nmpc import Nmpc, ellipse_for, ellipse_value, obstacle_bounds
+from overtake.nmpc import (
+    N_AUG,
+    AugIndex,
+    Nmpc,
+    PathRow,
+    ellipse_for,
+    ellipse_value,
+    lat_accel_mps2,
+    motion_limits,
+    obstacle_bounds,
+    path_bounds,
+)
 from overtake.plan import ControlSource, SolveStatus
 from overtake.planner import Planner
 from overtake.snapshot import Direction, EgoState, PerceivedVehicle, Road, Snapshot
@@ -379,3 +390,90 @@ def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries
     cold_iterations, cold_inputs = loop(True)
     assert min(warm_iterations) >= 3 and warm_iterations == cold_iterations
     assert all(np.array_equal(a, b) for a, b in zip(warm_inputs, cold_inputs))
+
+
+def _pull_out(params: NmpcParams, steps_in_lane: int = 5):
+    """Follow a slower lead in lane for a few solves, then pull out (the reference jumps
+    3.5 m across, as the FSM's O does): the pull-out solve's result and its Nmpc."""
+    nm = Nmpc(VEH, params)
+    x = np.array([0.0, -1.75, 0.0, 10.0])
+    for k in range(steps_in_lane + 1):
+        lead = RoadVehicle("lead", 30.0 + 0.8 * k, -1.75, 0.0, 8.0, 4.5, 1.8, Direction.SAME)
+        y_ref = -1.75 if k < steps_in_lane else 1.75
+        res = nm.solve(x, np.array([x[0] + 20.0, y_ref, 0.0, 10.0]),
+                       [ellipse_for(lead, VEH, params)], D_BOUNDS)
+        assert res.ok, res.solver_message
+        if k < steps_in_lane:
+            x = step(x, res.inputs[0], VEH, params.step_s, substeps=4)
+    return res, nm
+
+
+def test_the_guess_after_a_jump_is_a_rollout_of_the_model_within_every_limit(nmpc):
+    """The feedback rollout that may start a solve after a jump: x_{k+1} = F(x_k, u_k)
+    exactly (the NMPC's model, so the guess has no dynamics gap), the previous-input entries
+    are the inputs before, and the inputs, jerk, steering rate, lateral acceleration and
+    speed stay within their bounds, also where the feedback asks for more (a 5 m jump at a
+    steering angle already turned the other way, and twice the speed)."""
+    x0 = np.array([0.0, -1.75, 0.05, 12.0])
+    u_prev = np.array([-2.0, -0.05])
+    x0_aug = np.concatenate([x0, u_prev])
+    x_ref = np.array([30.0, 3.25, 0.0, 24.0])
+    limits = motion_limits(VEH)
+    lo, hi = path_bounds(x0, u_prev, limits, VEH, PAR.horizon_steps, PAR.step_s)
+    w = nmpc._rollout(x0_aug, lambda k, x: nmpc._towards(x, x_ref), lo, hi)
+    stride = N_AUG + 2
+    n, dt = PAR.horizon_steps, PAR.step_s
+    np.testing.assert_array_equal(w[:N_AUG], x0_aug)
+    tol = 1e-12
+    rates = []
+    for k in range(n):
+        xk, uk = w[k * stride:k * stride + 4], w[k * stride + N_AUG:(k + 1) * stride]
+        prev = w[k * stride + 4:k * stride + N_AUG]
+        nxt = w[(k + 1) * stride:(k + 1) * stride + N_AUG]
+        np.testing.assert_array_equal(nxt[:4], step_floats(xk, (uk[0], uk[1]), VEH, dt, 1))
+        np.testing.assert_array_equal(nxt[AugIndex.A_PREV:], uk)
+        assert VEH.a_min_mps2 - tol <= uk[InputIndex.A] <= VEH.a_max_mps2 + tol
+        assert abs(uk[InputIndex.DELTA]) <= VEH.delta_max_rad + tol
+        jerk = (uk[InputIndex.A] - prev[InputIndex.A]) / dt
+        rate = (uk[InputIndex.DELTA] - prev[InputIndex.DELTA]) / dt
+        assert lo[k, PathRow.JERK] - 1e-9 <= jerk <= hi[k, PathRow.JERK] + 1e-9
+        assert abs(rate) <= hi[k, PathRow.STEER_RATE] + 1e-9
+        v_end = xk[StateIndex.V] + uk[InputIndex.A] * dt
+        for v, row in ((xk[StateIndex.V], PathRow.LAT_START), (v_end, PathRow.LAT_END)):
+            assert abs(lat_accel_mps2(v, uk[InputIndex.DELTA], VEH)) <= hi[k, row] + 1e-9
+        assert VEH.v_min_mps - tol <= nxt[StateIndex.V] <= VEH.v_max_mps + tol
+        rates.append(rate)
+    # the limits bound it: the steering turns at the rate limit towards the far reference
+    assert max(rates) == pytest.approx(VEH.steer_rate_max_radps)
+    assert w[-N_AUG + StateIndex.Y] > x0[StateIndex.Y]
+
+
+def test_the_guess_cost_is_the_nlps_cost(nmpc):
+    """The criterion that picks a guess weighs it with the NLP's own cost: at a solution it
+    equals the cost the solver reports (a change to the cost that misses the copy fails)."""
+    nmpc.reset()
+    x0 = np.array([0.0, -1.2, 0.03, 9.0])
+    x_ref = np.array([20.0, -1.75, 0.0, 12.0])
+    res = nmpc.solve(x0, x_ref, [], D_BOUNDS)
+    assert res.ok
+    prev = np.zeros(2)
+    w = []
+    for k in range(PAR.horizon_steps):
+        w += [res.states[k], prev, res.inputs[k]]
+        prev = res.inputs[k]
+    w = np.concatenate(w + [res.states[-1], prev])
+    assert nmpc._guess_cost(w, x_ref) == pytest.approx(res.cost, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_a_pull_out_starts_from_the_rollout_in_fewer_iterations_at_the_same_optimum():
+    """The reference jumps to the other lane: from the shifted lane-keeping plan FATROP takes
+    several times the iterations it takes from the feedback rollout (the guess the jump
+    selects), and the two starts reach the same plan within the solver's tolerance."""
+    params = replace(PAR, backend="fatrop")
+    shifted_only = replace(params, guess_jump_d_m=math.inf, guess_jump_v_mps=math.inf)
+    res, nm = _pull_out(params)
+    ref, _ = _pull_out(shifted_only)
+    assert res.iterations * 2 <= ref.iterations, (res.iterations, ref.iterations)
+    np.testing.assert_allclose(res.states, ref.states, atol=1e-4)
+    np.testing.assert_allclose(res.inputs, ref.inputs, atol=1e-4)
