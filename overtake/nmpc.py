@@ -37,6 +37,7 @@ from overtake import dynamics
 from overtake.codegen import CompileError, NativeFunction, load_or_compile
 from overtake.config import NmpcParams, VehicleParams
 from overtake.dynamics import (
+    CASADI,
     N_INPUTS,
     N_STATES,
     InputIndex,
@@ -413,7 +414,6 @@ class Nmpc:
         self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
         # what the last successful solve was posed (_jumped), None when there is no warm start
         self._last_posed: _Posed | None = None
-        self._settled_fn: ca.Function | None = None  # _settled as a function, made on first use
 
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
@@ -487,9 +487,12 @@ class Nmpc:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
-    def _settled(self, x: ca.SX) -> ca.SX:
+    def _settled(self, x: Any, sqrt: Any = ca.sqrt, sin: Any = ca.sin,
+                 stack: Any = CASADI.stack) -> Any:
         """The terminal state once the last steering angle is unwound to straight at the
-        steering-rate limit (speed held): what the terminal cost weighs.
+        steering-rate limit (speed held): what the terminal cost weighs. CasADi symbols by
+        default; floats with math.sqrt, math.sin and a numpy stack (the guess's cost,
+        ``_guess_cost``), so the two share one formula.
 
         Unwinding delta takes |delta| / rate, longer than the 1 s horizon from the angles a
         low-speed return uses (0.38 rad: 1.3 s), and the car keeps turning meanwhile. A
@@ -501,9 +504,9 @@ class Nmpc:
         veh = self.vehicle
         delta, v, psi = x[AugIndex.DELTA_PREV], x[AugIndex.V], x[AugIndex.PSI]
         # smooth |delta|: 1e-3 rad moves T by 3 ms at the 0.3 rad/s limit
-        t_unwind = ca.sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
+        t_unwind = sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
         d_psi = v * delta * t_unwind / (2.0 * veh.wheelbase_m)
-        d_y = v * t_unwind * ca.sin(psi) + v * v * delta * t_unwind ** 2 / (3.0 * veh.wheelbase_m)
+        d_y = v * t_unwind * sin(psi) + v * v * delta * t_unwind ** 2 / (3.0 * veh.wheelbase_m)
         # then the heading left is turned out with a triangular steering pulse at the rate
         # limit (peak sqrt(|psi_s| L rate / v), heading falling from psi_s to 0 on average
         # linearly): the lateral distance the car still needs to straighten out
@@ -511,10 +514,10 @@ class Nmpc:
         # |v| smoothed (>= 1e-3 m/s), not v + 1e-3: FATROP's iterates may leave the bound
         # v >= v_min (its bounds are inequality constraints), and the root of a negative
         # speed was NaN, on which its restoration phase never returned
-        v_pos = ca.sqrt(v * v + 1e-6)
-        d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * ca.sqrt(
+        v_pos = sqrt(v * v + 1e-6)
+        d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * sqrt(
             veh.wheelbase_m * v_pos / veh.steer_rate_max_radps)
-        return ca.vertcat(x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v)
+        return stack([x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v])
 
     def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``)."""
@@ -678,91 +681,106 @@ class Nmpc:
                     or abs(x_ref[StateIndex.V] - last.x_ref[StateIndex.V]) > p.guess_jump_v_mps
                     or limits != last.limits or n_obstacles != last.n_obstacles)
 
-    def _guess_after_jump(self, shifted: np.ndarray, x0_aug: np.ndarray, x_ref: np.ndarray,
-                          obstacles: list[Obstacle], lo: np.ndarray, hi: np.ndarray,
-                          lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None
-                          ) -> np.ndarray:
-        """The better start of two after a jump (``_jumped``): the shifted plan's inputs,
-        or a feedback towards the new reference (``_towards``), each rolled out from x0
+    def _better_guess(self, guess: np.ndarray, x0_aug: np.ndarray, x_ref: np.ndarray,
+                      obstacles: list[Obstacle], lo: np.ndarray, hi: np.ndarray,
+                      lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None
+                      ) -> np.ndarray:
+        """``guess`` or a feedback towards the reference (``_towards``) rolled out from x0
         through the model within this solve's limits (``_rollout``), whichever has the lower
-        ``_guess_merit``. Both close every dynamics gap and keep the input, rate and
-        lateral-acceleration bounds.
+        ``_guess_merit`` (a tie keeps ``guess``). Asked after a jump (``_jumped``, with the
+        shifted plan's inputs rolled out from x0 as ``guess``) and at a cold start (with the
+        coasting ``_initial_guess``).
 
         FATROP takes no multipliers (docs/performance.md), so its start is the primal guess
         alone, and after the pull-out, the abort or the return the shifted plan is far from
         the new optimum: 35-40 iterations instead of 3-5. The feedback rollout cut those to
-        6-16; on the problems where the reference moves smoothly the shifted plan is better,
-        hence the choice (on every solve, not only after a jump, it chose the rollout 93 times
-        in 400 for the same tail)."""
-        planned = shifted[: self.n * self._stride].reshape(self.n, self._stride)[:, N_AUG:]
-        candidates = [self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
-                      self._rollout(x0_aug, lambda k, x: self._towards(x, x_ref), lo, hi)]
-        merits = [self._guess_merit(w, x_ref, obstacles, lbx, ubx, lb_obs) for w in candidates]
-        return candidates[int(np.argmin(merits))]  # a tie keeps the shifted plan
+        6-16; where the reference moves smoothly the shifted plan is the better start, hence
+        the choice. (Asked on every solve instead of after a jump, it chose the rollout 93
+        times in 400 for the same tail, at two rollouts and two merits per loop step.)"""
+        rollout = self._rollout(x0_aug, lambda k, x: self._towards(x, x_ref), lo, hi)
+        keep = self._guess_merit(guess, x_ref, obstacles, lo, hi, lbx, ubx, lb_obs)
+        other = self._guess_merit(rollout, x_ref, obstacles, lo, hi, lbx, ubx, lb_obs)
+        return rollout if other < keep else guess
 
-    def _towards(self, x: np.ndarray, x_ref: np.ndarray) -> tuple[float, float]:
-        """The guess's feedback (``NmpcParams.guess_gain_*``): accelerate towards v_ref and
-        steer for a heading towards d_ref (the steering that turns the heading error out at
-        ``guess_gain_psi_per_s`` per second); the limits are applied by ``_rollout``."""
+    def _towards(self, x: list[float], x_ref: np.ndarray) -> tuple[float, float]:
+        """The guess's feedback (``NmpcParams.guess_gain_*``) at the bicycle state ``x``:
+        accelerate towards v_ref and steer for a heading towards d_ref (the steering that
+        turns the heading error out at ``guess_gain_psi_per_s`` per second); the limits are
+        applied by ``_rollout``."""
         p, veh = self.params, self.vehicle
-        v = max(float(x[StateIndex.V]), 0.5)  # [m/s] the steering for 0.5 m/s at a standstill
-        a = p.guess_gain_v_per_s * (float(x_ref[StateIndex.V]) - float(x[StateIndex.V]))
-        psi_des = float(x_ref[StateIndex.PSI]) + math.atan(
-            -p.guess_gain_d_per_m * (float(x[StateIndex.Y]) - float(x_ref[StateIndex.Y])))
-        delta = p.guess_gain_psi_per_s * (psi_des - float(x[StateIndex.PSI])) \
-            * veh.wheelbase_m / v
-        return a, delta
+        _, y, psi, v = x
+        y_ref, psi_ref, v_ref = (float(x_ref[i]) for i in (StateIndex.Y, StateIndex.PSI,
+                                                            StateIndex.V))
+        a = p.guess_gain_v_per_s * (v_ref - v)
+        psi_des = psi_ref + math.atan(-p.guess_gain_d_per_m * (y - y_ref))
+        # (the steering for 0.5 m/s at a standstill)
+        return a, p.guess_gain_psi_per_s * (psi_des - psi) * veh.wheelbase_m / max(v, 0.5)
 
     def _rollout(self, x0_aug: np.ndarray, policy: Any, lo: np.ndarray, hi: np.ndarray
                  ) -> np.ndarray:
         """Decision variables x_0 u_0 ... x_N from the augmented x0 driven through the NMPC's
-        (straight-road) model by ``policy(k, x_k) -> (a, delta)``, each input clipped to
-        stage k's path bounds ``lo``, ``hi`` (``path_bounds``: jerk, steering rate, lateral
-        acceleration at both ends), to the input bounds and to the speed bounds at k + 1."""
+        (straight-road) model by ``policy(k, x_k) -> (a, delta)`` (x_k a list of the
+        bicycle's state), each input clipped to stage k's path bounds ``lo``, ``hi``
+        (``path_bounds``: jerk, steering rate, lateral acceleration at both ends), to the
+        input bounds and to the speed bounds at k + 1."""
         veh, dt = self.vehicle, self.params.step_s
-        x = x0_aug[:N_STATES].copy()
-        a_prev, d_prev = float(x0_aug[AugIndex.A_PREV]), float(x0_aug[AugIndex.DELTA_PREV])
-        w = np.empty(self.n * self._stride + N_AUG)
+        wheelbase, delta_max = veh.wheelbase_m, veh.delta_max_rad
+        jerk_row, rate_row = int(PathRow.JERK), int(PathRow.STEER_RATE)
+        lat0_row, lat1_row = int(PathRow.LAT_START), int(PathRow.LAT_END)
+        lo_rows, hi_rows = lo.tolist(), hi.tolist()
+        x = x0_aug[:N_STATES].tolist()
+        a_prev, d_prev = x0_aug[N_STATES:].tolist()
+        w: list[float] = []
         for k in range(self.n):
-            a, delta = (float(u) for u in policy(k, x))
-            v = float(x[StateIndex.V])
-            a = min(max(a, a_prev + lo[k, PathRow.JERK] * dt), a_prev + hi[k, PathRow.JERK] * dt)
-            # the speed bounds last: they are the state's (the jerk rows are relaxed to allow
-            # them, path_bounds)
+            a, delta = policy(k, x)
+            lo_k, hi_k = lo_rows[k], hi_rows[k]
+            v = x[StateIndex.V]
+            a = min(max(a, a_prev + lo_k[jerk_row] * dt), a_prev + hi_k[jerk_row] * dt)
+            # the speed bounds last: they are the state's (path_bounds relaxes the jerk rows
+            # to allow them)
             a = min(max(a, veh.a_min_mps2, (veh.v_min_mps - v) / dt), veh.a_max_mps2,
                     (veh.v_max_mps - v) / dt)
-            rate = hi[k, PathRow.STEER_RATE] * dt  # [rad] per step
+            rate = hi_k[rate_row] * dt  # [rad] per step
             delta = min(max(delta, d_prev - rate), d_prev + rate)
             v_end = v + a * dt
-            tan_cap = min(hi[k, PathRow.LAT_START] * veh.wheelbase_m / max(v * v, 1e-9),
-                          hi[k, PathRow.LAT_END] * veh.wheelbase_m / max(v_end * v_end, 1e-9))
-            cap = min(math.atan(tan_cap), veh.delta_max_rad)
+            tan_cap = min(hi_k[lat0_row] * wheelbase / max(v * v, 1e-9),
+                          hi_k[lat1_row] * wheelbase / max(v_end * v_end, 1e-9))
+            cap = min(math.atan(tan_cap), delta_max)
             delta = min(max(delta, -cap), cap)
-            at = k * self._stride
-            w[at:at + N_STATES] = x
-            w[at + N_STATES:at + N_AUG] = (a_prev, d_prev)
-            w[at + N_AUG:at + self._stride] = (a, delta)
-            x = dynamics.step_floats(x, (a, delta), veh, dt, 1)
+            w += [*x, a_prev, d_prev, a, delta]
+            x = dynamics.step_floats(x, (a, delta), veh, dt, 1).tolist()
             a_prev, d_prev = a, delta
-        w[-N_AUG:] = (*x, a_prev, d_prev)
-        return w
+        w += [*x, a_prev, d_prev]
+        return np.array(w)
 
     def _guess_merit(self, w: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
-                     lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None) -> float:
+                     lo: np.ndarray, hi: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
+                     lb_obs: np.ndarray | None) -> float:
         """The NLP's cost at ``w`` (``_guess_cost``) plus 1e4 per unit of violated bound
-        (road edges, speed, inputs) and obstacle constraint: a guess through a car is not
-        a better start however well it tracks."""
-        p = self.params
+        (road edges, speed, inputs), path constraint (``lo``, ``hi``: ``path_bounds``) and
+        obstacle constraint: a guess through a car is not a better start however well it
+        tracks."""
+        p, veh = self.params, self.vehicle
         violation = float(np.maximum(lbx - w, 0.0).sum() + np.maximum(w - ubx, 0.0).sum())
+        body = w[: self.n * self._stride].reshape(self.n, self._stride)
+        a, delta = body[:, N_AUG + InputIndex.A], body[:, N_AUG + InputIndex.DELTA]
+        v = body[:, AugIndex.V]
+        rows = np.empty((self.n, N_PATH))  # the values of _path, PathRow order
+        rows[:, PathRow.JERK] = (a - body[:, AugIndex.A_PREV]) / p.step_s
+        rows[:, PathRow.STEER_RATE] = (delta - body[:, AugIndex.DELTA_PREV]) / p.step_s
+        rows[:, PathRow.LAT_START] = lat_accel_mps2(v, delta, veh)
+        rows[:, PathRow.LAT_END] = lat_accel_mps2(v + a * p.step_s, delta, veh)
+        violation += float(np.maximum(lo - rows, 0.0).sum() + np.maximum(rows - hi, 0.0).sum())
         if obstacles:
-            states, _ = self._unpack(w)
-            for j, o in enumerate(obstacles):
-                for k in range(1, self.n + 1):
-                    g = ellipse_value(o, k, p.step_s, states[k, StateIndex.X],
-                                      states[k, StateIndex.Y], p.ellipse_order,
-                                      states[k, StateIndex.PSI])
-                    bound = 0.0 if lb_obs is None else float(lb_obs[j, k - 1])
-                    violation += max(bound - g, 0.0)
+            # x_1 .. x_N's s, d and heading, as floats
+            xs, ys, psis = (w[self._stride + i::self._stride].tolist()
+                            for i in (StateIndex.X, StateIndex.Y, StateIndex.PSI))
+            bounds = np.zeros((len(obstacles), self.n)) if lb_obs is None else lb_obs
+            for o, lb_o in zip(obstacles, bounds.tolist()):
+                for k in range(self.n):
+                    g = ellipse_value(o, k + 1, p.step_s, xs[k], ys[k], p.ellipse_order,
+                                      psis[k])
+                    violation += max(lb_o[k] - g, 0.0)
         return self._guess_cost(w, x_ref) + 1e4 * violation
 
     def _guess_cost(self, w: np.ndarray, x_ref: np.ndarray) -> float:
@@ -773,10 +791,7 @@ class Nmpc:
         e = x_ref - states[: self.n]
         cost = float((q[: self.n] * e * e).sum() + (np.asarray(p.r_diag) * inputs * inputs).sum())
         if p.settled_terminal_cost:
-            if self._settled_fn is None:
-                x = ca.SX.sym("x", N_AUG)
-                self._settled_fn = ca.Function("settled", [x], [self._settled(x)])
-            terminal = np.asarray(self._settled_fn(w[-N_AUG:])).ravel()
+            terminal = self._settled(w[-N_AUG:].tolist(), math.sqrt, math.sin, np.array)
         else:
             terminal = states[self.n]
         e_n = x_ref - terminal
@@ -839,10 +854,16 @@ class Nmpc:
             w0[:N_AUG] = x0_aug
             # (a curved road's rollout would need its model: it keeps the shifted plan)
             if curvature is None and self._jumped(x_ref, limits, len(used)):
-                w0 = self._guess_after_jump(w0, x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
+                # the shifted plan's inputs, rolled out from x0 within this solve's limits
+                planned = w0[: self.n * self._stride].reshape(
+                    self.n, self._stride)[:, N_AUG:].tolist()
+                w0 = self._better_guess(self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
+                                        x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
             lam_x0, lam_g0 = warm["lam_x0"], warm["lam_g_full"][slots.g_in_full]
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
+            if curvature is None:
+                w0 = self._better_guess(w0, x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
         t0 = time.perf_counter()
         failure = None
         sol: dict[str, Any] | None

@@ -8,8 +8,9 @@ per-stage cost of one loop step.
    previous solution as in closed loop. Solve times are wall time around the solver call.
 
 Figures are printed and optionally written as JSON:
-``backends.<name>.{median_ms, p95_ms, p99_ms, max_ms, failures, mean_iterations}``
-(mean_iterations: null for the compiled solver, which reports none),
+``backends.<name>.{median_ms, p95_ms, p99_ms, max_ms, failures, mean_iterations,
+p99_iterations, max_iterations}`` (the iterations: null for the compiled solver, which
+reports none),
 ``speedup_vs_ipopt.<name>`` (ratio of median solve times, same run),
 ``stages_ms.<stage>.median`` (and ``p95``), ``realtime_factor``.
 
@@ -81,6 +82,8 @@ class BackendFigures:
     failures: int
     solves: int
     mean_iterations: float | None  # None: the solver reports none (compiled)
+    p99_iterations: float | None = None  # the tail the warm start sets (interpreted only)
+    max_iterations: int | None = None
 
 
 @dataclass(frozen=True)
@@ -129,7 +132,8 @@ class BenchResult:
             "backends": {
                 name: {"backend_used": f.backend, "median_ms": f.median_ms, "p95_ms": f.p95_ms,
                        "p99_ms": f.p99_ms, "max_ms": f.max_ms, "failures": f.failures,
-                       "solves": f.solves, "mean_iterations": f.mean_iterations}
+                       "solves": f.solves, "mean_iterations": f.mean_iterations,
+                       "p99_iterations": f.p99_iterations, "max_iterations": f.max_iterations}
                 for name, f in self.backends.items()
             },
             "speedup_vs_ipopt": self.speedup_vs_ipopt,
@@ -200,10 +204,12 @@ def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str,
         best = np.asarray(times) if best is None else np.minimum(best, times)
     assert best is not None
     t = best
-    mean_iter = float(np.mean(iterations)) if min(iterations, default=-1) >= 0 else None
+    counted = min(iterations, default=-1) >= 0
     return BackendFigures(nmpc.backend, float(np.median(t)), float(np.percentile(t, 95)),
                           float(np.percentile(t, 99)), float(t.max()), failures, len(t),
-                          mean_iter)
+                          float(np.mean(iterations)) if counted else None,
+                          float(np.percentile(iterations, 99)) if counted else None,
+                          max(iterations) if counted else None)
 
 
 def measure_startup(scenario_path: Path, overrides: list[str], samples: int = 3
