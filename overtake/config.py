@@ -464,7 +464,7 @@ class NmpcParams:
     # with a rollout of a simple feedback towards the new reference (by the NLP's cost plus
     # a penalty on bound and obstacle violations) and the solve starts from the better one.
     # Assumed values, tuned on the paper scenario's recorded problems: FATROP's iterations
-    # there, mean / p99 / max, 6.16 / 25 / 40 -> 5.82 / 18 / 26 (docs/performance.md)
+    # there, mean / p99 / max, 6.16 / 25 / 40 -> 5.80 / 18 / 26 (docs/performance.md)
     guess_jump_d_m: float = 0.3  # [m]
     guess_jump_v_mps: float = 0.6  # [m/s]
     # the feedback: heading towards atan(-gain_d * (d - d_ref)), turned at gain_psi per second
