@@ -465,7 +465,6 @@ def test_the_guess_cost_is_the_nlps_cost(nmpc):
     assert nmpc._guess_cost(w, x_ref) == pytest.approx(res.cost, rel=1e-9)
 
 
-@pytest.mark.slow
 def test_a_pull_out_starts_from_the_rollout_in_fewer_iterations_at_the_same_optimum():
     """The reference jumps to the other lane: from the shifted lane-keeping plan FATROP takes
     several times the iterations it takes from the feedback rollout (the guess the jump
@@ -477,3 +476,64 @@ def test_a_pull_out_starts_from_the_rollout_in_fewer_iterations_at_the_same_opti
     assert res.iterations * 2 <= ref.iterations, (res.iterations, ref.iterations)
     np.testing.assert_allclose(res.states, ref.states, atol=1e-4)
     np.testing.assert_allclose(res.inputs, ref.inputs, atol=1e-4)
+
+
+def test_the_guess_is_reconsidered_only_after_a_jump(nmpc):
+    """The choice between the shifted plan and the rollout (two rollouts and two merits) is
+    made at a cold start and after a jump only: the reference moving across by more than
+    guess_jump_d_m or in speed by more than guess_jump_v_mps, other motion limits, or another
+    obstacle count; not while the reference moves a little each step."""
+    calls: list[int] = []
+    choose = nmpc._better_guess
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return choose(*args, **kwargs)
+
+    nmpc.reset()
+    nmpc._better_guess = counted
+    lead = RoadVehicle("lead", 40.0, -1.75, 0.0, 8.0, 4.5, 1.8, Direction.SAME)
+    abort = motion_limits(VEH, abort=True)
+    steps = [  # (reference d, reference v, limits, obstacles, reconsidered)
+        (-1.75, 10.0, None, [], True),  # cold start
+        (-1.75, 10.0, None, [], False),
+        (-1.55, 10.4, None, [], False),  # within 0.3 m and 0.6 m/s
+        (-1.75, 10.0, None, [], False),
+        (-0.75, 10.0, None, [], True),  # 1 m across
+        (-0.75, 11.0, None, [], True),  # 1 m/s faster
+        (-0.75, 11.0, abort, [], True),  # A's limits
+        (-0.75, 11.0, abort, [lead], True),  # a car appears
+        (-0.75, 11.0, abort, [lead], False),
+    ]
+    try:
+        x = np.array([0.0, -1.75, 0.0, 10.0])
+        for d_ref, v_ref, limits, cars, reconsidered in steps:
+            before = len(calls)
+            res = nmpc.solve(x, np.array([x[0] + 20.0, d_ref, 0.0, v_ref]),
+                             [ellipse_for(c, VEH, PAR) for c in cars], D_BOUNDS,
+                             limits=limits)
+            assert res.ok, res.solver_message
+            assert (len(calls) > before) == reconsidered, (d_ref, v_ref, limits, cars)
+            x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
+    finally:
+        del nmpc._better_guess
+        nmpc.reset()
+
+
+def test_a_cold_start_from_the_rollout_reaches_the_coasting_starts_optimum_sooner():
+    """The first solve (no warm start) with the reference 3.5 m across and 5 m/s faster: the
+    feedback rollout the cold start picks takes fewer interpreted-FATROP iterations than
+    coasting straight, and both reach the same plan within the solver's tolerance."""
+    params = replace(PAR, backend="fatrop")
+    x0 = np.array([0.0, -1.75, 0.0, 5.0])
+    x_ref = np.array([20.0, 1.75, 0.0, 10.0])
+    lead = RoadVehicle("lead", 25.0, -1.75, 0.0, 5.0, 4.5, 1.8, Direction.SAME)
+    obstacles = [ellipse_for(lead, VEH, params)]
+    picked = Nmpc(VEH, params).solve(x0, x_ref, obstacles, D_BOUNDS)
+    coasting = Nmpc(VEH, params)
+    coasting._better_guess = lambda guess, *args: guess  # type: ignore[method-assign]
+    coasted = coasting.solve(x0, x_ref, obstacles, D_BOUNDS)
+    assert picked.ok and coasted.ok
+    assert picked.iterations < coasted.iterations, (picked.iterations, coasted.iterations)
+    np.testing.assert_allclose(picked.states, coasted.states, atol=1e-4)
+    np.testing.assert_allclose(picked.inputs, coasted.inputs, atol=1e-4)
