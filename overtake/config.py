@@ -462,7 +462,8 @@ class NmpcParams:
     # than guess_jump_d_m or in speed by more than guess_jump_v_mps since the last solve, or
     # the motion limits or the obstacle count change, the shifted last plan is compared
     # with a rollout of a simple feedback towards the new reference (by the NLP's cost plus
-    # a penalty on bound and obstacle violations) and the solve starts from the better one.
+    # a penalty on bound, path and obstacle violations) and the solve starts from the better
+    # one (a cold start likewise compares coasting with the rollout).
     # Assumed values, tuned on the paper scenario's recorded problems: FATROP's iterations
     # there, mean / p99 / max, 6.16 / 25 / 40 -> 5.80 / 18 / 26 (docs/performance.md)
     guess_jump_d_m: float = 0.3  # [m]
