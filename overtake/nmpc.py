@@ -37,6 +37,7 @@ from overtake import dynamics
 from overtake.codegen import CompileError, NativeFunction, load_or_compile
 from overtake.config import NmpcParams, VehicleParams
 from overtake.dynamics import (
+    CASADI,
     N_INPUTS,
     N_STATES,
     InputIndex,
@@ -272,7 +273,9 @@ def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: 
 _RUNTIME_NMPC = frozenset({"ellipse_inflation", "tracking_margin_m", "max_obstacles",
                            "obstacle_range_m", "backend",
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
-                           "brake_steer_gain"})
+                           "brake_steer_gain", "guess_jump_d_m", "guess_jump_v_mps",
+                           "guess_gain_d_per_m", "guess_gain_psi_per_s",
+                           "guess_gain_v_per_s"})
 
 
 def _defining(params: VehicleParams | NmpcParams, runtime: frozenset[str]
@@ -376,6 +379,15 @@ class _Slots:
     is_eq: np.ndarray  # equality flags of g (constraint_layout)
 
 
+@dataclass(frozen=True)
+class _Posed:
+    """What a solve was posed, for the next one's warm start (Nmpc._jumped)."""
+
+    x_ref: np.ndarray  # (x, y, psi, v) reference
+    limits: MotionLimits
+    n_obstacles: int  # obstacles constrained
+
+
 def constraint_slots(n: int, m: int) -> np.ndarray:
     """For each entry of g, its obstacle slot, -1 for the dynamics gaps, -2 for the path
     constraints (``PathRow``); stage by stage: gap k, stage k's path constraints, then its m
@@ -400,6 +412,8 @@ class Nmpc:
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
         self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
+        # what the last successful solve was posed (_jumped), None when there is no warm start
+        self._last_posed: _Posed | None = None
 
     # -- problem -------------------------------------------------------------------------
     def _build(self) -> None:
@@ -473,9 +487,12 @@ class Nmpc:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
-    def _settled(self, x: ca.SX) -> ca.SX:
+    def _settled(self, x: Any, sqrt: Any = ca.sqrt, sin: Any = ca.sin,
+                 stack: Any = CASADI.stack) -> Any:
         """The terminal state once the last steering angle is unwound to straight at the
-        steering-rate limit (speed held): what the terminal cost weighs.
+        steering-rate limit (speed held): what the terminal cost weighs. CasADi symbols by
+        default; floats with math.sqrt, math.sin and a numpy stack (the guess's cost,
+        ``_guess_cost``), so the two share one formula.
 
         Unwinding delta takes |delta| / rate, longer than the 1 s horizon from the angles a
         low-speed return uses (0.38 rad: 1.3 s), and the car keeps turning meanwhile. A
@@ -487,9 +504,9 @@ class Nmpc:
         veh = self.vehicle
         delta, v, psi = x[AugIndex.DELTA_PREV], x[AugIndex.V], x[AugIndex.PSI]
         # smooth |delta|: 1e-3 rad moves T by 3 ms at the 0.3 rad/s limit
-        t_unwind = ca.sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
+        t_unwind = sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
         d_psi = v * delta * t_unwind / (2.0 * veh.wheelbase_m)
-        d_y = v * t_unwind * ca.sin(psi) + v * v * delta * t_unwind ** 2 / (3.0 * veh.wheelbase_m)
+        d_y = v * t_unwind * sin(psi) + v * v * delta * t_unwind ** 2 / (3.0 * veh.wheelbase_m)
         # then the heading left is turned out with a triangular steering pulse at the rate
         # limit (peak sqrt(|psi_s| L rate / v), heading falling from psi_s to 0 on average
         # linearly): the lateral distance the car still needs to straighten out
@@ -497,10 +514,10 @@ class Nmpc:
         # |v| smoothed (>= 1e-3 m/s), not v + 1e-3: FATROP's iterates may leave the bound
         # v >= v_min (its bounds are inequality constraints), and the root of a negative
         # speed was NaN, on which its restoration phase never returned
-        v_pos = ca.sqrt(v * v + 1e-6)
-        d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * ca.sqrt(
+        v_pos = sqrt(v * v + 1e-6)
+        d_y2 = psi_s * (psi_s * psi_s + 1e-8) ** 0.25 * sqrt(
             veh.wheelbase_m * v_pos / veh.steer_rate_max_radps)
-        return ca.vertcat(x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v)
+        return stack([x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v])
 
     def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``)."""
@@ -652,8 +669,137 @@ class Nmpc:
         w += [x, prev]
         return np.concatenate(w)
 
+    def _jumped(self, x_ref: np.ndarray, limits: MotionLimits, n_obstacles: int) -> bool:
+        """Whether the problem changed since the last solve by more than the shifted plan
+        can follow in a few iterations: the reference moved across or in speed
+        (``NmpcParams.guess_jump_d_m``, ``guess_jump_v_mps``), the limits changed (A from
+        L/F/O or back) or an obstacle appeared or went."""
+        last, p = self._last_posed, self.params
+        if last is None:
+            return False
+        return bool(abs(x_ref[StateIndex.Y] - last.x_ref[StateIndex.Y]) > p.guess_jump_d_m
+                    or abs(x_ref[StateIndex.V] - last.x_ref[StateIndex.V]) > p.guess_jump_v_mps
+                    or limits != last.limits or n_obstacles != last.n_obstacles)
+
+    def _better_guess(self, guess: np.ndarray, x0_aug: np.ndarray, x_ref: np.ndarray,
+                      obstacles: list[Obstacle], lo: np.ndarray, hi: np.ndarray,
+                      lbx: np.ndarray, ubx: np.ndarray, lb_obs: np.ndarray | None
+                      ) -> np.ndarray:
+        """``guess`` or a feedback towards the reference (``_towards``) rolled out from x0
+        through the model within this solve's limits (``_rollout``), whichever has the lower
+        ``_guess_merit`` (a tie keeps ``guess``). Asked after a jump (``_jumped``, with the
+        shifted plan's inputs rolled out from x0 as ``guess``) and at a cold start (with the
+        coasting ``_initial_guess``).
+
+        FATROP takes no multipliers (docs/performance.md), so its start is the primal guess
+        alone, and after the pull-out, the abort or the return the shifted plan is far from
+        the new optimum: 35-40 iterations instead of 3-5. The feedback rollout cut those to
+        6-16; where the reference moves smoothly the shifted plan is the better start, hence
+        the choice. (Asked on every solve instead of after a jump, it chose the rollout 93
+        times in 400 for the same tail, at two rollouts and two merits per loop step.)"""
+        rollout = self._rollout(x0_aug, lambda k, x: self._towards(x, x_ref), lo, hi)
+        keep = self._guess_merit(guess, x_ref, obstacles, lo, hi, lbx, ubx, lb_obs)
+        other = self._guess_merit(rollout, x_ref, obstacles, lo, hi, lbx, ubx, lb_obs)
+        return rollout if other < keep else guess
+
+    def _towards(self, x: list[float], x_ref: np.ndarray) -> tuple[float, float]:
+        """The guess's feedback (``NmpcParams.guess_gain_*``) at the bicycle state ``x``:
+        accelerate towards v_ref and steer for a heading towards d_ref (the steering that
+        turns the heading error out at ``guess_gain_psi_per_s`` per second); the limits are
+        applied by ``_rollout``."""
+        p, veh = self.params, self.vehicle
+        _, y, psi, v = x
+        y_ref, psi_ref, v_ref = (float(x_ref[i]) for i in (StateIndex.Y, StateIndex.PSI,
+                                                            StateIndex.V))
+        a = p.guess_gain_v_per_s * (v_ref - v)
+        psi_des = psi_ref + math.atan(-p.guess_gain_d_per_m * (y - y_ref))
+        # (the steering for 0.5 m/s at a standstill)
+        return a, p.guess_gain_psi_per_s * (psi_des - psi) * veh.wheelbase_m / max(v, 0.5)
+
+    def _rollout(self, x0_aug: np.ndarray, policy: Any, lo: np.ndarray, hi: np.ndarray
+                 ) -> np.ndarray:
+        """Decision variables x_0 u_0 ... x_N from the augmented x0 driven through the NMPC's
+        (straight-road) model by ``policy(k, x_k) -> (a, delta)`` (x_k a list of the
+        bicycle's state), each input clipped to stage k's path bounds ``lo``, ``hi``
+        (``path_bounds``: jerk, steering rate, lateral acceleration at both ends), to the
+        input bounds and to the speed bounds at k + 1."""
+        veh, dt = self.vehicle, self.params.step_s
+        wheelbase, delta_max = veh.wheelbase_m, veh.delta_max_rad
+        jerk_row, rate_row = int(PathRow.JERK), int(PathRow.STEER_RATE)
+        lat0_row, lat1_row = int(PathRow.LAT_START), int(PathRow.LAT_END)
+        lo_rows, hi_rows = lo.tolist(), hi.tolist()
+        x = x0_aug[:N_STATES].tolist()
+        a_prev, d_prev = x0_aug[N_STATES:].tolist()
+        w: list[float] = []
+        for k in range(self.n):
+            a, delta = policy(k, x)
+            lo_k, hi_k = lo_rows[k], hi_rows[k]
+            v = x[StateIndex.V]
+            a = min(max(a, a_prev + lo_k[jerk_row] * dt), a_prev + hi_k[jerk_row] * dt)
+            # the speed bounds last: they are the state's (path_bounds relaxes the jerk rows
+            # to allow them)
+            a = min(max(a, veh.a_min_mps2, (veh.v_min_mps - v) / dt), veh.a_max_mps2,
+                    (veh.v_max_mps - v) / dt)
+            rate = hi_k[rate_row] * dt  # [rad] per step
+            delta = min(max(delta, d_prev - rate), d_prev + rate)
+            v_end = v + a * dt
+            tan_cap = min(hi_k[lat0_row] * wheelbase / max(v * v, 1e-9),
+                          hi_k[lat1_row] * wheelbase / max(v_end * v_end, 1e-9))
+            cap = min(math.atan(tan_cap), delta_max)
+            delta = min(max(delta, -cap), cap)
+            w += [*x, a_prev, d_prev, a, delta]
+            x = dynamics.step_floats(x, (a, delta), veh, dt, 1).tolist()
+            a_prev, d_prev = a, delta
+        w += [*x, a_prev, d_prev]
+        return np.array(w)
+
+    def _guess_merit(self, w: np.ndarray, x_ref: np.ndarray, obstacles: list[Obstacle],
+                     lo: np.ndarray, hi: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
+                     lb_obs: np.ndarray | None) -> float:
+        """The NLP's cost at ``w`` (``_guess_cost``) plus 1e4 per unit of violated bound
+        (road edges, speed, inputs), path constraint (``lo``, ``hi``: ``path_bounds``) and
+        obstacle constraint: a guess through a car is not a better start however well it
+        tracks."""
+        p, veh = self.params, self.vehicle
+        violation = float(np.maximum(lbx - w, 0.0).sum() + np.maximum(w - ubx, 0.0).sum())
+        body = w[: self.n * self._stride].reshape(self.n, self._stride)
+        a, delta = body[:, N_AUG + InputIndex.A], body[:, N_AUG + InputIndex.DELTA]
+        v = body[:, AugIndex.V]
+        rows = np.empty((self.n, N_PATH))  # the values of _path, PathRow order
+        rows[:, PathRow.JERK] = (a - body[:, AugIndex.A_PREV]) / p.step_s
+        rows[:, PathRow.STEER_RATE] = (delta - body[:, AugIndex.DELTA_PREV]) / p.step_s
+        rows[:, PathRow.LAT_START] = lat_accel_mps2(v, delta, veh)
+        rows[:, PathRow.LAT_END] = lat_accel_mps2(v + a * p.step_s, delta, veh)
+        violation += float(np.maximum(lo - rows, 0.0).sum() + np.maximum(rows - hi, 0.0).sum())
+        if obstacles:
+            # x_1 .. x_N's s, d and heading, as floats
+            xs, ys, psis = (w[self._stride + i::self._stride].tolist()
+                            for i in (StateIndex.X, StateIndex.Y, StateIndex.PSI))
+            bounds = np.zeros((len(obstacles), self.n)) if lb_obs is None else lb_obs
+            for o, lb_o in zip(obstacles, bounds.tolist()):
+                for k in range(self.n):
+                    g = ellipse_value(o, k + 1, p.step_s, xs[k], ys[k], p.ellipse_order,
+                                      psis[k])
+                    violation += max(lb_o[k] - g, 0.0)
+        return self._guess_cost(w, x_ref) + 1e4 * violation
+
+    def _guess_cost(self, w: np.ndarray, x_ref: np.ndarray) -> float:
+        """The NLP's cost (``_nlp``) at the decision variables ``w``, in numpy."""
+        p = self.params
+        states, inputs = self._unpack(w)
+        q = np.array([p.q_diag[min(k, len(p.q_diag) - 1)] for k in range(self.n + 1)])
+        e = x_ref - states[: self.n]
+        cost = float((q[: self.n] * e * e).sum() + (np.asarray(p.r_diag) * inputs * inputs).sum())
+        if p.settled_terminal_cost:
+            terminal = self._settled(w[-N_AUG:].tolist(), math.sqrt, math.sin, np.array)
+        else:
+            terminal = states[self.n]
+        e_n = x_ref - terminal
+        return cost + float((q[self.n] * e_n * e_n).sum())
+
     def reset(self) -> None:
         self._warm = None
+        self._last_posed = None
         self._u_last = np.zeros(N_INPUTS)
 
     # -- solve -------------------------------------------------------------------------
@@ -699,15 +845,25 @@ class Nmpc:
             if used else None
         if lb_obs is not None:
             lbg[slots.obs_idx[: len(used)]] = lb_obs
-        par = self._params(slots, np.asarray(x_ref, dtype=float), obstacles, curvature,
+        x_ref = np.asarray(x_ref, dtype=float)
+        par = self._params(slots, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
         warm = self._warm
         if warm is not None:
             w0 = warm["x0"]
             w0[:N_AUG] = x0_aug
+            # (a curved road's rollout would need its model: it keeps the shifted plan)
+            if curvature is None and self._jumped(x_ref, limits, len(used)):
+                # the shifted plan's inputs, rolled out from x0 within this solve's limits
+                planned = w0[: self.n * self._stride].reshape(
+                    self.n, self._stride)[:, N_AUG:].tolist()
+                w0 = self._better_guess(self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
+                                        x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
             lam_x0, lam_g0 = warm["lam_x0"], warm["lam_g_full"][slots.g_in_full]
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
+            if curvature is None:
+                w0 = self._better_guess(w0, x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
         t0 = time.perf_counter()
         failure = None
         sol: dict[str, Any] | None
@@ -737,14 +893,14 @@ class Nmpc:
         message = failure or str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         if sol is None:
-            self._warm = None
+            self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
         w = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg)
         if not stats.get("success", False) or not feasible:
             log.debug("NMPC solve rejected: %s (feasible=%s)", message, feasible)
-            self._warm = None
+            self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
         self._u_last = inputs[0].copy()
@@ -754,6 +910,7 @@ class Nmpc:
         # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
         self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
                       "lam_g_full": lam_g_full}
+        self._last_posed = _Posed(x_ref.copy(), limits, len(used))
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
 
