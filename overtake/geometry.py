@@ -51,10 +51,26 @@ class RoadVehicle:
 
 
 def to_road_vehicle(v: PerceivedVehicle, road: Road) -> RoadVehicle:
+    """``v`` in the road frame. Its heading there, which sets both its footprint and its
+    predicted motion (risk map, FSM, the NMPC's constant-velocity obstacles), is its world
+    heading against the frame's, except on a curved road for a vehicle known to drive on
+    one of the road's lanes (``lateral_speed_mps`` given): along the road in its direction
+    of travel, turned by its motion across its lane. Its world heading there is that of
+    its lane's polyline, whose corners the frame's centre line rounds: near a node it is
+    off the frame's by a good part of the node's angle (on Bergstrasse up to 19 degrees, a
+    car predicted up to 4.8 m across the road over the NMPC's 1 s horizon; in its hairpin
+    2.7 m for the 21 m/s cars that pass the ego there)."""
     s, d = road.to_road_point(v.x_m, v.y_m)
+    lateral = v.lateral_speed_mps
+    if road.path is None or lateral is None:
+        return RoadVehicle(
+            v.vehicle_id, s, d, wrap_angle(v.psi_rad - road.heading_at_point(s)), v.v_mps,
+            v.length_m, v.width_m, v.direction,
+        )
+    along = 0.0 if v.direction is Direction.SAME else math.pi
     return RoadVehicle(
-        v.vehicle_id, s, d, wrap_angle(v.psi_rad - road.heading_at_point(s)), v.v_mps,
-        v.length_m, v.width_m, v.direction,
+        v.vehicle_id, s, d, wrap_angle(along + math.atan2(lateral, v.v_mps)),
+        math.hypot(v.v_mps, lateral), v.length_m, v.width_m, v.direction,
     )
 
 

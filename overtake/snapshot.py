@@ -45,6 +45,12 @@ class PerceivedVehicle:
     length_m: float  # [m]
     width_m: float  # [m]
     direction: Direction
+    # [m/s] its speed across its lane, to the left of its travel direction, when it drives
+    # on one of the road's lanes (SUMO's lateral speed); None: not known. On a curved road
+    # the planner then predicts it along the road at v_mps plus this across it, not along
+    # psi_rad: a simulator's car follows its lane's polyline, whose heading jumps at every
+    # node while the road frame follows the rounded centre line
+    lateral_speed_mps: float | None = None
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,11 @@ _SUMO_SPEED_MODE = 31
 _SUMO_LANE_CHANGE_MODE = 1621
 _CORRIDOR_LANES = 2.0  # a vehicle is on the road within this many lane widths of the centre
 _MOVE_TOL_M = 1e-3  # [m] SUMO must put the vehicle's front bumper where it was pushed
+# [deg] a vehicle on a junction's internal lane drives along the road (its lateral speed is
+# then read, PerceivedVehicle.lateral_speed_mps) when its heading is this close to the
+# road's either way: a through lane turns by at most route.MAX_TURN_DEG over the junction,
+# half of it against the centre line's rounded heading; a turn into a side road more
+_ALONG_ROAD_DEG = 30.0
 OTHER_EGO_ID = "ego.sim"  # a simulation vehicle named "ego" that is not the attached one
 
 
@@ -229,6 +234,9 @@ class _UserWorld:
                       max(p[0] for p in pts) + pad, max(p[1] for p in pts) + pad)
         self._corridor_m = pad
         self._road = road
+        self._road_edges = frozenset(e for r in net.route for e in (r.edge_id,
+                                                                     r.opposite_edge_id))
+        self._along_cos = math.cos(math.radians(_ALONG_ROAD_DEG))
 
     def time_s(self) -> float:
         return round(float(self.sim.simulation.getTime()) - self.t0_s, 9)
@@ -263,12 +271,21 @@ class _UserWorld:
                                            or s > road.length_m):
                 continue  # near the road, not on it (a crossing road, a parking lot)
             heading = road.heading_rad if road.path is None else road.heading_at_point(s)
-            direction = (Direction.SAME if math.cos(psi - heading) >= 0.0
-                         else Direction.ONCOMING)
+            along = math.cos(psi - heading)
+            direction = Direction.SAME if along >= 0.0 else Direction.ONCOMING
+            lateral = None
+            if road.path is not None and vid != self.vehicle_id:
+                # on one of the road's lanes (or a junction's lane through it): how it moves
+                # across its lane, for the planner's prediction on a curved road
+                edge = v_api.getRoadID(vid)
+                if edge in self._road_edges or (edge.startswith(":")
+                                                and abs(along) >= self._along_cos):
+                    lateral = float(v_api.getLateralSpeed(vid)) * (1.0 if mirror is None
+                                                                   else -1.0)
             vehicle = PerceivedVehicle(
                 vehicle_id=_run_id(vid, self.vehicle_id), x_m=cx, y_m=cy, psi_rad=psi,
                 v_mps=float(v_api.getSpeed(vid)), length_m=length, width_m=width,
-                direction=direction)
+                direction=direction, lateral_speed_mps=lateral)
             if vid == self.vehicle_id:
                 ego_sumo = vehicle
             else:

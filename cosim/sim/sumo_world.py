@@ -70,7 +70,9 @@ _OPP_ROUTE = "route_opposite_edge"
 # Read every step. A vehicle's length and width never change once it is inserted (the run's
 # vTypes are sized before), so they are read once at departure (``_sizes``), and only the
 # ego's edge is needed: fewer variables for libsumo to collect and convert each step.
-_SUBSCRIBED = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
+# VAR_SPEED_LAT: its speed across its lane (left positive), which with its lane's direction
+# is how the planner predicts it on a curved road (PerceivedVehicle.lateral_speed_mps)
+_SUBSCRIBED = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_SPEED_LAT)
 _SUBSCRIBED_EGO = (*_SUBSCRIBED, tc.VAR_ROAD_ID)
 _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was pushed
 # speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
@@ -556,9 +558,16 @@ class SumoWorld:
                 direction = known if known is not None else (
                     Direction.SAME if math.cos(psi - road.heading_at_point(
                         road.to_road_point(cx, cy)[0])) >= 0.0 else Direction.ONCOMING)
+            # the lateral speed of a vehicle this world inserted: its route is the road's
+            # edges (or the opposite ones), so it drives on the road's lanes; a mirrored
+            # net's left is the planner's right
+            lateral = None
+            if vehicle_id in self._directions:
+                lateral = float(r[tc.VAR_SPEED_LAT]) * (1.0 if mirror is None else -1.0)
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
                 length_m=length, width_m=width, direction=direction,
+                lateral_speed_mps=lateral,
             )
             if vehicle_id == EGO_ID:
                 ego_sumo = vehicle
