@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -330,3 +331,49 @@ def test_another_simulation_runs_after_an_attached_run_to_the_end_time(
     sc = from_dict({"scenario": {"name": "after", "duration_s": 3.0},
                     "ego": {"driver": "sumo", "desired_speed_mps": 10.0}})
     assert run_scenario(sc, out_dir=tmp_path / "b").to_dict()["sim_time_s"] == 3.0
+
+
+def test_the_users_cars_on_a_curved_road_are_predicted_along_their_lanes(
+        shipped_dir: Path, tmp_path: Path) -> None:
+    # the winding road's oncoming cars follow their lanes' polylines: the attached planner
+    # reads their lateral speed (0, no lane changes) and predicts them along the road,
+    # while their heading against the rounded frame moved them across it (up to 0.12 m/s
+    # on this road, whose OSM nodes turn it by a few degrees each)
+    import libsumo
+
+    from overtake.geometry import to_road_vehicle
+
+    (tmp_path / "c.rou.xml").write_text("""<routes>
+        <vType id="car" length="4.5" width="1.8" maxSpeed="16" speedDev="0" lcOpposite="0"/>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
+        <route id="fwd" edges="100 101 102"/>
+        <route id="bwd" edges="-102 -101 -100"/>
+        <flow id="onc" type="car" route="bwd" begin="0" end="3600" vehsPerHour="600"
+              departSpeed="max"/>
+        <vehicle id="mine" type="mine" route="fwd" depart="20" departSpeed="10"
+                 departPos="60"/>
+    </routes>""")
+    libsumo.start([sumolib.checkBinary("sumo"), "-n", str(shipped_dir / "curvy_road.net.xml"),
+                   "-r", str(tmp_path / "c.rou.xml"), "--step-length", "0.1",
+                   "--no-step-log", "true"])
+    lateral, across, by_heading = [], [], []
+    try:
+        ctl = OvertakeController(libsumo, "mine", {"scenario": {"duration_s": 30.0}})
+        while not ctl.done:
+            libsumo.simulationStep()
+            ctl.step()
+            world = ctl._world
+            if world is None:
+                continue
+            ws = world.read()
+            for v in ws.vehicles:
+                lateral.append(v.lateral_speed_mps)
+                across.append(to_road_vehicle(v, ws.road).vd_mps)
+                by_heading.append(to_road_vehicle(replace(v, lateral_speed_mps=None),
+                                                  ws.road).vd_mps)
+    finally:
+        libsumo.close()
+    assert len(lateral) > 1000
+    assert all(x == 0.0 for x in lateral)
+    assert max(abs(x) for x in across) < 1e-9
+    assert max(abs(x) for x in by_heading) > 0.05
