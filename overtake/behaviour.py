@@ -303,10 +303,15 @@ def beside_offset_m(scene: Scene) -> float:
     """[m] how far above its lane centre the ego's centre passes the lead: on the safe side
     of the lead's hexagon, the risk clearance beyond it (the least intrusion the safe set
     allows)."""
+    memo = scene.__dict__.get("_beside_offset_m")  # a pure function of the (frozen) scene
+    if memo is not None:
+        return memo
     assert scene.lead_shape is not None
     shapes = [scene.lead_shape] + ([scene.target_shape] if scene.target_shape else [])
-    top = max(float(np.max(sh.vertices[:, 1])) for sh in shapes)
-    return max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+    top = max(float(sh.vertices[:, 1].max()) for sh in shapes)
+    offset = max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+    scene.__dict__["_beside_offset_m"] = offset
+    return offset
 
 
 def exit_offset_m(lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
@@ -340,9 +345,15 @@ def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego's centre passes the lead's configuration-space front
     vertex (sigma_3) plus the merge back into the lane."""
+    # once per scene and parameters: sigma_2, sigma_4 and the pass record all ask for it
+    memo = scene.__dict__.get("_remaining_pass_s")
+    if memo is not None and memo[0] is veh_p and memo[1] is b:
+        return memo[2]
     target, shape = scene.pass_vehicle, scene.pass_shape
     assert target is not None and shape is not None
-    return _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
+    t = _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
+    scene.__dict__["_remaining_pass_s"] = (veh_p, b, t)
+    return t
 
 
 def _pass_offset_m(scene: Scene, b: BehaviourParams) -> float | None:
@@ -366,20 +377,29 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
     the lead's speed, the speed it has fallen back to, or the ego's if slower, until the
     footprint has left the opposite lane). Constant lead speed; inf if the ego cannot drop
     behind (a stopped lead beside it)."""
+    lead_vs = lead.vs_mps
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
-    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b, offset_m)
-    if to_lose <= 0.0:
-        return t_return
+    t_return = _return_time_s(min(ego_v_mps, lead_vs), lane_width_m, veh_p, b, offset_m)
+    return _fallback_braking_s(to_lose, ego_v_mps - lead_vs, lead_vs, ego_a_mps2, veh_p, b,
+                               t_return)
+
+
+def _fallback_braking_s(to_lose_m: float, u0_mps: float, lead_vs_mps: float,
+                        ego_a_mps2: float, veh_p: VehicleParams, b: BehaviourParams,
+                        t_return_s: float) -> float:
+    """``fallback_time_s`` from the ground to lose on the lead [m], the relative speed [m/s]
+    and the move back's time [s] (the abortability check's loop calls it with floats)."""
+    if to_lose_m <= 0.0:
+        return t_return_s
     # the braking ramp: a(t) linear from a0 to -decel
     a0, decel = max(ego_a_mps2, -b.fallback_decel_mps2), b.fallback_decel_mps2
     t_ramp = (a0 + decel) / veh_p.jerk_brake_abort_mps3
-    u0 = ego_v_mps - lead.vs_mps  # relative speed
-    gained = u0 * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
-    u1 = u0 + 0.5 * t_ramp * (a0 - decel)
-    drop = min(b.fallback_speed_drop_mps, lead.vs_mps)
+    gained = u0_mps * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
+    u1 = u0_mps + 0.5 * t_ramp * (a0 - decel)
+    drop = min(b.fallback_speed_drop_mps, lead_vs_mps)
     # losing ground on the lead = gaining it in the mirrored relative frame
-    t = t_ramp + time_to_gain(to_lose + gained, -u1, drop, decel)
-    return t + t_return
+    t = t_ramp + time_to_gain(to_lose_m + gained, -u1, drop, decel)
+    return t + t_return_s
 
 
 def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
@@ -396,13 +416,18 @@ def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
     """Time for an unseen oncoming vehicle, centre just beyond the visibility limit, driving
     at ``unseen_oncoming_speed_mps`` (default: the opposite lane's limit), to meet the ego's
     front."""
-    if math.isinf(scene.visibility_m):
+    return _arrival_s(scene.visibility_m, scene, ego_v_mps, veh_p, b)
+
+
+def _arrival_s(visibility_m: float, scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
+               b: BehaviourParams) -> float:
+    """``phantom_arrival_s`` with the unseen car's centre ``visibility_m`` ahead."""
+    if math.isinf(visibility_m):
         return math.inf
     speed = b.unseen_oncoming_speed_mps
     if speed is None:  # the highest limit it meets on its way to the ego
-        speed = limit_range_mps(scene.road, scene.ego.s_m,
-                                scene.ego.s_m + scene.visibility_m)[1]
-    gap = scene.visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
+        speed = limit_range_mps(scene.road, scene.ego.s_m, scene.ego.s_m + visibility_m)[1]
+    gap = visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
     return max(gap, 0.0) / (ego_v_mps + speed)
 
 
@@ -523,41 +548,73 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     ego may use (a slow pass lingers beside the lead, a fast one is far ahead when it has to
     brake), against the arrival at the pass speed (the soonest). ``unseen_margin_s`` here is
     the hysteresis over sigma_4's point of no return, which uses none."""
-    if math.isinf(scene.visibility_m):
-        return True
+    return _abortable(scene, veh_p, b, (scene.visibility_m,))[0]
+
+
+def _abortable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams,
+               visibilities_m: tuple[float, ...]) -> tuple[bool, ...]:
+    """``_abortable_throughout`` with the unseen car's centre at each of ``visibilities_m``
+    ahead instead of ``scene.visibility_m``, in one walk along the predicted pass: only the
+    unseen car's arrival differs between them (``peek_wanted`` asks for two)."""
+    abortable = [math.isinf(v) for v in visibilities_m]
+    if all(abortable):
+        return tuple(abortable)
     lead, target, shape, ego = scene.lead, scene.pass_vehicle, scene.pass_shape, scene.ego
     assert lead is not None and target is not None and shape is not None
     v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
-    dv_max = v_pass - target.vs_mps
+    target_s, target_vs = target.s_m, target.vs_mps
+    dv_max = v_pass - target_vs
     if dv_max <= 0.0:
-        return False
+        return tuple(abortable)
     # relative to the (last) passed vehicle: the ego's centre offset from it at sigma_3
-    front_rel = shape.front_vertex[0] - target.s_m
-    t_unseen = (phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
-                - scene.extra_unseen_margin_s)
+    front_rel = shape.front_vertex[0] - target_s
+    v_unseen = max(v_pass, ego.v_mps)
+    # [(index, the unseen car's arrival less the margins)] of those not decided yet
+    open_ = [(i, _arrival_s(v, scene, v_unseen, veh_p, b) - b.unseen_margin_s
+              - scene.extra_unseen_margin_s) for i, v in enumerate(visibilities_m)
+             if not abortable[i]]
+    for i, _ in open_:
+        abortable[i] = True
+    earliest = min(t for _, t in open_)
     dt = b.pass_prediction_step_s
     offset = _pass_offset_m(scene, b)
     t_merge = merge_time_s(target, scene.road, veh_p, b, offset, scene.pass_speed_cap_mps)
     back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
+    # fallback_time_s's terms, as floats (the walk takes ~100 steps a pass)
+    lead_s, lead_vs, lead_half = lead.s_m, lead.vs_mps, 0.5 * lead.length_m
+    ego_half, gap = 0.5 * veh_p.length_m, b.fallback_gap_m
+    returns: dict[float, float] = {}  # the move back's time by the speed it is made at
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
         # relative position / speed, and the time into the pass (the fall back is behind
         # the lead, which for a column is not the vehicle the pass is measured against)
-        r, u, tau = ego.s_m - target.s_m, ego.v_mps - target.vs_mps, 0.0
+        r, u, tau = ego.s_m - target_s, ego.v_mps - target_vs, 0.0
         while r < front_rel:
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
-            a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
-            if t_c > t_unseen:
-                lead_then = lead if tau == 0.0 else replace(
-                    lead, s_m=lead.s_m + lead.vs_mps * tau)
-                if fallback_time_s(target.s_m + target.vs_mps * tau + r, target.vs_mps + u,
-                                   lead_then, veh_p, b, width, a_now, back_from) > t_unseen:
-                    return False
+            if t_c > earliest:
+                a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
+                ego_v = target_vs + u
+                v_back = min(ego_v, lead_vs)
+                t_back = returns.get(v_back)
+                if t_back is None:
+                    t_back = returns[v_back] = _return_time_s(v_back, width, veh_p, b, back_from)
+                lead_rear = (lead_s if tau == 0.0 else lead_s + lead_vs * tau) - lead_half
+                to_lose = target_s + target_vs * tau + r + ego_half - (lead_rear - gap)
+                t_f = _fallback_braking_s(to_lose, ego_v - lead_vs, lead_vs, a_now, veh_p, b,
+                                          t_back)
+                if t_f > earliest:
+                    for i, t_unseen in open_:
+                        if t_c > t_unseen and t_f > t_unseen:
+                            abortable[i] = False
+                    open_ = [(i, t) for i, t in open_ if abortable[i]]
+                    if not open_:
+                        return tuple(abortable)
+                    earliest = min(t for _, t in open_)
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
             u = u_next
             tau += dt
-    return True
+    return tuple(abortable)
 
 
 def fallback_offset_m(scene: Scene) -> float:
@@ -594,10 +651,15 @@ def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
     t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     back_from = fallback_offset_m(scene)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2, back_from)
-    t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
-                                    replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
-                                    width, ego.a_mps2, back_from)
+    # fallback_time_s now and with the ego and the lead one step on (the same move back)
+    lead_vs, half, gap = lead.vs_mps, 0.5 * veh_p.length_m, b.fallback_gap_m
+    t_back = _return_time_s(min(ego.v_mps, lead_vs), width, veh_p, b, back_from)
+    u0 = ego.v_mps - lead_vs
+    t_f = _fallback_braking_s(ego.s_m + half - (lead.rear_s_m - gap), u0, lead_vs,
+                              ego.a_mps2, veh_p, b, t_back)
+    rear_next = lead.s_m + lead_vs * dt - 0.5 * lead.length_m
+    t_f_next = dt + _fallback_braking_s(ego.s_m + ego.v_mps * dt + half - (rear_next - gap),
+                                        u0, lead_vs, ego.a_mps2, veh_p, b, t_back)
     return t_c, t_unseen, t_f, t_f_next
 
 
@@ -642,10 +704,10 @@ def peek_wanted(scene: Scene, unoccluded_m: float, veh_p: VehicleParams,
         return False
     target = scene.pass_vehicle
     assert target is not None
-    if pass_speed_mps(target, b) > b.max_pass_speed_mps or _abortable_throughout(
-            scene, veh_p, b):
+    if pass_speed_mps(target, b) > b.max_pass_speed_mps:
         return False
-    return _abortable_throughout(replace(scene, visibility_m=unoccluded_m), veh_p, b)
+    now, unoccluded = _abortable(scene, veh_p, b, (scene.visibility_m, unoccluded_m))
+    return not now and unoccluded
 
 
 def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0,

@@ -168,7 +168,10 @@ def obstacle_shape(
     # from degenerate, so rounding cannot blur inside from outside
     convex = 1e-2 <= hl <= 1e3 and 1e-2 <= hw <= 1e3 and 0.0 <= tri <= 1e3 and math.isfinite(
         veh.s_m + veh.d_m + veh.psi_rad)
-    return ObstacleShape(veh, verts, tuple(verts[0]), tuple(verts[3]), front, rear, convex)
+    # the noses as Python floats (numpy scalars made every sum with them slower)
+    nose_f, nose_r = verts[0].tolist(), verts[3].tolist()
+    return ObstacleShape(veh, verts, (nose_f[0], nose_f[1]), (nose_r[0], nose_r[1]), front, rear,
+                         convex)
 
 
 def distance_to_convex(vertices: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:

@@ -1,0 +1,85 @@
+"""What the behaviour layer computes once and reuses (overtake.behaviour): a value kept for a
+scene must be the one its inputs give, and change when they do."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from overtake import behaviour
+from overtake.behaviour import (
+    EgoRoadState,
+    beside_offset_m,
+    build_scene,
+    peek_wanted,
+    remaining_pass_time_s,
+)
+from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
+from overtake.fsm import Maneuver
+from overtake.geometry import RoadVehicle, obstacle_shape
+from overtake.snapshot import Direction, Road
+
+ROAD = Road(0.0, 0.0, 0.0, 3.5)
+VEH = VehicleParams()
+RISK = RiskMapParams()
+B = replace(BehaviourParams(), desired_speed_mps=25.0)
+F, O = Maneuver.FOLLOW, Maneuver.OVERTAKE
+TRUCK = RoadVehicle("truck", 200.0, -1.75, 0.0, 15.0, 16.5, 2.55, Direction.SAME)
+
+
+def _scene(ego: EgoRoadState, visibility_m: float = math.inf, state: Maneuver = F,
+           lead: RoadVehicle = TRUCK) -> behaviour.Scene:
+    return build_scene(state, lead.vehicle_id, ego, ROAD, (lead,), VEH, RISK,
+                       visibility_m=visibility_m, b=B)
+
+
+def test_the_remaining_pass_time_kept_for_a_scene_follows_the_parameters_asked_with():
+    scene = _scene(EgoRoadState(170.0, -1.75, 0.0, 15.0))
+    first = remaining_pass_time_s(scene, VEH, B)
+    slower = replace(B, desired_speed_mps=20.0)  # a lower pass speed: a longer pass
+    assert remaining_pass_time_s(scene, VEH, slower) > first
+    gentle = replace(VEH, lat_accel_max_mps2=1.0)  # a slower merge back
+    assert remaining_pass_time_s(scene, gentle, B) > first
+    # asked again with the first parameters: the first answer, as a fresh scene gives it
+    assert remaining_pass_time_s(scene, VEH, B) == first
+    fresh = _scene(EgoRoadState(170.0, -1.75, 0.0, 15.0))
+    assert remaining_pass_time_s(fresh, VEH, B) == first
+    # a scene replaced with another ego (replace copies no kept values): its own time
+    ahead = replace(scene, ego=EgoRoadState(185.0, -1.75, 0.0, 15.0))
+    assert remaining_pass_time_s(ahead, VEH, B) < first
+    # and the pass speed cap, which the planner sets by replace after build_scene
+    capped = replace(scene, pass_speed_cap_mps=18.0)
+    assert remaining_pass_time_s(capped, VEH, B) > first
+
+
+def test_the_offset_beside_the_lead_kept_for_a_scene_is_that_scenes():
+    scene = _scene(EgoRoadState(190.0, 0.0, 0.0, 20.0), state=O)
+    before = beside_offset_m(scene)
+    assert before == beside_offset_m(scene)  # kept: the same
+    wider = replace(TRUCK, width_m=3.0)
+    moved = replace(scene, lead=wider, lead_shape=obstacle_shape(wider, 20.0, VEH, RISK))
+    assert beside_offset_m(moved) == pytest.approx(before + 0.5 * RISK.polygon_inflation * 0.45)
+    assert beside_offset_m(scene) == before
+
+
+@pytest.mark.parametrize("speed_mps", [12.0, 15.0])
+def test_one_walk_along_the_pass_answers_as_one_walk_per_sight_distance(speed_mps):
+    """``peek_wanted`` asks ``_abortable`` about two sight distances in one walk; each
+    answer must be the one a walk with that sight alone gives, over short to long sights
+    (the short ones fail early in the walk, the long ones only near its end, or never)."""
+    lead = replace(TRUCK, v_mps=speed_mps)
+    ego = EgoRoadState(200.0 - 8.25 - 24.5 - 0.5 * VEH.length_m, -1.75, 0.0, speed_mps)
+    sights = [60.0 + 20.0 * k for k in range(25)] + [math.inf]
+    alone = {v: behaviour._abortable_throughout(_scene(ego, v, lead=lead), VEH, B)
+             for v in sights}
+    assert not all(alone.values()) and any(alone.values())  # both answers occur
+    for near in sights:
+        for far in sights:
+            scene = _scene(ego, near, lead=lead)
+            assert behaviour._abortable(scene, VEH, B, (near, far)) == (alone[near],
+                                                                      alone[far])
+            # and peek_wanted is "not abortable with this sight, abortable with that one"
+            assert peek_wanted(scene, far, VEH, B) == (
+                near < far and not alone[near] and alone[far])
