@@ -109,19 +109,24 @@ def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road
     given ``b``, the column's end ``pass_target`` finds (without ``b``: the lead)."""
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
+    clearance = _clearance_m(risk_p)
     scene = Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
-                  visibility_m, _clearance_m(risk_p))
+                  visibility_m, clearance)
     if lead is None:
         return scene
     target: RoadVehicle | None = None
+    target_shape: ObstacleShape | None = None
     if state in (Maneuver.OVERTAKE, Maneuver.ABORT):
         target = next((v for v in vehicles if v.vehicle_id == target_id), None)
     elif b is not None:
-        target = pass_target(scene, veh_p, risk_p, b)
+        target, target_shape = _pass_target(scene, veh_p, risk_p, b)
     if target is None or target.vehicle_id == lead.vehicle_id:
         return scene
-    return replace(scene, target=target,
-                   target_shape=obstacle_shape(target, ego.v_mps, veh_p, risk_p))
+    if target_shape is None:
+        target_shape = obstacle_shape(target, ego.v_mps, veh_p, risk_p)
+    # made anew, not replaced: dataclasses.replace costs several times the constructor
+    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
+                 visibility_m, clearance, target=target, target_shape=target_shape)
 
 
 def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
@@ -130,6 +135,12 @@ def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
     lead, the first vehicle in front of which the ego can merge back (``merge_room_ok``,
     checked over the time the pass would take to get there); None when no such gap is within
     ``max_column_vehicles``."""
+    return _pass_target(scene, veh_p, risk_p, b)[0]
+
+
+def _pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
+                 b: BehaviourParams) -> tuple[RoadVehicle | None, ObstacleShape | None]:
+    """``pass_target`` and the target's obstacle shape (made on the way)."""
     assert scene.lead is not None
     ego = scene.ego
     column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
@@ -141,11 +152,11 @@ def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
         assert shape is not None
         ahead = column[k + 1] if k + 1 < len(column) else None
         if ahead is None:
-            return vehicle
+            return vehicle, shape
         horizon = _time_to_pass_s(ego, vehicle, shape, scene, veh_p, b) + b.overtake_margin_s
         if merge_room_ok(shape, vehicle, ahead, horizon, veh_p, b):
-            return vehicle
-    return None
+            return vehicle, shape
+    return None, None
 
 
 def merge_room_ok(shape: ObstacleShape, passed: RoadVehicle, ahead: RoadVehicle,
@@ -286,17 +297,49 @@ def _progress_time_s(width_m: float, moved_m: float, v_mps: float, acc_max_mps2:
         t_jerk, t_hold = math.sqrt(w_peak / jerk), 0.0
         acc = jerk * t_jerk
     half = 2.0 * t_jerk + t_hold
-    # the lateral acceleration of the first half (the second mirrors it, negated), sampled
-    n = 400
-    t = np.linspace(0.0, 2.0 * half, 2 * n + 1)
-    tau = np.where(t <= half, t, t - half)
-    a = np.minimum(np.minimum(jerk * tau, acc), jerk * np.maximum(half - tau, 0.0))
-    a = np.where(t <= half, a, -a)
+    # The lateral acceleration of the first half (the second mirrors it, negated), sampled
+    # at _PROFILE_SAMPLES + 1 times, and integrated twice by the trapezoidal rule. Each new
+    # speed computes this once: np.linspace's, np.where's and np.concatenate's arithmetic,
+    # element for element, without their Python wrappers and temporaries.
+    stop = 2.0 * half
+    step = stop / _PROFILE_SAMPLES
+    if 0.0 < step < math.inf:
+        t = _PROFILE_RAMP * step  # np.linspace(0.0, stop, _PROFILE_SAMPLES + 1)
+        t[-1] = stop
+    else:
+        t = np.linspace(0.0, stop, _PROFILE_SAMPLES + 1)
+    second = int(t.searchsorted(half, "right"))  # t is sorted: t[second:] > half
+    tau = t.copy()
+    tau[second:] -= half
+    a = tau * jerk
+    np.minimum(a, acc, out=a)
+    down = half - tau
+    np.maximum(down, 0.0, out=down)
+    down *= jerk
+    np.minimum(a, down, out=a)
+    np.negative(a[second:], out=a[second:])
     dt = t[1] - t[0]
-    w = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)])
-    y = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+    w = _trapezoid_integral(a, dt)
+    y = _trapezoid_integral(w, dt)
     y *= width_m / y[-1]  # the sampling's rounding: the move ends exactly on width_m
     return float(np.interp(moved_m, y, t))
+
+
+_PROFILE_SAMPLES = 800  # intervals over the whole move
+_PROFILE_RAMP = np.arange(_PROFILE_SAMPLES + 1, dtype=float)
+_PROFILE_RAMP.flags.writeable = False
+
+
+def _trapezoid_integral(f: np.ndarray, dt: float) -> np.ndarray:
+    """The running trapezoidal integral of ``f`` at spacing ``dt``, 0 at the start:
+    ``np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * dt)])``, the same sums."""
+    out = np.empty_like(f)
+    out[0] = 0.0
+    step = f[1:] + f[:-1]
+    step *= 0.5
+    step *= dt
+    np.cumsum(step, out=out[1:])
+    return out
 
 
 def beside_offset_m(scene: Scene) -> float:

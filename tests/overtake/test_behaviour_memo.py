@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from overtake import behaviour
@@ -83,3 +84,41 @@ def test_one_walk_along_the_pass_answers_as_one_walk_per_sight_distance(speed_mp
             # and peek_wanted is "not abortable with this sight, abortable with that one"
             assert peek_wanted(scene, far, VEH, B) == (
                 near < far and not alone[near] and alone[far])
+
+
+def _progress_reference_s(width_m, moved_m, v_mps, acc_max_mps2, wheelbase_m, delta_max_rad,
+                          steer_rate_radps):
+    """The lane change's sampled profile as first written (np.linspace, np.where,
+    np.concatenate), which ``behaviour._progress_time_s`` computes without their wrappers."""
+    curv = v_mps * v_mps / wheelbase_m
+    acc = min(acc_max_mps2, curv * math.tan(delta_max_rad))
+    jerk = curv * steer_rate_radps
+    w_peak = 0.5 * acc * (-acc / jerk + math.sqrt((acc / jerk) ** 2 + 4.0 * width_m / acc))
+    if w_peak >= acc * acc / jerk:
+        t_jerk, t_hold = acc / jerk, w_peak / acc - acc / jerk
+    else:
+        t_jerk, t_hold = math.sqrt(w_peak / jerk), 0.0
+        acc = jerk * t_jerk
+    half = 2.0 * t_jerk + t_hold
+    t = np.linspace(0.0, 2.0 * half, 801)
+    tau = np.where(t <= half, t, t - half)
+    a = np.minimum(np.minimum(jerk * tau, acc), jerk * np.maximum(half - tau, 0.0))
+    a = np.where(t <= half, a, -a)
+    dt = t[1] - t[0]
+    w = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+    y *= width_m / y[-1]
+    return float(np.interp(moved_m, y, t))
+
+
+def test_the_lane_change_profile_is_the_sampled_one_to_the_bit():
+    """Every miss of its cache computes the profile anew: the same floats as the plain
+    numpy formulation, over slow and fast moves, narrow and wide ones, and both the
+    trapezoidal (peak acceleration reached) and the triangular profile."""
+    rng = np.random.default_rng(5)
+    for _ in range(400):
+        width = float(rng.uniform(0.05, 7.0))
+        args = (width, float(rng.uniform(0.0, width)), float(rng.uniform(0.2, 40.0)),
+                float(rng.uniform(0.5, 9.0)), float(rng.uniform(2.0, 4.0)),
+                float(rng.uniform(0.2, 0.7)), float(rng.uniform(0.05, 1.0)))
+        assert behaviour._progress_time_s.__wrapped__(*args) == _progress_reference_s(*args)
