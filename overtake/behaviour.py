@@ -85,9 +85,14 @@ def in_ego_lane(veh: RoadVehicle, road: Road) -> bool:
 
 def nearest_ahead_in_lane(ego: EgoRoadState, vehicles: tuple[RoadVehicle, ...], road: Road
                           ) -> RoadVehicle | None:
-    ahead = [v for v in vehicles if v.direction is Direction.SAME and v.s_m > ego.s_m
-             and in_ego_lane(v, road)]
-    return min(ahead, key=lambda v: v.s_m, default=None)
+    # in_ego_lane's bounds read once: this runs over all vehicles twice a step
+    lo, hi, ego_s = road.right_edge_d, road.centre_line_d, ego.s_m
+    nearest = None
+    for v in vehicles:  # the first of the nearest, as min() picks it
+        if (v.direction is Direction.SAME and v.s_m > ego_s and lo <= v.d_m <= hi
+                and (nearest is None or v.s_m < nearest.s_m)):
+            nearest = v
+    return nearest
 
 
 def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
@@ -143,9 +148,9 @@ def _pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
     """``pass_target`` and the target's obstacle shape (made on the way)."""
     assert scene.lead is not None
     ego = scene.ego
+    lo, hi, lead_s = scene.road.right_edge_d, scene.road.centre_line_d, scene.lead.s_m
     column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
-                     and in_ego_lane(v, scene.road) and v.s_m >= scene.lead.s_m),
-                    key=lambda v: v.s_m)
+                     and lo <= v.d_m <= hi and v.s_m >= lead_s), key=lambda v: v.s_m)
     for k, vehicle in enumerate(column[:b.max_column_vehicles]):
         shape = scene.lead_shape if k == 0 else obstacle_shape(vehicle, ego.v_mps, veh_p,
                                                                 risk_p)
@@ -569,8 +574,9 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
     # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a
     # column were judged too short (pass_target); the ego never merges into one.
+    lo, hi, target_s = scene.road.right_edge_d, scene.road.centre_line_d, target.s_m
     ahead = [v for v in scene.vehicles if v.direction is Direction.SAME
-             and in_ego_lane(v, scene.road) and v.s_m > target.s_m]
+             and lo <= v.d_m <= hi and v.s_m > target_s]
     if ahead and not merge_room_ok(shape, target, min(ahead, key=lambda v: v.s_m), horizon,
                                    veh_p, b):
         return False

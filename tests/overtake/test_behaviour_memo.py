@@ -122,3 +122,20 @@ def test_the_lane_change_profile_is_the_sampled_one_to_the_bit():
                 float(rng.uniform(0.5, 9.0)), float(rng.uniform(2.0, 4.0)),
                 float(rng.uniform(0.2, 0.7)), float(rng.uniform(0.05, 1.0)))
         assert behaviour._progress_time_s.__wrapped__(*args) == _progress_reference_s(*args)
+
+
+def test_the_nearest_vehicle_ahead_in_the_lane_is_the_first_of_the_nearest():
+    def car(vid: str, s: float, d: float = -1.75, direction: Direction = Direction.SAME):
+        return RoadVehicle(vid, s, d, 0.0, 10.0, 4.5, 1.8, direction)
+
+    ego = EgoRoadState(100.0, -1.75, 0.0, 10.0)
+    cars = (car("behind", 90.0), car("far", 160.0), car("twin_a", 130.0),
+            car("opposite_lane", 110.0, 1.75), car("oncoming", 105.0, -1.75, Direction.ONCOMING),
+            car("twin_b", 130.0), car("off_road", 101.0, -3.6))
+    assert behaviour.nearest_ahead_in_lane(ego, cars, ROAD).vehicle_id == "twin_a"
+    assert behaviour.nearest_ahead_in_lane(ego, cars[::-1], ROAD).vehicle_id == "twin_b"
+    assert behaviour.nearest_ahead_in_lane(replace(ego, s_m=170.0), cars, ROAD) is None
+    # on the lane's edges (the centre line, the right edge) still in it
+    edges = (car("on_centre_line", 140.0, 0.0), car("on_right_edge", 150.0, -3.5))
+    assert behaviour.nearest_ahead_in_lane(ego, edges, ROAD).vehicle_id == "on_centre_line"
+    assert behaviour.nearest_ahead_in_lane(ego, edges[1:], ROAD).vehicle_id == "on_right_edge"
