@@ -624,6 +624,9 @@ def _abortable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams,
              if not abortable[i]]
     for i, _ in open_:
         abortable[i] = True
+    open_ = [(i, t) for i, t in open_ if not math.isnan(t)]  # t_c > nan never holds
+    if not open_:
+        return tuple(abortable)
     earliest = min(t for _, t in open_)
     dt = b.pass_prediction_step_s
     offset = _pass_offset_m(scene, b)
