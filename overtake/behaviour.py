@@ -679,9 +679,16 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     """sigma_4: an oncoming vehicle (seen, or unseen beyond the visibility limit) meets the
     ego before the pass completes, and falling back is the quicker way out of the opposite
     lane. When finishing is quicker, aborting would only keep the ego there longer."""
-    t_c, t_unseen, t_f, t_f_next = _unseen_terms(scene, veh_p, b)
+    assert scene.lead is not None
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
+    if not (seen_conflict or t_c > t_unseen):
+        # no conflict whatever the fall back takes: not predicted (most steps of L and F,
+        # where the FSM does not look at sigma_4, and with an unlimited sight)
+        return False
+    t_f, t_f_next = _fallback_times_s(scene, veh_p, b)
     unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
@@ -697,13 +704,19 @@ def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     long one step from now (the ego and the lead moved on: the fall back's time jumps once
     the ego has ground to lose); before that, falling back is still possible and the pass
     goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one."""
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
+    return (t_c, t_unseen, *_fallback_times_s(scene, veh_p, b))
+
+
+def _fallback_times_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
+                      ) -> tuple[float, float]:
+    """``fallback_time_s`` [s] now and with the ego and the lead one step on (the same move
+    back, from ``fallback_offset_m``), plus that step."""
     ego, lead = scene.ego, scene.lead
     assert lead is not None
-    t_c = remaining_pass_time_s(scene, veh_p, b)
     dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
-    t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     back_from = fallback_offset_m(scene)
-    # fallback_time_s now and with the ego and the lead one step on (the same move back)
     lead_vs, half, gap = lead.vs_mps, 0.5 * veh_p.length_m, b.fallback_gap_m
     t_back = _return_time_s(min(ego.v_mps, lead_vs), width, veh_p, b, back_from)
     u0 = ego.v_mps - lead_vs
@@ -712,7 +725,7 @@ def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     rear_next = lead.s_m + lead_vs * dt - 0.5 * lead.length_m
     t_f_next = dt + _fallback_braking_s(ego.s_m + ego.v_mps * dt + half - (rear_next - gap),
                                         u0, lead_vs, ego.a_mps2, veh_p, b, t_back)
-    return t_c, t_unseen, t_f, t_f_next
+    return t_f, t_f_next
 
 
 def unseen_shortfall_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:

@@ -139,3 +139,26 @@ def test_the_nearest_vehicle_ahead_in_the_lane_is_the_first_of_the_nearest():
     edges = (car("on_centre_line", 140.0, 0.0), car("on_right_edge", 150.0, -3.5))
     assert behaviour.nearest_ahead_in_lane(ego, edges, ROAD).vehicle_id == "on_centre_line"
     assert behaviour.nearest_ahead_in_lane(ego, edges[1:], ROAD).vehicle_id == "on_right_edge"
+
+
+def test_sigma_4_skips_the_fall_back_only_where_it_decides_nothing():
+    """``_collision_predicted`` leaves the fall back's times out when no conflict is possible
+    whatever they are: its answer must be the full rule's, over a pass with and without a
+    visibility limit and with an oncoming car near and far."""
+    lead = replace(TRUCK, length_m=4.5, width_m=1.8, v_mps=10.0)
+    answers = set()
+    for k in range(60):
+        ego = EgoRoadState(170.0 + k, -1.75 + min(k, 20) * 0.15, 0.0, 13.0, -1.0)
+        for visibility in (math.inf, 250.0, 120.0):
+            for gap in (None, 400.0, 150.0, 60.0):
+                cars = (lead,) if gap is None else (lead, RoadVehicle(
+                    "car", ego.s_m + gap, 1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING))
+                scene = build_scene(O, "truck", ego, ROAD, cars, VEH, RISK,
+                                    visibility_m=visibility, b=B, target_id="truck")
+                t_c, t_unseen, t_f, t_f_next = behaviour._unseen_terms(scene, VEH, B)
+                seen = behaviour.meeting_time_s(scene, VEH) < t_c + B.abort_margin_s
+                unseen = t_c > t_unseen and t_f_next > t_unseen
+                full = (seen or unseen) and t_f <= t_c
+                assert behaviour._collision_predicted(scene, VEH, B) == full
+                answers.add(full)
+    assert answers == {True, False}
