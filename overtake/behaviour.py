@@ -85,9 +85,14 @@ def in_ego_lane(veh: RoadVehicle, road: Road) -> bool:
 
 def nearest_ahead_in_lane(ego: EgoRoadState, vehicles: tuple[RoadVehicle, ...], road: Road
                           ) -> RoadVehicle | None:
-    ahead = [v for v in vehicles if v.direction is Direction.SAME and v.s_m > ego.s_m
-             and in_ego_lane(v, road)]
-    return min(ahead, key=lambda v: v.s_m, default=None)
+    # in_ego_lane's bounds read once: this runs over all vehicles twice a step
+    lo, hi, ego_s = road.right_edge_d, road.centre_line_d, ego.s_m
+    nearest = None
+    for v in vehicles:  # the first of the nearest, as min() picks it
+        if (v.direction is Direction.SAME and v.s_m > ego_s and lo <= v.d_m <= hi
+                and (nearest is None or v.s_m < nearest.s_m)):
+            nearest = v
+    return nearest
 
 
 def select_lead(state: Maneuver, latched_id: str | None, ego: EgoRoadState,
@@ -109,19 +114,24 @@ def build_scene(state: Maneuver, latched_id: str | None, ego: EgoRoadState, road
     given ``b``, the column's end ``pass_target`` finds (without ``b``: the lead)."""
     lead = select_lead(state, latched_id, ego, vehicles, road)
     shape = obstacle_shape(lead, ego.v_mps, veh_p, risk_p) if lead is not None else None
+    clearance = _clearance_m(risk_p)
     scene = Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
-                  visibility_m, _clearance_m(risk_p))
+                  visibility_m, clearance)
     if lead is None:
         return scene
     target: RoadVehicle | None = None
+    target_shape: ObstacleShape | None = None
     if state in (Maneuver.OVERTAKE, Maneuver.ABORT):
         target = next((v for v in vehicles if v.vehicle_id == target_id), None)
     elif b is not None:
-        target = pass_target(scene, veh_p, risk_p, b)
+        target, target_shape = _pass_target(scene, veh_p, risk_p, b)
     if target is None or target.vehicle_id == lead.vehicle_id:
         return scene
-    return replace(scene, target=target,
-                   target_shape=obstacle_shape(target, ego.v_mps, veh_p, risk_p))
+    if target_shape is None:
+        target_shape = obstacle_shape(target, ego.v_mps, veh_p, risk_p)
+    # made anew, not replaced: dataclasses.replace costs several times the constructor
+    return Scene(ego, road, vehicles, lead, shape, request_overtake, request_abort,
+                 visibility_m, clearance, target=target, target_shape=target_shape)
 
 
 def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
@@ -130,22 +140,28 @@ def pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
     lead, the first vehicle in front of which the ego can merge back (``merge_room_ok``,
     checked over the time the pass would take to get there); None when no such gap is within
     ``max_column_vehicles``."""
+    return _pass_target(scene, veh_p, risk_p, b)[0]
+
+
+def _pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
+                 b: BehaviourParams) -> tuple[RoadVehicle | None, ObstacleShape | None]:
+    """``pass_target`` and the target's obstacle shape (made on the way)."""
     assert scene.lead is not None
     ego = scene.ego
+    lo, hi, lead_s = scene.road.right_edge_d, scene.road.centre_line_d, scene.lead.s_m
     column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
-                     and in_ego_lane(v, scene.road) and v.s_m >= scene.lead.s_m),
-                    key=lambda v: v.s_m)
+                     and lo <= v.d_m <= hi and v.s_m >= lead_s), key=lambda v: v.s_m)
     for k, vehicle in enumerate(column[:b.max_column_vehicles]):
         shape = scene.lead_shape if k == 0 else obstacle_shape(vehicle, ego.v_mps, veh_p,
                                                                 risk_p)
         assert shape is not None
         ahead = column[k + 1] if k + 1 < len(column) else None
         if ahead is None:
-            return vehicle
+            return vehicle, shape
         horizon = _time_to_pass_s(ego, vehicle, shape, scene, veh_p, b) + b.overtake_margin_s
         if merge_room_ok(shape, vehicle, ahead, horizon, veh_p, b):
-            return vehicle
-    return None
+            return vehicle, shape
+    return None, None
 
 
 def merge_room_ok(shape: ObstacleShape, passed: RoadVehicle, ahead: RoadVehicle,
@@ -286,27 +302,64 @@ def _progress_time_s(width_m: float, moved_m: float, v_mps: float, acc_max_mps2:
         t_jerk, t_hold = math.sqrt(w_peak / jerk), 0.0
         acc = jerk * t_jerk
     half = 2.0 * t_jerk + t_hold
-    # the lateral acceleration of the first half (the second mirrors it, negated), sampled
-    n = 400
-    t = np.linspace(0.0, 2.0 * half, 2 * n + 1)
-    tau = np.where(t <= half, t, t - half)
-    a = np.minimum(np.minimum(jerk * tau, acc), jerk * np.maximum(half - tau, 0.0))
-    a = np.where(t <= half, a, -a)
+    # The lateral acceleration of the first half (the second mirrors it, negated), sampled
+    # at _PROFILE_SAMPLES + 1 times, and integrated twice by the trapezoidal rule. Each new
+    # speed computes this once: np.linspace's, np.where's and np.concatenate's arithmetic,
+    # element for element, without their Python wrappers and temporaries.
+    stop = 2.0 * half
+    step = stop / _PROFILE_SAMPLES
+    if 0.0 < step < math.inf:
+        t = _PROFILE_RAMP * step  # np.linspace(0.0, stop, _PROFILE_SAMPLES + 1)
+        t[-1] = stop
+    else:
+        t = np.linspace(0.0, stop, _PROFILE_SAMPLES + 1)
+    second = int(t.searchsorted(half, "right"))  # t is sorted: t[second:] > half
+    tau = t.copy()
+    tau[second:] -= half
+    a = tau * jerk
+    np.minimum(a, acc, out=a)
+    down = half - tau
+    np.maximum(down, 0.0, out=down)
+    down *= jerk
+    np.minimum(a, down, out=a)
+    np.negative(a[second:], out=a[second:])
     dt = t[1] - t[0]
-    w = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)])
-    y = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * dt)])
+    w = _trapezoid_integral(a, dt)
+    y = _trapezoid_integral(w, dt)
     y *= width_m / y[-1]  # the sampling's rounding: the move ends exactly on width_m
     return float(np.interp(moved_m, y, t))
+
+
+_PROFILE_SAMPLES = 800  # intervals over the whole move
+_PROFILE_RAMP = np.arange(_PROFILE_SAMPLES + 1, dtype=float)
+_PROFILE_RAMP.flags.writeable = False
+
+
+def _trapezoid_integral(f: np.ndarray, dt: float) -> np.ndarray:
+    """The running trapezoidal integral of ``f`` at spacing ``dt``, 0 at the start:
+    ``np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * dt)])``, the same sums."""
+    out = np.empty_like(f)
+    out[0] = 0.0
+    step = f[1:] + f[:-1]
+    step *= 0.5
+    step *= dt
+    np.cumsum(step, out=out[1:])
+    return out
 
 
 def beside_offset_m(scene: Scene) -> float:
     """[m] how far above its lane centre the ego's centre passes the lead: on the safe side
     of the lead's hexagon, the risk clearance beyond it (the least intrusion the safe set
     allows)."""
+    memo = scene.__dict__.get("_beside_offset_m")  # a pure function of the (frozen) scene
+    if memo is not None:
+        return memo
     assert scene.lead_shape is not None
     shapes = [scene.lead_shape] + ([scene.target_shape] if scene.target_shape else [])
-    top = max(float(np.max(sh.vertices[:, 1])) for sh in shapes)
-    return max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+    top = max(float(sh.vertices[:, 1].max()) for sh in shapes)
+    offset = max(top + scene.clearance_m - scene.road.ego_lane_center_d, 0.0)
+    scene.__dict__["_beside_offset_m"] = offset
+    return offset
 
 
 def exit_offset_m(lane_width_m: float, veh_p: VehicleParams, b: BehaviourParams) -> float:
@@ -340,9 +393,15 @@ def merge_time_s(lead: RoadVehicle, road: Road, veh_p: VehicleParams,
 def remaining_pass_time_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
     """Predicted time until the ego's centre passes the lead's configuration-space front
     vertex (sigma_3) plus the merge back into the lane."""
+    # once per scene and parameters: sigma_2, sigma_4 and the pass record all ask for it
+    memo = scene.__dict__.get("_remaining_pass_s")
+    if memo is not None and memo[0] is veh_p and memo[1] is b:
+        return memo[2]
     target, shape = scene.pass_vehicle, scene.pass_shape
     assert target is not None and shape is not None
-    return _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
+    t = _time_to_pass_s(scene.ego, target, shape, scene, veh_p, b)
+    scene.__dict__["_remaining_pass_s"] = (veh_p, b, t)
+    return t
 
 
 def _pass_offset_m(scene: Scene, b: BehaviourParams) -> float | None:
@@ -366,20 +425,29 @@ def fallback_time_s(ego_s_m: float, ego_v_mps: float, lead: RoadVehicle, veh_p: 
     the lead's speed, the speed it has fallen back to, or the ego's if slower, until the
     footprint has left the opposite lane). Constant lead speed; inf if the ego cannot drop
     behind (a stopped lead beside it)."""
+    lead_vs = lead.vs_mps
     to_lose = ego_s_m + 0.5 * veh_p.length_m - (lead.rear_s_m - b.fallback_gap_m)
-    t_return = _return_time_s(min(ego_v_mps, lead.vs_mps), lane_width_m, veh_p, b, offset_m)
-    if to_lose <= 0.0:
-        return t_return
+    t_return = _return_time_s(min(ego_v_mps, lead_vs), lane_width_m, veh_p, b, offset_m)
+    return _fallback_braking_s(to_lose, ego_v_mps - lead_vs, lead_vs, ego_a_mps2, veh_p, b,
+                               t_return)
+
+
+def _fallback_braking_s(to_lose_m: float, u0_mps: float, lead_vs_mps: float,
+                        ego_a_mps2: float, veh_p: VehicleParams, b: BehaviourParams,
+                        t_return_s: float) -> float:
+    """``fallback_time_s`` from the ground to lose on the lead [m], the relative speed [m/s]
+    and the move back's time [s] (the abortability check's loop calls it with floats)."""
+    if to_lose_m <= 0.0:
+        return t_return_s
     # the braking ramp: a(t) linear from a0 to -decel
     a0, decel = max(ego_a_mps2, -b.fallback_decel_mps2), b.fallback_decel_mps2
     t_ramp = (a0 + decel) / veh_p.jerk_brake_abort_mps3
-    u0 = ego_v_mps - lead.vs_mps  # relative speed
-    gained = u0 * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
-    u1 = u0 + 0.5 * t_ramp * (a0 - decel)
-    drop = min(b.fallback_speed_drop_mps, lead.vs_mps)
+    gained = u0_mps * t_ramp + t_ramp * t_ramp * (a0 / 3.0 - decel / 6.0)
+    u1 = u0_mps + 0.5 * t_ramp * (a0 - decel)
+    drop = min(b.fallback_speed_drop_mps, lead_vs_mps)
     # losing ground on the lead = gaining it in the mirrored relative frame
-    t = t_ramp + time_to_gain(to_lose + gained, -u1, drop, decel)
-    return t + t_return
+    t = t_ramp + time_to_gain(to_lose_m + gained, -u1, drop, decel)
+    return t + t_return_s
 
 
 def _return_time_s(v_mps: float, lane_width_m: float, veh_p: VehicleParams,
@@ -396,13 +464,18 @@ def phantom_arrival_s(scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
     """Time for an unseen oncoming vehicle, centre just beyond the visibility limit, driving
     at ``unseen_oncoming_speed_mps`` (default: the opposite lane's limit), to meet the ego's
     front."""
-    if math.isinf(scene.visibility_m):
+    return _arrival_s(scene.visibility_m, scene, ego_v_mps, veh_p, b)
+
+
+def _arrival_s(visibility_m: float, scene: Scene, ego_v_mps: float, veh_p: VehicleParams,
+               b: BehaviourParams) -> float:
+    """``phantom_arrival_s`` with the unseen car's centre ``visibility_m`` ahead."""
+    if math.isinf(visibility_m):
         return math.inf
     speed = b.unseen_oncoming_speed_mps
     if speed is None:  # the highest limit it meets on its way to the ego
-        speed = limit_range_mps(scene.road, scene.ego.s_m,
-                                scene.ego.s_m + scene.visibility_m)[1]
-    gap = scene.visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
+        speed = limit_range_mps(scene.road, scene.ego.s_m, scene.ego.s_m + visibility_m)[1]
+    gap = visibility_m - 0.5 * b.unseen_oncoming_length_m - 0.5 * veh_p.length_m
     return max(gap, 0.0) / (ego_v_mps + speed)
 
 
@@ -501,8 +574,9 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
     # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a
     # column were judged too short (pass_target); the ego never merges into one.
+    lo, hi, target_s = scene.road.right_edge_d, scene.road.centre_line_d, target.s_m
     ahead = [v for v in scene.vehicles if v.direction is Direction.SAME
-             and in_ego_lane(v, scene.road) and v.s_m > target.s_m]
+             and lo <= v.d_m <= hi and v.s_m > target_s]
     if ahead and not merge_room_ok(shape, target, min(ahead, key=lambda v: v.s_m), horizon,
                                    veh_p, b):
         return False
@@ -523,41 +597,76 @@ def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     ego may use (a slow pass lingers beside the lead, a fast one is far ahead when it has to
     brake), against the arrival at the pass speed (the soonest). ``unseen_margin_s`` here is
     the hysteresis over sigma_4's point of no return, which uses none."""
-    if math.isinf(scene.visibility_m):
-        return True
+    return _abortable(scene, veh_p, b, (scene.visibility_m,))[0]
+
+
+def _abortable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams,
+               visibilities_m: tuple[float, ...]) -> tuple[bool, ...]:
+    """``_abortable_throughout`` with the unseen car's centre at each of ``visibilities_m``
+    ahead instead of ``scene.visibility_m``, in one walk along the predicted pass: only the
+    unseen car's arrival differs between them (``peek_wanted`` asks for two)."""
+    abortable = [math.isinf(v) for v in visibilities_m]
+    if all(abortable):
+        return tuple(abortable)
     lead, target, shape, ego = scene.lead, scene.pass_vehicle, scene.pass_shape, scene.ego
     assert lead is not None and target is not None and shape is not None
     v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
-    dv_max = v_pass - target.vs_mps
+    target_s, target_vs = target.s_m, target.vs_mps
+    dv_max = v_pass - target_vs
     if dv_max <= 0.0:
-        return False
+        return tuple(abortable)
     # relative to the (last) passed vehicle: the ego's centre offset from it at sigma_3
-    front_rel = shape.front_vertex[0] - target.s_m
-    t_unseen = (phantom_arrival_s(scene, max(v_pass, ego.v_mps), veh_p, b) - b.unseen_margin_s
-                - scene.extra_unseen_margin_s)
+    front_rel = shape.front_vertex[0] - target_s
+    v_unseen = max(v_pass, ego.v_mps)
+    # [(index, the unseen car's arrival less the margins)] of those not decided yet
+    open_ = [(i, _arrival_s(v, scene, v_unseen, veh_p, b) - b.unseen_margin_s
+              - scene.extra_unseen_margin_s) for i, v in enumerate(visibilities_m)
+             if not abortable[i]]
+    for i, _ in open_:
+        abortable[i] = True
+    open_ = [(i, t) for i, t in open_ if not math.isnan(t)]  # t_c > nan never holds
+    if not open_:
+        return tuple(abortable)
+    earliest = min(t for _, t in open_)
     dt = b.pass_prediction_step_s
     offset = _pass_offset_m(scene, b)
     t_merge = merge_time_s(target, scene.road, veh_p, b, offset, scene.pass_speed_cap_mps)
     back_from = fallback_offset_m(scene)
     width = scene.road.lane_width_m
+    # fallback_time_s's terms, as floats (the walk takes ~100 steps a pass)
+    lead_s, lead_vs, lead_half = lead.s_m, lead.vs_mps, 0.5 * lead.length_m
+    ego_half, gap = 0.5 * veh_p.length_m, b.fallback_gap_m
+    returns: dict[float, float] = {}  # the move back's time by the speed it is made at
     for accel in (b.abortable_check_accel_mps2, veh_p.a_max_mps2):
         # relative position / speed, and the time into the pass (the fall back is behind
         # the lead, which for a column is not the vehicle the pass is measured against)
-        r, u, tau = ego.s_m - target.s_m, ego.v_mps - target.vs_mps, 0.0
+        r, u, tau = ego.s_m - target_s, ego.v_mps - target_vs, 0.0
         while r < front_rel:
             t_c = time_to_gain(front_rel - r, u, dv_max, b.pass_accel_mps2) + t_merge
-            a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
-            if t_c > t_unseen:
-                lead_then = lead if tau == 0.0 else replace(
-                    lead, s_m=lead.s_m + lead.vs_mps * tau)
-                if fallback_time_s(target.s_m + target.vs_mps * tau + r, target.vs_mps + u,
-                                   lead_then, veh_p, b, width, a_now, back_from) > t_unseen:
-                    return False
+            if t_c > earliest:
+                a_now = accel if u < dv_max else 0.0  # the predicted acceleration, for the ramp
+                ego_v = target_vs + u
+                v_back = min(ego_v, lead_vs)
+                t_back = returns.get(v_back)
+                if t_back is None:
+                    t_back = returns[v_back] = _return_time_s(v_back, width, veh_p, b, back_from)
+                lead_rear = (lead_s if tau == 0.0 else lead_s + lead_vs * tau) - lead_half
+                to_lose = target_s + target_vs * tau + r + ego_half - (lead_rear - gap)
+                t_f = _fallback_braking_s(to_lose, ego_v - lead_vs, lead_vs, a_now, veh_p, b,
+                                          t_back)
+                if t_f > earliest:
+                    for i, t_unseen in open_:
+                        if t_c > t_unseen and t_f > t_unseen:
+                            abortable[i] = False
+                    open_ = [(i, t) for i, t in open_ if abortable[i]]
+                    if not open_:
+                        return tuple(abortable)
+                    earliest = min(t for _, t in open_)
             u_next = min(u + accel * dt, max(dv_max, u))
             r += 0.5 * (u + u_next) * dt
             u = u_next
             tau += dt
-    return True
+    return tuple(abortable)
 
 
 def fallback_offset_m(scene: Scene) -> float:
@@ -570,9 +679,16 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     """sigma_4: an oncoming vehicle (seen, or unseen beyond the visibility limit) meets the
     ego before the pass completes, and falling back is the quicker way out of the opposite
     lane. When finishing is quicker, aborting would only keep the ego there longer."""
-    t_c, t_unseen, t_f, t_f_next = _unseen_terms(scene, veh_p, b)
+    assert scene.lead is not None
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
+    if not (seen_conflict or t_c > t_unseen):
+        # no conflict whatever the fall back takes: not predicted (most steps of L and F,
+        # where the FSM does not look at sigma_4, and with an unlimited sight)
+        return False
+    t_f, t_f_next = _fallback_times_s(scene, veh_p, b)
     unseen_conflict = t_c > t_unseen and t_f_next > t_unseen
     if not (seen_conflict or unseen_conflict):
         return False
@@ -588,17 +704,28 @@ def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
     long one step from now (the ego and the lead moved on: the fall back's time jumps once
     the ego has ground to lose); before that, falling back is still possible and the pass
     goes on. No margin: the unseen car is already the worst case, and sigma_2 kept one."""
+    t_c = remaining_pass_time_s(scene, veh_p, b)
+    t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
+    return (t_c, t_unseen, *_fallback_times_s(scene, veh_p, b))
+
+
+def _fallback_times_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
+                      ) -> tuple[float, float]:
+    """``fallback_time_s`` [s] now and with the ego and the lead one step on (the same move
+    back, from ``fallback_offset_m``), plus that step."""
     ego, lead = scene.ego, scene.lead
     assert lead is not None
-    t_c = remaining_pass_time_s(scene, veh_p, b)
     dt, width = b.pass_prediction_step_s, scene.road.lane_width_m
-    t_unseen = phantom_arrival_s(scene, ego.v_mps, veh_p, b)
     back_from = fallback_offset_m(scene)
-    t_f = fallback_time_s(ego.s_m, ego.v_mps, lead, veh_p, b, width, ego.a_mps2, back_from)
-    t_f_next = dt + fallback_time_s(ego.s_m + ego.v_mps * dt, ego.v_mps,
-                                    replace(lead, s_m=lead.s_m + lead.vs_mps * dt), veh_p, b,
-                                    width, ego.a_mps2, back_from)
-    return t_c, t_unseen, t_f, t_f_next
+    lead_vs, half, gap = lead.vs_mps, 0.5 * veh_p.length_m, b.fallback_gap_m
+    t_back = _return_time_s(min(ego.v_mps, lead_vs), width, veh_p, b, back_from)
+    u0 = ego.v_mps - lead_vs
+    t_f = _fallback_braking_s(ego.s_m + half - (lead.rear_s_m - gap), u0, lead_vs,
+                              ego.a_mps2, veh_p, b, t_back)
+    rear_next = lead.s_m + lead_vs * dt - 0.5 * lead.length_m
+    t_f_next = dt + _fallback_braking_s(ego.s_m + ego.v_mps * dt + half - (rear_next - gap),
+                                        u0, lead_vs, ego.a_mps2, veh_p, b, t_back)
+    return t_f, t_f_next
 
 
 def unseen_shortfall_s(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
@@ -642,10 +769,10 @@ def peek_wanted(scene: Scene, unoccluded_m: float, veh_p: VehicleParams,
         return False
     target = scene.pass_vehicle
     assert target is not None
-    if pass_speed_mps(target, b) > b.max_pass_speed_mps or _abortable_throughout(
-            scene, veh_p, b):
+    if pass_speed_mps(target, b) > b.max_pass_speed_mps:
         return False
-    return _abortable_throughout(replace(scene, visibility_m=unoccluded_m), veh_p, b)
+    now, unoccluded = _abortable(scene, veh_p, b, (scene.visibility_m, unoccluded_m))
+    return not now and unoccluded
 
 
 def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: float = 0.0,
