@@ -7,6 +7,8 @@ s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
      drivable motion (not in the paper): |a_k - a_{k-1}| / Ts, |delta_k - delta_{k-1}| / Ts
      and the lateral acceleration v^2 tan(delta_k) / L at both ends of stage k are bounded
      (``MotionLimits``, a per-solve choice: the abort gets more)
+     on a curved road, the footprint's corners within the road edges (``EdgeRow``): a body
+     turned against the frame reaches past the half width the centre's bounds allow for
 
 The rate limits couple consecutive inputs. To keep every constraint on one stage's
 (x_k, u_k), the structure FATROP needs, the state is augmented with the previous input:
@@ -71,6 +73,8 @@ _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
                               "steer_rate_max_emergency_radps"})
 # g entries of the path constraints in constraint_slots (gaps are -1, obstacles 0..m-1)
 _PATH_SLOT = -2
+# g entries of a curved road's footprint rows (EdgeRow) in constraint_slots
+_EDGE_SLOT = -3
 
 
 # y's (lower, upper) bounds [m]: one pair for all stages, or arrays over stages 0..N
@@ -101,6 +105,18 @@ class PathRow(IntEnum):
 
 
 N_PATH = len(PathRow)
+
+
+class EdgeRow(IntEnum):
+    """A curved road's stage k >= 1 footprint rows on x_k, after its obstacles (``Nmpc._edges``):
+    the farthest corner to the left against the upper bound on d, the farthest to the right
+    against the lower one (bounds: the centre's, ``DBounds``)."""
+
+    LEFT = 0  # [m] d + (L/2) |sin psi| + (W/2) (cos psi - 1) <= upper bound
+    RIGHT = 1  # [m] d - (L/2) |sin psi| - (W/2) (cos psi - 1) >= lower bound
+
+
+N_EDGE = len(EdgeRow)
 
 
 @dataclass(frozen=True)
@@ -369,6 +385,8 @@ class _Slots:
     ineq_idx: np.ndarray
     path_idx: np.ndarray  # (n, N_PATH) where stage k's path constraints sit in g
     obs_idx: np.ndarray  # (m, n) where obstacle j's constraint of stage k + 1 sits in g
+    edge_idx: np.ndarray  # (n, N_EDGE) stage k + 1's footprint rows in g; (0, N_EDGE) straight
+    curved: bool  # in a curved road's frame
     par_template: np.ndarray
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
     # lbg and ubg with feasibility_tol folded in (Nmpc._feasible): the equalities' |g| < tol
@@ -388,19 +406,21 @@ class _Posed:
     n_obstacles: int  # obstacles constrained
 
 
-def constraint_slots(n: int, m: int) -> np.ndarray:
+def constraint_slots(n: int, m: int, curved: bool = False) -> np.ndarray:
     """For each entry of g, its obstacle slot, -1 for the dynamics gaps, -2 for the path
-    constraints (``PathRow``); stage by stage: gap k, stage k's path constraints, then its m
-    obstacles (x_0 is fixed, so stage 0 has none), the layout FATROP's structure detection
-    needs; IPOPT does not mind."""
+    constraints (``PathRow``), -3 for a curved road's footprint rows (``EdgeRow``); stage by
+    stage: gap k, stage k's path constraints, then its m obstacles and (``curved``) its
+    footprint rows (x_0 is fixed, so stage 0 has neither), the layout FATROP's structure
+    detection needs; IPOPT does not mind."""
     path = [_PATH_SLOT] * N_PATH
-    stage = [-1] * N_AUG + path + list(range(m))
-    return np.array([-1] * N_AUG + path + stage * (n - 1) + list(range(m)))
+    edges = [_EDGE_SLOT] * (N_EDGE if curved else 0)
+    stage = [-1] * N_AUG + path + list(range(m)) + edges
+    return np.array([-1] * N_AUG + path + stage * (n - 1) + list(range(m)) + edges)
 
 
-def constraint_layout(n: int, m: int) -> np.ndarray:
+def constraint_layout(n: int, m: int, curved: bool = False) -> np.ndarray:
     """Equality flags of g."""
-    return constraint_slots(n, m) == -1
+    return constraint_slots(n, m, curved) == -1
 
 
 class Nmpc:
@@ -428,7 +448,8 @@ class Nmpc:
         # the backend in use; "fatrop" if any solver had to fall back to it
         self.backend = backends.pop() if len(backends) == 1 else "fatrop"
         self._stride = N_AUG + N_INPUTS
-        self._g_full_size = constraint_layout(n, m).size
+        # per frame (curved: with the footprint rows), the size of g with max_obstacles
+        self._g_full_size = {c: constraint_layout(n, m, c).size for c in (False, True)}
         # Per-call inputs are copies of these templates with a few slots overwritten: the
         # Python around a 0.4 ms solve was ~0.1 ms of array building.
         # a_prev, delta_prev of stages >= 1 equal the bounded u_(k-1): no bound of their own
@@ -449,6 +470,8 @@ class Nmpc:
         (``dynamics.continuous``; with kappa = 0 it is the plain model)."""
         p, veh, n = self.params, self.vehicle, self.n
         kappa = ca.SX.sym("kappa", n if curved else 0)
+        # the footprint's half length and half width [m] (call inputs: no new solver per size)
+        foot = ca.SX.sym("foot", 2)
         f_curved = casadi_discrete_curvilinear(veh, p.step_s)
         f_plain = casadi_discrete(veh, p.step_s)
 
@@ -475,15 +498,20 @@ class Nmpc:
             g.append(self._path(xs[k], us[k]))
             if k > 0:
                 g += [self._ellipse(xs[k], obs[:, j], k * p.step_s) for j in range(m)]
+                if curved:
+                    g.append(self._edges(xs[k], foot))
         g += [self._ellipse(xs[n], obs[:, j], n * p.step_s) for j in range(m)]
+        if curved:
+            g.append(self._edges(xs[n], foot))
 
         w = []
         for k in range(n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(x_ref, ca.vec(obs), kappa),
+        par = [x_ref, ca.vec(obs), foot, kappa] if curved else [x_ref, ca.vec(obs)]
+        nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(*par),
                "f": cost, "g": ca.vertcat(*g)}
-        if nlp["g"].numel() != constraint_layout(n, m).size:
+        if nlp["g"].numel() != constraint_layout(n, m, curved).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
@@ -534,6 +562,23 @@ class Nmpc:
         rows[PathRow.LAT_END] = v_end * v_end * curv
         return ca.vertcat(*rows)
 
+    def _edges(self, x: ca.SX, foot: ca.SX) -> ca.SX:
+        """A curved road's footprint rows of one stage in ``EdgeRow`` order, with ``foot`` the
+        half length and half width (bounds: the centre's, the road edges less half the width).
+
+        The rectangle turned by psi against the frame reaches (L/2)|sin psi| + (W/2) cos psi
+        to either side of its centre, across the frame's direction where the centre is: that
+        less the W/2 the centre's bounds already take. |sin psi| is smoothed from above,
+        sqrt(sin^2 + eps^2), so the row errs by at most (L/2) eps = 2.5 mm to the safe side.
+        The frame's own bend over the body's length (a corner ahead of the centre on a left
+        bend lies right of the centre's line across the frame) is not here but in the bounds
+        (``roadahead.stage_d_bounds``): it depends on the road, not on the state."""
+        half_l, half_w = foot[0], foot[1]
+        psi = x[StateIndex.PSI]
+        sn = ca.sin(psi)
+        reach = half_l * ca.sqrt(sn * sn + _TURN_EPS * _TURN_EPS) + half_w * (ca.cos(psi) - 1.0)
+        return ca.vertcat(x[StateIndex.Y] + reach, x[StateIndex.Y] - reach)
+
     def _ellipse(self, x: ca.SX, ob: ca.SX, t_s: float) -> ca.SX:
         """Root-form super-ellipse value of an obstacle moving at constant velocity."""
         s0, d0, psi, v, a, b, a_turn, b_turn = (ob[i] for i in range(_OBSTACLE_FIELDS))
@@ -550,23 +595,28 @@ class Nmpc:
         return ((dx / a) ** n + (dy / b) ** n + self.params.ellipse_root_eps) ** (1.0 / n) - 1.0
 
     def _make_slots(self, m: int, curved: bool = False) -> _Slots:
-        is_eq = constraint_layout(self.n, m)
+        is_eq = constraint_layout(self.n, m, curved)
         solver, backend = self._make_solver(m, curved)
-        # the full layout's entries that this solver has: the gaps and its first m slots
-        g_in_full = np.flatnonzero(constraint_slots(self.n, self.m) < m)
+        # the full layout's entries that this solver has: the gaps (and footprint rows) and
+        # its first m slots
+        g_in_full = np.flatnonzero(constraint_slots(self.n, self.m, curved) < m)
         far = self.params.parked_obstacle_m
+        veh = self.vehicle
         par_template = np.concatenate(
             [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
+             [0.5 * veh.length_m, 0.5 * veh.width_m] if curved else [],
              np.zeros(self.n if curved else 0)])
-        path_idx = np.flatnonzero(constraint_slots(self.n, m) == _PATH_SLOT).reshape(
-            self.n, N_PATH)
-        slot_of = constraint_slots(self.n, m)
+        slot_of = constraint_slots(self.n, m, curved)
+        path_idx = np.flatnonzero(slot_of == _PATH_SLOT).reshape(self.n, N_PATH)
         obs_idx = np.array([np.flatnonzero(slot_of == j) for j in range(m)], dtype=int)
+        # stages 1..N's footprint rows (none on a straight road)
+        edge_idx = np.flatnonzero(slot_of == _EDGE_SLOT).reshape(-1, N_EDGE)
         lbg, ubg = np.zeros(is_eq.size), np.where(is_eq, 0.0, np.inf)
+        lbg[edge_idx[:, EdgeRow.LEFT]] = -np.inf  # the upper bound is filled per solve
         tol = self.params.feasibility_tol
         return _Slots(m, solver, backend, lbg, ubg,
                       np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, obs_idx,
-                      par_template,
+                      edge_idx, curved, par_template,
                       g_in_full,
                       np.where(is_eq, np.nextafter(-tol, np.inf), lbg - tol),
                       np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol), is_eq)
@@ -578,7 +628,7 @@ class Nmpc:
 
         def interpreted(backend: str) -> ca.Function:
             return ca.nlpsol("nmpc", backend, self._nlp(m, curved),
-                             self._solver_options(backend, m))
+                             self._solver_options(backend, m, curved))
 
         if p.backend != "fatrop_c":
             return interpreted(p.backend), p.backend
@@ -586,7 +636,7 @@ class Nmpc:
         # the solver options, the frame and the source that turns them into the NLP (this
         # module, the dynamics).
         defining = (_defining(self.vehicle, _RUNTIME_VEHICLE), _defining(p, _RUNTIME_NMPC), m,
-                    self._solver_options("fatrop", m), *(("curved",) if curved else ()))
+                    self._solver_options("fatrop", m, curved), *(("curved",) if curved else ()))
         key = (repr(defining).encode()
                + Path(__file__).read_bytes() + Path(dynamics.__file__).read_bytes())
         try:
@@ -601,7 +651,7 @@ class Nmpc:
                 _WARNED_COMPILE = True
             return interpreted("fatrop"), "fatrop"
 
-    def _solver_options(self, solver: str, m: int) -> dict:
+    def _solver_options(self, solver: str, m: int, curved: bool = False) -> dict:
         p = self.params
         common = {"expand": True, "print_time": False, "record_time": True}
         if solver == "ipopt":
@@ -616,7 +666,7 @@ class Nmpc:
         # fatrop
         return common | {
             "structure_detection": "auto",
-            "equality": [bool(e) for e in constraint_layout(self.n, m)],
+            "equality": [bool(e) for e in constraint_layout(self.n, m, curved)],
             "fatrop.print_level": 0,
             "fatrop.max_iter": p.max_iter,
             "fatrop.tol": p.solver_tol,
@@ -808,8 +858,9 @@ class Nmpc:
               limits: MotionLimits | None = None,
               curvature: np.ndarray | None = None) -> NmpcResult:
         """Plan from the measured state x0 (road frame) towards x_ref, y within ``d_bounds``
-        (one pair, or a value per stage 0..N: the road edges where each stage is; stage 0 is
-        x0 itself). ``curvature`` [1/m]:
+        (one pair, or a value per stage 0..N: the road edges where each stage is, less half
+        the width; stage 0 is x0 itself; with ``curvature``, the footprint's corners too,
+        ``EdgeRow``). ``curvature`` [1/m]:
         the reference path's at stages 0..N-1 (default 0: a straight road). ``u_prev``: the input
         applied over the last step (default: u_0 of the last successful solve, zero after a
         reset); ``limits`` the manoeuvre's (default: ``motion_limits(vehicle)``, L/F/O). An
@@ -840,6 +891,11 @@ class Nmpc:
             lbg, ubg = slots.lbg.copy(), slots.ubg.copy()
         lo, hi = path_bounds(x0, u_prev, limits, self.vehicle, self.n, self.params.step_s)
         lbg[slots.path_idx], ubg[slots.path_idx] = lo, hi
+        if slots.curved:  # the footprint rows of stages 1..N against the centre's bounds
+            d_lo, d_hi = (np.broadcast_to(np.asarray(b, dtype=float), (self.n + 1,))[1:]
+                          for b in d_bounds)
+            ubg[slots.edge_idx[:, EdgeRow.LEFT]] = d_hi
+            lbg[slots.edge_idx[:, EdgeRow.RIGHT]] = d_lo
         used = obstacles[: slots.m]
         lb_obs = obstacle_bounds(x0, u_prev, used, self.vehicle, self.params, limits) \
             if used else None
@@ -859,7 +915,11 @@ class Nmpc:
                     self.n, self._stride)[:, N_AUG:].tolist()
                 w0 = self._better_guess(self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
                                         x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
-            lam_x0, lam_g0 = warm["lam_x0"], warm["lam_g_full"][slots.g_in_full]
+            lam_g_full = warm["lam_g_full"]
+            # (from the other frame's layout, as when one Nmpc plans on both: none)
+            lam_x0, lam_g0 = warm["lam_x0"], (
+                lam_g_full[slots.g_in_full] if lam_g_full.size == self._g_full_size[slots.curved]
+                else np.zeros(slots.g_in_full.size))
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
             if curvature is None:
@@ -905,7 +965,7 @@ class Nmpc:
         states, inputs = self._unpack(w)
         self._u_last = inputs[0].copy()
         # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
-        lam_g_full = np.zeros(self._g_full_size)
+        lam_g_full = np.zeros(self._g_full_size[slots.curved])
         lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
         # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
         self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
@@ -976,5 +1036,5 @@ def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
 
 
 __all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex",
-           "AugIndex", "PathRow", "MotionLimits", "motion_limits", "path_bounds", "obstacle_bounds",
+           "AugIndex", "PathRow", "EdgeRow", "MotionLimits", "motion_limits", "path_bounds", "obstacle_bounds",
            "lat_accel_mps2"]

@@ -71,13 +71,17 @@ def limit_range_mps(road: Road, s_from_m: float, s_to_m: float) -> tuple[float, 
 def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams, n: int,
                    dt_s: float) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
     """(lower, upper) bounds of the ego centre's d, the road edges less half the ego's
-    width: floats on a road of one width; else arrays over stages 0..n, each from the
-    narrowest lane over the stations the footprint can cover at that stage (its centre
+    width: floats on a straight road of one width; else arrays over stages 0..n, each from
+    the narrowest lane over the stations the footprint can cover at that stage (its centre
     between braking at a_min and accelerating at a_max from ``v_mps``, half its length
-    either side). Plan-independent, so no plan can drive a corner over a narrowing edge
-    that a later stage's station puts within reach."""
+    either side), and on a bend narrowed on its outer side by the frame's bend over the
+    body's length there (``_bend_m``; the NMPC's footprint rows add the body's turn,
+    ``nmpc.EdgeRow``). Plan-independent, so no plan can drive a corner over a narrowing
+    edge that a later stage's station puts within reach."""
     half_w = 0.5 * vehicle.width_m
-    if not width_varies(road):
+    half_l = 0.5 * vehicle.length_m
+    bends = road.path is not None and bool(np.any(road.path.curvature_1pm != 0.0))
+    if not width_varies(road) and not bends:
         return road.right_edge_d + half_w, road.left_edge_d - half_w
     t = np.arange(n + 1) * dt_s
     v = max(v_mps, 0.0)
@@ -85,10 +89,62 @@ def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams,
     # braking: the centre stops after v^2 / (2 |a_min|)
     near = np.where(v + a_min * t > 0.0, v * t + 0.5 * a_min * t * t, v * v / (-2.0 * a_min))
     far = v * t + 0.5 * a_max * t * t
-    half_l = 0.5 * vehicle.length_m
     width = np.array([lane_width_min_m(road, s_m + lo - half_l, s_m + hi + half_l)
                       for lo, hi in zip(near.tolist(), far.tolist())])
-    return half_w - width, width - half_w
+    lo_d, hi_d = half_w - width, width - half_w
+    if bends:
+        assert road.path is not None
+        right, left = _bend_m(road.path, half_l)
+        # a centre off the path's line moves along the stations faster on the inside of a
+        # bend, 1 / (1 - kappa d): the range widened by the most that can be at the edge
+        for k, (lo, hi) in enumerate(zip(near.tolist(), far.tolist())):
+            seg = _segments(road.path, s_m + lo, s_m + hi)
+            seg = slice(seg.start, seg.stop + 1)  # both vertices of the last segment
+            kappa = float(np.abs(road.path.curvature_1pm[seg]).max(initial=0.0))
+            grow = 1.0 / max(1.0 - kappa * float(width[k]), 0.5)
+            seg = _segments(road.path, s_m + lo / grow, s_m + hi * grow)
+            seg = slice(seg.start, seg.stop + 1)
+            lo_d[k] += float(right[seg].max())
+            hi_d[k] -= float(left[seg].max())
+    return lo_d, hi_d
+
+
+@functools.lru_cache(maxsize=8)
+def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex of ``path``, for a body centred there along the frame: how much farther
+    [m] (>= 0) than across the frame's direction at the vertex its front or rear corners
+    reach towards the right edge (the lane's outer edge d = -width) and towards the left
+    edge (d = +width), where the frame bends within half the body's length.
+
+    Exact for the path as built: the corner's point at the tangent's lateral offset q is
+    mapped into the frame (``RefPath.to_road``) and q found where it meets the edge (a
+    secant step from q = edge; the bend is smooth over a few metres, so a second one moved
+    it by < 1 mm). A body turned against the frame has its outermost corner less than half
+    its length along (L/2 cos psi - W/2 |sin psi|): this at L/2 errs to the safe side, by
+    ~0.1 m at a 7 m radius and 14 degrees."""
+    n = path.s_m.size
+    th = path.heading_rad
+    tx, ty, nx, ny = np.cos(th), np.sin(th), -np.sin(th), np.cos(th)
+    out = []
+    for edge in (-path.lane_width_m, path.lane_width_m):
+        worst = np.zeros(n)
+        for along in (half_length_m, -half_length_m):
+            bx, by = path.x_m + along * tx, path.y_m + along * ty
+
+            def frame_d(q: np.ndarray) -> np.ndarray:
+                return path.to_road(bx + q * nx, by + q * ny)[1]
+
+            d0 = frame_d(edge)
+            q1 = edge + (edge - d0)
+            d1 = frame_d(q1)
+            slope = np.where(np.abs(d1 - d0) > 1e-9, (q1 - edge) / np.where(
+                np.abs(d1 - d0) > 1e-9, d1 - d0, 1.0), 1.0)
+            q = q1 + (edge - d1) * slope  # the tangent's offset that meets the edge
+            # towards the right edge: q above the edge narrows; towards the left, below
+            reach = q - edge if edge[0] < 0.0 else edge - q
+            worst = np.maximum(worst, reach)
+        out.append(worst)
+    return out[0], out[1]
 
 
 @functools.lru_cache(maxsize=8)
