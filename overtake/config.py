@@ -441,6 +441,12 @@ class NmpcParams:
     # pad the ellipses for the ego's heading relative to each obstacle (ellipse_for); False:
     # the authors' padding of an ego aligned with the obstacle
     turned_footprint: bool = True
+    # on a curved road, keep the footprint's corners within the road edges (nmpc.EdgeRow, the
+    # frame's bend in roadahead.stage_d_bounds); False: the centre within the edges less half
+    # the width. Off by default: on Bergstrasse's hairpin (docs/design.md) it keeps the
+    # corners on the road (0.027 -> 0 m) but the tighter lane and an oncoming car made 21 of
+    # the meeting's problems infeasible (IPOPT too): 3 emergency plans instead of 0
+    footprint_rows: bool = False
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)

@@ -386,7 +386,7 @@ class _Slots:
     path_idx: np.ndarray  # (n, N_PATH) where stage k's path constraints sit in g
     obs_idx: np.ndarray  # (m, n) where obstacle j's constraint of stage k + 1 sits in g
     edge_idx: np.ndarray  # (n, N_EDGE) stage k + 1's footprint rows in g; (0, N_EDGE) straight
-    curved: bool  # in a curved road's frame
+    curved: bool  # with the footprint rows (a curved road's frame, NmpcParams.footprint_rows)
     par_template: np.ndarray
     g_in_full: np.ndarray  # where its constraints sit in the max_obstacles layout
     # lbg and ubg with feasibility_tol folded in (Nmpc._feasible): the equalities' |g| < tol
@@ -449,7 +449,8 @@ class Nmpc:
         self.backend = backends.pop() if len(backends) == 1 else "fatrop"
         self._stride = N_AUG + N_INPUTS
         # per frame (curved: with the footprint rows), the size of g with max_obstacles
-        self._g_full_size = {c: constraint_layout(n, m, c).size for c in (False, True)}
+        self._g_full_size = {c: constraint_layout(n, m, self._rows(c)).size
+                             for c in (False, True)}
         # Per-call inputs are copies of these templates with a few slots overwritten: the
         # Python around a 0.4 ms solve was ~0.1 ms of array building.
         # a_prev, delta_prev of stages >= 1 equal the bounded u_(k-1): no bound of their own
@@ -463,6 +464,10 @@ class Nmpc:
         # the smallest solver that holds k obstacles, for k = 0..m
         self._slot_for = [next(sl for sl in self._slots if sl.m >= k) for k in range(m + 1)]
         self._default_limits = motion_limits(veh)
+
+    def _rows(self, curved: bool) -> bool:
+        """Whether the solvers of this frame have the footprint rows (``EdgeRow``)."""
+        return curved and self.params.footprint_rows
 
     def _nlp(self, m: int, curved: bool = False) -> dict:
         """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N.
@@ -498,20 +503,21 @@ class Nmpc:
             g.append(self._path(xs[k], us[k]))
             if k > 0:
                 g += [self._ellipse(xs[k], obs[:, j], k * p.step_s) for j in range(m)]
-                if curved:
+                if self._rows(curved):
                     g.append(self._edges(xs[k], foot))
         g += [self._ellipse(xs[n], obs[:, j], n * p.step_s) for j in range(m)]
-        if curved:
+        if self._rows(curved):
             g.append(self._edges(xs[n], foot))
 
         w = []
         for k in range(n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        par = [x_ref, ca.vec(obs), foot, kappa] if curved else [x_ref, ca.vec(obs)]
+        par = ([x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
+               else [x_ref, ca.vec(obs), kappa])
         nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(*par),
                "f": cost, "g": ca.vertcat(*g)}
-        if nlp["g"].numel() != constraint_layout(n, m, curved).size:
+        if nlp["g"].numel() != constraint_layout(n, m, self._rows(curved)).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
@@ -595,18 +601,19 @@ class Nmpc:
         return ((dx / a) ** n + (dy / b) ** n + self.params.ellipse_root_eps) ** (1.0 / n) - 1.0
 
     def _make_slots(self, m: int, curved: bool = False) -> _Slots:
-        is_eq = constraint_layout(self.n, m, curved)
+        rows = self._rows(curved)
+        is_eq = constraint_layout(self.n, m, rows)
         solver, backend = self._make_solver(m, curved)
         # the full layout's entries that this solver has: the gaps (and footprint rows) and
         # its first m slots
-        g_in_full = np.flatnonzero(constraint_slots(self.n, self.m, curved) < m)
+        g_in_full = np.flatnonzero(constraint_slots(self.n, self.m, rows) < m)
         far = self.params.parked_obstacle_m
         veh = self.vehicle
         par_template = np.concatenate(
             [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
-             [0.5 * veh.length_m, 0.5 * veh.width_m] if curved else [],
+             [0.5 * veh.length_m, 0.5 * veh.width_m] if rows else [],
              np.zeros(self.n if curved else 0)])
-        slot_of = constraint_slots(self.n, m, curved)
+        slot_of = constraint_slots(self.n, m, rows)
         path_idx = np.flatnonzero(slot_of == _PATH_SLOT).reshape(self.n, N_PATH)
         obs_idx = np.array([np.flatnonzero(slot_of == j) for j in range(m)], dtype=int)
         # stages 1..N's footprint rows (none on a straight road)
@@ -616,7 +623,7 @@ class Nmpc:
         tol = self.params.feasibility_tol
         return _Slots(m, solver, backend, lbg, ubg,
                       np.flatnonzero(is_eq), np.flatnonzero(~is_eq), path_idx, obs_idx,
-                      edge_idx, curved, par_template,
+                      edge_idx, rows, par_template,
                       g_in_full,
                       np.where(is_eq, np.nextafter(-tol, np.inf), lbg - tol),
                       np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol), is_eq)
@@ -666,7 +673,7 @@ class Nmpc:
         # fatrop
         return common | {
             "structure_detection": "auto",
-            "equality": [bool(e) for e in constraint_layout(self.n, m, curved)],
+            "equality": [bool(e) for e in constraint_layout(self.n, m, self._rows(curved))],
             "fatrop.print_level": 0,
             "fatrop.max_iter": p.max_iter,
             "fatrop.tol": p.solver_tol,

@@ -169,7 +169,8 @@ class Planner:
         obstacles = [ellipse_for(v, veh, cfg.nmpc) for _, _, v in near]
         # the road edges at each stage's stations (a lane narrowing ahead)
         d_bounds = roadahead.stage_d_bounds(road, ego.s_m, ego.v_mps, veh,
-                                            cfg.nmpc.horizon_steps, cfg.nmpc.step_s)
+                                            cfg.nmpc.horizon_steps, cfg.nmpc.step_s,
+                                            cfg.nmpc.footprint_rows)
         limits = self._limits[new_state is fsm.Maneuver.ABORT]
         # the path's curvature where each stage is predicted to be (at the current speed)
         n_stages = cfg.nmpc.horizon_steps

@@ -69,18 +69,19 @@ def limit_range_mps(road: Road, s_from_m: float, s_to_m: float) -> tuple[float, 
 
 
 def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams, n: int,
-                   dt_s: float) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
+                   dt_s: float, corners: bool = False
+                   ) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
     """(lower, upper) bounds of the ego centre's d, the road edges less half the ego's
     width: floats on a straight road of one width; else arrays over stages 0..n, each from
     the narrowest lane over the stations the footprint can cover at that stage (its centre
     between braking at a_min and accelerating at a_max from ``v_mps``, half its length
-    either side), and on a bend narrowed on its outer side by the frame's bend over the
-    body's length there (``_bend_m``; the NMPC's footprint rows add the body's turn,
-    ``nmpc.EdgeRow``). Plan-independent, so no plan can drive a corner over a narrowing
+    either side), and with ``corners`` (the NMPC's footprint rows, ``nmpc.EdgeRow``, which
+    add the body's turn) on a bend narrowed on its outer side by the frame's bend over the
+    body's length there (``_bend_m``). Plan-independent, so no plan can drive a corner over a narrowing
     edge that a later stage's station puts within reach."""
     half_w = 0.5 * vehicle.width_m
     half_l = 0.5 * vehicle.length_m
-    bends = road.path is not None and bool(np.any(road.path.curvature_1pm != 0.0))
+    bends = corners and road.path is not None and bool(np.any(road.path.curvature_1pm != 0.0))
     if not width_varies(road) and not bends:
         return road.right_edge_d + half_w, road.left_edge_d - half_w
     t = np.arange(n + 1) * dt_s
