@@ -1043,5 +1043,5 @@ def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
 
 
 __all__ = ["Nmpc", "Obstacle", "ellipse_for", "ellipse_value", "brake_in_lane", "InputIndex",
-           "AugIndex", "PathRow", "EdgeRow", "MotionLimits", "motion_limits", "path_bounds", "obstacle_bounds",
-           "lat_accel_mps2"]
+           "AugIndex", "PathRow", "EdgeRow", "MotionLimits", "motion_limits", "path_bounds",
+           "obstacle_bounds", "lat_accel_mps2"]

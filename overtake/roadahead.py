@@ -77,8 +77,8 @@ def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams,
     between braking at a_min and accelerating at a_max from ``v_mps``, half its length
     either side), and with ``corners`` (the NMPC's footprint rows, ``nmpc.EdgeRow``, which
     add the body's turn) on a bend narrowed on its outer side by the frame's bend over the
-    body's length there (``_bend_m``). Plan-independent, so no plan can drive a corner over a narrowing
-    edge that a later stage's station puts within reach."""
+    body's length there (``_bend_m``). Plan-independent, so no plan can drive a corner over
+    a narrowing edge that a later stage's station puts within reach."""
     half_w = 0.5 * vehicle.width_m
     half_l = 0.5 * vehicle.length_m
     bends = corners and road.path is not None and bool(np.any(road.path.curvature_1pm != 0.0))
@@ -132,7 +132,8 @@ def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray
         for along in (half_length_m, -half_length_m):
             bx, by = path.x_m + along * tx, path.y_m + along * ty
 
-            def frame_d(q: np.ndarray) -> np.ndarray:
+            def frame_d(q: np.ndarray, bx: np.ndarray = bx, by: np.ndarray = by
+                        ) -> np.ndarray:
                 return path.to_road(bx + q * nx, by + q * ny)[1]
 
             d0 = frame_d(edge)
