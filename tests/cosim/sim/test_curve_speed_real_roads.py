@@ -98,3 +98,9 @@ def test_bergstrasse_hairpin_with_oncoming_cars_predicted_along_their_lane(
     assert along["max_lat_accel_mps2"] <= LAT_MAX + 0.01
     assert along["max_off_road_m"] < 0.05
     assert heading["max_off_road_m"] > 0.1
+    # the NMPC's footprint rows (NmpcParams.footprint_rows, off by default) keep the corners
+    # on the road, to the one-edge run's 1 cm; they leave no room beside the oncoming car at
+    # times (emergency plans there: why they are off)
+    rows = run_scenario(apply_overrides(scenario, ["planner.nmpc.footprint_rows=true"])).to_dict()
+    assert rows["collisions"] == 0 and rows["end_reason"] == "duration"
+    assert rows["max_off_road_m"] < 0.01
