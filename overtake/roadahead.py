@@ -98,16 +98,26 @@ def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams,
         right, left = _bend_m(road.path, half_l)
         # a centre off the path's line moves along the stations faster on the inside of a
         # bend, 1 / (1 - kappa d): the range widened by the most that can be at the edge
-        for k, (lo, hi) in enumerate(zip(near.tolist(), far.tolist())):
-            seg = _segments(road.path, s_m + lo, s_m + hi)
-            seg = slice(seg.start, seg.stop + 1)  # both vertices of the last segment
-            kappa = float(np.abs(road.path.curvature_1pm[seg]).max(initial=0.0))
-            grow = 1.0 / max(1.0 - kappa * float(width[k]), 0.5)
-            seg = _segments(road.path, s_m + lo / grow, s_m + hi * grow)
-            seg = slice(seg.start, seg.stop + 1)
-            lo_d[k] += float(right[seg].max())
-            hi_d[k] -= float(left[seg].max())
+        # (all stages at once)
+        path = road.path
+        kappa = _range_max(np.abs(path.curvature_1pm), path, s_m + near, s_m + far)
+        grow = 1.0 / np.maximum(1.0 - kappa * width, 0.5)
+        lo_d += _range_max(right, path, s_m + near / grow, s_m + far * grow)
+        hi_d -= _range_max(left, path, s_m + near / grow, s_m + far * grow)
     return lo_d, hi_d
+
+
+def _range_max(values: np.ndarray, path: RefPath, s_from_m: np.ndarray, s_to_m: np.ndarray
+               ) -> np.ndarray:
+    """Per pair of stations, the largest of ``values`` (per vertex, or per segment) over the
+    segments holding [s_from_m, s_to_m] and the vertex after the last (``_segments``)."""
+    last = path.s_m.size - 2  # the last segment
+    lo = np.clip(np.searchsorted(path.s_m, s_from_m, side="right") - 1, 0, last)
+    hi = np.maximum(np.clip(np.searchsorted(path.s_m, s_to_m, side="right") - 1, 0, last),
+                    lo) + 1
+    hi = np.minimum(hi, values.size - 1)
+    idx = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1)[None, :], hi[:, None])
+    return values[idx].max(axis=1)
 
 
 @functools.lru_cache(maxsize=8)
