@@ -120,6 +120,9 @@ def _range_max(values: np.ndarray, path: RefPath, s_from_m: np.ndarray, s_to_m: 
     return values[idx].max(axis=1)
 
 
+_SECANT_STEPS = 3  # residual |d - edge| on the Bergstrasse road: 6 mm after 1, 3e-11 m after 3
+
+
 @functools.lru_cache(maxsize=8)
 def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Per vertex of ``path``, for a body centred there along the frame: how much farther
@@ -128,9 +131,8 @@ def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray
     edge (d = +width), where the frame bends within half the body's length.
 
     Exact for the path as built: the corner's point at the tangent's lateral offset q is
-    mapped into the frame (``RefPath.to_road``) and q found where it meets the edge (a
-    secant step from q = edge; the bend is smooth over a few metres, so a second one moved
-    it by < 1 mm). A body turned against the frame has its outermost corner less than half
+    mapped into the frame (``RefPath.to_road``) and q found where it meets the edge (secant
+    steps from q = edge). A body turned against the frame has its outermost corner less than half
     its length along (L/2 cos psi - W/2 |sin psi|): this at L/2 errs to the safe side, by
     ~0.1 m at a 7 m radius and 14 degrees."""
     n = path.s_m.size
@@ -146,12 +148,13 @@ def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray
                         ) -> np.ndarray:
                 return path.to_road(bx + q * nx, by + q * ny)[1]
 
-            d0 = frame_d(edge)
-            q1 = edge + (edge - d0)
-            d1 = frame_d(q1)
-            slope = np.where(np.abs(d1 - d0) > 1e-9, (q1 - edge) / np.where(
-                np.abs(d1 - d0) > 1e-9, d1 - d0, 1.0), 1.0)
-            q = q1 + (edge - d1) * slope  # the tangent's offset that meets the edge
+            q0, d0 = edge, frame_d(edge)
+            q = edge + (edge - d0)
+            for _ in range(_SECANT_STEPS):  # the tangent's offset that meets the edge
+                d = frame_d(q)
+                moved = np.abs(d - d0) > 1e-9
+                slope = np.where(moved, (q - q0) / np.where(moved, d - d0, 1.0), 1.0)
+                q0, d0, q = q, d, q + (edge - d) * slope
             # towards the right edge: q above the edge narrows; towards the left, below
             reach = q - edge if edge[0] < 0.0 else edge - q
             worst = np.maximum(worst, reach)
