@@ -69,15 +69,20 @@ def limit_range_mps(road: Road, s_from_m: float, s_to_m: float) -> tuple[float, 
 
 
 def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams, n: int,
-                   dt_s: float) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
+                   dt_s: float, corners: bool = False
+                   ) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
     """(lower, upper) bounds of the ego centre's d, the road edges less half the ego's
-    width: floats on a road of one width; else arrays over stages 0..n, each from the
-    narrowest lane over the stations the footprint can cover at that stage (its centre
+    width: floats on a straight road of one width; else arrays over stages 0..n, each from
+    the narrowest lane over the stations the footprint can cover at that stage (its centre
     between braking at a_min and accelerating at a_max from ``v_mps``, half its length
-    either side). Plan-independent, so no plan can drive a corner over a narrowing edge
-    that a later stage's station puts within reach."""
+    either side), and with ``corners`` (the NMPC's footprint rows, ``nmpc.EdgeRow``, which
+    add the body's turn) on a bend narrowed on its outer side by the frame's bend over the
+    body's length there (``_bend_m``). Plan-independent, so no plan can drive a corner over
+    a narrowing edge that a later stage's station puts within reach."""
     half_w = 0.5 * vehicle.width_m
-    if not width_varies(road):
+    half_l = 0.5 * vehicle.length_m
+    bends = corners and road.path is not None and bool(np.any(road.path.curvature_1pm != 0.0))
+    if not width_varies(road) and not bends:
         return road.right_edge_d + half_w, road.left_edge_d - half_w
     t = np.arange(n + 1) * dt_s
     v = max(v_mps, 0.0)
@@ -85,10 +90,76 @@ def stage_d_bounds(road: Road, s_m: float, v_mps: float, vehicle: VehicleParams,
     # braking: the centre stops after v^2 / (2 |a_min|)
     near = np.where(v + a_min * t > 0.0, v * t + 0.5 * a_min * t * t, v * v / (-2.0 * a_min))
     far = v * t + 0.5 * a_max * t * t
-    half_l = 0.5 * vehicle.length_m
     width = np.array([lane_width_min_m(road, s_m + lo - half_l, s_m + hi + half_l)
                       for lo, hi in zip(near.tolist(), far.tolist())])
-    return half_w - width, width - half_w
+    lo_d, hi_d = half_w - width, width - half_w
+    if bends:
+        assert road.path is not None
+        right, left = _bend_m(road.path, half_l)
+        # a centre off the path's line moves along the stations faster on the inside of a
+        # bend, 1 / (1 - kappa d): the range widened by the most that can be at the edge
+        # (all stages at once)
+        path = road.path
+        kappa = _range_max(np.abs(path.curvature_1pm), path, s_m + near, s_m + far)
+        grow = 1.0 / np.maximum(1.0 - kappa * width, 0.5)
+        lo_d += _range_max(right, path, s_m + near / grow, s_m + far * grow)
+        hi_d -= _range_max(left, path, s_m + near / grow, s_m + far * grow)
+    return lo_d, hi_d
+
+
+def _range_max(values: np.ndarray, path: RefPath, s_from_m: np.ndarray, s_to_m: np.ndarray
+               ) -> np.ndarray:
+    """Per pair of stations, the largest of ``values`` (per vertex, or per segment) over the
+    segments holding [s_from_m, s_to_m] and the vertex after the last (``_segments``)."""
+    last = path.s_m.size - 2  # the last segment
+    lo = np.clip(np.searchsorted(path.s_m, s_from_m, side="right") - 1, 0, last)
+    hi = np.maximum(np.clip(np.searchsorted(path.s_m, s_to_m, side="right") - 1, 0, last),
+                    lo) + 1
+    hi = np.minimum(hi, values.size - 1)
+    idx = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1)[None, :], hi[:, None])
+    return values[idx].max(axis=1)
+
+
+_SECANT_STEPS = 3  # residual |d - edge| on the Bergstrasse road: 6 mm after 1, 3e-11 m after 3
+
+
+@functools.lru_cache(maxsize=8)
+def _bend_m(path: RefPath, half_length_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex of ``path``, for a body centred there along the frame: how much farther
+    [m] (>= 0) than across the frame's direction at the vertex its front or rear corners
+    reach towards the right edge (the lane's outer edge d = -width) and towards the left
+    edge (d = +width), where the frame bends within half the body's length.
+
+    Exact for the path as built: the corner's point at the tangent's lateral offset q is
+    mapped into the frame (``RefPath.to_road``) and q found where it meets the edge (secant
+    steps from q = edge). A body turned against the frame has its outermost corner less than half
+    its length along (L/2 cos psi - W/2 |sin psi|): this at L/2 errs to the safe side, by
+    ~0.1 m at a 7 m radius and 14 degrees."""
+    n = path.s_m.size
+    th = path.heading_rad
+    tx, ty, nx, ny = np.cos(th), np.sin(th), -np.sin(th), np.cos(th)
+    out = []
+    for edge in (-path.lane_width_m, path.lane_width_m):
+        worst = np.zeros(n)
+        for along in (half_length_m, -half_length_m):
+            bx, by = path.x_m + along * tx, path.y_m + along * ty
+
+            def frame_d(q: np.ndarray, bx: np.ndarray = bx, by: np.ndarray = by
+                        ) -> np.ndarray:
+                return path.to_road(bx + q * nx, by + q * ny)[1]
+
+            q0, d0 = edge, frame_d(edge)
+            q = edge + (edge - d0)
+            for _ in range(_SECANT_STEPS):  # the tangent's offset that meets the edge
+                d = frame_d(q)
+                moved = np.abs(d - d0) > 1e-9
+                slope = np.where(moved, (q - q0) / np.where(moved, d - d0, 1.0), 1.0)
+                q0, d0, q = q, d, q + (edge - d) * slope
+            # towards the right edge: q above the edge narrows; towards the left, below
+            reach = q - edge if edge[0] < 0.0 else edge - q
+            worst = np.maximum(worst, reach)
+        out.append(worst)
+    return out[0], out[1]
 
 
 @functools.lru_cache(maxsize=8)
