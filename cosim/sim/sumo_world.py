@@ -70,10 +70,12 @@ _OPP_ROUTE = "route_opposite_edge"
 # Read every step. A vehicle's length and width never change once it is inserted (the run's
 # vTypes are sized before), so they are read once at departure (``_sizes``), and only the
 # ego's edge is needed: fewer variables for libsumo to collect and convert each step.
-# VAR_SPEED_LAT: its speed across its lane (left positive), which with its lane's direction
-# is how the planner predicts it on a curved road (PerceivedVehicle.lateral_speed_mps)
-_SUBSCRIBED = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_SPEED_LAT)
+_SUBSCRIBED = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
 _SUBSCRIBED_EGO = (*_SUBSCRIBED, tc.VAR_ROAD_ID)
+# on a curved road also VAR_SPEED_LAT: a car's speed across its lane (left positive), which
+# with its lane's direction is how the planner predicts it there
+# (PerceivedVehicle.lateral_speed_mps; a straight road's frame does not use it)
+_SUBSCRIBED_CURVED = (*_SUBSCRIBED, tc.VAR_SPEED_LAT)
 _MOVE_TOL_M = 1e-3  # [m] SUMO must put the ego's front bumper where it was pushed
 # speedMode bits: 1 safe speed, 2 max accel, 4 max decel, 8/16/32 junction rules.
 _SPEED_MODE_IGNORE_TRAFFIC = 2 | 4  # only its own accel/decel limits
@@ -493,7 +495,9 @@ class SumoWorld:
         )
         for vehicle_id in departed:
             self._sim.vehicle.subscribe(vehicle_id,
-                                        _SUBSCRIBED_EGO if vehicle_id == EGO_ID else _SUBSCRIBED)
+                                        _SUBSCRIBED_EGO if vehicle_id == EGO_ID
+                                        else _SUBSCRIBED if self.net.road.path is None
+                                        else _SUBSCRIBED_CURVED)
             self._sizes[vehicle_id] = (self._sim.vehicle.getLength(vehicle_id),
                                        self._sim.vehicle.getWidth(vehicle_id))
             planned = self._pending.pop(vehicle_id, None)
@@ -549,6 +553,7 @@ class SumoWorld:
             if mirror is not None:
                 fx, fy, angle = mirror.sumo(fx, fy, angle)
             cx, cy, psi = centre_from_front(fx, fy, angle, length)
+            lateral = None
             if road.path is None:
                 direction = (Direction.SAME if math.cos(psi - road.heading_rad) >= 0.0
                              else Direction.ONCOMING)
@@ -558,12 +563,11 @@ class SumoWorld:
                 direction = known if known is not None else (
                     Direction.SAME if math.cos(psi - road.heading_at_point(
                         road.to_road_point(cx, cy)[0])) >= 0.0 else Direction.ONCOMING)
-            # the lateral speed of a vehicle this world inserted: its route is the road's
-            # edges (or the opposite ones), so it drives on the road's lanes; a mirrored
-            # net's left is the planner's right
-            lateral = None
-            if vehicle_id in self._directions:
-                lateral = float(r[tc.VAR_SPEED_LAT]) * (1.0 if mirror is None else -1.0)
+                # the lateral speed of a vehicle this world inserted: its route is the
+                # road's edges (or the opposite ones), so it drives on the road's lanes; a
+                # mirrored net's left is the planner's right (the ego's is not read)
+                if known is not None and vehicle_id != EGO_ID:
+                    lateral = float(r[tc.VAR_SPEED_LAT]) * (1.0 if mirror is None else -1.0)
             vehicle = PerceivedVehicle(
                 vehicle_id=vehicle_id, x_m=cx, y_m=cy, psi_rad=psi, v_mps=r[tc.VAR_SPEED],
                 length_m=length, width_m=width, direction=direction,
