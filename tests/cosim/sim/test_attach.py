@@ -20,6 +20,7 @@ from cosim.sim.attach import OvertakeController, attach_settings
 from cosim.sim.rundir import read_run
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, from_dict
+from tests.helpers.nets import user_routes
 
 pytestmark = pytest.mark.sumo
 
@@ -275,20 +276,8 @@ def test_the_shipped_example_script_runs(example: Path, tmp_path: Path) -> None:
 
 def test_a_curved_route_of_several_edges(shipped_dir: Path, tmp_path: Path) -> None:
     # the shipped winding road (three edges each way, imported from OSM): a slow truck ahead
-    (tmp_path / "c.rou.xml").write_text("""<routes>
-        <vType id="car" length="4.5" width="1.8" maxSpeed="16" speedDev="0" lcOpposite="0"/>
-        <vType id="truck" vClass="truck" length="10" width="2.4" maxSpeed="7" sigma="0"
-               lcOpposite="0"/>
-        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
-        <route id="fwd" edges="100 101 102"/>
-        <route id="bwd" edges="-102 -101 -100"/>
-        <flow id="onc" type="car" route="bwd" begin="0" end="3600" vehsPerHour="150"
-              departSpeed="max"/>
-        <vehicle id="truck" type="truck" route="fwd" depart="50" departSpeed="max"
-                 departPos="120"/>
-        <vehicle id="mine" type="mine" route="fwd" depart="52" departSpeed="10"
-                 departPos="60"/>
-    </routes>""")
+    user_routes(tmp_path / "c.rou.xml", "100 101 102", "-102 -101 -100", 150, 52.0,
+                truck_depart_s=50.0)
     cfg = tmp_path / "c.sumocfg"
     cfg.write_text(f"""<configuration><input>
         <net-file value="{shipped_dir / 'curvy_road.net.xml'}"/>
@@ -343,16 +332,7 @@ def test_the_users_cars_on_a_curved_road_are_predicted_along_their_lanes(
 
     from overtake.geometry import to_road_vehicle
 
-    (tmp_path / "c.rou.xml").write_text("""<routes>
-        <vType id="car" length="4.5" width="1.8" maxSpeed="16" speedDev="0" lcOpposite="0"/>
-        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
-        <route id="fwd" edges="100 101 102"/>
-        <route id="bwd" edges="-102 -101 -100"/>
-        <flow id="onc" type="car" route="bwd" begin="0" end="3600" vehsPerHour="600"
-              departSpeed="max"/>
-        <vehicle id="mine" type="mine" route="fwd" depart="20" departSpeed="10"
-                 departPos="60"/>
-    </routes>""")
+    user_routes(tmp_path / "c.rou.xml", "100 101 102", "-102 -101 -100", 600, 20.0)
     libsumo.start([sumolib.checkBinary("sumo"), "-n", str(shipped_dir / "curvy_road.net.xml"),
                    "-r", str(tmp_path / "c.rou.xml"), "--step-length", "0.1",
                    "--no-step-log", "true"])

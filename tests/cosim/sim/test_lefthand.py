@@ -23,6 +23,7 @@ from cosim.sim.netinfo import load_net_info
 from cosim.sim.rundir import RunRecord, read_run
 from overtake.refpath import RefPath
 from overtake.snapshot import Road
+from tests.helpers.nets import user_routes
 
 # [m] the ego's integrated state on the two nets: the same up to the last bits of SUMO's
 # angles reflected (measured on these nets: 2.8e-14 m, 7e-15 m in y, 1.4e-15 rad)
@@ -306,20 +307,7 @@ def test_the_planners_view_and_the_replay_are_in_the_nets_coordinates(
 
 def _attach(net: Path, directory: Path) -> RunRecord:
     directory.mkdir()
-    (directory / "r.rou.xml").write_text("""<routes>
-        <vType id="car" length="4.5" width="1.8" maxSpeed="16" speedDev="0" lcOpposite="0"/>
-        <vType id="truck" vClass="truck" length="10" width="2.4" maxSpeed="7" sigma="0"
-               lcOpposite="0"/>
-        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
-        <route id="fwd" edges="ab1 ab2"/>
-        <route id="bwd" edges="ba2 ba1"/>
-        <flow id="onc" type="car" route="bwd" begin="0" end="3600" vehsPerHour="150"
-              departSpeed="max"/>
-        <vehicle id="truck" type="truck" route="fwd" depart="30" departSpeed="max"
-                 departPos="120"/>
-        <vehicle id="mine" type="mine" route="fwd" depart="32" departSpeed="10"
-                 departPos="60"/>
-    </routes>""")
+    user_routes(directory / "r.rou.xml", "ab1 ab2", "ba2 ba1", 150, 32.0, truck_depart_s=30.0)
     cfg = directory / "s.sumocfg"
     cfg.write_text(f"""<configuration><input>
         <net-file value="{net}"/><route-files value="r.rou.xml"/></input>
