@@ -42,7 +42,9 @@ from overtake.dynamics import (
     CASADI,
     N_INPUTS,
     N_STATES,
+    NUMPY,
     InputIndex,
+    MathBackend,
     StateIndex,
     casadi_discrete,
     casadi_discrete_curvilinear,
@@ -553,11 +555,13 @@ class Nmpc:
             veh.wheelbase_m * v_pos / veh.steer_rate_max_radps)
         return stack([x[AugIndex.X], x[AugIndex.Y] + d_y + d_y2, psi_s, v])
 
-    def _path(self, x: ca.SX, u: ca.SX) -> ca.SX:
-        """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``)."""
+    def _path(self, x: Any, u: Any, m: MathBackend = CASADI) -> Any:
+        """Stage k's path constraint values in ``PathRow`` order (bounds: ``path_bounds``).
+        CasADi symbols by default; with ``NUMPY``, x and u indexed by component give rows
+        over the stages (the guess's check, ``_guess_merit``), so the two share one formula."""
         a, delta = u[InputIndex.A], u[InputIndex.DELTA]
         v = x[AugIndex.V]
-        curv = ca.tan(delta) / self.vehicle.wheelbase_m
+        curv = m.tan(delta) / self.vehicle.wheelbase_m
         v_end = v + a * self.params.step_s  # = v_{k+1}: dv/dt = a is integrated exactly
         rows: list[Any] = [None] * N_PATH
         # per second, not per step: FATROP pushes its start into the interior by an amount
@@ -566,7 +570,7 @@ class Nmpc:
         rows[PathRow.STEER_RATE] = (delta - x[AugIndex.DELTA_PREV]) / self.params.step_s
         rows[PathRow.LAT_START] = v * v * curv
         rows[PathRow.LAT_END] = v_end * v_end * curv
-        return ca.vertcat(*rows)
+        return m.stack(rows)
 
     def _edges(self, x: ca.SX, foot: ca.SX) -> ca.SX:
         """A curved road's footprint rows of one stage in ``EdgeRow`` order, with ``foot`` the
@@ -817,16 +821,10 @@ class Nmpc:
         (road edges, speed, inputs), path constraint (``lo``, ``hi``: ``path_bounds``) and
         obstacle constraint: a guess through a car is not a better start however well it
         tracks."""
-        p, veh = self.params, self.vehicle
+        p = self.params
         violation = float(np.maximum(lbx - w, 0.0).sum() + np.maximum(w - ubx, 0.0).sum())
-        body = w[: self.n * self._stride].reshape(self.n, self._stride)
-        a, delta = body[:, N_AUG + InputIndex.A], body[:, N_AUG + InputIndex.DELTA]
-        v = body[:, AugIndex.V]
-        rows = np.empty((self.n, N_PATH))  # the values of _path, PathRow order
-        rows[:, PathRow.JERK] = (a - body[:, AugIndex.A_PREV]) / p.step_s
-        rows[:, PathRow.STEER_RATE] = (delta - body[:, AugIndex.DELTA_PREV]) / p.step_s
-        rows[:, PathRow.LAT_START] = lat_accel_mps2(v, delta, veh)
-        rows[:, PathRow.LAT_END] = lat_accel_mps2(v + a * p.step_s, delta, veh)
+        body = w[: self.n * self._stride].reshape(self.n, self._stride).T
+        rows = self._path(body, body[N_AUG:], NUMPY).T  # (n, N_PATH)
         violation += float(np.maximum(lo - rows, 0.0).sum() + np.maximum(rows - hi, 0.0).sum())
         if obstacles:
             # x_1 .. x_N's s, d and heading, as floats
