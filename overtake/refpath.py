@@ -28,11 +28,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 RESAMPLE_STEP_M = 1.0  # [m] largest vertex spacing of a path built by ``from_polyline``
-# [m] half width of the moving average (in arc length) that rounds the kinks of a net's lane
-# polylines (OSM geometry: a corner at every node); 3.5 m is the stretch a 7-sample average of
-# 1 m samples covers. The path passes 0.1 m inside a 10 degree corner, 0.2 m inside a 20
-# degree one, 0.45 m inside 45 degrees (c a / 6, c = 2 sin(turn / 2))
-SMOOTH_HALF_WINDOW_M = 3.5
+# How the kinks of a net's lane polylines (OSM geometry: a corner at every node) are rounded:
+# the polyline's tangent averaged with a twiced cubic B-spline (4 boxes of SMOOTH_KNOT_M each;
+# ``_corner_bump``), which keeps a bend of constant curvature at its radius and gives a
+# curvature that is twice continuously differentiable. The twiced box over +-3.5 m before it
+# had jumps and negative lobes: in curvy_road's bends (nodes 10 m apart, mean 0.0045 1/m) the
+# curvature ran from -0.0027 to +0.0082 with a 10 m period, now from +0.0032 to +0.0062, and
+# the NMPC's free solves on curvy_overtake take 4.65 iterations instead of 5.03
+# (docs/performance.md, "Round three"). 5.5 m: of the knots tried (4-6 m) the one with the
+# ego's corner on the road through Bergstrasse's hairpin with oncoming cars on the most
+# starts (6 m: an emergency plan on curvy_overtake). The path passes 0.1388 SMOOTH_KNOT_M c
+# inside a lone corner (c = 2 sin(turn / 2)): 0.13 m inside a 10 degree corner, 0.27 m
+# inside 20 degrees, 0.58 m inside 45 (the box: 0.10, 0.20, 0.45)
+SMOOTH_ORDER = 4  # boxes of the B-spline (4: cubic)
+SMOOTH_KNOT_M = 5.5  # [m]
+SMOOTH_REACH_M = SMOOTH_ORDER * SMOOTH_KNOT_M  # [m] how far from a node its rounding reaches
 _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex (arrays; fallback)
 # [m] cells of the grid that finds a point's nearest vertex without scanning them all: a cell
 # lists the vertices in it and its eight neighbours, which holds the nearest one of any point
@@ -117,18 +127,19 @@ class RefPath:
     @classmethod
     def from_polyline(cls, x_m: np.ndarray, y_m: np.ndarray, lane_width_m: np.ndarray,
                       speed_limit_mps: np.ndarray, step_m: float = RESAMPLE_STEP_M,
-                      smooth_half_window_m: float = SMOOTH_HALF_WINDOW_M) -> RefPath:
+                      smooth_knot_m: float = SMOOTH_KNOT_M) -> RefPath:
         """A path through a polyline (e.g. a net's centre line with a corner at every node).
 
         Each polyline segment is cut into equal parts of at most ``step_m``, so every node is
         a vertex and a segment's vertices depend on that segment alone; each node's corner
         is then rounded by the same fixed amount: the polyline (a function of its arc length
-        t, extended straight beyond its ends) is averaged over t +- ``smooth_half_window_m``
-        with twicing (the average plus the average of what it took away, which keeps a bend
-        of constant curvature at its radius). For a polyline that is exactly the polyline
-        plus, for each node k, (u_k - u_(k-1)) H(t - t_k), u the segments' unit tangents and
-        H a fixed bump 2 a wide each side, so a node's rounding depends only on the nodes
-        within 2 a of it, not on where the polyline starts: the same edge gives the same path
+        t, extended straight beyond its ends) is smoothed with the kernel 2 B - B * B, B the
+        cubic B-spline of knot ``smooth_knot_m`` (twicing: the average plus the average of
+        what it took away, which keeps a bend of constant curvature at its radius). For a
+        polyline that is exactly the polyline plus, for each node k, (u_k - u_(k-1))
+        H(t - t_k), u the segments' unit tangents and H a fixed bump ``SMOOTH_REACH_M`` wide
+        each side (``_corner_bump``), so a node's rounding depends only on the nodes within
+        that reach of it, not on where the polyline starts: the same edge gives the same path
         whichever route holds it (a resampling over the whole polyline put a node's corner
         at a phase set by the route's start). The width and limit given per input vertex are
         carried over piecewise constant (the value of the segment a new vertex falls in)."""
@@ -151,18 +162,19 @@ class RefPath:
         xs = np.append(x[seg_of] + frac * ex[seg_of], x[-1])
         ys = np.append(y[seg_of] + frac * ey[seg_of], y[-1])
         t = np.append(s_in[seg_of] + frac * length[seg_of], s_in[-1])  # [m] polyline station
-        a = float(smooth_half_window_m)
-        if length.size > 1 and a > 0.0:
+        h = float(smooth_knot_m)
+        if length.size > 1 and h > 0.0:
             ux, uy = ex / length, ey / length
             cx, cy = np.diff(ux), np.diff(uy)  # the tangent's change at the inner nodes
             nodes = s_in[1:-1]
-            # the samples within 2 a of each node: (node k, sample j) pairs
-            lo = np.searchsorted(t, nodes - 2.0 * a, side="right")
-            hi = np.searchsorted(t, nodes + 2.0 * a, side="left")
+            reach = SMOOTH_ORDER * h
+            # the samples within the reach of each node: (node k, sample j) pairs
+            lo = np.searchsorted(t, nodes - reach, side="right")
+            hi = np.searchsorted(t, nodes + reach, side="left")
             count = hi - lo
             k = np.repeat(np.arange(nodes.size), count)
             j = np.arange(k.size) - np.repeat(np.cumsum(count) - count, count) + lo[k]
-            bump = _corner_bump(t[j] - nodes[k], a)
+            bump = _corner_bump(t[j] - nodes[k], h)
             np.add.at(xs, j, cx[k] * bump)
             np.add.at(ys, j, cy[k] * bump)
         idx = np.clip(np.searchsorted(s_in, t, side="right") - 1, 0, len(s_in) - 2)
@@ -381,13 +393,28 @@ def _runs(indices: list[int]) -> list[tuple[int, int]]:
     return out
 
 
-def _corner_bump(v: np.ndarray, a: float) -> np.ndarray:
-    """[m per unit tangent change] H(v) of ``from_polyline``: what the twicing average over
-    +- a (kernel 2 B_a - B_a * B_a, B_a the box of half width a) adds at arc length v from a
-    node, per unit change of the tangent there: 2 (a - |v|)^2 / (4 a) inside a, less
-    (2 a - |v|)^3 / (6 (2 a)^2) inside 2 a; a / 6 at the node."""
-    w = np.abs(v)
-    box = np.where(w < a, (a - np.minimum(w, a)) ** 2 / (4.0 * a), 0.0)
-    b = 2.0 * a
-    tri = np.where(w < b, (b - np.minimum(w, b)) ** 3 / (6.0 * b * b), 0.0)
-    return 2.0 * box - tri
+def _corner_bump(v: np.ndarray, knot_m: float) -> np.ndarray:
+    """[m per unit tangent change] H(v) of ``from_polyline``: what smoothing with the twiced
+    kernel 2 B_4 - B_8 adds at arc length v from a node, per unit change of the tangent
+    there; B_n is the B-spline of n boxes of width ``knot_m`` (B_4 * B_4 = B_8). For a kernel
+    B the bump is (B * ramp)(v) - ramp(v), even in v, which on the side away from the node's
+    leg is h G_n(n / 2 - |v| / h), G_n the second antiderivative of the cardinal B-spline
+    (``_bspline_ramp``); 0 beyond n h / 2. At the node: 0.1388 h."""
+    return (2.0 * _bspline_bump(v, SMOOTH_ORDER, knot_m)
+            - _bspline_bump(v, 2 * SMOOTH_ORDER, knot_m))
+
+
+def _bspline_bump(v: np.ndarray, order: int, knot_m: float) -> np.ndarray:
+    """(B * ramp)(v) - ramp(v) for the centred B-spline B of ``order`` boxes of ``knot_m``."""
+    x = np.maximum(0.5 * order - np.abs(v) / knot_m, 0.0)
+    return knot_m * _bspline_ramp(x, order)
+
+
+def _bspline_ramp(x: np.ndarray, order: int) -> np.ndarray:
+    """G_n(x) = sum_k (-1)^k C(n, k) (x - k)_+^(n+1) / (n+1)!, the cardinal B-spline of order
+    n (support [0, n]) convolved with the ramp, for 0 <= x <= n / 2 (where the terms are
+    small: no cancellation)."""
+    out = np.zeros_like(x)
+    for k in range(order // 2 + 1):
+        out += (-1) ** k * math.comb(order, k) * np.maximum(x - k, 0.0) ** (order + 1)
+    return out / math.factorial(order + 1)

@@ -66,7 +66,9 @@ def test_before_a_bend_the_cap_never_asks_for_harder_braking_than_the_limits() -
     ds = np.diff(s_v)[1:stations.size]
     drop = -np.diff(caps ** 2) / ds
     assert drop.max() <= 2.0 * B.limit_decel_mps2 + 1e-6
-    assert caps[0] > 20.0 and caps[-1] < 1.02 * math.sqrt(B.curve_lat_accel_mps2 * 40.0)
+    # half a window in, within 3 % of the arc's curve speed (the path's rounding of the
+    # arc's start reaches 22 m into it: 2.2 % above; the twiced box's 7 m, within 2 %)
+    assert caps[0] > 20.0 and caps[-1] < 1.03 * math.sqrt(B.curve_lat_accel_mps2 * 40.0)
 
 
 def test_a_polyline_corner_is_rounded_over_the_window() -> None:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from overtake.refpath import RefPath
+from overtake.refpath import SMOOTH_KNOT_M, SMOOTH_REACH_M, RefPath
 from overtake.snapshot import Road
 
 
@@ -46,10 +46,11 @@ def test_circle_arc_curvature_heading_and_offsets() -> None:
     radius = 100.0
     path = _arc(radius, 1.5)
     assert path.length_m == pytest.approx(radius * 1.5, rel=1e-3)
-    # away from the ends (within 2 a = 7 m of one the rounding meets the polyline's straight
-    # extension): 1/R within 0.1 %
+    # away from the ends (within the rounding's reach of one it meets the polyline's
+    # straight extension): 1/R within 0.1 %
     s_mid = 0.5 * (path.s_m[:-1] + path.s_m[1:])
-    mid = path.curvature_1pm[(s_mid > 7.0) & (s_mid < path.length_m - 7.0)]
+    reach = SMOOTH_REACH_M
+    mid = path.curvature_1pm[(s_mid > reach) & (s_mid < path.length_m - reach)]
     assert np.abs(mid - 1.0 / radius).max() < 1e-3 / radius
     s = np.array([20.0, 75.0, 130.0])
     assert path.heading_at(s) == pytest.approx(s / radius, abs=1e-3)
@@ -105,7 +106,7 @@ def test_an_edge_has_the_same_path_whichever_polyline_holds_it() -> None:
     """An edge's stretch of the path (x, y, curvature) does not depend on where the polyline
     starts: the path of the edge alone and of a route holding it (2.37 m of other road
     first, so that no 1 m grid over the whole route falls on the edge's nodes) agree to
-    1e-9 m, away from the edge's ends by the rounding's reach (2 a)."""
+    1e-9 m, away from the edge's ends by the rounding's reach."""
     rng = np.random.default_rng(3)
     ex, ey = _kinked(rng, 30, 0.0, 0.0, 0.3)
     before_x, before_y = np.array([-2.37 * math.cos(0.2) - 30.0, -2.37 * math.cos(0.2)]), \
@@ -115,7 +116,7 @@ def test_an_edge_has_the_same_path_whichever_polyline_holds_it() -> None:
     ry = np.concatenate([before_y, ey, ay[1:]])
     alone = RefPath.from_polyline(ex, ey, np.full(ex.size, 3.2), np.full(ex.size, 25.0))
     route = RefPath.from_polyline(rx, ry, np.full(rx.size, 3.2), np.full(rx.size, 25.0))
-    reach = 2.0 * 3.5  # [m] 2 a: a node moves the path that far from it
+    reach = SMOOTH_REACH_M  # [m] a node moves the path that far from it
     inner = (alone.s_m > reach) & (alone.s_m < alone.length_m - reach)
     # the route's vertices on that stretch: the first one inside, as many as the edge has
     first = int(np.argmin(np.hypot(route.x_m - alone.x_m[inner][0],
@@ -135,17 +136,40 @@ def test_an_edge_has_the_same_path_whichever_polyline_holds_it() -> None:
         assert np.hypot(alone.x_m - x, alone.y_m - y).min() < 0.6
 
 
-def test_a_lone_corner_is_rounded_by_a_sixth_of_the_window() -> None:
-    """A 45 degree node between long legs: the path passes c a / 6 inside it (c = 2 sin of
-    half the turn), whatever the length of the leg before it."""
+def test_a_lone_corner_is_rounded_by_the_kernels_bump_at_the_node() -> None:
+    """A 45 degree node between long legs: the path passes c H(0) inside it (c = 2 sin of
+    half the turn), whatever the length of the leg before it; H(0) = h (2 G_4(2) - G_8(4)),
+    G_n the cardinal B-spline's second antiderivative, here from its truncated powers in
+    exact integers."""
     turn = math.radians(45.0)
     c = 2.0 * math.sin(0.5 * turn)
+    g4 = (2 ** 5 - 4 * 1 ** 5) / math.factorial(5)
+    g8 = (4 ** 9 - 8 * 3 ** 9 + 28 * 2 ** 9 - 56 * 1 ** 9) / math.factorial(9)
+    inside_m = SMOOTH_KNOT_M * (2.0 * g4 - g8)  # 0.76 m at 5.5 m knots
     for leg in (50.0, 50.37, 51.5):
         xs = np.array([-leg, 0.0, 40.0 * math.cos(turn)])
         ys = np.array([0.0, 0.0, 40.0 * math.sin(turn)])
         path = RefPath.from_polyline(xs, ys, np.full(3, 3.5), np.full(3, 25.0))
-        assert np.hypot(path.x_m, path.y_m).min() == pytest.approx(c * 3.5 / 6.0, abs=1e-12)
+        assert np.hypot(path.x_m, path.y_m).min() == pytest.approx(c * inside_m, abs=1e-12)
         # the vertex at the node: inside the corner along its bisector
         i = int(np.argmin(np.hypot(path.x_m, path.y_m)))
         assert math.atan2(path.y_m[i], path.x_m[i]) == pytest.approx(
             0.5 * (math.pi + turn), abs=1e-12)
+
+
+def test_a_bend_drawn_with_nodes_10_m_apart_keeps_its_curvatures_sign() -> None:
+    """Nodes every 10 m on a circle of 180 m radius (as curvy_road.osm draws its bends): the
+    path's curvature stays between 0.6 and 1.4 times 1/R and changes by less than 0.25 / R
+    from one 1 m segment to the next. The twiced box over +-3.5 m that rounded the corners
+    before ran from -0.64 to 1.74 / R, jumps of 1.2 / R at each node's +-3.5 m: every 10 m the
+    frame turned the other way for a few metres, a new ripple for the NMPC every step."""
+    radius = 180.0
+    th = np.arange(0.0, 300.0 / radius, 10.0 / radius)
+    x = np.concatenate([[-100.0], radius * np.sin(th)])
+    y = np.concatenate([[0.0], radius * (1.0 - np.cos(th))])
+    path = RefPath.from_polyline(x, y, np.full(x.size, 3.2), np.full(x.size, 20.0))
+    s_mid = 0.5 * (path.s_m[:-1] + path.s_m[1:])
+    bend = path.curvature_1pm[(s_mid > 100.0 + SMOOTH_REACH_M)
+                              & (s_mid < path.length_m - SMOOTH_REACH_M)] * radius
+    assert bend.min() > 0.6 and bend.max() < 1.4
+    assert np.abs(np.diff(bend)).max() < 0.25

@@ -15,6 +15,7 @@ import sumolib
 
 from cosim.cli import main
 from cosim.sim.netinfo import load_net_info
+from overtake.refpath import SMOOTH_REACH_M
 from tests.helpers.nets import osm_net, plain_net
 
 # A curved road of three edges per direction: a left bend, a right bend, a straight.
@@ -168,11 +169,12 @@ def test_sharp_corners_of_an_imported_polyline_are_accepted(tmp_path: Path) -> N
     info = load_net_info(tmp_path / "k.net.xml", "f")
     road = info.road
     assert not road.straight and info.opposite_edges == ("r",)
-    # the frame's lane centre is the rounded corner: half a metre inside SUMO's lane vertex
-    # at the corner itself, on the lane elsewhere
+    # the frame's lane centre is the rounded corner: 0.63 m inside SUMO's lane vertex at the
+    # corner itself (the centre line's rounding, 0.1388 SMOOTH_KNOT_M c = 0.52 m at 40
+    # degrees, and the mitred lane's corner beyond it), on the lane elsewhere
     lane = info.route[0].lane_shape
     offsets = [abs(road.to_road_point(x, y)[1] + 0.5 * road.lane_width_m) for x, y in lane]
-    assert max(offsets) < 0.6
+    assert max(offsets) < 0.7
     assert offsets[0] < 0.01 and offsets[-1] < 0.01
 
 
@@ -294,7 +296,8 @@ def test_an_edge_has_the_same_planner_path_alone_and_on_the_longer_default_route
     assert longer.ego_edges == ("2960#14", "313#0", "313#1")
     a, b = alone.road.path, longer.road.path
     assert a is not None and b is not None and b.length_m > a.length_m + 1000.0
-    n = int(np.searchsorted(a.s_m, a.length_m - 7.0))  # the vertices 7 m before its end
+    # the vertices before its end by the rounding's reach
+    n = int(np.searchsorted(a.s_m, a.length_m - SMOOTH_REACH_M))
     assert np.abs(b.x_m[:n] - a.x_m[:n]).max() < 1e-9
     assert np.abs(b.y_m[:n] - a.y_m[:n]).max() < 1e-9
     # a segment's curvature takes in the vertex after it (its end's heading)
