@@ -973,7 +973,7 @@ class Nmpc:
         lam_g_full = np.zeros(self._g_full_size[slots.curved])
         lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
         # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
-        self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
+        self._warm = {"x0": self._shift(w, curvature), "lam_x0": np.array(sol["lam_x"]).ravel(),
                       "lam_g_full": lam_g_full}
         self._last_posed = _Posed(x_ref.copy(), limits, len(used))
         cost = float(np.asarray(sol["f"]).ravel()[0])
@@ -1016,7 +1016,7 @@ class Nmpc:
         inputs = body[:, N_AUG:].copy()
         return states, inputs
 
-    def _shift(self, w: np.ndarray) -> np.ndarray:
+    def _shift(self, w: np.ndarray, curvature: np.ndarray | None = None) -> np.ndarray:
         """Previous solution moved one stage earlier, last input repeated."""
         shifted = np.concatenate([w[self._stride:], w[-self._stride:]])[: w.size]
         # the new last state: the old one driven one more step with the last input, so the
@@ -1024,9 +1024,42 @@ class Nmpc:
         # paper scenario's problems only to 5.6, this to 5.4)
         # (step_floats: dynamics.step's arithmetic on floats, bit-identical, a tenth the cost)
         u_last = w[-self._stride:-N_AUG]
+        if curvature is not None:
+            # a curved road's frame: its model, at the last stage's curvature (the plain one
+            # left the guess's last heading off by kappa v dt; curvy_overtake's free solves
+            # 4.65 -> 4.38 iterations, docs/performance.md, "Round three")
+            shifted[-N_AUG:-N_INPUTS] = curvilinear_step_floats(
+                w[-N_AUG:][:N_STATES], (u_last[0], u_last[1]), float(curvature[-1]),
+                self.vehicle, self.params.step_s)
+            return shifted
         shifted[-N_AUG:-N_INPUTS] = dynamics.step_floats(
             w[-N_AUG:][:N_STATES], (u_last[0], u_last[1]), self.vehicle, self.params.step_s, 1)
         return shifted
+
+
+def curvilinear_step_floats(state: np.ndarray, control: tuple[float, float], kappa_1pm: float,
+                            p: VehicleParams, dt_s: float) -> list[float]:
+    """One RK4 step of ``dynamics.continuous`` in a curved road's frame (curvature
+    ``kappa_1pm`` held) on Python floats: ``dynamics.rk4(..., curvature=kappa_1pm)`` at a
+    tenth of numpy's cost on 4-element arrays (tests/overtake/test_nmpc_curved_shift.py pins
+    the two together)."""
+    s, d, psi, v = map(float, state)
+    a, delta = float(control[0]), float(control[1])
+    beta = math.atan(p.l_r_m / p.wheelbase_m * math.tan(delta))
+    yaw = math.cos(beta) * math.tan(delta) / p.wheelbase_m  # [1/m] yaw rate per speed
+
+    def f(d: float, psi: float, v: float) -> tuple[float, float, float, float]:
+        s_dot = v * math.cos(psi + beta) / (1.0 - kappa_1pm * d)
+        return s_dot, v * math.sin(psi + beta), v * yaw - kappa_1pm * s_dot, a
+
+    k1 = f(d, psi, v)
+    h = 0.5 * dt_s
+    k2 = f(d + h * k1[1], psi + h * k1[2], v + h * k1[3])
+    k3 = f(d + h * k2[1], psi + h * k2[2], v + h * k2[3])
+    k4 = f(d + dt_s * k3[1], psi + dt_s * k3[2], v + dt_s * k3[3])
+    w = dt_s / 6.0
+    return [x + w * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+            for x, q1, q2, q3, q4 in zip((s, d, psi, v), k1, k2, k3, k4)]
 
 
 def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,
