@@ -49,6 +49,7 @@ _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex (arr
 # within a cell's size of the path (the road and far beyond it); others scan all vertices
 _CELL_M = 10.0
 _MEMO_POINTS = 64  # projections kept (a step has a few dozen at most)
+_SMALL_POINTS = 16  # [points] up to which ``to_world_xy`` maps them one by one
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,6 +241,17 @@ class RefPath:
         ny = self._ny[i] + lam_c * (self._ny[i + 1] - self._ny[i])
         return (self.x_m[i] + lam * self._ex[i] + d * nx,
                 self.y_m[i] + lam * self._ey[i] + d * ny)
+
+    def to_world_xy(self, s_m: np.ndarray, d_m: np.ndarray) -> np.ndarray:
+        """``to_world`` of 1-D arrays as one (n, 2) array of (x, y) rows. A plan's few stages
+        (every step) one by one with ``to_world_point``, whose arithmetic is the same, in the
+        same order: 11 points in 13 us against numpy's 26 (timeit)."""
+        if len(s_m) <= _SMALL_POINTS:
+            point = self.to_world_point
+            return np.array([point(a, b) for a, b in zip(np.asarray(s_m, float).tolist(),
+                                                         np.asarray(d_m, float).tolist())],
+                            dtype=float).reshape(-1, 2)
+        return np.column_stack(self.to_world(s_m, d_m))
 
     def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
         x, y, ex, ey, _, nx, ny, _, _ = self._lists

@@ -155,7 +155,7 @@ class Road:
         """``to_world`` of 1-D arrays as one (n, 2) array of (x, y) rows: the same
         arithmetic, written into the columns instead of stacked afterwards."""
         if self.path is not None:
-            return np.column_stack(self.path.to_world(s_m, d_m))
+            return self.path.to_world_xy(s_m, d_m)
         c, s = math.cos(self.heading_rad), math.sin(self.heading_rad)
         out = np.empty((len(s_m), 2))
         out[:, 0] = self.origin_x_m + c * s_m - s * d_m
