@@ -74,6 +74,7 @@ class RefPath:
     # grid cell -> runs (first, last) of consecutive vertices in it and its neighbours
     _cells: dict[tuple[int, int], list[tuple[int, int]]] = field(init=False, repr=False)
     _uniform: bool = field(init=False, repr=False)  # one lane width and limit throughout
+    _uniform_width: bool = field(init=False, repr=False)  # one lane width throughout
     _curvature_list: list[float] = field(init=False, repr=False)
     # the last points projected: a step projects the ego's and each vehicle's centre in
     # several places (runner, planner, safety, lane tracking); same inputs, same result
@@ -117,8 +118,8 @@ class RefPath:
         sets(self, "_cells", {k: _runs(sorted(v)) for k, v in cells.items()})
         sets(self, "_curvature_list", self.curvature_1pm.tolist())
         sets(self, "_memo", {})
-        sets(self, "_uniform", bool(np.ptp(self.lane_width_m) == 0.0
-                                    and np.ptp(self.speed_limit_mps) == 0.0))
+        sets(self, "_uniform_width", bool(np.ptp(self.lane_width_m) == 0.0))
+        sets(self, "_uniform", self._uniform_width and bool(np.ptp(self.speed_limit_mps) == 0.0))
 
     @property
     def length_m(self) -> float:
@@ -202,6 +203,11 @@ class RefPath:
         """One lane width and one speed limit all along."""
         return self._uniform
 
+    @property
+    def uniform_width(self) -> bool:
+        """One lane width all along (the speed limit may change)."""
+        return self._uniform_width
+
     def segment_index(self, s_m: float) -> int:
         """The segment a station is in (the end segments beyond the ends)."""
         i = bisect.bisect_right(self._lists[7], s_m) - 1
@@ -244,14 +250,20 @@ class RefPath:
 
     def to_world_xy(self, s_m: np.ndarray, d_m: np.ndarray) -> np.ndarray:
         """``to_world`` of 1-D arrays as one (n, 2) array of (x, y) rows. A plan's few stages
-        (every step) one by one with ``to_world_point``, whose arithmetic is the same, in the
-        same order: 11 points in 13 us against numpy's 26 (timeit)."""
-        if len(s_m) <= _SMALL_POINTS:
-            point = self.to_world_point
-            return np.array([point(a, b) for a, b in zip(np.asarray(s_m, float).tolist(),
-                                                         np.asarray(d_m, float).tolist())],
-                            dtype=float).reshape(-1, 2)
-        return np.column_stack(self.to_world(s_m, d_m))
+        (every step) one by one on floats, ``to_world_point``'s arithmetic in the same order
+        (the same values as numpy's): 11 points in 8 us against numpy's 26 (timeit)."""
+        if len(s_m) > _SMALL_POINTS:
+            return np.column_stack(self.to_world(s_m, d_m))
+        x, y, ex, ey, length, nx, ny, s, _ = self._lists
+        last = len(length) - 1
+        out = []
+        for s_k, d_k in zip(np.asarray(s_m, float).tolist(), np.asarray(d_m, float).tolist()):
+            i = min(max(bisect.bisect_right(s, s_k) - 1, 0), last)  # segment_index
+            lam = (s_k - s[i]) / length[i]
+            lam_c = min(max(lam, 0.0), 1.0)
+            out.append((x[i] + lam * ex[i] + d_k * (nx[i] + lam_c * (nx[i + 1] - nx[i])),
+                        y[i] + lam * ey[i] + d_k * (ny[i] + lam_c * (ny[i + 1] - ny[i]))))
+        return np.array(out, dtype=float).reshape(-1, 2)
 
     def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
         x, y, ex, ey, _, nx, ny, _, _ = self._lists

@@ -226,7 +226,7 @@ class SafetyMonitor:
         ego_s, ego_d = self._to_road(corners[0])
         ego_d_max, ego_d_min = max(ego_d), min(ego_d)
         path = self.road.path
-        if path is None or path.uniform:
+        if path is None or path.uniform_width:  # (the same value as the per-corner form)
             off_road = max(ego_d_max - self.road.left_edge_d, self.road.right_edge_d - ego_d_min)
         else:  # each corner against the road's width at its own station, not the centre's
             widths = path.lane_width_m

@@ -173,3 +173,16 @@ def test_a_bend_drawn_with_nodes_10_m_apart_keeps_its_curvatures_sign() -> None:
                               & (s_mid < path.length_m - SMOOTH_REACH_M)] * radius
     assert bend.min() > 0.6 and bend.max() < 1.4
     assert np.abs(np.diff(bend)).max() < 0.25
+
+
+def test_to_world_xy_is_to_world_bit_for_bit() -> None:
+    """The float loop for a plan's few points gives numpy's values exactly, beyond the ends
+    and on vertices too; longer arrays take the numpy path."""
+    path = _winding()
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 5, 11, 16, 17, 40):
+        s = rng.uniform(-20.0, path.length_m + 20.0, n)
+        s[: n // 4] = path.s_m[rng.integers(0, path.s_m.size, n // 4)]
+        d = rng.uniform(-5.0, 5.0, n)
+        x, y = path.to_world(s, d)
+        assert np.array_equal(path.to_world_xy(s, d), np.column_stack([x, y]))
