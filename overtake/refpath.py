@@ -35,11 +35,12 @@ RESAMPLE_STEP_M = 1.0  # [m] largest vertex spacing of a path built by ``from_po
 # had jumps and negative lobes: in curvy_road's bends (nodes 10 m apart, mean 0.0045 1/m) the
 # curvature ran from -0.0027 to +0.0082 with a 10 m period, now from +0.0032 to +0.0062, and
 # the NMPC's free solves on curvy_overtake take 4.65 iterations instead of 5.03
-# (docs/performance.md, "Round three"). 5.5 m: of the knots tried (4-6 m) the one with the
-# ego's corner on the road through Bergstrasse's hairpin with oncoming cars on the most
-# starts (6 m: an emergency plan on curvy_overtake). The path passes 0.1388 SMOOTH_KNOT_M c
-# inside a lone corner (c = 2 sin(turn / 2)): 0.13 m inside a 10 degree corner, 0.27 m
-# inside 20 degrees, 0.58 m inside 45 (the box: 0.10, 0.20, 0.45)
+# (docs/performance.md, "Round three"). 5.5 m: through Bergstrasse's hairpin with oncoming
+# cars the ego's corner stayed on the road on 7 of 8 starts and seeds (4 cm past it on the
+# 8th; 5 m knots: 5 of 8, up to 0.19 m; the box: none, up to 0.53 m); 6 m: an emergency plan
+# on curvy_overtake. The path passes 0.1388 SMOOTH_KNOT_M c inside a lone corner (c =
+# 2 sin(turn / 2)): 0.13 m inside a 10 degree corner, 0.27 m inside 20 degrees, 0.58 m
+# inside 45 (the box: 0.10, 0.20, 0.45)
 SMOOTH_ORDER = 4  # boxes of the B-spline (4: cubic)
 SMOOTH_KNOT_M = 5.5  # [m]
 SMOOTH_REACH_M = SMOOTH_ORDER * SMOOTH_KNOT_M  # [m] how far from a node its rounding reaches
