@@ -77,6 +77,10 @@ _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
 _PATH_SLOT = -2
 # g entries of a curved road's footprint rows (EdgeRow) in constraint_slots
 _EDGE_SLOT = -3
+# Backends whose warm start takes the last solve's multipliers. FATROP initialises its own
+# (tests/overtake/test_nmpc.py, test_fatrop_starts_from_its_own_multipliers...), so for it
+# they are neither kept nor passed: the same plans, a few microseconds less per solve.
+_DUAL_WARM_START = frozenset({"ipopt"})
 
 
 # y's (lower, upper) bounds [m]: one pair for all stages, or arrays over stages 0..N
@@ -223,9 +227,13 @@ def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle
     limits = limits or motion_limits(vehicle)
     lb = np.zeros((len(obstacles), n))
     x_start = np.asarray(x0, dtype=float)[:N_STATES]
+    s0, d0, psi0 = (float(v) for v in x_start[:StateIndex.V])
+    # A point beyond the corners of the obstacle's box (its semi-axes grown by the whole
+    # turned padding) is outside: the exact value, 10 times the cost, only for the rest.
     inside = [j for j, o in enumerate(obstacles)
-              if ellipse_value(o, 0, dt, x_start[StateIndex.X], x_start[StateIndex.Y],
-                               params.ellipse_order, x_start[StateIndex.PSI])
+              if math.hypot(s0 - o.s_m, d0 - o.d_m) < math.hypot(o.a_m + o.a_turn_m,
+                                                               o.b_m + o.b_turn_m)
+              and ellipse_value(o, 0, dt, s0, d0, params.ellipse_order, psi0)
               < -params.feasibility_tol]
     if not inside:
         return lb
@@ -434,6 +442,7 @@ class Nmpc:
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
         self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
+        self._dual_backends = _DUAL_WARM_START
         # what the last successful solve was posed (_jumped), None when there is no warm start
         self._last_posed: _Posed | None = None
 
@@ -910,6 +919,7 @@ class Nmpc:
         par = self._params(slots, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
         warm = self._warm
+        duals = slots.backend in self._dual_backends
         if warm is not None:
             w0 = warm["x0"]
             w0[:N_AUG] = x0_aug
@@ -920,11 +930,14 @@ class Nmpc:
                     self.n, self._stride)[:, N_AUG:].tolist()
                 w0 = self._better_guess(self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
                                         x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
-            lam_g_full = warm["lam_g_full"]
-            # (from the other frame's layout, as when one Nmpc plans on both: none)
-            lam_x0, lam_g0 = warm["lam_x0"], (
-                lam_g_full[slots.g_in_full] if lam_g_full.size == self._g_full_size[slots.curved]
-                else np.zeros(slots.g_in_full.size))
+            lam_x0 = lam_g0 = None
+            if duals and "lam_x0" in warm:
+                lam_g_full = warm["lam_g_full"]
+                # (from the other frame's layout, as when one Nmpc plans on both: none)
+                lam_x0, lam_g0 = warm["lam_x0"], (
+                    lam_g_full[slots.g_in_full]
+                    if lam_g_full.size == self._g_full_size[slots.curved]
+                    else np.zeros(slots.g_in_full.size))
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
             if curvature is None:
@@ -938,7 +951,8 @@ class Nmpc:
                 native.input("lam_x0")[:] = lam_x0
                 native.input("lam_g0")[:] = lam_g0
             flag = native.run()
-            sol = {n: native.output(n) for n in ("x", "g", "lam_x", "lam_g", "f")}
+            sol = {n: native.output(n) for n in (("x", "g", "f", "lam_x", "lam_g") if duals
+                                                 else ("x", "g", "f"))}
             elapsed_ms = (time.perf_counter() - t0) * 1e3
             # A compiled solver reports no statistics beyond its flag: success is judged by
             # the flag and our own feasibility check below (dynamics, obstacles, bounds).
@@ -969,12 +983,14 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
         self._u_last = inputs[0].copy()
-        # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
-        lam_g_full = np.zeros(self._g_full_size[slots.curved])
-        lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
-        # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
-        self._warm = {"x0": self._shift(w), "lam_x0": np.array(sol["lam_x"]).ravel(),
-                      "lam_g_full": lam_g_full}
+        self._warm = {"x0": self._shift(w)}
+        if duals:
+            # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
+            lam_g_full = np.zeros(self._g_full_size[slots.curved])
+            lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
+            # (a copy: a compiled solver's outputs are its buffers, overwritten by the next call)
+            self._warm["lam_x0"] = np.array(sol["lam_x"]).ravel()
+            self._warm["lam_g_full"] = lam_g_full
         self._last_posed = _Posed(x_ref.copy(), limits, len(used))
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
@@ -986,9 +1002,12 @@ class Nmpc:
         its bounds on the inequalities (path, obstacles)."""
         tol = self.params.feasibility_tol
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
-        if not np.isfinite(w).all() or ((w < lbx - tol) | (w > ubx + tol)).any():
+        # (count_nonzero: a third of the cost of all() / any() on these short arrays)
+        if (np.count_nonzero(np.isfinite(w)) != w.size
+                or np.count_nonzero((w < lbx - tol) | (w > ubx + tol))):
             return False
-        if not np.isfinite(g).all():  # the rare case, in the long form (NaN compares false)
+        # the rare case, in the long form (NaN compares false)
+        if np.count_nonzero(np.isfinite(g)) != g.size:
             ineq = slots.ineq_idx
             return bool(np.abs(g[slots.eq_idx]).max() < tol
                         and not (g[ineq] < lbg[ineq] - tol).any()
@@ -1001,7 +1020,7 @@ class Nmpc:
         eq = slots.is_eq
         low = np.where(eq, slots.g_low_tol, lbg - tol)
         high = np.where(eq, slots.g_high_tol, ubg + tol)
-        return not ((g < low) | (g > high)).any()
+        return not np.count_nonzero((g < low) | (g > high))
 
     def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
         return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),

@@ -367,12 +367,15 @@ def test_an_ego_turned_against_an_obstacle_stays_off_it_anywhere_outside_its_ell
 def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries_over():
     """What docs/performance.md relies on: FATROP (as CasADi ships it) initialises its
     multipliers itself, so the warm start's lam_x0 / lam_g0 change nothing: a closed loop
-    solved with them zeroed before every solve takes the same iterations and plans. If this
-    fails, FATROP has learnt a dual warm start, and the solve's 3-iteration floor may go."""
+    solved with them passed as IPOPT gets them and one with them zeroed before every solve
+    take the same iterations and plans. If this fails, FATROP has learnt a dual warm start
+    (the solve's 3-iteration floor may go), and Nmpc must pass it the multipliers again
+    (nmpc._DUAL_WARM_START)."""
     params = replace(PAR, backend="fatrop")
 
     def loop(zero_duals: bool) -> tuple[list[int], list[np.ndarray]]:
         nm = Nmpc(VEH, params)
+        nm._dual_backends = frozenset({"fatrop"})  # keep and pass them, as for IPOPT
         x = np.array([0.0, -0.6, 0.0, 10.0])
         iterations, inputs = [], []
         for _ in range(25):
@@ -388,6 +391,15 @@ def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries
 
     warm_iterations, warm_inputs = loop(False)
     cold_iterations, cold_inputs = loop(True)
+    # and Nmpc's own FATROP, which keeps no multipliers, plans the same
+    nm = Nmpc(VEH, params)
+    x = np.array([0.0, -0.6, 0.0, 10.0])
+    for k in range(25):
+        res = nm.solve(x, np.array([x[0] + 10.0, -1.75, 0.0, 10.0]), [], D_BOUNDS)
+        assert nm._warm is not None and "lam_x0" not in nm._warm
+        assert res.iterations == warm_iterations[k]
+        assert np.array_equal(res.inputs[0], warm_inputs[k])
+        x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
     assert min(warm_iterations) >= 3 and warm_iterations == cold_iterations
     assert all(np.array_equal(a, b) for a, b in zip(warm_inputs, cold_inputs))
 
