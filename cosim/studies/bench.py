@@ -22,6 +22,10 @@ reports none),
    --set overrides) on the local pool: ``sweep.overhead_ratio`` = wall / (sum of the runs'
    own ``wall_time_s`` / workers) (1.0: the workers did nothing but run loops) and
    ``sweep.overhead_per_run_s`` = (wall x workers - sum of the loops) / runs.
+The recorded problems can be kept in a file (``save_problems``, ``load_problems``) and replayed
+by another process, e.g. one under ``valgrind --tool=callgrind`` for instruction counts
+(docs/performance.md, "The NMPC stage, round five").
+
 5. What the planner costs beside SUMO: the scenario's loop (``wall_time_s``) with the planner
    and with ``ego.driver = "sumo"`` (the same loop, recording and safety bookkeeping, SUMO
    driving the ego), in turn in this process, medians: ``loop.planner_s``, ``loop.sumo_s``
@@ -33,6 +37,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 import statistics
 import subprocess
 import sys
@@ -54,7 +59,7 @@ from cosim.sim.scenario import (
 )
 from cosim.studies.sweep import run_sweep, toml_literal
 from overtake.config import NMPC_BACKENDS, PlannerConfig
-from overtake.files import atomic_write
+from overtake.files import atomic_write, atomic_write_bytes
 from overtake.nmpc import DBounds, MotionLimits, Nmpc, NmpcResult, Obstacle
 from overtake.planner import Planner
 
@@ -181,6 +186,22 @@ def record_problems(scenario_path: Path, overrides: list[str]) -> tuple[list[Nmp
 
     summary = run_scenario(scenario, planner_factory=factory).to_dict()
     return problems, summary
+
+
+def save_problems(scenario_path: Path, overrides: list[str], out: Path) -> int:
+    """Record the scenario's NMPC problems (``record_problems``) and write them with the
+    planner configuration that posed them to ``out`` (a pickle, for ``load_problems``): the
+    number of problems."""
+    problems, _ = record_problems(scenario_path, overrides)
+    config = planner_config(apply_overrides(load_scenario(scenario_path), overrides))
+    atomic_write_bytes(out, pickle.dumps((problems, config)))
+    return len(problems)
+
+
+def load_problems(path: Path) -> tuple[list[NmpcProblem], PlannerConfig]:
+    """What ``save_problems`` wrote (a file of this code's classes: read only your own)."""
+    problems, config = pickle.loads(Path(path).read_bytes())
+    return problems, config
 
 
 def replay(problems: list[NmpcProblem], config: PlannerConfig, backend: str,

@@ -12,7 +12,7 @@ import pytest
 
 from cosim.cli import main
 from cosim.sim.scenario import apply_overrides, load_scenario, planner_config
-from cosim.studies.bench import record_problems
+from cosim.studies.bench import load_problems, record_problems, replay, save_problems
 from overtake.nmpc import Nmpc
 
 pytestmark = pytest.mark.sumo
@@ -103,6 +103,26 @@ def test_the_compiled_solver_gives_ipopts_first_input_on_the_recorded_problems(
     # (accel [m/s^2], steer [rad]): the command the loop applies
     np.testing.assert_allclose(first_inputs["fatrop_c"], first_inputs["ipopt"], atol=1e-3)
     assert np.ptp(first_inputs["ipopt"][:, 0]) > 0.1  # the problems are not all alike
+
+
+def test_saved_problems_replay_in_another_process_as_recorded(
+        paper_scenario_path: Path, tmp_path: Path) -> None:
+    """What the instruction counts of docs/performance.md replay: the file holds every
+    recorded problem and the configuration that posed them, and a replay of it solves each
+    as the recording run's planner did."""
+    out = tmp_path / "problems.pkl"
+    assert save_problems(paper_scenario_path, [SHORT], out) == STEPS
+    problems, config = load_problems(out)
+    recorded, _ = record_problems(paper_scenario_path, [SHORT])
+    assert config == planner_config(apply_overrides(load_scenario(paper_scenario_path),
+                                                    [SHORT]))
+    assert len(problems) == len(recorded) == STEPS
+    for got, want in zip(problems, recorded):
+        np.testing.assert_array_equal(got.x0, want.x0)
+        np.testing.assert_array_equal(got.x_ref, want.x_ref)
+        assert got.obstacles == want.obstacles and got.limits == want.limits
+    fig = replay(problems, config, "fatrop_c")
+    assert (fig.solves, fig.failures) == (STEPS, 0)
 
 
 def test_bench_rejects_an_unknown_backend(capsys: pytest.CaptureFixture[str]) -> None:
