@@ -13,13 +13,16 @@ s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
 The rate limits couple consecutive inputs. To keep every constraint on one stage's
 (x_k, u_k), the structure FATROP needs, the state is augmented with the previous input:
 x = (x, y, psi, v, a_prev, delta_prev) (``AugIndex``), x_{k+1}'s last two entries are u_k,
-and x_0's are the input applied last step (a parameter of the solve, through the bounds).
+and x_0's are the input applied last step.
 
 Obstacles move at constant velocity over the horizon. The super-ellipse is used in its
 root form ((dx/a)^n + (dy/b)^n)^(1/n) - 1 >= 0: the same boundary as the paper's
 polynomial, but it grows linearly with distance instead of like distance^n, which keeps
 the solver's steps well scaled far from an obstacle.
-Decision variables are ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N.
+The plan w is ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N (guesses, checks, results). The
+solver gets x_0 as a parameter, not as variables fixed by their bounds: its decision variables
+are w without x_0 (``_W0``). Fixed by bounds, x_0 was six equality rows and a 6-state stage
+FATROP factorised in every iteration: 6 % of the compiled solve's instructions.
 """
 
 from __future__ import annotations
@@ -99,6 +102,8 @@ class AugIndex(IntEnum):
 
 
 N_AUG = len(AugIndex)
+# where the solver's decision variables start in w: after x_0, a parameter (module docstring)
+_W0 = N_AUG
 
 
 class PathRow(IntEnum):
@@ -481,7 +486,8 @@ class Nmpc:
         return curved and self.params.footprint_rows
 
     def _nlp(self, m: int, curved: bool = False) -> dict:
-        """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N.
+        """The NLP for m obstacles in CasADi symbols; decision variables u_0 x_1 u_1 ... x_N,
+        parameters x_0 (the measured state and the input applied last, ``_params``) first.
         ``curved``: in a curved road's frame, the path's curvature per stage a parameter
         (``dynamics.continuous``; with kappa = 0 it is the plain model)."""
         p, veh, n = self.params, self.vehicle, self.n
@@ -520,12 +526,12 @@ class Nmpc:
         if self._rows(curved):
             g.append(self._edges(xs[n], foot))
 
-        w = []
-        for k in range(n):
+        w = [us[0]]
+        for k in range(1, n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        par = ([x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
-               else [x_ref, ca.vec(obs), kappa])
+        par = ([xs[0], x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
+               else [xs[0], x_ref, ca.vec(obs), kappa])
         nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(*par),
                "f": cost, "g": ca.vertcat(*g)}
         if nlp["g"].numel() != constraint_layout(n, m, self._rows(curved)).size:
@@ -623,7 +629,7 @@ class Nmpc:
         far = self.params.parked_obstacle_m
         veh = self.vehicle
         par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
+            [np.zeros(N_AUG + N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
              [0.5 * veh.length_m, 0.5 * veh.width_m] if rows else [],
              np.zeros(self.n if curved else 0)])
         slot_of = constraint_slots(self.n, m, rows)
@@ -695,35 +701,33 @@ class Nmpc:
             "fatrop.bound_frac": p.fatrop_bound_push,
         }
 
-    def _bounds(self, x0: np.ndarray, d_bounds: DBounds,
-                out: tuple[np.ndarray, np.ndarray] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """x0: the augmented initial state (measured state, last applied input); d_bounds:
-        y's (lower, upper), floats for every stage or arrays over stages 0..N. ``out``:
-        the (lbx, ubx) arrays to fill (default: new ones)."""
-        lbx, ubx = out if out is not None else (np.empty_like(self._lbx_template),
-                                                np.empty_like(self._ubx_template))
-        lbx[:] = self._lbx_template
-        ubx[:] = self._ubx_template
+    def _bounds(self, x0: np.ndarray, d_bounds: DBounds) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds of w (x_0 fixed, for the checks; the solver gets them from ``_W0`` on).
+        x0: the augmented initial state (measured state, last applied input); d_bounds:
+        y's (lower, upper), floats for every stage or arrays over stages 0..N."""
+        lbx, ubx = self._lbx_template.copy(), self._ubx_template.copy()
         lbx[self._y_idx] = d_bounds[0]
         ubx[self._y_idx] = d_bounds[1]
         lbx[:N_AUG] = x0
         ubx[:N_AUG] = x0
         return lbx, ubx
 
-    def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle],
-                curvature: np.ndarray | None = None, out: np.ndarray | None = None
-                ) -> np.ndarray:
+    def _params(self, slots: _Slots, x0: np.ndarray, x_ref: np.ndarray,
+                obstacles: list[Obstacle], curvature: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
+        """The solver's parameters: the augmented x0, x_ref, the obstacles (the slots beyond
+        them parked), on a curved road the footprint's half sides and the curvature."""
         if out is None:
             par = slots.par_template.copy()
         else:
             par = out
             par[:] = slots.par_template
-        par[:N_STATES] = x_ref
+        par[:N_AUG] = x0
+        par[N_AUG:N_AUG + N_STATES] = x_ref
         if curvature is not None:
             par[-self.n:] = curvature
         for j, o in enumerate(obstacles[: slots.m]):
-            start = N_STATES + j * _OBSTACLE_FIELDS
+            start = N_AUG + N_STATES + j * _OBSTACLE_FIELDS
             par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m,
                                                    o.a_turn_m, o.b_turn_m)
         return par
@@ -892,12 +896,13 @@ class Nmpc:
         x0_aug = np.concatenate([x0, u_prev])
         solver = slots.solver
         native = solver if isinstance(solver, NativeFunction) else None
-        # A compiled solver's inputs are written straight into the buffers it reads (the
-        # same values as the arrays built for an interpreted one; copying those in and the
-        # outputs out cost a tenth of a small solve).
-        lbx, ubx = self._bounds(x0_aug, d_bounds, (native.input("lbx"), native.input("ubx"))
-                                if native is not None else None)
+        # A compiled solver's inputs are written straight into the buffers it reads where
+        # they can be (the same values as the arrays built for an interpreted one; copying
+        # those in and the outputs out cost a tenth of a small solve).
+        lbx, ubx = self._bounds(x0_aug, d_bounds)
         if native is not None:
+            native.input("lbx")[:] = lbx[_W0:]
+            native.input("ubx")[:] = ubx[_W0:]
             lbg, ubg = native.input("lbg"), native.input("ubg")
             lbg[:] = slots.lbg
             ubg[:] = slots.ubg
@@ -916,7 +921,7 @@ class Nmpc:
         if lb_obs is not None:
             lbg[slots.obs_idx[: len(used)]] = lb_obs
         x_ref = np.asarray(x_ref, dtype=float)
-        par = self._params(slots, x_ref, obstacles, curvature,
+        par = self._params(slots, x0_aug, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
         warm = self._warm
         duals = slots.backend in self._dual_backends
@@ -946,7 +951,7 @@ class Nmpc:
         failure = None
         sol: dict[str, Any] | None
         if native is not None:
-            native.input("x0")[:] = w0
+            native.input("x0")[:] = w0[_W0:]
             if lam_x0 is not None:
                 native.input("lam_x0")[:] = lam_x0
                 native.input("lam_g0")[:] = lam_g0
@@ -960,7 +965,8 @@ class Nmpc:
                                      "return_status": f"compiled, flag {flag}"}
         else:
             assert not isinstance(solver, NativeFunction)
-            args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "x0": w0}
+            args: dict = {"p": par, "lbx": lbx[_W0:], "ubx": ubx[_W0:], "lbg": lbg,
+                          "ubg": ubg, "x0": w0[_W0:]}
             if lam_x0 is not None:
                 args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
             try:
@@ -974,7 +980,7 @@ class Nmpc:
         if sol is None:
             self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
-        w = np.asarray(sol["x"]).ravel()
+        w = np.concatenate([x0_aug, np.asarray(sol["x"]).ravel()])
         g = np.asarray(sol["g"]).ravel()
         feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg)
         if not stats.get("success", False) or not feasible:

@@ -307,13 +307,15 @@ def test_the_nlp_and_its_derivatives_stay_finite_outside_the_variable_bounds():
     car = RoadVehicle("car", 60.0, 1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING)
     obs = [ellipse_for(v, VEH, PAR) for v in (lead, car)]
     slots = next(s for s in nmpc._slots if s.m == m)
-    par = nmpc._params(slots, np.array([40.0, -1.75, 0.0, 10.0]), obs)
     n_w = x.numel()
     for trial in range(200):
-        w = rng.normal(0.0, 1.0, n_w) * rng.choice([0.1, 1.0, 10.0, 100.0])
+        # the plan w (x_0 the solver's parameter, the rest its variables), all of it random
+        plan = rng.normal(0.0, 1.0, n_w + N_AUG) * rng.choice([0.1, 1.0, 10.0, 100.0])
         if trial % 2 == 0:  # speeds below zero, down to -50 m/s
-            w[3::nmpc._stride] = -rng.uniform(0.0, 50.0, len(w[3::nmpc._stride]))
-        out = fun(w, par, rng.normal(0.0, 1.0, nlp["g"].numel()))
+            speeds = plan[StateIndex.V::nmpc._stride]
+            plan[StateIndex.V::nmpc._stride] = -rng.uniform(0.0, 50.0, len(speeds))
+        par = nmpc._params(slots, plan[:N_AUG], np.array([40.0, -1.75, 0.0, 10.0]), obs)
+        out = fun(plan[N_AUG:], par, rng.normal(0.0, 1.0, nlp["g"].numel()))
         for value in out:
             assert np.all(np.isfinite(np.asarray(ca.DM(value)))), trial
 
