@@ -13,13 +13,16 @@ s.t. x_{k+1} = F(x_k, u_k)          (RK4 of the shared bicycle model)
 The rate limits couple consecutive inputs. To keep every constraint on one stage's
 (x_k, u_k), the structure FATROP needs, the state is augmented with the previous input:
 x = (x, y, psi, v, a_prev, delta_prev) (``AugIndex``), x_{k+1}'s last two entries are u_k,
-and x_0's are the input applied last step (a parameter of the solve, through the bounds).
+and x_0's are the input applied last step.
 
 Obstacles move at constant velocity over the horizon. The super-ellipse is used in its
 root form ((dx/a)^n + (dy/b)^n)^(1/n) - 1 >= 0: the same boundary as the paper's
 polynomial, but it grows linearly with distance instead of like distance^n, which keeps
 the solver's steps well scaled far from an obstacle.
-Decision variables are ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N.
+The plan w is ordered stage by stage, x_0 u_0 x_1 u_1 ... x_N (guesses, checks, results). The
+solver gets x_0 as a parameter, not as variables fixed by their bounds: its decision variables
+are w without x_0 (``_W0``). Fixed by bounds, x_0 was six equality rows and a 6-state stage
+FATROP factorised in every iteration: 6 % of the compiled solve's instructions.
 """
 
 from __future__ import annotations
@@ -77,6 +80,10 @@ _RUNTIME_VEHICLE = frozenset({"length_m", "width_m", "a_min_mps2", "a_max_mps2",
 _PATH_SLOT = -2
 # g entries of a curved road's footprint rows (EdgeRow) in constraint_slots
 _EDGE_SLOT = -3
+# Backends whose warm start takes the last solve's multipliers. FATROP initialises its own
+# (tests/overtake/test_nmpc.py, test_fatrop_starts_from_its_own_multipliers...), so for it
+# they are neither kept nor passed: the same plans, a few microseconds less per solve.
+_DUAL_WARM_START = frozenset({"ipopt"})
 
 
 # y's (lower, upper) bounds [m]: one pair for all stages, or arrays over stages 0..N
@@ -95,6 +102,8 @@ class AugIndex(IntEnum):
 
 
 N_AUG = len(AugIndex)
+# where the solver's decision variables start in w: after x_0, a parameter (module docstring)
+_W0 = N_AUG
 
 
 class PathRow(IntEnum):
@@ -223,9 +232,13 @@ def obstacle_bounds(x0: np.ndarray, u_prev: np.ndarray, obstacles: list[Obstacle
     limits = limits or motion_limits(vehicle)
     lb = np.zeros((len(obstacles), n))
     x_start = np.asarray(x0, dtype=float)[:N_STATES]
+    s0, d0, psi0 = (float(v) for v in x_start[:StateIndex.V])
+    # A point beyond the corners of the obstacle's box (its semi-axes grown by the whole
+    # turned padding) is outside: the exact value, 10 times the cost, only for the rest.
     inside = [j for j, o in enumerate(obstacles)
-              if ellipse_value(o, 0, dt, x_start[StateIndex.X], x_start[StateIndex.Y],
-                               params.ellipse_order, x_start[StateIndex.PSI])
+              if math.hypot(s0 - o.s_m, d0 - o.d_m) < math.hypot(o.a_m + o.a_turn_m,
+                                                               o.b_m + o.b_turn_m)
+              and ellipse_value(o, 0, dt, s0, d0, params.ellipse_order, psi0)
               < -params.feasibility_tol]
     if not inside:
         return lb
@@ -434,6 +447,7 @@ class Nmpc:
         self._build()
         self._warm: dict[str, np.ndarray] | None = None
         self._u_last = np.zeros(N_INPUTS)  # u_0 of the last successful solve
+        self._dual_backends = _DUAL_WARM_START
         # what the last successful solve was posed (_jumped), None when there is no warm start
         self._last_posed: _Posed | None = None
 
@@ -472,7 +486,8 @@ class Nmpc:
         return curved and self.params.footprint_rows
 
     def _nlp(self, m: int, curved: bool = False) -> dict:
-        """The NLP for m obstacles in CasADi symbols; decision variables x_0 u_0 ... x_N.
+        """The NLP for m obstacles in CasADi symbols; decision variables u_0 x_1 u_1 ... x_N,
+        parameters x_0 (the measured state and the input applied last, ``_params``) first.
         ``curved``: in a curved road's frame, the path's curvature per stage a parameter
         (``dynamics.continuous``; with kappa = 0 it is the plain model)."""
         p, veh, n = self.params, self.vehicle, self.n
@@ -511,12 +526,12 @@ class Nmpc:
         if self._rows(curved):
             g.append(self._edges(xs[n], foot))
 
-        w = []
-        for k in range(n):
+        w = [us[0]]
+        for k in range(1, n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        par = ([x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
-               else [x_ref, ca.vec(obs), kappa])
+        par = ([xs[0], x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
+               else [xs[0], x_ref, ca.vec(obs), kappa])
         nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(*par),
                "f": cost, "g": ca.vertcat(*g)}
         if nlp["g"].numel() != constraint_layout(n, m, self._rows(curved)).size:
@@ -614,7 +629,7 @@ class Nmpc:
         far = self.params.parked_obstacle_m
         veh = self.vehicle
         par_template = np.concatenate(
-            [np.zeros(N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
+            [np.zeros(N_AUG + N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
              [0.5 * veh.length_m, 0.5 * veh.width_m] if rows else [],
              np.zeros(self.n if curved else 0)])
         slot_of = constraint_slots(self.n, m, rows)
@@ -686,35 +701,33 @@ class Nmpc:
             "fatrop.bound_frac": p.fatrop_bound_push,
         }
 
-    def _bounds(self, x0: np.ndarray, d_bounds: DBounds,
-                out: tuple[np.ndarray, np.ndarray] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """x0: the augmented initial state (measured state, last applied input); d_bounds:
-        y's (lower, upper), floats for every stage or arrays over stages 0..N. ``out``:
-        the (lbx, ubx) arrays to fill (default: new ones)."""
-        lbx, ubx = out if out is not None else (np.empty_like(self._lbx_template),
-                                                np.empty_like(self._ubx_template))
-        lbx[:] = self._lbx_template
-        ubx[:] = self._ubx_template
+    def _bounds(self, x0: np.ndarray, d_bounds: DBounds) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds of w (x_0 fixed, for the checks; the solver gets them from ``_W0`` on).
+        x0: the augmented initial state (measured state, last applied input); d_bounds:
+        y's (lower, upper), floats for every stage or arrays over stages 0..N."""
+        lbx, ubx = self._lbx_template.copy(), self._ubx_template.copy()
         lbx[self._y_idx] = d_bounds[0]
         ubx[self._y_idx] = d_bounds[1]
         lbx[:N_AUG] = x0
         ubx[:N_AUG] = x0
         return lbx, ubx
 
-    def _params(self, slots: _Slots, x_ref: np.ndarray, obstacles: list[Obstacle],
-                curvature: np.ndarray | None = None, out: np.ndarray | None = None
-                ) -> np.ndarray:
+    def _params(self, slots: _Slots, x0: np.ndarray, x_ref: np.ndarray,
+                obstacles: list[Obstacle], curvature: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
+        """The solver's parameters: the augmented x0, x_ref, the obstacles (the slots beyond
+        them parked), on a curved road the footprint's half sides and the curvature."""
         if out is None:
             par = slots.par_template.copy()
         else:
             par = out
             par[:] = slots.par_template
-        par[:N_STATES] = x_ref
+        par[:N_AUG] = x0
+        par[N_AUG:N_AUG + N_STATES] = x_ref
         if curvature is not None:
             par[-self.n:] = curvature
         for j, o in enumerate(obstacles[: slots.m]):
-            start = N_STATES + j * _OBSTACLE_FIELDS
+            start = N_AUG + N_STATES + j * _OBSTACLE_FIELDS
             par[start:start + _OBSTACLE_FIELDS] = (o.s_m, o.d_m, o.psi_rad, o.v_mps, o.a_m, o.b_m,
                                                    o.a_turn_m, o.b_turn_m)
         return par
@@ -883,12 +896,13 @@ class Nmpc:
         x0_aug = np.concatenate([x0, u_prev])
         solver = slots.solver
         native = solver if isinstance(solver, NativeFunction) else None
-        # A compiled solver's inputs are written straight into the buffers it reads (the
-        # same values as the arrays built for an interpreted one; copying those in and the
-        # outputs out cost a tenth of a small solve).
-        lbx, ubx = self._bounds(x0_aug, d_bounds, (native.input("lbx"), native.input("ubx"))
-                                if native is not None else None)
+        # A compiled solver's inputs are written straight into the buffers it reads where
+        # they can be (the same values as the arrays built for an interpreted one; copying
+        # those in and the outputs out cost a tenth of a small solve).
+        lbx, ubx = self._bounds(x0_aug, d_bounds)
         if native is not None:
+            native.input("lbx")[:] = lbx[_W0:]
+            native.input("ubx")[:] = ubx[_W0:]
             lbg, ubg = native.input("lbg"), native.input("ubg")
             lbg[:] = slots.lbg
             ubg[:] = slots.ubg
@@ -907,9 +921,10 @@ class Nmpc:
         if lb_obs is not None:
             lbg[slots.obs_idx[: len(used)]] = lb_obs
         x_ref = np.asarray(x_ref, dtype=float)
-        par = self._params(slots, x_ref, obstacles, curvature,
+        par = self._params(slots, x0_aug, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
         warm = self._warm
+        duals = slots.backend in self._dual_backends
         if warm is not None:
             w0 = warm["x0"]
             w0[:N_AUG] = x0_aug
@@ -920,11 +935,14 @@ class Nmpc:
                     self.n, self._stride)[:, N_AUG:].tolist()
                 w0 = self._better_guess(self._rollout(x0_aug, lambda k, x: planned[k], lo, hi),
                                         x0_aug, x_ref, used, lo, hi, lbx, ubx, lb_obs)
-            lam_g_full = warm["lam_g_full"]
-            # (from the other frame's layout, as when one Nmpc plans on both: none)
-            lam_x0, lam_g0 = warm["lam_x0"], (
-                lam_g_full[slots.g_in_full] if lam_g_full.size == self._g_full_size[slots.curved]
-                else np.zeros(slots.g_in_full.size))
+            lam_x0 = lam_g0 = None
+            if duals and "lam_x0" in warm:
+                lam_g_full = warm["lam_g_full"]
+                # (from the other frame's layout, as when one Nmpc plans on both: none)
+                lam_x0, lam_g0 = warm["lam_x0"], (
+                    lam_g_full[slots.g_in_full]
+                    if lam_g_full.size == self._g_full_size[slots.curved]
+                    else np.zeros(slots.g_in_full.size))
         else:
             w0, lam_x0, lam_g0 = self._initial_guess(x0_aug), None, None
             if curvature is None:
@@ -933,12 +951,13 @@ class Nmpc:
         failure = None
         sol: dict[str, Any] | None
         if native is not None:
-            native.input("x0")[:] = w0
+            native.input("x0")[:] = w0[_W0:]
             if lam_x0 is not None:
                 native.input("lam_x0")[:] = lam_x0
                 native.input("lam_g0")[:] = lam_g0
             flag = native.run()
-            sol = {n: native.output(n) for n in ("x", "g", "lam_x", "lam_g", "f")}
+            sol = {n: native.output(n) for n in (("x", "g", "f", "lam_x", "lam_g") if duals
+                                                 else ("x", "g", "f"))}
             elapsed_ms = (time.perf_counter() - t0) * 1e3
             # A compiled solver reports no statistics beyond its flag: success is judged by
             # the flag and our own feasibility check below (dynamics, obstacles, bounds).
@@ -946,7 +965,8 @@ class Nmpc:
                                      "return_status": f"compiled, flag {flag}"}
         else:
             assert not isinstance(solver, NativeFunction)
-            args: dict = {"p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "x0": w0}
+            args: dict = {"p": par, "lbx": lbx[_W0:], "ubx": ubx[_W0:], "lbg": lbg,
+                          "ubg": ubg, "x0": w0[_W0:]}
             if lam_x0 is not None:
                 args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
             try:
@@ -960,7 +980,7 @@ class Nmpc:
         if sol is None:
             self._warm = self._last_posed = None
             return self._failed(message, elapsed_ms, iters)
-        w = np.asarray(sol["x"]).ravel()
+        w = np.concatenate([x0_aug, np.asarray(sol["x"]).ravel()])
         g = np.asarray(sol["g"]).ravel()
         feasible = self._feasible(slots, w, g, lbx, ubx, lbg, ubg)
         if not stats.get("success", False) or not feasible:
@@ -969,12 +989,14 @@ class Nmpc:
             return self._failed(message, elapsed_ms, iters)
         states, inputs = self._unpack(w)
         self._u_last = inputs[0].copy()
-        # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
-        lam_g_full = np.zeros(self._g_full_size[slots.curved])
-        lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
-        # (copies: a compiled solver's outputs are its buffers, overwritten by the next call)
-        self._warm = {"x0": self._shift(w, curvature), "lam_x0": np.array(sol["lam_x"]).ravel(),
-                      "lam_g_full": lam_g_full}
+        self._warm = {"x0": self._shift(w, curvature)}
+        if duals:
+            # multipliers kept in the max_obstacles layout; slots a smaller solver lacks stay 0
+            lam_g_full = np.zeros(self._g_full_size[slots.curved])
+            lam_g_full[slots.g_in_full] = np.asarray(sol["lam_g"]).ravel()
+            # (a copy: a compiled solver's outputs are its buffers, overwritten by the next call)
+            self._warm["lam_x0"] = np.array(sol["lam_x"]).ravel()
+            self._warm["lam_g_full"] = lam_g_full
         self._last_posed = _Posed(x_ref.copy(), limits, len(used))
         cost = float(np.asarray(sol["f"]).ravel()[0])
         return NmpcResult(SolveStatus.OK, message, states, inputs, cost, elapsed_ms, iters)
@@ -986,9 +1008,12 @@ class Nmpc:
         its bounds on the inequalities (path, obstacles)."""
         tol = self.params.feasibility_tol
         # w is finite before the bound tests, so "not any(w < lb)" equals "all(w >= lb)"
-        if not np.isfinite(w).all() or ((w < lbx - tol) | (w > ubx + tol)).any():
+        # (count_nonzero: a third of the cost of all() / any() on these short arrays)
+        if (np.count_nonzero(np.isfinite(w)) != w.size
+                or np.count_nonzero((w < lbx - tol) | (w > ubx + tol))):
             return False
-        if not np.isfinite(g).all():  # the rare case, in the long form (NaN compares false)
+        # the rare case, in the long form (NaN compares false)
+        if np.count_nonzero(np.isfinite(g)) != g.size:
             ineq = slots.ineq_idx
             return bool(np.abs(g[slots.eq_idx]).max() < tol
                         and not (g[ineq] < lbg[ineq] - tol).any()
@@ -1001,7 +1026,7 @@ class Nmpc:
         eq = slots.is_eq
         low = np.where(eq, slots.g_low_tol, lbg - tol)
         high = np.where(eq, slots.g_high_tol, ubg + tol)
-        return not ((g < low) | (g > high)).any()
+        return not np.count_nonzero((g < low) | (g > high))
 
     def _failed(self, message: str, elapsed_ms: float, iters: int) -> NmpcResult:
         return NmpcResult(SolveStatus.FAILED, message, np.empty((0, N_STATES)),

@@ -307,13 +307,15 @@ def test_the_nlp_and_its_derivatives_stay_finite_outside_the_variable_bounds():
     car = RoadVehicle("car", 60.0, 1.75, math.pi, 20.0, 4.5, 1.8, Direction.ONCOMING)
     obs = [ellipse_for(v, VEH, PAR) for v in (lead, car)]
     slots = next(s for s in nmpc._slots if s.m == m)
-    par = nmpc._params(slots, np.array([40.0, -1.75, 0.0, 10.0]), obs)
     n_w = x.numel()
     for trial in range(200):
-        w = rng.normal(0.0, 1.0, n_w) * rng.choice([0.1, 1.0, 10.0, 100.0])
+        # the plan w (x_0 the solver's parameter, the rest its variables), all of it random
+        plan = rng.normal(0.0, 1.0, n_w + N_AUG) * rng.choice([0.1, 1.0, 10.0, 100.0])
         if trial % 2 == 0:  # speeds below zero, down to -50 m/s
-            w[3::nmpc._stride] = -rng.uniform(0.0, 50.0, len(w[3::nmpc._stride]))
-        out = fun(w, par, rng.normal(0.0, 1.0, nlp["g"].numel()))
+            speeds = plan[StateIndex.V::nmpc._stride]
+            plan[StateIndex.V::nmpc._stride] = -rng.uniform(0.0, 50.0, len(speeds))
+        par = nmpc._params(slots, plan[:N_AUG], np.array([40.0, -1.75, 0.0, 10.0]), obs)
+        out = fun(plan[N_AUG:], par, rng.normal(0.0, 1.0, nlp["g"].numel()))
         for value in out:
             assert np.all(np.isfinite(np.asarray(ca.DM(value)))), trial
 
@@ -367,12 +369,15 @@ def test_an_ego_turned_against_an_obstacle_stays_off_it_anywhere_outside_its_ell
 def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries_over():
     """What docs/performance.md relies on: FATROP (as CasADi ships it) initialises its
     multipliers itself, so the warm start's lam_x0 / lam_g0 change nothing: a closed loop
-    solved with them zeroed before every solve takes the same iterations and plans. If this
-    fails, FATROP has learnt a dual warm start, and the solve's 3-iteration floor may go."""
+    solved with them passed as IPOPT gets them and one with them zeroed before every solve
+    take the same iterations and plans. If this fails, FATROP has learnt a dual warm start
+    (the solve's 3-iteration floor may go), and Nmpc must pass it the multipliers again
+    (nmpc._DUAL_WARM_START)."""
     params = replace(PAR, backend="fatrop")
 
     def loop(zero_duals: bool) -> tuple[list[int], list[np.ndarray]]:
         nm = Nmpc(VEH, params)
+        nm._dual_backends = frozenset({"fatrop"})  # keep and pass them, as for IPOPT
         x = np.array([0.0, -0.6, 0.0, 10.0])
         iterations, inputs = [], []
         for _ in range(25):
@@ -388,6 +393,15 @@ def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries
 
     warm_iterations, warm_inputs = loop(False)
     cold_iterations, cold_inputs = loop(True)
+    # and Nmpc's own FATROP, which keeps no multipliers, plans the same
+    nm = Nmpc(VEH, params)
+    x = np.array([0.0, -0.6, 0.0, 10.0])
+    for k in range(25):
+        res = nm.solve(x, np.array([x[0] + 10.0, -1.75, 0.0, 10.0]), [], D_BOUNDS)
+        assert nm._warm is not None and "lam_x0" not in nm._warm
+        assert res.iterations == warm_iterations[k]
+        assert np.array_equal(res.inputs[0], warm_inputs[k])
+        x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
     assert min(warm_iterations) >= 3 and warm_iterations == cold_iterations
     assert all(np.array_equal(a, b) for a, b in zip(warm_inputs, cold_inputs))
 
