@@ -157,6 +157,31 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
     return np.array([x, y, psi, v])
 
 
+def curvilinear_step_floats(state: np.ndarray, control: tuple[float, float], kappa_1pm: float,
+                            p: VehicleParams, dt_s: float) -> list[float]:
+    """One RK4 step of ``dynamics.continuous`` in a curved road's frame (curvature
+    ``kappa_1pm`` held) on Python floats: ``dynamics.rk4(..., curvature=kappa_1pm)`` at a
+    tenth of numpy's cost on 4-element arrays (tests/overtake/test_nmpc_curved_shift.py pins
+    the two together; the NMPC's warm start in a curved frame uses it)."""
+    s, d, psi, v = map(float, state)
+    a, delta = float(control[0]), float(control[1])
+    beta = math.atan(p.l_r_m / p.wheelbase_m * math.tan(delta))
+    yaw = math.cos(beta) * math.tan(delta) / p.wheelbase_m  # [1/m] yaw rate per speed
+
+    def f(d: float, psi: float, v: float) -> tuple[float, float, float, float]:
+        s_dot = v * math.cos(psi + beta) / (1.0 - kappa_1pm * d)
+        return s_dot, v * math.sin(psi + beta), v * yaw - kappa_1pm * s_dot, a
+
+    k1 = f(d, psi, v)
+    h = 0.5 * dt_s
+    k2 = f(d + h * k1[1], psi + h * k1[2], v + h * k1[3])
+    k3 = f(d + h * k2[1], psi + h * k2[2], v + h * k2[3])
+    k4 = f(d + dt_s * k3[1], psi + dt_s * k3[2], v + dt_s * k3[3])
+    w = dt_s / 6.0
+    return [x + w * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+            for x, q1, q2, q3, q4 in zip((s, d, psi, v), k1, k2, k3, k4)]
+
+
 def casadi_discrete(p: VehicleParams, dt_s: float) -> ca.Function:
     """F(x, u) -> x_next as a CasADi function (RK4, same equations as the plant)."""
     x = ca.SX.sym("x", N_STATES)

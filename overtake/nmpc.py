@@ -1053,38 +1053,13 @@ class Nmpc:
             # a curved road's frame: its model, at the last stage's curvature (the plain one
             # left the guess's last heading off by kappa v dt; curvy_overtake's free solves
             # 4.65 -> 4.38 iterations, docs/performance.md, "Round three")
-            shifted[-N_AUG:-N_INPUTS] = curvilinear_step_floats(
+            shifted[-N_AUG:-N_INPUTS] = dynamics.curvilinear_step_floats(
                 w[-N_AUG:][:N_STATES], (u_last[0], u_last[1]), float(curvature[-1]),
                 self.vehicle, self.params.step_s)
             return shifted
         shifted[-N_AUG:-N_INPUTS] = dynamics.step_floats(
             w[-N_AUG:][:N_STATES], (u_last[0], u_last[1]), self.vehicle, self.params.step_s, 1)
         return shifted
-
-
-def curvilinear_step_floats(state: np.ndarray, control: tuple[float, float], kappa_1pm: float,
-                            p: VehicleParams, dt_s: float) -> list[float]:
-    """One RK4 step of ``dynamics.continuous`` in a curved road's frame (curvature
-    ``kappa_1pm`` held) on Python floats: ``dynamics.rk4(..., curvature=kappa_1pm)`` at a
-    tenth of numpy's cost on 4-element arrays (tests/overtake/test_nmpc_curved_shift.py pins
-    the two together)."""
-    s, d, psi, v = map(float, state)
-    a, delta = float(control[0]), float(control[1])
-    beta = math.atan(p.l_r_m / p.wheelbase_m * math.tan(delta))
-    yaw = math.cos(beta) * math.tan(delta) / p.wheelbase_m  # [1/m] yaw rate per speed
-
-    def f(d: float, psi: float, v: float) -> tuple[float, float, float, float]:
-        s_dot = v * math.cos(psi + beta) / (1.0 - kappa_1pm * d)
-        return s_dot, v * math.sin(psi + beta), v * yaw - kappa_1pm * s_dot, a
-
-    k1 = f(d, psi, v)
-    h = 0.5 * dt_s
-    k2 = f(d + h * k1[1], psi + h * k1[2], v + h * k1[3])
-    k3 = f(d + h * k2[1], psi + h * k2[2], v + h * k2[3])
-    k4 = f(d + dt_s * k3[1], psi + dt_s * k3[2], v + dt_s * k3[3])
-    w = dt_s / 6.0
-    return [x + w * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
-            for x, q1, q2, q3, q4 in zip((s, d, psi, v), k1, k2, k3, k4)]
 
 
 def brake_in_lane(state: np.ndarray, lane_d_m: float, vehicle: VehicleParams,

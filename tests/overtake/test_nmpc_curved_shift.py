@@ -6,7 +6,6 @@ import numpy as np
 
 from overtake import dynamics
 from overtake.config import VehicleParams
-from overtake.nmpc import curvilinear_step_floats
 
 
 def test_the_float_step_is_the_curvilinear_rk4_step() -> None:
@@ -20,7 +19,7 @@ def test_the_float_step_is_the_curvilinear_rk4_step() -> None:
         control = (float(rng.uniform(-6, 3)), float(rng.uniform(-0.4, 0.4)))
         kappa = float(rng.uniform(-0.1, 0.1))
         want = dynamics.rk4(state, np.array(control), veh, 0.1, curvature=kappa)
-        got = curvilinear_step_floats(state, control, kappa, veh, 0.1)
+        got = dynamics.curvilinear_step_floats(state, control, kappa, veh, 0.1)
         assert np.abs(np.asarray(got) - want).max() < 1e-12
 
 
@@ -34,7 +33,8 @@ def test_a_steady_corner_stays_on_its_circle() -> None:
     delta = float(np.arctan(veh.wheelbase_m * lane / np.sqrt(
         1.0 - (veh.l_r_m * lane) ** 2)))  # tan(delta) cos(beta) / L = lane curvature
     beta = float(np.arctan(veh.l_r_m / veh.wheelbase_m * np.tan(delta)))
-    out = curvilinear_step_floats(np.array([10.0, d, -beta, v]), (0.0, delta), kappa, veh, 0.1)
+    out = dynamics.curvilinear_step_floats(np.array([10.0, d, -beta, v]), (0.0, delta), kappa,
+                                           veh, 0.1)
     assert abs(out[1] - d) < 1e-9 and abs(out[2] + beta) < 1e-9
     plain = dynamics.step_floats(np.array([10.0, d, -beta, v]), (0.0, delta), veh, 0.1, 1)
     assert abs(plain[2] - (-beta + v * lane * 0.1)) < 1e-12
