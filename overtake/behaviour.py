@@ -13,7 +13,7 @@ from functools import lru_cache
 import numpy as np
 
 from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
-from overtake.fsm import Event, Maneuver
+from overtake.fsm import TRANSITIONS, Event, Maneuver
 from overtake.geometry import ObstacleShape, RoadVehicle, obstacle_shape
 from overtake.risk.potential import obstacle_clearance_m
 from overtake.roadahead import curve_speed_min_mps, limit_range_mps, varies
@@ -523,38 +523,53 @@ def ego_in_own_lane(ego: EgoRoadState, veh_p: VehicleParams, road: Road,
 
 
 def events(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> frozenset[Event]:
-    """Which of sigma_1..sigma_5 hold now. The FSM decides which of them matter."""
-    ego, lead, shape = scene.ego, scene.lead, scene.lead_shape
-    out: set[Event] = set()
-    ahead = nearest_ahead_in_lane(ego, scene.vehicles, scene.road)
-    if ahead is not None:
+    """Which of sigma_1..sigma_5 hold now. The FSM decides which of them matter
+    (``events_for``: only those)."""
+    return frozenset(e for e in Event if _holds(e, scene, veh_p, b))
+
+
+def events_for(state: Maneuver, scene: Scene, veh_p: VehicleParams, b: BehaviourParams
+               ) -> frozenset[Event]:
+    """The events ``fsm.transition`` reads in ``state``, in its priority order, up to the
+    first that holds: ``fsm.transition(state, events_for(state, ...))`` is
+    ``fsm.transition(state, events(...))``, without evaluating the others (sigma_2's and
+    sigma_4's predictions are the FSM stage's largest part; in L and F only one of them
+    matters)."""
+    for event, _ in TRANSITIONS[state]:
+        if _holds(event, scene, veh_p, b):
+            return frozenset((event,))
+    return frozenset()
+
+
+def _holds(event: Event, scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
+    """Whether ``event`` holds now."""
+    ego, lead = scene.ego, scene.lead
+    if event is Event.VEHICLE_AHEAD:
+        ahead = nearest_ahead_in_lane(ego, scene.vehicles, scene.road)
+        if ahead is None:
+            return False
         # Distance to the lead's velocity-dependent rear vertex, so that a faster approach
         # (longer triangle) triggers following earlier; bumper gap for any other vehicle.
+        shape = scene.lead_shape
         if lead is not None and shape is not None and ahead.vehicle_id == lead.vehicle_id:
             gap = shape.rear_vertex[0] - ego.s_m
         else:
             gap = ahead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
         closing = max(ego.v_mps - ahead.vs_mps, 0.0)
         trigger = max(b.follow_trigger_gap_m, follow_gap_m(ahead, b))
-        if gap <= trigger + b.follow_trigger_headway_s * closing:
-            out.add(Event.VEHICLE_AHEAD)
-
-    if scene.request_overtake or (lead is not None and _overtake_favourable(scene, veh_p, b)):
-        out.add(Event.OVERTAKE_FAVOURABLE)
-
-    if lead is None or ego.s_m >= scene.pass_shape.front_vertex[0]:  # type: ignore[union-attr]
+        return gap <= trigger + b.follow_trigger_headway_s * closing
+    if event is Event.OVERTAKE_FAVOURABLE:
+        return scene.request_overtake or (lead is not None
+                                          and _overtake_favourable(scene, veh_p, b))
+    if event is Event.PASSED_LEAD:
         # nothing left to pass, or the ego's centre is past the C-space front vertex, i.e.
         # its rear is past the (last) passed vehicle's (inflated) front triangle vertex
-        out.add(Event.PASSED_LEAD)
-
-    if b.abort and (scene.request_abort or (lead is not None and _collision_predicted(
-            scene, veh_p, b))):
-        out.add(Event.COLLISION_PREDICTED)
-
-    if lead is not None and ego_in_own_lane(ego, veh_p, scene.road, b.lane_tolerance_m) and (
-            ego.s_m + 0.5 * veh_p.length_m < lead.rear_s_m):
-        out.add(Event.MERGED_BEHIND)
-    return frozenset(out)
+        return lead is None or ego.s_m >= scene.pass_shape.front_vertex[0]  # type: ignore[union-attr]
+    if event is Event.COLLISION_PREDICTED:
+        return b.abort and (scene.request_abort or (lead is not None and _collision_predicted(
+            scene, veh_p, b)))
+    return lead is not None and ego_in_own_lane(ego, veh_p, scene.road, b.lane_tolerance_m) and (
+        ego.s_m + 0.5 * veh_p.length_m < lead.rear_s_m)  # MERGED_BEHIND
 
 
 def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:

@@ -49,7 +49,9 @@ class NmpcResult:
 class Plan:
     time_s: float  # [s]
     maneuver: Maneuver  # FSM state after this step's transition
-    events: frozenset[str]  # sigma names that were true this step, e.g. {"sigma_1"}
+    # the sigma the FSM took its transition on this step, e.g. {"sigma_1"} (empty: none of
+    # those it reads in its state held; ``behaviour.events_for``)
+    events: frozenset[str]
     accel_mps2: float  # [m/s^2] u_0 acceleration to apply
     steer_rad: float  # [rad] u_0 steering angle to apply
     control_source: ControlSource

@@ -98,7 +98,7 @@ class Planner:
             extra = self.passes.extra_margin_s(scene)
             if extra > 0.0:
                 scene = replace(scene, extra_unseen_margin_s=extra)
-        holding = behaviour.events(scene, veh, b)
+        holding = behaviour.events_for(self.state, scene, veh, b)
         new_state = fsm.transition(self.state, holding)
         self._track_pass(snap.time_s, new_state, scene)
         if new_state is not self.state:

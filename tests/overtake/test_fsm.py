@@ -199,3 +199,27 @@ def test_the_speed_scaled_geometry_follows_at_a_time_headway_and_merges_beyond_t
         past = replace(beside, s_m=scene.lead_shape.front_vertex[0] + 0.1)
         scene = build_scene(O, "lead", past, ROAD, (lead,), VEH, RISK)
         assert behaviour.reference(O, scene, B).d_m == ROAD.ego_lane_center_d
+
+
+def test_the_state_s_events_alone_take_the_same_transition_as_all_five():
+    """``events_for`` evaluates only what ``transition`` reads in the state, up to the first
+    that holds: over scenes where each event holds or not (ego before, beside and past the
+    lead, in either lane, oncoming cars near and far, requests), the same next state, and
+    what it reports is among the events that hold."""
+    seen: set[tuple[Maneuver, Maneuver]] = set()
+    for state, ego_s, ego_d, onc_s, request in itertools.product(
+            Maneuver, (-30.0, 0.0, 14.0, 30.0), (-1.75, 1.75), (None, 60.0, 600.0),
+            (False, True)):
+        ego = EgoRoadState(ego_s, ego_d, 0.0, 5.0 if ego_d < 0.0 else 9.0)
+        cars = [_lead(12.0)] + ([] if onc_s is None else [_oncoming(onc_s)])
+        scene = build_scene(state, "lead", ego, ROAD, tuple(cars), VEH, RISK,
+                            request_overtake=request, request_abort=request)
+        every = events(scene, VEH, B)
+        only = behaviour.events_for(state, scene, VEH, B)
+        assert only <= every
+        assert len(only) <= 1
+        assert transition(state, only) is transition(state, every)
+        seen.add((state, transition(state, every)))
+    # every transition of the table was exercised, and staying in each state too
+    assert {(s, t) for (s, _), t in EXPECTED.items()} <= seen
+    assert {(s, s) for s in Maneuver} <= seen
