@@ -432,7 +432,7 @@ class _Search:
                 skip = skip.copy()
             skip[q0 - r_lo:q1 - r_lo, p0 - c_lo:p1 - c_lo] = True
         if skip is not None:
-            cand = np.flatnonzero(~skip)  # row-major: lattice order
+            cand = (~skip).ravel().nonzero()[0]  # row-major: lattice order
             if cand.size == 0:
                 return None
             row, col = np.divmod(cand, nc)
@@ -444,13 +444,13 @@ class _Search:
         inside = shapely.contains_xy(self.area, self.ss[c_lo:c_hi],
                                      self.rows.dd[r_lo:r_hi, None])
         if far is not None and (inside & ~far).any():
-            cand = np.flatnonzero(inside)
+            cand = inside.ravel().nonzero()[0]
             row, col = np.divmod(cand, nc)
             return self._best(row + r_lo, col + c_lo, dist2.ravel()[cand],
                               far.ravel()[cand], inside=True)
         if not inside.any():
             return None
-        i = int(np.argmin(np.where(inside, dist2, np.inf)))
+        i = int(np.where(inside, dist2, np.inf).argmin())  # the method: no np.argmin wrapper
         r, c = divmod(i, nc)
         return dist2.item(i), r_lo + r, c_lo + c
 
@@ -467,7 +467,7 @@ class _Search:
             safe[q0 - r_lo:q1 - r_lo, p0 - c_lo:p1 - c_lo] = False
         if not safe.any():
             return None
-        i = int(np.argmin(np.where(safe, dist2, np.inf)))
+        i = int(np.where(safe, dist2, np.inf).argmin())
         r, c = divmod(i, c_hi - c_lo)
         return dist2.item(i), r_lo + r, c_lo + c
 
@@ -488,12 +488,12 @@ class _Search:
                 undecided = inside_area & ~far
         if undecided is not None and undecided.any():
             best = dist2[safe].min() if safe.any() else np.inf
-            check = np.flatnonzero(undecided & (dist2 <= best))  # those that could beat it
+            check = (undecided & (dist2 <= best)).nonzero()[0]  # those that could beat it
             if check.size:
                 safe[check] = self.screen.exact_safe(row[check], col[check])  # type: ignore[union-attr]
         if not safe.any():
             return None
-        i = int(np.argmin(np.where(safe, dist2, np.inf)))
+        i = int(np.where(safe, dist2, np.inf).argmin())
         return dist2.item(i), int(row[i]), int(col[i])
 
 
