@@ -63,6 +63,7 @@ streams of the run seed; ``faults`` in summary.json counts what was injected.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -331,41 +332,42 @@ def run_scenario(
                            faults, monitor, recorder, road, step_s,
                            scenario.perception.range_m, sc.road_end_margin_m)
         step.start(world.read(), state)
-        loop_start = time.perf_counter()
-        for _ in range(n_steps):
-            t_begin = time.perf_counter()
-            if step.at_road_end():
-                end_reason = "road_end"
-                break
-            if planner is None:
-                if view is not None:
-                    view.update(step.ws.time_s, None, (step.state[0], step.state[1]))
-                world.step()
-                next_ws = world.read()
-                t_stepped = time.perf_counter()
-                if next_ws.ego_sumo is None:  # SUMO took it off the road
+        with _heap_frozen():  # the set-up's objects out of the loop's collections
+            loop_start = time.perf_counter()
+            for _ in range(n_steps):
+                t_begin = time.perf_counter()
+                if step.at_road_end():
                     end_reason = "road_end"
                     break
-                next_state = _sumo_ego_state(next_ws)
-                step.driven(_sumo_plan(step.state, next_state, config.vehicle, step_s),
-                            next_state)
-                stages = {"sumo_step": t_stepped - t_begin}
-            else:
-                plan = step.plan()  # range, or sight lines (cosim.sim.sight); faults
-                t_planned = time.perf_counter()
-                if view is not None:  # drawn before the step that shows it
-                    view.update(step.ws.time_s, plan, (step.state[0], step.state[1]))
-                t_viewed = time.perf_counter()
-                world.move_ego(*step.actuate().tolist())
-                world.step()
-                next_ws = world.read()
-                t_stepped = time.perf_counter()
-                stages = {"snapshot": step.perceived_at - t_begin,  # visibility, faults
-                          "sumo_step": t_stepped - t_viewed}
-                if view is not None:  # drawing, and the wait for real time
-                    stages["view"] = t_viewed - t_planned
-            step.finish(next_ws, stages, t_begin, t_stepped)
-        wall_s = time.perf_counter() - loop_start
+                if planner is None:
+                    if view is not None:
+                        view.update(step.ws.time_s, None, (step.state[0], step.state[1]))
+                    world.step()
+                    next_ws = world.read()
+                    t_stepped = time.perf_counter()
+                    if next_ws.ego_sumo is None:  # SUMO took it off the road
+                        end_reason = "road_end"
+                        break
+                    next_state = _sumo_ego_state(next_ws)
+                    step.driven(_sumo_plan(step.state, next_state, config.vehicle, step_s),
+                                next_state)
+                    stages = {"sumo_step": t_stepped - t_begin}
+                else:
+                    plan = step.plan()  # range, or sight lines (cosim.sim.sight); faults
+                    t_planned = time.perf_counter()
+                    if view is not None:  # drawn before the step that shows it
+                        view.update(step.ws.time_s, plan, (step.state[0], step.state[1]))
+                    t_viewed = time.perf_counter()
+                    world.move_ego(*step.actuate().tolist())
+                    world.step()
+                    next_ws = world.read()
+                    t_stepped = time.perf_counter()
+                    stages = {"snapshot": step.perceived_at - t_begin,  # visibility, faults
+                              "sumo_step": t_stepped - t_viewed}
+                    if view is not None:  # drawing, and the wait for real time
+                        stages["view"] = t_viewed - t_planned
+                step.finish(next_ws, stages, t_begin, t_stepped)
+            wall_s = time.perf_counter() - loop_start
         sim_time_s = step.ws.time_s
         if world.move_mismatches or world.edge_mismatches:
             logger.warning("ego placement mismatches: %d position, %d edge",
@@ -388,6 +390,25 @@ def run_scenario(
             if fcd_file is not None:
                 fcd_file.unlink(missing_ok=True)  # moved into place, or the write failed
     return summary
+
+
+
+@contextmanager
+def _heap_frozen() -> Iterator[None]:
+    """Keeps the objects alive when the loop starts out of the loop's garbage collections
+    (``gc.freeze``), and hands them back after it. A full collection traverses every tracked
+    object, ~41 000 after the imports and the set-up (15-21 ms), and whether one falls inside
+    a run's loop depended on allocation counts: it made the paper scenario's SUMO-driven loop
+    up to 1.4x slower in some processes and not in others (docs/performance.md). Nested
+    (someone froze already), it leaves the freeze to its owner."""
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def with_pass_records(summary: RunSummary, planner: Any) -> RunSummary:

@@ -197,3 +197,38 @@ def test_runs_are_deterministic_for_a_seed(tmp_path: Path) -> None:
     first, second, other = run(5, "a"), run(5, "b"), run(6, "c")
     assert first == second
     assert first[1]["seed"] == 5 and other[1]["seed"] == 6
+
+
+@pytest.mark.sumo
+def test_the_loop_runs_with_the_set_up_frozen_and_hands_it_back(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The objects alive when the loop starts are out of its garbage collections (a full
+    collection over them cost 15-21 ms inside some runs' loops), and after the run the heap
+    is as it was: nothing stays frozen, and a caller's own freeze is left to the caller."""
+    import gc
+
+    from cosim.sim import step as step_module
+
+    frozen_in_loop: list[int] = []
+    finish = step_module.PlannerStep.finish
+
+    def counting_finish(self: Any, *args: Any, **kwargs: Any) -> Any:
+        frozen_in_loop.append(gc.get_freeze_count())
+        return finish(self, *args, **kwargs)
+
+    monkeypatch.setattr(step_module.PlannerStep, "finish", counting_finish)
+    scenario = _scenario(scenario={"name": "tiny", "duration_s": 1.0},
+                         ego={"start_speed_mps": 8.0, "driver": "sumo"})
+    assert gc.get_freeze_count() == 0
+    run_scenario(scenario, out_dir=None)
+    assert len(frozen_in_loop) == 10 and min(frozen_in_loop) > 1000
+    assert gc.get_freeze_count() == 0
+
+    gc.freeze()
+    try:
+        mine = gc.get_freeze_count()
+        run_scenario(scenario, out_dir=None)
+        # (a frozen object freed by its reference count leaves the frozen set)
+        assert mine - 100 < gc.get_freeze_count() <= mine
+    finally:
+        gc.unfreeze()
