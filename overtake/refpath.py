@@ -251,19 +251,14 @@ class RefPath:
 
     def to_world_xy(self, s_m: np.ndarray, d_m: np.ndarray) -> np.ndarray:
         """``to_world`` of 1-D arrays as one (n, 2) array of (x, y) rows. A plan's few stages
-        (every step) one by one on floats, ``to_world_point``'s arithmetic in the same order
-        (the same values as numpy's): 11 points in 8 us against numpy's 26 (timeit)."""
+        (every step) one by one through ``to_world_point`` (the same arithmetic in the same
+        order, so the same values as numpy's): 11 points in 22 us against numpy's 27 (timeit,
+        loaded machine)."""
         if len(s_m) > _SMALL_POINTS:
             return np.column_stack(self.to_world(s_m, d_m))
-        x, y, ex, ey, length, nx, ny, s, _ = self._lists
-        last = len(length) - 1
-        out = []
-        for s_k, d_k in zip(np.asarray(s_m, float).tolist(), np.asarray(d_m, float).tolist()):
-            i = min(max(bisect.bisect_right(s, s_k) - 1, 0), last)  # segment_index
-            lam = (s_k - s[i]) / length[i]
-            lam_c = min(max(lam, 0.0), 1.0)
-            out.append((x[i] + lam * ex[i] + d_k * (nx[i] + lam_c * (nx[i + 1] - nx[i])),
-                        y[i] + lam * ey[i] + d_k * (ny[i] + lam_c * (ny[i + 1] - ny[i]))))
+        point = self.to_world_point
+        out = [point(s_k, d_k) for s_k, d_k in zip(np.asarray(s_m, float).tolist(),
+                                                   np.asarray(d_m, float).tolist())]
         return np.array(out, dtype=float).reshape(-1, 2)
 
     def to_world_point(self, s_m: float, d_m: float) -> tuple[float, float]:
