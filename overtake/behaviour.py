@@ -79,14 +79,15 @@ class Reference:
     in_lane_only: bool  # the manoeuvre keeps the ego in its own lane
 
 
-def in_ego_lane(veh: RoadVehicle, road: Road) -> bool:
-    return road.right_edge_d <= veh.d_m <= road.centre_line_d
+def ego_lane_d(road: Road) -> tuple[float, float]:
+    """[m] (lowest, highest) d of a vehicle centre in the ego's lane: ``lo <= d <= hi``
+    (the bounds read once per scan: the scans run over all vehicles several times a step)."""
+    return road.right_edge_d, road.centre_line_d
 
 
 def nearest_ahead_in_lane(ego: EgoRoadState, vehicles: tuple[RoadVehicle, ...], road: Road
                           ) -> RoadVehicle | None:
-    # in_ego_lane's bounds read once: this runs over all vehicles twice a step
-    lo, hi, ego_s = road.right_edge_d, road.centre_line_d, ego.s_m
+    (lo, hi), ego_s = ego_lane_d(road), ego.s_m
     nearest = None
     for v in vehicles:  # the first of the nearest, as min() picks it
         if (v.direction is Direction.SAME and v.s_m > ego_s and lo <= v.d_m <= hi
@@ -148,7 +149,7 @@ def _pass_target(scene: Scene, veh_p: VehicleParams, risk_p: RiskMapParams,
     """``pass_target`` and the target's obstacle shape (made on the way)."""
     assert scene.lead is not None
     ego = scene.ego
-    lo, hi, lead_s = scene.road.right_edge_d, scene.road.centre_line_d, scene.lead.s_m
+    (lo, hi), lead_s = ego_lane_d(scene.road), scene.lead.s_m
     column = sorted((v for v in scene.vehicles if v.direction is Direction.SAME
                      and lo <= v.d_m <= hi and v.s_m >= lead_s), key=lambda v: v.s_m)
     for k, vehicle in enumerate(column[:b.max_column_vehicles]):
@@ -589,7 +590,7 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,
     # found the lane ahead taken and stayed in the opposite lane for 8 s). The gaps inside a
     # column were judged too short (pass_target); the ego never merges into one.
-    lo, hi, target_s = scene.road.right_edge_d, scene.road.centre_line_d, target.s_m
+    (lo, hi), target_s = ego_lane_d(scene.road), target.s_m
     ahead = [v for v in scene.vehicles if v.direction is Direction.SAME
              and lo <= v.d_m <= hi and v.s_m > target_s]
     if ahead and not merge_room_ok(shape, target, min(ahead, key=lambda v: v.s_m), horizon,
