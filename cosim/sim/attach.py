@@ -58,6 +58,7 @@ from cosim.sim.runner import (
     Recorder,
     RunSummary,
     default_planner_factory,
+    heap_frozen,
     json_safe,
     with_pass_records,
 )
@@ -696,16 +697,17 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                                  planner_factory=planner_factory, where=settings_where)
         end_s = float(libsumo.simulation.getEndTime())  # < 0: no end time
         sim = libsumo.simulation
-        while not ctl.done:
-            if (end_s >= 0 and sim.getTime() >= end_s - 1e-9) or (
-                    sim.getMinExpectedNumber() <= 0):
-                break
-            try:
-                libsumo.simulationStep()
-            except libsumo.TraCIException as exc:
-                raise ScenarioError(f"SUMO stopped at t = {sim.getTime():g} s: {exc}",
-                                    file=cfg) from None
-            ctl.step()
+        with heap_frozen():  # the set-up's objects out of the loop's collections
+            while not ctl.done:
+                if (end_s >= 0 and sim.getTime() >= end_s - 1e-9) or (
+                        sim.getMinExpectedNumber() <= 0):
+                    break
+                try:
+                    libsumo.simulationStep()
+                except libsumo.TraCIException as exc:
+                    raise ScenarioError(f"SUMO stopped at t = {sim.getTime():g} s: {exc}",
+                                        file=cfg) from None
+                ctl.step()
         if not ctl.departed:
             raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
                                 f"to t = {sim.getTime():g} s)", file=cfg)

@@ -332,7 +332,7 @@ def run_scenario(
                            faults, monitor, recorder, road, step_s,
                            scenario.perception.range_m, sc.road_end_margin_m)
         step.start(world.read(), state)
-        with _heap_frozen():  # the set-up's objects out of the loop's collections
+        with heap_frozen():  # the set-up's objects out of the loop's collections
             loop_start = time.perf_counter()
             for _ in range(n_steps):
                 t_begin = time.perf_counter()
@@ -394,13 +394,14 @@ def run_scenario(
 
 
 @contextmanager
-def _heap_frozen() -> Iterator[None]:
+def heap_frozen() -> Iterator[None]:
     """Keeps the objects alive when the loop starts out of the loop's garbage collections
     (``gc.freeze``), and hands them back after it. A full collection traverses every tracked
     object, ~41 000 after the imports and the set-up (15-21 ms), and whether one falls inside
     a run's loop depended on allocation counts: it made the paper scenario's SUMO-driven loop
     up to 1.4x slower in some processes and not in others (docs/performance.md). Nested
-    (someone froze already), it leaves the freeze to its owner."""
+    (someone froze already), it leaves the freeze to its owner. For the loops this package
+    owns (``run_scenario``, ``attach.run_attached``), not a controller in a user's loop."""
     if gc.get_freeze_count():
         yield
         return

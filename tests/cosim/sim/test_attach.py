@@ -357,3 +357,26 @@ def test_the_users_cars_on_a_curved_road_are_predicted_along_their_lanes(
     assert all(x == 0.0 for x in lateral)
     assert max(abs(x) for x in across) < 1e-9
     assert max(abs(x) for x in by_heading) > 0.05
+
+
+def test_the_attached_loop_runs_with_the_set_up_frozen_and_hands_it_back(
+        example: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """As ``run_scenario``'s loop: the objects alive when the loop starts are out of its
+    garbage collections, and nothing stays frozen after the run."""
+    import gc
+
+    from cosim.sim import step as step_module
+    from cosim.sim.attach import run_attached
+
+    frozen_in_loop: list[int] = []
+    finish = step_module.PlannerStep.finish
+
+    def counting_finish(self: Any, *args: Any, **kwargs: Any) -> Any:
+        frozen_in_loop.append(gc.get_freeze_count())
+        return finish(self, *args, **kwargs)
+
+    monkeypatch.setattr(step_module.PlannerStep, "finish", counting_finish)
+    assert gc.get_freeze_count() == 0
+    run_attached(example, "ego", overrides=["perception.range_m=300", "scenario.duration_s=1"])
+    assert frozen_in_loop and min(frozen_in_loop) > 1000
+    assert gc.get_freeze_count() == 0
