@@ -20,6 +20,7 @@ from cosim.sim.attach import OvertakeController, attach_settings
 from cosim.sim.rundir import read_run
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, from_dict
+from tests.helpers.loop_probe import frozen_counts_per_step
 from tests.helpers.nets import user_routes
 
 pytestmark = pytest.mark.sumo
@@ -365,17 +366,9 @@ def test_the_attached_loop_runs_with_the_set_up_frozen_and_hands_it_back(
     garbage collections, and nothing stays frozen after the run."""
     import gc
 
-    from cosim.sim import step as step_module
     from cosim.sim.attach import run_attached
 
-    frozen_in_loop: list[int] = []
-    finish = step_module.PlannerStep.finish
-
-    def counting_finish(self: Any, *args: Any, **kwargs: Any) -> Any:
-        frozen_in_loop.append(gc.get_freeze_count())
-        return finish(self, *args, **kwargs)
-
-    monkeypatch.setattr(step_module.PlannerStep, "finish", counting_finish)
+    frozen_in_loop = frozen_counts_per_step(monkeypatch)
     assert gc.get_freeze_count() == 0
     run_attached(example, "ego", overrides=["perception.range_m=300", "scenario.duration_s=1"])
     assert frozen_in_loop and min(frozen_in_loop) > 1000

@@ -14,6 +14,7 @@ from cosim.sim.runner import TRAJECTORY_COLUMNS, run_scenario
 from cosim.sim.scenario import Scenario, from_dict
 from overtake.config import PlannerConfig
 from tests.helpers.lane_speed import LaneSpeedPlanner
+from tests.helpers.loop_probe import frozen_counts_per_step
 
 SUMMARY_KEYS = {
     "scenario", "seed", "sim_time_s", "wall_time_s", "realtime_factor", "end_reason",
@@ -207,16 +208,8 @@ def test_the_loop_runs_with_the_set_up_frozen_and_hands_it_back(
     is as it was: nothing stays frozen, and a caller's own freeze is left to the caller."""
     import gc
 
-    from cosim.sim import step as step_module
 
-    frozen_in_loop: list[int] = []
-    finish = step_module.PlannerStep.finish
-
-    def counting_finish(self: Any, *args: Any, **kwargs: Any) -> Any:
-        frozen_in_loop.append(gc.get_freeze_count())
-        return finish(self, *args, **kwargs)
-
-    monkeypatch.setattr(step_module.PlannerStep, "finish", counting_finish)
+    frozen_in_loop = frozen_counts_per_step(monkeypatch)
     scenario = _scenario(scenario={"name": "tiny", "duration_s": 1.0},
                          ego={"start_speed_mps": 8.0, "driver": "sumo"})
     assert gc.get_freeze_count() == 0
