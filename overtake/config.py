@@ -447,6 +447,12 @@ class NmpcParams:
     # corners on the road (0.027 -> 0 m) but the tighter lane and an oncoming car made 21 of
     # the meeting's problems infeasible (IPOPT too): 3 emergency plans instead of 0
     footprint_rows: bool = False
+    # on a curved road with no obstacle in range, weigh the steering against the steady
+    # cornering angle of each stage's curvature and the relative heading against the slip
+    # angle there (Nmpc._nlp, docs/design.md): a bend's steady state then costs nothing, and
+    # its free solves start at the optimum (curvy_overtake 4.38 -> 4.03 mean iterations,
+    # docs/performance.md); False: both against 0, as on a straight road
+    steady_cornering_cost: bool = True
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)

@@ -410,6 +410,8 @@ class _Slots:
     g_low_tol: np.ndarray
     g_high_tol: np.ndarray
     is_eq: np.ndarray  # equality flags of g (constraint_layout)
+    # with the steady-cornering weight among its parameters (just before the curvature)
+    steady: bool = False
 
 
 @dataclass(frozen=True)
@@ -492,6 +494,9 @@ class Nmpc:
         (``dynamics.continuous``; with kappa = 0 it is the plain model)."""
         p, veh, n = self.params, self.vehicle, self.n
         kappa = ca.SX.sym("kappa", n if curved else 0)
+        # [-] 1 weighs the steering and the relative heading against steady cornering
+        # (``_steady``), 0 against 0; a parameter, so one solver serves both
+        steady = ca.SX.sym("steady", 1 if self._steady(curved) else 0)
         # the footprint's half length and half width [m] (call inputs: no new solver per size)
         foot = ca.SX.sym("foot", 2)
         f_curved = casadi_discrete_curvilinear(veh, p.step_s)
@@ -508,10 +513,24 @@ class Nmpc:
         r = np.diag(p.r_diag)
 
         cost: Any = 0  # a CasADi expression once the first term is added
-        for k in range(n):
-            e = x_ref - xs[k][:N_STATES]
-            cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-        e = x_ref - (self._settled(xs[n]) if p.settled_terminal_cost else xs[n][:N_STATES])
+        if self._steady(curved):
+            for k in range(n):
+                delta_ss, beta_ss = self._steady_angles(steady[0], kappa[k], xs[k][AugIndex.Y])
+                x_k = ca.vertcat(xs[k][:AugIndex.PSI], xs[k][AugIndex.PSI] + beta_ss,
+                                 xs[k][AugIndex.V])
+                e = x_ref - x_k
+                u_k = ca.vertcat(us[k][InputIndex.A], us[k][InputIndex.DELTA] - delta_ss)
+                cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([u_k.T, r, u_k])
+            delta_ss, beta_ss = self._steady_angles(steady[0], kappa[n - 1], xs[n][AugIndex.Y])
+            e = x_ref - (self._settled(xs[n], delta_ss=delta_ss, beta_ss=beta_ss)
+                         if p.settled_terminal_cost else
+                         ca.vertcat(xs[n][:AugIndex.PSI], xs[n][AugIndex.PSI] + beta_ss,
+                                    xs[n][AugIndex.V]))
+        else:
+            for k in range(n):
+                e = x_ref - xs[k][:N_STATES]
+                cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
+            e = x_ref - (self._settled(xs[n]) if p.settled_terminal_cost else xs[n][:N_STATES])
         cost += ca.mtimes([e.T, q[n], e])
 
         g: list[ca.SX] = []  # in the order of constraint_layout
@@ -530,20 +549,43 @@ class Nmpc:
         for k in range(1, n):
             w += [xs[k], us[k]]
         w.append(xs[n])
-        par = ([xs[0], x_ref, ca.vec(obs), foot, kappa] if self._rows(curved)
-               else [xs[0], x_ref, ca.vec(obs), kappa])
+        par = ([xs[0], x_ref, ca.vec(obs), foot, steady, kappa] if self._rows(curved)
+               else [xs[0], x_ref, ca.vec(obs), steady, kappa])
         nlp: dict[str, Any] = {"x": ca.vertcat(*w), "p": ca.vertcat(*par),
                "f": cost, "g": ca.vertcat(*g)}
         if nlp["g"].numel() != constraint_layout(n, m, self._rows(curved)).size:
             raise RuntimeError("NMPC constraint layout does not match its equality flags")
         return nlp
 
+    def _steady(self, curved: bool) -> bool:
+        """Whether the solvers of this frame have the steady-cornering cost
+        (``NmpcParams.steady_cornering_cost``)."""
+        return curved and self.params.steady_cornering_cost
+
+    def _steady_angles(self, weight: Any, kappa: Any, d: Any) -> tuple[Any, Any]:
+        """The steering angle [rad] and the relative heading's opposite [rad] (the slip angle
+        beta) of the kinematic bicycle in steady cornering at offset ``d`` [m] of a path of
+        curvature ``kappa`` [1/m], times ``weight`` [-] (0: both 0, the straight road's cost).
+
+        The car's own curvature there is kappa / (1 - kappa d); on a circle the rear axle's
+        radius is R cos(beta) and sin(beta) = l_r / R, so tan(delta) = L tan(beta) / l_r
+        (``dynamics.continuous``'s beta). At that delta with psi = -beta the curvilinear
+        model's d and relative heading stand still, so a bend's steady state costs nothing.
+        (tan(beta) is taken as l_r / R, for sin: within (l_r / R)^2 / 2 = 4e-5 relative on a
+        200 m bend, and defined for any iterate.)"""
+        veh = self.vehicle
+        kappa_car = kappa / (1.0 - kappa * d)  # [1/m]
+        return (weight * ca.atan(veh.wheelbase_m * kappa_car),
+                weight * ca.atan(veh.l_r_m * kappa_car))
+
     def _settled(self, x: Any, sqrt: Any = ca.sqrt, sin: Any = ca.sin,
-                 stack: Any = CASADI.stack) -> Any:
+                 stack: Any = CASADI.stack, delta_ss: Any = None, beta_ss: Any = None) -> Any:
         """The terminal state once the last steering angle is unwound to straight at the
         steering-rate limit (speed held): what the terminal cost weighs. CasADi symbols by
         default; floats with math.sqrt, math.sin and a numpy stack (the guess's cost,
-        ``_guess_cost``), so the two share one formula.
+        ``_guess_cost``), so the two share one formula. With ``delta_ss`` and ``beta_ss``
+        (``_steady_angles``: a bend's steady cornering) unwound to delta_ss instead, the
+        heading counted from steady cornering's -beta_ss.
 
         Unwinding delta takes |delta| / rate, longer than the 1 s horizon from the angles a
         low-speed return uses (0.38 rad: 1.3 s), and the car keeps turning meanwhile. A
@@ -554,6 +596,8 @@ class Nmpc:
         d_psi = v delta T / (2 L),  d_y = v T sin(psi) + v^2 delta T^2 / (3 L)."""
         veh = self.vehicle
         delta, v, psi = x[AugIndex.DELTA_PREV], x[AugIndex.V], x[AugIndex.PSI]
+        if delta_ss is not None:
+            delta, psi = delta - delta_ss, psi + beta_ss
         # smooth |delta|: 1e-3 rad moves T by 3 ms at the 0.3 rad/s limit
         t_unwind = sqrt(delta * delta + 1e-6) / veh.steer_rate_max_radps
         d_psi = v * delta * t_unwind / (2.0 * veh.wheelbase_m)
@@ -631,7 +675,7 @@ class Nmpc:
         par_template = np.concatenate(
             [np.zeros(N_AUG + N_STATES), np.tile([far, far, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0], m),
              [0.5 * veh.length_m, 0.5 * veh.width_m] if rows else [],
-             np.zeros(self.n if curved else 0)])
+             [0.0] if self._steady(curved) else [], np.zeros(self.n if curved else 0)])
         slot_of = constraint_slots(self.n, m, rows)
         path_idx = np.flatnonzero(slot_of == _PATH_SLOT).reshape(self.n, N_PATH)
         obs_idx = np.array([np.flatnonzero(slot_of == j) for j in range(m)], dtype=int)
@@ -645,7 +689,8 @@ class Nmpc:
                       edge_idx, rows, par_template,
                       g_in_full,
                       np.where(is_eq, np.nextafter(-tol, np.inf), lbg - tol),
-                      np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol), is_eq)
+                      np.where(is_eq, np.nextafter(tol, -np.inf), ubg + tol), is_eq,
+                      self._steady(curved))
 
     def _make_solver(self, m: int, curved: bool = False
                      ) -> tuple[ca.Function | NativeFunction, str]:
@@ -716,7 +761,8 @@ class Nmpc:
                 obstacles: list[Obstacle], curvature: np.ndarray | None = None,
                 out: np.ndarray | None = None) -> np.ndarray:
         """The solver's parameters: the augmented x0, x_ref, the obstacles (the slots beyond
-        them parked), on a curved road the footprint's half sides and the curvature."""
+        them parked), on a curved road the footprint's half sides (``footprint_rows``), the
+        steady-cornering weight (0 here; ``solve`` sets it) and the curvature."""
         if out is None:
             par = slots.par_template.copy()
         else:
@@ -923,6 +969,11 @@ class Nmpc:
         x_ref = np.asarray(x_ref, dtype=float)
         par = self._params(slots, x0_aug, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
+        if slots.steady and not used:
+            # free driving: steady cornering costs nothing. Not with an obstacle in range:
+            # applied to every solve, the closed loop reached a state alongside the lead in
+            # a pass from which no plan within the comfort limits existed (docs/design.md)
+            par[-self.n - 1] = 1.0
         warm = self._warm
         duals = slots.backend in self._dual_backends
         if warm is not None:
