@@ -453,6 +453,11 @@ class NmpcParams:
     # its free solves start at the optimum (curvy_overtake 4.38 -> 4.03 mean iterations,
     # docs/performance.md); False: both against 0, as on a straight road
     steady_cornering_cost: bool = True
+    # [1/m] ... but not where the horizon's curvature exceeds this (20 m radius): the body
+    # turned by the slip angle atan(l_r kappa) against the road reaches farther out, and on
+    # Bergstrasse's 8 m hairpin a corner went 3.5 cm past the edge (0 without); assumed,
+    # tuned on those runs (malbun_overtake keeps its whole gain, docs/performance.md)
+    steady_cornering_max_curvature_1pm: float = 0.05
     max_obstacles: int = 6  # [-] nearest vehicles constrained in the NMPC
     obstacle_range_m: float = 60.0  # [m] vehicles farther than this are not constrained
     backend: str = "fatrop_c"  # fastest backend that passes every test (`overtake bench`)
@@ -512,7 +517,8 @@ class NmpcParams:
                   "solver_tol", "feasibility_tol", "parked_obstacle_m")
         _non_negative(self, "ellipse_root_eps", "brake_steer_gain_per_m", "brake_steer_gain",
                       "tracking_margin_m", "guess_jump_d_m", "guess_jump_v_mps",
-                      "guess_gain_d_per_m", "guess_gain_psi_per_s", "guess_gain_v_per_s")
+                      "guess_gain_d_per_m", "guess_gain_psi_per_s", "guess_gain_v_per_s",
+                      "steady_cornering_max_curvature_1pm")
         if self.ellipse_order < 2 or self.ellipse_order % 2:
             raise ParamError("ellipse_order", "ellipse_order must be an even integer >= 2")
         if self.max_obstacles < 1:

@@ -306,7 +306,7 @@ _RUNTIME_NMPC = frozenset({"ellipse_inflation", "tracking_margin_m", "max_obstac
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
                            "brake_steer_gain", "guess_jump_d_m", "guess_jump_v_mps",
                            "guess_gain_d_per_m", "guess_gain_psi_per_s",
-                           "guess_gain_v_per_s"})
+                           "guess_gain_v_per_s", "steady_cornering_max_curvature_1pm"})
 
 
 def _defining(params: VehicleParams | NmpcParams, runtime: frozenset[str]
@@ -969,10 +969,14 @@ class Nmpc:
         x_ref = np.asarray(x_ref, dtype=float)
         par = self._params(slots, x0_aug, x_ref, obstacles, curvature,
                            native.input("p") if native is not None else None)
-        if slots.steady and not used:
+        if (slots.steady and not used and curvature is not None
+                and float(np.abs(curvature).max())
+                <= self.params.steady_cornering_max_curvature_1pm):
             # free driving: steady cornering costs nothing. Not with an obstacle in range:
             # applied to every solve, the closed loop reached a state alongside the lead in
-            # a pass from which no plan within the comfort limits existed (docs/design.md)
+            # a pass from which no plan within the comfort limits existed; nor in a hairpin,
+            # where the body turned by the slip angle put a corner past the edge
+            # (docs/design.md, "The steady-cornering cost")
             par[-self.n - 1] = 1.0
         warm = self._warm
         duals = slots.backend in self._dual_backends
