@@ -571,7 +571,7 @@ class Nmpc:
         radius is R cos(beta) and sin(beta) = l_r / R, so tan(delta) = L tan(beta) / l_r
         (``dynamics.continuous``'s beta). At that delta with psi = -beta the curvilinear
         model's d and relative heading stand still, so a bend's steady state costs nothing.
-        (tan(beta) is taken as l_r / R, for sin: within (l_r / R)^2 / 2 = 4e-5 relative on a
+        (tan(beta) is taken as l_r / R, for sin: within (l_r / R)^2 / 2 = 8e-5 relative on a
         200 m bend, and defined for any iterate.)"""
         veh = self.vehicle
         kappa_car = kappa / (1.0 - kappa * d)  # [1/m]
@@ -898,7 +898,8 @@ class Nmpc:
         return self._guess_cost(w, x_ref) + 1e4 * violation
 
     def _guess_cost(self, w: np.ndarray, x_ref: np.ndarray) -> float:
-        """The NLP's cost (``_nlp``) at the decision variables ``w``, in numpy."""
+        """The NLP's cost (``_nlp``) at the decision variables ``w``, in numpy: the plain
+        NLP's (a curved road keeps the shifted plan, so its steady-cornering cost is not here)."""
         p = self.params
         states, inputs = self._unpack(w)
         q = np.array([p.q_diag[min(k, len(p.q_diag) - 1)] for k in range(self.n + 1)])

@@ -99,7 +99,7 @@ def test_with_an_obstacle_in_range_the_steady_cornering_cost_is_off(backend: str
 
 def test_in_a_bend_sharper_than_the_limit_the_steady_cornering_cost_is_off() -> None:
     # a 10 m radius (0.1 1/m, beyond steady_cornering_max_curvature_1pm's 0.05): the
-    # steady heading would turn the body by ~0.15 rad against the road, its corner farther out
+    # steady heading would turn the body by ~0.2 rad against the road, its corner farther out
     sharp = np.full(PAR.horizon_steps, 0.1)
     assert PAR.steady_cornering_max_curvature_1pm < 0.1
     x0 = np.array([0.0, LANE_D, 0.0, 5.0])
