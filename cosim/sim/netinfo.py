@@ -29,11 +29,22 @@ import sumolib
 from sumolib import geomhelper
 
 from cosim.sim.geometry import Mirror
-from cosim.sim.route import RouteEdge, RouteError, centre_line, check_route, default_route
+from cosim.sim.route import (
+    RouteEdge,
+    RouteError,
+    centre_line,
+    check_route,
+    default_route,
+    edge_list,
+    internal_edge_message,
+)
 from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
-_TOL_M = 0.01  # [m] geometric tolerance for "straight" and "adjacent"
+# [m] geometric tolerance for "straight" and "adjacent": netconvert writes coordinates rounded
+# to 0.01 m, so a straight road's two lanes lie up to 2 x 0.005 m off +-w/2 (on a diagonal
+# edge 2 x 0.007 m), and 3.75 m lanes already at 0.01 m exactly (0.01 refused them)
+_TOL_M = 0.02
 # [m] the same on a curved road, checked in the frame of the unrounded centre line (its
 # vertices as the lanes have them): at a corner of theta the lanes' mitred offset is
 # w/2 / cos(theta/2) there (0.25 m more at 60 degrees)
@@ -185,15 +196,17 @@ def _curved_road(xs: list[float], ys: list[float], widths: list[float], limits: 
 def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str, ...]
           ) -> NetInfo:
     try:
-        net = sumolib.net.readNet(str(net_file), withInternal=False)
+        # with the internal lanes: the centre line follows the ego lane through a junction
+        net = sumolib.net.readNet(str(net_file), withInternal=True)
     except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
     if not ego_route:
         if not net.hasEdge(ego_edge_id):
-            edges = sorted(e.getID() for e in net.getEdges())
-            shown = ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
-            raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {shown})",
+            raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {edge_list(net)})",
+                           key="scenario.ego_edge")
+        if net.getEdge(ego_edge_id).getFunction() == "internal":
+            raise NetError(f"{net_file}: {internal_edge_message(net.getEdge(ego_edge_id))}",
                            key="scenario.ego_edge")
         names = default_route(net, ego_edge_id)
         key = "scenario.net_file"
@@ -206,7 +219,9 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
     lefthand = _lefthand(net_file)
     if lefthand:  # from here on the net's mirror image, a right-hand road
         route = tuple(replace(e, lane_shape=_MIRROR.shape(e.lane_shape),
-                              opposite_shape=_MIRROR.shape(e.opposite_shape)) for e in route)
+                              opposite_shape=_MIRROR.shape(e.opposite_shape),
+                              junction_centre=_MIRROR.shape(e.junction_centre))
+                      for e in route)
     side = -1.0 if lefthand else 1.0  # d in the net's own frame (messages)
 
     xs, ys, widths, limits = centre_line(route)

@@ -10,18 +10,20 @@ not count) that has an opposite lane. Each refusal is a ``RouteError`` naming th
 the reason.
 
 The centre line (the road frame's d = 0) is the ego lane's centre line moved half its width
-to the left, edge after edge; across a junction it runs straight from one edge's lane end to
-the next one's start.
+to the left, edge after edge; across a junction it runs halfway between the two directions'
+internal lanes there (the curves SUMO's cars drive; straight from one edge's lane end to the
+next one's start where both run straight, or if the net was read without them).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import shapely
 import shapely.ops
+from sumolib import geomhelper
 
 # Looking for the lane beside one (_runs_beside): [m] left out at each end, and the relative
 # tolerance on the centre-line distance
@@ -32,6 +34,11 @@ _JUNCTION_TRIM_M = 10.0
 # lane 0.7 m off its place in the frame)
 MAX_TURN_DEG = 45.0
 _BESIDE_TOLERANCE = 0.15
+# [m] centre-line vertices this close where two edges meet are one point: at an OSM node in a
+# bend (a way split there) both edges' lanes moved back to the centre give the node itself,
+# a few mm apart by netconvert's 0.01 m rounding, and the segment between them pointed
+# anywhere (94 deg off the road), which turned the frame's normals there
+_JOIN_M = 0.05
 
 
 class RouteError(ValueError):
@@ -52,6 +59,10 @@ class RouteEdge:
     opposite_shape: tuple[tuple[float, float], ...]  # [m] the opposite lane's
     lane_length_m: float  # [m] SUMO's lane length (lane positions are measured in it)
     opposite_length_m: float  # [m]
+    # [m] the centre line through the junction to the next route edge, between the two
+    # directions' internal lanes there (world x, y, the ends left out); () on the last edge,
+    # where both run straight through, or without internal lanes (the chord then)
+    junction_centre: tuple[tuple[float, float], ...] = ()
 
 
 def turn_deg(edge: Any, successor: Any) -> float:
@@ -93,10 +104,15 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
     out: list[RouteEdge] = []
     for i, edge_id in enumerate(route):
         if not net.hasEdge(edge_id):
-            edges = sorted(e.getID() for e in net.getEdges())
-            shown = ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
-            raise RouteError(f"no edge {edge_id!r} in the net (edges: {shown})")
+            raise RouteError(f"no edge {edge_id!r} in the net (edges: {edge_list(net)})")
         edge = net.getEdge(edge_id)
+        if edge.getFunction() == "internal":
+            raise RouteError(internal_edge_message(edge))
+        if edge_id in route[:i]:
+            # the road frame needs a route that does not run over itself: on the stretch
+            # driven twice every point would have two stations
+            raise RouteError(f"edge {edge_id!r} is on the route twice (a loop); end the "
+                             "route before it comes back")
         if i > 0:
             prev = net.getEdge(route[i - 1])
             if edge not in prev.getOutgoing():
@@ -114,9 +130,7 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
         lane = edge.getLane(0)
         opp = _opposite_lane(net, edge)
         if opp is None:
-            raise RouteError(f"edge {edge_id!r} has no opposite lane (lane {lane.getID()!r} "
-                             "has no <neigh> and no edge runs back beside it; build the net "
-                             "with netconvert --opposites.guess)")
+            raise RouteError(f"edge {edge_id!r} has no opposite lane ({_why_no_opposite(edge)})")
         opp_edge = opp.getEdge()
         if opp_edge.getLaneNumber() != 1:
             raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} has "
@@ -128,12 +142,93 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} does "
                              f"not lead to {out[-1].opposite_edge_id!r}, the opposite of "
                              f"{out[-1].edge_id!r}: oncoming traffic cannot follow the road")
+        if out:
+            out[-1] = replace(out[-1], junction_centre=_junction_centre(
+                net, out[-1], lane, opp))
         out.append(RouteEdge(
             edge_id, lane.getID(), opp_edge.getID(), opp.getID(), float(lane.getWidth()),
             float(opp.getSpeed()), tuple(map(tuple, lane.getShape())),
             tuple(map(tuple, opp.getShape())), float(lane.getLength()),
             float(opp.getLength())))
     return tuple(out)
+
+
+def _why_no_opposite(edge: Any) -> str:
+    """The reason, for the message: one-way, or what runs back is not beside it."""
+    a, b = edge.getFromNode().getID(), edge.getToNode().getID()
+    back = [e.getID() for e in edge.getToNode().getOutgoing()
+            if e.getFunction() != "internal" and e.getToNode() is edge.getFromNode()]
+    if not back:
+        return f"it is one-way: no edge runs back from junction {b!r} to {a!r}"
+    return (f"lane {edge.getLane(0).getID()!r} has no <neigh>, and edge {back[0]!r}, which "
+            "runs back, has more than one lane or does not run beside it")
+
+
+def edge_list(net: Any) -> str:
+    """The first of the net's (normal) edge ids, for a message."""
+    edges = sorted(e.getID() for e in net.getEdges(withInternal=False))
+    return ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
+
+
+def internal_edge_message(edge: Any) -> str:
+    """Why an internal edge (``:node_k``, a way through a junction) is no route edge."""
+    node = edge.getFromNode()
+    where = f" {node.getID()!r}" if node is not None else ""
+    return (f"edge {edge.getID()!r} is an internal edge of junction{where} (a way through "
+            "the junction, which the route crosses between two normal edges); name a normal "
+            "edge")
+
+
+def _junction_centre(net: Any, before: RouteEdge, lane: Any, opposite: Any
+                     ) -> tuple[tuple[float, float], ...]:
+    """The centre line through the junction from route edge ``before`` to the next one
+    (``lane``, with the ``opposite`` lane): halfway between the ego's internal lanes there
+    and the opposite direction's, point for point at the same fraction of their lengths
+    (SUMO's cars drive those curves, which run outside the chord between the lane ends:
+    1.27 m at a 38 deg turn through a 15 m junction). A lane that narrows through the
+    junction moves sideways there, the centre line does not."""
+    ego = _through(net, net.getLane(before.lane_id), lane)
+    opp = _through(net, opposite, net.getLane(before.opposite_lane_id))
+    if not ego or not opp or (len(ego) == 2 and len(opp) == 2):
+        return ()
+    ego_arc, opp_arc = _arc_lengths(ego), _arc_lengths(opp)
+    ego_len, opp_len = ego_arc[-1], opp_arc[-1]
+    if ego_len <= 0.0 or opp_len <= 0.0:
+        return ()
+    # the vertices of both, at their fraction of the way along the ego's direction
+    fractions = sorted({s / ego_len for s in ego_arc[1:-1]}
+                       | {1.0 - s / opp_len for s in opp_arc[1:-1]})
+    out = []
+    for f in fractions:
+        (ax, ay) = geomhelper.positionAtShapeOffset(ego, f * ego_len)
+        (bx, by) = geomhelper.positionAtShapeOffset(opp, (1.0 - f) * opp_len)
+        out.append((0.5 * (ax + bx), 0.5 * (ay + by)))
+    return tuple(out)
+
+
+def _arc_lengths(shape: tuple[tuple[float, float], ...]) -> list[float]:
+    out = [0.0]
+    for (x0, y0), (x1, y1) in zip(shape, shape[1:]):
+        out.append(out[-1] + math.hypot(x1 - x0, y1 - y0))
+    return out
+
+
+def _through(net: Any, lane: Any, next_lane: Any) -> tuple[tuple[float, float], ...]:
+    """The internal lanes' centre line from ``lane``'s end to ``next_lane``'s start (a
+    connection may pass through two, split at an internal junction); () if the net was read
+    without internal lanes."""
+    via = next((c.getViaLaneID() for c in lane.getOutgoing() if c.getToLane() is next_lane), "")
+    points: list[tuple[float, float]] = []
+    seen: set[str] = set()
+    while via and via not in seen and net.hasEdge(via.rsplit("_", 1)[0]):
+        seen.add(via)
+        inner = net.getLane(via)
+        for x, y in inner.getShape():
+            if not points or (x, y) != points[-1]:
+                points.append((float(x), float(y)))
+        via = next((c.getViaLaneID() for c in inner.getOutgoing()
+                    if c.getToLane() is next_lane or c.getViaLaneID()), "")
+    return tuple(points) if len(points) >= 2 else ()
 
 
 def centre_line(edges: tuple[RouteEdge, ...]) -> tuple[list[float], list[float], list[float],
@@ -145,10 +240,11 @@ def centre_line(edges: tuple[RouteEdge, ...]) -> tuple[list[float], list[float],
     widths: list[float] = []
     limits: list[float] = []
     for e in edges:
-        for x, y in offset_left(e.lane_shape, 0.5 * e.lane_width_m):
-            if xs and math.hypot(x - xs[-1], y - ys[-1]) < 1e-6:
-                # one vertex where two lanes meet: a vertex's values are the segment's that
-                # starts there, this edge's (else the limit changed one edge late)
+        for x, y in [*offset_left(e.lane_shape, 0.5 * e.lane_width_m), *e.junction_centre]:
+            if xs and math.hypot(x - xs[-1], y - ys[-1]) < _JOIN_M:
+                # one vertex where two lanes meet (_JOIN_M): a vertex's values are the
+                # segment's that starts there, this edge's (else the limit changed one edge
+                # late)
                 widths[-1], limits[-1] = e.lane_width_m, e.speed_limit_mps
                 continue
             xs.append(x)
@@ -199,7 +295,8 @@ def _lane_running_back(edge: Any) -> Any | None:
     lane = edge.getLane(0)
     mine = shapely.LineString(lane.getShape())
     for back in edge.getToNode().getOutgoing():
-        if back.getToNode() is not edge.getFromNode() or back.getLaneNumber() != 1:
+        if (back.getFunction() == "internal" or back.getToNode() is not edge.getFromNode()
+                or back.getLaneNumber() != 1):
             continue
         other = back.getLane(0)
         theirs = shapely.LineString(other.getShape())

@@ -1,0 +1,191 @@
+"""Nets of kinds the shipped ones do not cover (netgenerate-like junctions, OSM ways split in
+a bend, 3.75 m and diagonal lanes, loops, internal edges), built here in code: what is
+accepted is read right, what is refused gets one ``error:`` line naming the edge."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sumolib
+
+from cosim.cli import main
+from cosim.sim.netinfo import NetError, load_net_info
+from tests.helpers.nets import osm_net, plain_net
+
+
+def _two_way(edges: list[tuple[str, str]], **attrs: str) -> str:
+    extra = "".join(f' {k}="{v}"' for k, v in attrs.items())
+    return "\n".join(f'  <edge id="{a}{b}" from="{a}" to="{b}" numLanes="1" speed="20"{extra}/>'
+                     for x, y in edges for a, b in ((x, y), (y, x)))
+
+
+def _refused(tmp_path: Path, net: Path, ego_edge: str, route: tuple[str, ...] | None,
+             capsys: pytest.CaptureFixture[str]) -> str:
+    lines = [f'net_file = "{net}"', f'ego_edge = "{ego_edge}"']
+    if route is not None:
+        lines.append("ego_route = [" + ", ".join(f'"{e}"' for e in route) + "]")
+    toml = tmp_path / "s.toml"
+    toml.write_text("[scenario]\n" + "\n".join(lines) + "\n[lead]\nenabled = false\n")
+    out = tmp_path / "out"
+    assert main(["run", str(toml), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert "Traceback" not in err and not out.exists()
+    return err
+
+
+@pytest.mark.parametrize("heading_deg, width_m", [(90.0, 3.75), (45.0, 3.75), (35.0, 3.5)])
+def test_a_straight_road_is_accepted_within_the_nets_rounding(
+        tmp_path: Path, heading_deg: float, width_m: float) -> None:
+    """netconvert writes coordinates to 0.01 m: 3.75 m lanes along y lie at -+1.88 m (1 cm
+    off +-w/2 together), a diagonal lane's points up to 7 mm each. Such edges were refused
+    as "not straight and parallel": 48 of the 80 edges of netgenerate's --default.lanewidth
+    3.75 grid, diagonal edges of spider and random nets, and of single 500 m edges headed
+    every 5 deg, 16 of 72 with 3.5 m lanes and 22 with 3.75 m ones."""
+    h = math.radians(heading_deg)
+    net = plain_net(tmp_path, "s", '  <node id="a" x="0" y="0"/>\n'
+                    f'  <node id="b" x="{500 * math.cos(h):.2f}" y="{500 * math.sin(h):.2f}"/>',
+                    _two_way([("a", "b")], width=f"{width_m}"))
+    info = load_net_info(net, "ab")
+    assert info.road.straight and info.opposite_edges == ("ba",)
+    assert info.road.lane_width_m == width_m
+
+
+def _rural_osm(path: Path) -> Path:
+    """A two-way secondary road, 200 m straight then a 300 m radius left bend (nodes 15 m
+    apart), the OSM way split at the bend's fourth node (as mappers split ways where a tag
+    changes)."""
+    lat0, lon0 = 47.1, 9.55
+    pts = [(40.0 * i, 0.0) for i in range(6)]
+    pts += [(200.0 + 300.0 * math.sin(0.05 * k), 300.0 - 300.0 * math.cos(0.05 * k))
+            for k in range(1, 13)]
+    nodes = "".join(
+        f'<node id="{i + 1}" lat="{lat0 + y / 111320.0:.7f}" '
+        f'lon="{lon0 + x / (111320.0 * math.cos(math.radians(lat0))):.7f}"/>\n'
+        for i, (x, y) in enumerate(pts))
+
+    def way(wid: int, first: int, last: int) -> str:
+        refs = "".join(f'<nd ref="{r}"/>' for r in range(first, last + 1))
+        return f'<way id="{wid}">{refs}<tag k="highway" v="secondary"/></way>\n'
+
+    path.write_text(f'<osm version="0.6">\n{nodes}{way(1, 1, 10)}{way(2, 10, len(pts))}</osm>\n')
+    return path
+
+
+def test_an_osm_way_split_in_a_bend_is_one_road(tmp_path: Path) -> None:
+    """At the split node both edges' lanes, moved back to the centre, give the node itself,
+    7 mm apart by netconvert's rounding; the segment between them pointed 96 deg off the
+    road, and the route was refused ("does not run half a lane from the centre line")."""
+    net = osm_net(_rural_osm(tmp_path / "r.osm"), tmp_path / "r.net.xml")
+    info = load_net_info(net, "1")
+    assert info.ego_edges == ("1", "2") and info.opposite_edges == ("-2", "-1")
+    path = info.road.path
+    assert path is not None
+    # no kink where the edges meet: the heading turns smoothly through the bend
+    assert np.abs(np.diff(path.heading_rad)).max() < math.radians(2.0)
+
+
+def _junction_net(directory: Path) -> Path:
+    """Two-way roads a-b-c with a 38 deg right turn at b, a crossroads with two side roads
+    (netconvert builds a junction 15 m across there, its internal lanes curved)."""
+    cx, cy = 250 + 250 * math.cos(math.radians(-38)), 250 * math.sin(math.radians(-38))
+    nodes = ('  <node id="a" x="0" y="0"/>\n  <node id="b" x="250" y="0"/>\n'
+             f'  <node id="c" x="{cx:.2f}" y="{cy:.2f}"/>\n  <node id="d" x="250" y="200"/>\n'
+             '  <node id="e" x="150" y="-200"/>')
+    return plain_net(directory, "j", nodes,
+                     _two_way([("a", "b"), ("b", "c"), ("b", "d"), ("b", "e")]))
+
+
+def _via_shape(net: sumolib.net.Net, lane: str, to_lane: str) -> list[tuple[float, float]]:
+    via = next(c.getViaLaneID() for c in net.getLane(lane).getOutgoing()
+               if c.getToLane().getID() == to_lane)
+    return list(net.getLane(via).getShape())
+
+
+def test_the_centre_line_follows_the_lanes_through_a_junction(tmp_path: Path) -> None:
+    """SUMO's cars drive a junction on its internal lanes, curves outside the chord between
+    the lane ends: the frame's lane centre ran straight across, 1.27 m off the ego lane's
+    curve through this one, and on a netgenerate random net the lead, passed there, came
+    1.1 m towards the centre line into the ego (a collision)."""
+    net_file = _junction_net(tmp_path)
+    info = load_net_info(net_file, "ab")
+    assert info.ego_edges == ("ab", "bc")
+    net = sumolib.net.readNet(str(net_file), withInternal=True)
+    road, half = info.road, 0.5 * info.road.lane_width_m
+    ego = _via_shape(net, "ab_0", "bc_0")
+    opposite = _via_shape(net, "cb_0", "ba_0")
+    assert len(ego) > 2 and len(opposite) > 2  # curves
+    assert max(abs(road.to_road_point(x, y)[1] + half) for x, y in ego) < 0.15
+    assert max(abs(road.to_road_point(x, y)[1] - half) for x, y in opposite) < 0.15
+
+
+@pytest.mark.sumo
+def test_the_lead_keeps_its_lane_through_a_junction(tmp_path: Path) -> None:
+    """Closed loop: the lead (SUMO-driven) crosses the junction where the ego follows it, and
+    the frame sees it in its lane throughout (it was up to 1.2 m towards the centre line)."""
+    from cosim.sim.rundir import read_run
+
+    net = _junction_net(tmp_path)
+    toml = tmp_path / "j.toml"
+    toml.write_text(f'[scenario]\nname = "junction"\nduration_s = 20.0\nnet_file = "{net}"\n'
+                    'ego_edge = "ab"\n[ego]\ndesired_speed_mps = 7.0\nstart_s_m = 150.0\n'
+                    'start_speed_mps = 7.0\n[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n')
+    out = tmp_path / "out"
+    assert main(["run", str(toml), "--out", str(out)]) == 0
+    run = read_run(out)
+    road = load_net_info(net, "ab").road
+    lead = run.tracks["lead"]
+    s, d = np.array([road.to_road_point(x, y) for x, y in zip(lead.x_m, lead.y_m)]).T
+    assert s.min() < 240.0 and s.max() > 275.0  # through the junction (from 243 to 258 m)
+    assert np.abs(d + 0.5 * road.lane_width_m).max() < 0.15
+    assert run.summary["collisions"] == 0 and run.summary["max_off_road_m"] == 0.0
+
+
+def test_an_internal_edge_is_refused_as_such(tmp_path: Path, capsys) -> None:
+    net = _junction_net(tmp_path)
+    internal = next(e.getID() for e in sumolib.net.readNet(str(net), withInternal=True)
+                    .getEdges() if e.getFunction() == "internal")
+    err = _refused(tmp_path, net, internal, None, capsys)
+    assert f"edge {internal!r} is an internal edge of junction 'b'" in err
+    assert "scenario.ego_edge" in err
+    err = _refused(tmp_path, net, "ab", ("ab", internal), capsys)
+    assert f"edge {internal!r} is an internal edge" in err and "scenario.ego_route" in err
+
+
+def _ring_net(directory: Path) -> Path:
+    """A two-way ring road of radius 150 m in four quarter-circle edges f0..f3 (b0..b3 back)."""
+    def at(a: float) -> str:
+        return f"{150.0 * math.cos(a):.2f},{150.0 * math.sin(a):.2f}"
+
+    nodes = "\n".join(f'  <node id="n{i}" x="{at(i * math.pi / 2).split(",")[0]}" '
+                      f'y="{at(i * math.pi / 2).split(",")[1]}"/>' for i in range(4))
+    edges = []
+    for i in range(4):
+        arc = [at(i * math.pi / 2 + k * math.pi / 40) for k in range(21)]
+        edges.append(f'  <edge id="f{i}" from="n{i}" to="n{(i + 1) % 4}" numLanes="1" '
+                     f'speed="20" shape="{" ".join(arc)}"/>')
+        edges.append(f'  <edge id="b{i}" from="n{(i + 1) % 4}" to="n{i}" numLanes="1" '
+                     f'speed="20" shape="{" ".join(reversed(arc))}"/>')
+    return plain_net(directory, "ring", nodes, "\n".join(edges))
+
+
+def test_a_route_over_an_edge_twice_is_refused(tmp_path: Path, capsys) -> None:
+    """Round a ring road and on: the stretch driven twice has two stations at every point
+    (it was accepted, and the FSM flickered L F O L F O in one second with emergency
+    plans)."""
+    net = _ring_net(tmp_path)
+    assert load_net_info(net, "f0").ego_edges == ("f0", "f1", "f2", "f3")  # once round
+    err = _refused(tmp_path, net, "f0", ("f0", "f1", "f2", "f3", "f0"), capsys)
+    assert "edge 'f0' is on the route twice" in err and "scenario.ego_route" in err
+
+
+def test_a_one_way_edge_is_refused_as_one_way(tmp_path: Path) -> None:
+    net = plain_net(tmp_path, "o", '  <node id="a" x="0" y="0"/>\n  <node id="b" x="300" '
+                    'y="0"/>\n  <node id="c" x="600" y="0"/>',
+                    _two_way([("a", "b")]) + '\n  <edge id="bc" from="b" to="c" numLanes="1"/>')
+    with pytest.raises(NetError, match="edge 'bc' has no opposite lane \\(it is one-way: no "
+                                       "edge runs back from junction 'c' to 'b'\\)"):
+        load_net_info(net, "ab", ("ab", "bc"))
