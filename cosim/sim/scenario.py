@@ -554,6 +554,10 @@ FLOW_SPEED_SIGMAS = 6.0
 PERCEPTION_MAX_M = 10000.0  # [m] beyond any road the shipped nets have (3 km)
 NOISE_MAX = 100.0  # [m] or [m/s]: noise beyond a road's length scale / any speed is nonsense
 DELAY_MAX_STEPS = 1000  # [steps] 100 s at 0.1 s; the delay line holds this many plans
+# [m] a gap between two route edges' lanes shorter than this is a node that joins them, not a
+# junction to keep vehicles out of (curvy_road.net.xml's: 0.26 m; a vehicle there goes on the
+# lane end, at most half of it from its station)
+JUNCTION_MIN_M = 1.0
 # vType attributes checked before SUMO sees them (its own refusal comes without the key)
 _VTYPE_POSITIVE = ("length", "width", "height", "maxSpeed", "accel", "decel", "tau")
 _VTYPE_NON_NEGATIVE = ("minGap", "emergencyDecel", "apparentDecel", "speedDev", "lcOpposite")
@@ -606,7 +610,8 @@ def _validate(sc: Scenario) -> None:
     limits = _vtype_limits(s.vtypes_file)
     vtypes = frozenset(limits)
     _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
-    road = load_net_info(s.net_file, s.ego_edge, s.ego_route).road  # NetError if unusable
+    net = load_net_info(s.net_file, s.ego_edge, s.ego_route)  # NetError if unusable
+    road = net.road
     _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
              f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")
 
@@ -634,6 +639,8 @@ def _validate(sc: Scenario) -> None:
              f"{e.width_m!r} m is wider than the lane ({road.lane_width_m:g} m in "
              f"{s.net_file.name})")
     _station(e.start_s_m, "ego.start_s_m", road.length_m - s.road_end_margin_m)
+    _on_an_edge(net, e.start_s_m + 0.5 * e.length_m, Direction.SAME, "ego.start_s_m",
+                "the ego's front")
 
     ld = sc.lead
     _require(ld.type in vtypes, "lead.type",
@@ -648,6 +655,8 @@ def _validate(sc: Scenario) -> None:
     if ld.enabled:
         lead_s = lead_start_s_m(sc)
         _station(lead_s, "lead.start_gap_m", road.length_m)
+        _on_an_edge(net, lead_s + 0.5 * ld.length_m, Direction.SAME, "lead.start_gap_m",
+                    "the lead's front")
 
     seen = {"ego", "lead"}
     for i, v in enumerate(sc.vehicles):
@@ -661,6 +670,7 @@ def _validate(sc: Scenario) -> None:
         _non_negative(v.depart_s, f"{where}.depart_s")
         check_range(v.depart_s, f"{where}.depart_s", 0.0, DURATION_MAX_S)
         _station(v.start_s_m, f"{where}.start_s_m", road.length_m)
+        _on_an_edge(net, v.start_s_m, v.direction, f"{where}.start_s_m", "its centre")
         _require(v.vtype in vtypes, f"{where}.type",
                  f"unknown vType {v.vtype!r}{suggest(v.vtype, vtypes)}")
         _speed(v.speed_mps, f"{where}.speed_mps", v.vtype, limits)
@@ -706,6 +716,23 @@ def _validate(sc: Scenario) -> None:
 def _station(value: float, key: str, upper_m: float) -> None:
     _require(0.0 <= value <= upper_m, key,
              f"station {value!r} m is outside the road [0, {upper_m:g}] m")
+
+
+def _on_an_edge(net: NetInfo, s_m: float, direction: Direction, key: str, what: str) -> None:
+    """SUMO inserts a vehicle on an edge's lane (its front bumper at a lane position), never
+    inside a junction: a station there (on a route of several edges) is refused, naming the
+    two edges. ``s_m``: the ego's or lead's front; a scripted vehicle's centre (its length is
+    its vType's, which SUMO reads)."""
+    same = direction is Direction.SAME
+    spans = net.ego_spans if same else net.opposite_spans
+    edges = net.ego_edges if same else net.opposite_edges
+    for k in range(len(spans) - 1):
+        lo, hi = sorted((spans[k][1], spans[k + 1][0]))
+        if hi - lo > JUNCTION_MIN_M and lo < s_m < hi:
+            raise ConfigError(
+                f"puts {what} at station {s_m:.1f} m, inside the junction between edges "
+                f"{edges[k]!r} and {edges[k + 1]!r} (stations {lo:.1f}-{hi:.1f} m), where SUMO "
+                "inserts no vehicle; start on an edge", key=key)
 
 
 def _speed_changes(changes: tuple[SpeedChange, ...], where: str, vtype: str,

@@ -366,7 +366,15 @@ class SumoWorld:
         self._now_s = None
         self._after_step()
         if EGO_ID not in self._sim.vehicle.getIDList():
-            raise RuntimeError("SUMO did not insert the ego at its start position")
+            # SUMO refuses a departure it cannot brake from before a junction where the
+            # route has no priority (its message, "unpriorised junction too close", is on
+            # stderr): bad input, not a crash
+            raise ScenarioError(
+                f"SUMO did not insert the ego at station {sc.ego.start_s_m:g} m at "
+                f"{sc.ego.start_speed_mps:g} m/s (its reason is above; 'unpriorised junction "
+                "too close': it could not brake for the junction ahead, start farther before "
+                "it or slower)",
+                file=sc.source, key="ego.start_s_m")
 
     def _prefill(self, direction: Direction, flow: Any, vtype: str, rng: Any, prefix: str
                  ) -> None:

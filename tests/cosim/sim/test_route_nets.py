@@ -189,3 +189,48 @@ def test_a_one_way_edge_is_refused_as_one_way(tmp_path: Path) -> None:
     with pytest.raises(NetError, match="edge 'bc' has no opposite lane \\(it is one-way: no "
                                        "edge runs back from junction 'c' to 'b'\\)"):
         load_net_info(net, "ab", ("ab", "bc"))
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("ego", "start_s_m", 245.0),  # its front at 247.4 m: inside (240.9-257.1 m)
+    ("lead", "start_gap_m", 190.0),  # the ego's front at 52.4 m, the lead's at 247.2 m
+    ("vehicles", "start_s_m", 249.0),  # an oncoming car's centre (240.8-257.3 m)
+])
+def test_a_start_inside_a_junction_is_refused(tmp_path: Path, section: str, key: str,
+                                              value: float) -> None:
+    """SUMO inserts vehicles on edges only: an ego there was not inserted (a traceback,
+    exit 1), a lead never appeared (the run went on without it: L only), an oncoming car
+    appeared at its lane's end instead."""
+    from cosim.sim.scenario import ScenarioError, from_dict
+
+    net = _junction_net(tmp_path)
+    info = load_net_info(net, "ab")
+    assert info.ego_spans[0][1] < 247.0 < info.ego_spans[1][0]
+    raw: dict = {"scenario": {"net_file": str(net), "ego_edge": "ab"}, "ego": {"start_s_m": 50.0}}
+    if section == "vehicles":
+        raw["vehicles"] = [{"id": "onc", "direction": "oncoming", "start_s_m": value,
+                            "speed_mps": 10.0}]
+        where = "vehicles[0].start_s_m"
+    else:
+        raw.setdefault(section, {})[key] = value
+        where = f"{section}.{key}"
+    with pytest.raises(ScenarioError, match="inside the junction between edges") as exc:
+        from_dict(raw)
+    assert exc.value.key == where
+
+
+@pytest.mark.sumo
+def test_an_ego_sumo_will_not_insert_is_an_error_line(tmp_path: Path, capsys) -> None:
+    """10 m before a junction where its route has no priority SUMO will not insert a car at
+    10 m/s (it could not brake for it): one error line naming ego.start_s_m, not a
+    traceback."""
+    net = _junction_net(tmp_path)
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "ab"\nduration_s = 3.0\n'
+                    '[ego]\nstart_s_m = 228.0\nstart_speed_mps = 10.0\n')
+    out = tmp_path / "out"
+    assert main(["run", str(toml), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert "ego.start_s_m: SUMO did not insert the ego at station 228 m" in err
+    assert not out.exists()
