@@ -1,9 +1,10 @@
 """The ego's route through a SUMO net: which edges, checked, and the centre line along them.
 
-A route is a list of edges in the ego's direction, each with exactly one lane whose
-opposite neighbour is the other direction's single lane: its ``<neigh>`` (written by
-``netconvert --opposites.guess``), else the one-lane edge running back right beside it
-between the same junctions (an OSM two-way road imported with netconvert's defaults).
+A route is a list of edges in the ego's direction, each with exactly one lane for cars (a
+sidewalk or cycle lane beside it is left alone) whose opposite neighbour is the other
+direction's single car lane: its ``<neigh>`` (written by ``netconvert --opposites.guess``),
+else the car lane of the edge running back right beside it between the same junctions (an
+OSM two-way road imported with netconvert's defaults).
 Without ``scenario.ego_route`` it is found from ``scenario.ego_edge``: follow the successor
 as long as there is exactly one successor edge (the ego edge's own opposite, a U-turn, does
 not count) that has an opposite lane. Each refusal is a ``RouteError`` naming the edge and
@@ -123,18 +124,21 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
                 raise RouteError(f"the route turns by {abs(turn):.0f} deg from edge "
                                  f"{route[i - 1]!r} to edge {edge_id!r} (at most "
                                  f"{MAX_TURN_DEG:.0f}: a road, not a corner at a junction)")
-        lanes = edge.getLaneNumber()
+        lanes = len(car_lanes(edge))
         if lanes != 1:
-            raise RouteError(f"edge {edge_id!r} has {lanes} lanes in the ego's direction; "
-                             "one lane each way is needed")
-        lane = edge.getLane(0)
+            others = edge.getLaneNumber() - lanes
+            extra = f" for cars (and {others} sidewalk or cycle lanes)" if others else ""
+            raise RouteError(f"edge {edge_id!r} has {lanes} lanes in the ego's direction"
+                             f"{extra}; one lane each way is needed")
+        lane = car_lanes(edge)[0]
         opp = _opposite_lane(net, edge)
         if opp is None:
             raise RouteError(f"edge {edge_id!r} has no opposite lane ({_why_no_opposite(edge)})")
         opp_edge = opp.getEdge()
-        if opp_edge.getLaneNumber() != 1:
+        if len(car_lanes(opp_edge)) != 1:
             raise RouteError(f"edge {edge_id!r}: its opposite edge {opp_edge.getID()!r} has "
-                             f"{opp_edge.getLaneNumber()} lanes; one lane each way is needed")
+                             f"{len(car_lanes(opp_edge))} lanes for cars; one lane each way "
+                             "is needed")
         if abs(opp.getWidth() - lane.getWidth()) > width_tol_m:
             raise RouteError(f"edge {edge_id!r}: its lane is {lane.getWidth():g} m wide, the "
                              f"opposite lane {opp.getID()!r} {opp.getWidth():g} m")
@@ -153,6 +157,18 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
     return tuple(out)
 
 
+def car_lanes(edge: Any) -> list[Any]:
+    """The edge's lanes a car may use: not a sidewalk or a cycle lane beside them (as
+    netconvert's --sidewalks.guess and --bikelanes.guess add them, at index 0)."""
+    return [lane for lane in edge.getLanes() if lane.allows("passenger")]
+
+
+def _car_lane(edge: Any) -> Any | None:
+    """The edge's one lane for cars, None if it has not exactly one."""
+    lanes = car_lanes(edge)
+    return lanes[0] if len(lanes) == 1 else None
+
+
 def _why_no_opposite(edge: Any) -> str:
     """The reason, for the message: one-way, or what runs back is not beside it."""
     a, b = edge.getFromNode().getID(), edge.getToNode().getID()
@@ -160,7 +176,7 @@ def _why_no_opposite(edge: Any) -> str:
             if e.getFunction() != "internal" and e.getToNode() is edge.getFromNode()]
     if not back:
         return f"it is one-way: no edge runs back from junction {b!r} to {a!r}"
-    return (f"lane {edge.getLane(0).getID()!r} has no <neigh>, and edge {back[0]!r}, which "
+    return (f"lane {car_lanes(edge)[0].getID()!r} has no <neigh>, and edge {back[0]!r}, which "
             "runs back, has more than one lane or does not run beside it")
 
 
@@ -279,26 +295,26 @@ def offset_left(shape: tuple[tuple[float, float], ...], offset_m: float
 
 
 def _opposite_lane(net: Any, edge: Any) -> Any | None:
-    """The lane beside ``edge``'s (one-lane) lane in the other direction: its ``<neigh>``,
+    """The lane beside ``edge``'s (one) car lane in the other direction: its ``<neigh>``,
     else ``_lane_running_back``."""
-    neigh = edge.getLane(0).getNeigh()
+    neigh = car_lanes(edge)[0].getNeigh()
     if neigh:
         return net.getLane(neigh if isinstance(neigh, str) else neigh.getID())
     return _lane_running_back(edge)
 
 
 def _lane_running_back(edge: Any) -> Any | None:
-    """The lane of the one-lane edge that runs back between ``edge``'s two junctions right
+    """The car lane of the edge with one that runs back between ``edge``'s two junctions right
     beside its lane, if there is one. netconvert writes ``<neigh>`` only with
     --opposites.guess; an OSM two-way road imported with the defaults is the same pair of
     edges without it."""
-    lane = edge.getLane(0)
+    lane = car_lanes(edge)[0]
     mine = shapely.LineString(lane.getShape())
     for back in edge.getToNode().getOutgoing():
+        other = _car_lane(back)
         if (back.getFunction() == "internal" or back.getToNode() is not edge.getFromNode()
-                or back.getLaneNumber() != 1):
+                or other is None):
             continue
-        other = back.getLane(0)
         theirs = shapely.LineString(other.getShape())
         beside = 0.5 * (lane.getWidth() + other.getWidth())  # [m] centre line to centre line
         if _runs_beside(mine, theirs, beside) and _runs_beside(theirs, mine, beside):
@@ -320,9 +336,10 @@ def _runs_beside(line: shapely.LineString, other: shapely.LineString, beside_m: 
 
 
 def _opposite_edge_id(edge: Any) -> str | None:
-    if edge.getLaneNumber() != 1:
+    lane = _car_lane(edge)
+    if lane is None:
         return None
-    neigh = edge.getLane(0).getNeigh()
+    neigh = lane.getNeigh()
     if neigh:
         lane_id = neigh if isinstance(neigh, str) else neigh.getID()
         return str(lane_id.rsplit("_", 1)[0])

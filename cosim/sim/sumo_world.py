@@ -428,7 +428,7 @@ class SumoWorld:
         same = direction is Direction.SAME
         base, place = ((_EGO_ROUTE, self.net.ego_place) if same
                        else (_OPP_ROUTE, self.net.opposite_place))
-        route, route_pos = base, front_pos_m
+        route, route_pos, k = base, front_pos_m, 0
         if front_pos_m is None and start_s_m is not None:
             k, pos = place(start_s_m)
             route, front_pos_m = _route_id(base, k), pos + 0.5 * length_m
@@ -445,9 +445,13 @@ class SumoWorld:
             self._occupants[direction].append(Occupant(route_pos, length_m, speed_mps))
         # SUMO depart = scenario depart: inserted during the SUMO step starting then, visible
         # after it, i.e. at scenario time depart_s (scenario time = SUMO time - one step).
+        # the route's first edge's car lane (a sidewalk or cycle lane may be lane 0)
+        edge = self.net.route[k] if same else self.net.route[len(self.net.route) - 1 - k]
+        lane_id = edge.lane_id if same else edge.opposite_lane_id
         self._sim.vehicle.add(
             vehicle_id, route, typeID=vtype, depart=f"{depart_s:.4f}",
-            departLane="0", departPos=depart_pos, departSpeed=f"{speed_mps:.4f}",
+            departLane=lane_id.rsplit("_", 1)[1], departPos=depart_pos,
+            departSpeed=f"{speed_mps:.4f}",
         )
         self._targets[vehicle_id] = speed_mps
         self._directions[vehicle_id] = direction

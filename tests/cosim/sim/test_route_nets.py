@@ -234,3 +234,36 @@ def test_an_ego_sumo_will_not_insert_is_an_error_line(tmp_path: Path, capsys) ->
     assert err.startswith("error:") and err.count("\n") == 1, err
     assert "ego.start_s_m: SUMO did not insert the ego at station 228 m" in err
     assert not out.exists()
+
+
+@pytest.mark.sumo
+def test_a_road_with_sidewalks_and_cycle_lanes_drives_on_its_car_lanes(tmp_path: Path) -> None:
+    """netconvert's --sidewalks.guess and --bikelanes.guess put a sidewalk or a cycle lane at
+    lane index 0 of each edge: the road has two lanes for cars all the same (it was refused,
+    "2 lanes in the ego's direction"). The ego, the lead and an oncoming car go on the car
+    lanes (SUMO's vehicles were all added on lane 0)."""
+    from cosim.sim.rundir import read_run
+
+    osm = _rural_osm(tmp_path / "r.osm")
+    for name, option in (("bikes", "--bikelanes.guess"), ("sidewalks", "--sidewalks.guess")):
+        net = osm_net(osm, tmp_path / f"{name}.net.xml", option, "true",
+                      f"{option}.max-speed", "30")
+        lanes = sumolib.net.readNet(str(net)).getEdge("1").getLanes()
+        assert len(lanes) == 2 and not lanes[0].allows("passenger")
+        info = load_net_info(net, "1")
+        assert info.ego_edges == ("1", "2") and info.ego_lane_id == "1_1"
+        assert [e.opposite_lane_id for e in info.route] == ["-1_1", "-2_1"]
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[scenario]\nname = "sidewalks"\nduration_s = 12.0\nnet_file = "{net}"\n'
+                    'ego_edge = "1"\n[ego]\nstart_s_m = 30.0\nstart_speed_mps = 10.0\n'
+                    '[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n[[vehicles]]\nid = "onc"\n'
+                    'direction = "oncoming"\nstart_s_m = 300.0\nspeed_mps = 10.0\n')
+    out = tmp_path / "out"
+    assert main(["run", str(toml), "--out", str(out)]) == 0
+    run = read_run(out)
+    road = load_net_info(net, "1").road
+    for vid, sign in (("lead", -1.0), ("onc", 1.0)):
+        track = run.tracks[vid]
+        d = np.array([road.to_road_point(x, y)[1] for x, y in zip(track.x_m, track.y_m)])
+        assert len(d) > 50 and np.abs(d - sign * 0.5 * road.lane_width_m).max() < 0.1, vid
+    assert run.summary["collisions"] == 0 and run.summary["max_off_road_m"] == 0.0
