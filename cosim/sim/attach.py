@@ -50,7 +50,7 @@ import numpy as np
 import sumolib
 
 from cosim.sim.geometry import centre_from_front, front_from_centre
-from cosim.sim.netinfo import NetError, NetInfo, load_net_info
+from cosim.sim.netinfo import NetError, NetInfo, load_net_info, tight_bend
 from cosim.sim.rundir import write_run
 from cosim.sim.runner import (
     PlannerFactory,
@@ -505,6 +505,12 @@ class OvertakeController:
                 f"the simulation steps {step_s:g} s and the planner {config.nmpc.step_s:g} s: "
                 f"set <step-length value=\"{config.nmpc.step_s:g}\"/> in the configuration's "
                 "<time> (or --step-length)", file=source)
+        v = config.vehicle
+        why = tight_bend(net, v.wheelbase_m, v.l_r_m, v.delta_max_rad, width)
+        if why is not None:
+            source = str(sim.simulation.getOption("configuration-file")) or None
+            raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {net_file}: {why}",
+                                file=source)
         self.scenario = replace(scenario, source=None)
         self._planner = self._factory(config)
         self._plant = (DynamicPlant(config.vehicle) if st.plant == "dynamic"

@@ -140,6 +140,50 @@ class NetInfo:
         raise KeyError(lane_id)
 
 
+def tight_bend(info: NetInfo, wheelbase_m: float, l_r_m: float, delta_max_rad: float,
+               ego_width_m: float) -> str | None:
+    """Why the ego cannot keep to its lane through a bend of the route, else None.
+
+    The kinematic bicycle's centre turns no tighter than R = l_r / sin(atan(l_r / L tan
+    delta_max)) (6.9 m with the authors' 3.705 m wheelbase and 30 deg). Where the ego lane's
+    centre (the frame's curvature at d = -w/2) is tighter, a car at that limit falls behind
+    the bend's heading and drifts outwards; integrated over each such stretch (and back out
+    of it at what the limit leaves over), a drift beyond the lane's room (its width less the
+    ego's) leaves the lane whatever the plan: the inner lane of an 8 m hairpin, 3.6 m. An OSM
+    node corner is tighter over a few metres only (Bergstrasse's 2960#14: 5.4 m, 0.20 m)."""
+    path = info.road.path
+    if path is None:
+        return None
+    k_max = math.sin(math.atan(l_r_m / wheelbase_m * math.tan(delta_max_rad))) / l_r_m
+    n = len(path.s_m) - 1
+    ds = np.diff(path.s_m)
+    kappa = path.curvature_1pm[:n]
+    lane = np.abs(kappa / (1.0 + kappa * 0.5 * path.lane_width_m[:n]))  # [1/m] at d = -w/2
+    i = 0
+    while i < n:
+        if lane[i] <= k_max:
+            i += 1
+            continue
+        start, psi, drift = i, 0.0, 0.0  # [rad] heading behind the lane, [m] drifted out
+        while i < n and (lane[i] > k_max or psi > 0.0):
+            step = (lane[i] - k_max) * ds[i]  # > 0: falls behind; < 0: catches up
+            step = max(step, -psi)
+            drift += (psi + 0.5 * step) * ds[i]
+            psi += step
+            i += 1
+        room = float(path.lane_width_m[start]) - ego_width_m
+        if drift > room:
+            s0, s1 = float(path.s_m[start]), float(path.s_m[i])
+            k, _ = info.ego_place(s0)
+            return (f"edge {info.route[k].edge_id!r}: the ego lane's bend at stations "
+                    f"{s0:.0f}-{s1:.0f} m (radius down to {1.0 / lane[start:i].max():.1f} m) "
+                    f"is tighter than the ego turns ({1.0 / k_max:.1f} m with "
+                    f"planner.wheelbase_m = {wheelbase_m:g}, planner.delta_max_rad = "
+                    f"{delta_max_rad:.3g}): it would drift {drift:.1f} m outwards, the lane "
+                    f"has {room:.2f} m of room")
+    return None
+
+
 def _place(point: tuple[float, float], s_m: float, spans: tuple[tuple[float, float], ...],
            lanes: list[tuple[tuple[tuple[float, float], ...], float]]) -> tuple[int, float]:
     """The lane (index) whose station span holds ``s_m`` (else the nearest lane) and the

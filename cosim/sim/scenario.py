@@ -68,7 +68,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-from cosim.sim.netinfo import NetError, NetInfo, load_net_info
+from cosim.sim.netinfo import NetError, NetInfo, load_net_info, tight_bend
 from cosim.sim.schema import (
     ConfigError,
     build,
@@ -707,7 +707,13 @@ def _validate(sc: Scenario) -> None:
         first = next(fl.name for fl in fields(f) if getattr(f, fl.name) != fl.default)
         raise ConfigError(f"faults apply to the planner; ego.driver is {e.driver!r}",
                           key=f"faults.{first}")
-    nmpc_step = _planner_config(sc).nmpc.step_s  # also checks the planner field ranges
+    config = _planner_config(sc)  # also checks the planner field ranges
+    nmpc_step = config.nmpc.step_s
+    if e.driver == "planner":
+        car = config.vehicle
+        why = tight_bend(net, car.wheelbase_m, car.l_r_m, car.delta_max_rad, e.width_m)
+        _require(why is None, "scenario.ego_route" if s.ego_route else "scenario.net_file",
+                 f"{s.net_file}: {why}")
     if not math.isclose(nmpc_step, s.step_s):
         logger.warning("scenario.step_s %.3f s differs from the NMPC step %.3f s", s.step_s,
                        nmpc_step)

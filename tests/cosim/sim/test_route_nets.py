@@ -267,3 +267,60 @@ def test_a_road_with_sidewalks_and_cycle_lanes_drives_on_its_car_lanes(tmp_path:
         d = np.array([road.to_road_point(x, y)[1] for x, y in zip(track.x_m, track.y_m)])
         assert len(d) > 50 and np.abs(d - sign * 0.5 * road.lane_width_m).max() < 0.1, vid
     assert run.summary["collisions"] == 0 and run.summary["max_off_road_m"] == 0.0
+
+
+def _hairpin_net(directory: Path, radius_m: float) -> Path:
+    """A two-way road: 150 m east, a right-hand hairpin of ``radius_m`` (the centre line),
+    150 m back west; the edge ``fwd`` has its lane on the hairpin's inside."""
+    pts = [(0.0, 0.0), (150.0, 0.0)]
+    pts += [(150.0 + radius_m * math.sin(a), -radius_m + radius_m * math.cos(a))
+            for a in np.linspace(0.0, math.pi, 13)[1:]]
+    pts += [(0.0, -2.0 * radius_m)]
+    shape = " ".join(f"{x:.2f},{y:.2f}" for x, y in pts)
+    back = " ".join(f"{x:.2f},{y:.2f}" for x, y in reversed(pts))
+    return plain_net(directory, f"h{radius_m:g}",
+                     f'  <node id="a" x="0" y="0"/>\n  <node id="b" x="0" y="{-2 * radius_m}"/>',
+                     f'  <edge id="fwd" from="a" to="b" numLanes="1" shape="{shape}"/>\n'
+                     f'  <edge id="bwd" from="b" to="a" numLanes="1" shape="{back}"/>')
+
+
+def test_a_hairpin_tighter_than_the_ego_turns_is_refused(tmp_path: Path) -> None:
+    """The inner lane of an 8 m hairpin (down to 6.0 m in the frame) is tighter than the
+    ego's 6.9 m turning radius over the whole bend. Steering at its limit behind a 7 m/s lead
+    (F throughout) the ego's centre drifted 1.07 m out of its lane here, its body 1.42 m into
+    the opposite lane for 5.4 s; on a hand-written OSM road with such a hairpin, into the
+    oncoming cars (2 collisions). Its outer lane, and a 14 m hairpin's inner one, are driven."""
+    from cosim.sim.scenario import ScenarioError, from_dict
+
+    def scenario(net: Path, edge: str) -> dict:
+        return {"scenario": {"net_file": str(net), "ego_edge": edge, "road_end_margin_m": 50.0},
+                "lead": {"enabled": False}}
+
+    tight = _hairpin_net(tmp_path, 8.0)
+    with pytest.raises(ScenarioError, match="edge 'fwd': the ego lane's bend .* is tighter "
+                                            "than the ego turns") as exc:
+        from_dict(scenario(tight, "fwd"))
+    assert exc.value.key == "scenario.net_file"
+    from_dict(scenario(tight, "bwd"))  # the outer lane
+    from_dict(scenario(_hairpin_net(tmp_path, 14.0), "fwd"))
+    # a SUMO-driven ego follows SUMO's lane, whatever the planner's limits
+    from_dict({**scenario(tight, "fwd"), "ego": {"driver": "sumo"}})
+
+
+@pytest.mark.sumo
+def test_attach_refuses_a_vehicle_routed_round_a_hairpin_too_tight(tmp_path: Path,
+                                                                    capsys) -> None:
+    from tests.helpers.nets import user_routes
+
+    _hairpin_net(tmp_path, 8.0)
+    user_routes(tmp_path / "r.rou.xml", "fwd", "bwd", 60, 1.0)
+    cfg = tmp_path / "s.sumocfg"
+    cfg.write_text('<configuration>\n  <input><net-file value="h8.net.xml"/><route-files '
+                   'value="r.rou.xml"/></input>\n  <time><step-length value="0.1"/></time>\n'
+                   '</configuration>\n')
+    out = tmp_path / "att"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1, err
+    assert "vehicle 'mine'" in err and "tighter than the ego turns" in err
+    assert not out.exists()
