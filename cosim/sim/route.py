@@ -79,7 +79,8 @@ def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
     """``ego_edge`` and the road on from it through the junctions: each time the successor
     with an opposite lane that turns by at most ``MAX_TURN_DEG``, if it is the only one or
     the only one of the highest priority (netconvert's, from the OSM road class: a secondary
-    road's 11 against a side street's 3); it stops where that is not clear."""
+    road's 11 against a side street's 3); it stops where that is not clear, and before a
+    junction with traffic lights (``signal``)."""
     route = [ego_edge]
     seen = {ego_edge}
     edge = net.getEdge(ego_edge)
@@ -91,7 +92,7 @@ def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
         if len(nexts) > 1:
             top = max(e.getPriority() for e in nexts)
             nexts = [e for e in nexts if e.getPriority() == top]
-        if len(nexts) != 1 or nexts[0].getID() in seen:
+        if len(nexts) != 1 or nexts[0].getID() in seen or signal(edge, nexts[0]):
             return tuple(route)
         edge = nexts[0]
         route.append(edge.getID())
@@ -119,6 +120,12 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             if edge not in prev.getOutgoing():
                 raise RouteError(f"edge {edge_id!r} does not follow edge {route[i - 1]!r} "
                                  "(no connection between them): the route is not connected")
+            tls = signal(prev, edge)
+            if tls:
+                raise RouteError(f"the route passes traffic light {tls!r} from edge "
+                                 f"{route[i - 1]!r} to edge {edge_id!r}: the planner does not "
+                                 "see signals (it would drive through a red one); end the "
+                                 "route before it")
             turn = turn_deg(prev, edge)
             if abs(turn) > MAX_TURN_DEG:
                 raise RouteError(f"the route turns by {abs(turn):.0f} deg from edge "
@@ -155,6 +162,13 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             tuple(map(tuple, opp.getShape())), float(lane.getLength()),
             float(opp.getLength())))
     return tuple(out)
+
+
+def signal(edge: Any, successor: Any) -> str:
+    """The traffic light controlling the way from ``edge`` on to ``successor`` ("" if
+    none)."""
+    return next((str(c.getTLSID()) for c in edge.getOutgoing().get(successor, [])
+                 if c.getTLSID()), "")
 
 
 def car_lanes(edge: Any) -> list[Any]:

@@ -324,3 +324,19 @@ def test_attach_refuses_a_vehicle_routed_round_a_hairpin_too_tight(tmp_path: Pat
     assert err.startswith("error:") and err.count("\n") == 1, err
     assert "vehicle 'mine'" in err and "tighter than the ego turns" in err
     assert not out.exists()
+
+
+def test_the_route_ends_before_traffic_lights(tmp_path: Path) -> None:
+    """The planner does not see signals: behind a lead that stopped at a red light at the
+    crossroads it began a pass and stood across the centre line for the last 16 s of a 40 s
+    run (L F O A F O); alone it would drive through the red. The default route ends before
+    the junction, a route through it is refused."""
+    nodes = ('  <node id="a" x="0" y="0"/>\n  <node id="b" x="400" y="0" type="traffic_light"/>'
+             '\n  <node id="c" x="800" y="0"/>\n  <node id="d" x="400" y="300"/>\n'
+             '  <node id="e" x="400" y="-300"/>')
+    net = plain_net(tmp_path, "t", nodes,
+                    _two_way([("a", "b"), ("b", "c"), ("b", "d"), ("b", "e")]))
+    assert load_net_info(net, "ab").ego_edges == ("ab",)
+    with pytest.raises(NetError, match="the route passes traffic light 'b' from edge 'ab' to "
+                                       "edge 'bc': the planner does not see signals"):
+        load_net_info(net, "ab", ("ab", "bc"))
