@@ -240,7 +240,7 @@ def _curved_road(xs: list[float], ys: list[float], widths: list[float], limits: 
 def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str, ...]
           ) -> NetInfo:
     try:
-        # with the internal lanes: the centre line follows the ego lane through a junction
+        # with the internal lanes: through a junction the centre line runs between them
         net = sumolib.net.readNet(str(net_file), withInternal=True)
     except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
