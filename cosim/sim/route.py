@@ -189,7 +189,8 @@ def _why_no_opposite(edge: Any) -> str:
     back = [e.getID() for e in edge.getToNode().getOutgoing()
             if e.getFunction() != "internal" and e.getToNode() is edge.getFromNode()]
     if not back:
-        return f"it is one-way: no edge runs back from junction {b!r} to {a!r}"
+        return (f"no edge runs back from junction {b!r} to {a!r}: it is one-way, or the other "
+                "direction is split at other junctions")
     return (f"lane {car_lanes(edge)[0].getID()!r} has no <neigh>, and edge {back[0]!r}, which "
             "runs back, has more than one lane or does not run beside it")
 

@@ -183,11 +183,12 @@ def test_a_route_over_an_edge_twice_is_refused(tmp_path: Path, capsys) -> None:
 
 
 def test_a_one_way_edge_is_refused_as_one_way(tmp_path: Path) -> None:
+    """It was advised to build the net with --opposites.guess, which pairs nothing here."""
     net = plain_net(tmp_path, "o", '  <node id="a" x="0" y="0"/>\n  <node id="b" x="300" '
                     'y="0"/>\n  <node id="c" x="600" y="0"/>',
                     _two_way([("a", "b")]) + '\n  <edge id="bc" from="b" to="c" numLanes="1"/>')
-    with pytest.raises(NetError, match="edge 'bc' has no opposite lane \\(it is one-way: no "
-                                       "edge runs back from junction 'c' to 'b'\\)"):
+    with pytest.raises(NetError, match="edge 'bc' has no opposite lane \\(no edge runs back "
+                                       "from junction 'c' to 'b': it is one-way"):
         load_net_info(net, "ab", ("ab", "bc"))
 
 
