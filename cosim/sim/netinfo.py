@@ -158,28 +158,34 @@ def tight_bend(info: NetInfo, wheelbase_m: float, l_r_m: float, delta_max_rad: f
     n = len(path.s_m) - 1
     ds = np.diff(path.s_m)
     kappa = path.curvature_1pm[:n]
-    lane = np.abs(kappa / (1.0 + kappa * 0.5 * path.lane_width_m[:n]))  # [1/m] at d = -w/2
+    lane = kappa / (1.0 + kappa * 0.5 * path.lane_width_m[:n])  # [1/m] at d = -w/2
     i = 0
     while i < n:
-        if lane[i] <= k_max:
+        if abs(lane[i]) <= k_max:
             i += 1
             continue
-        start, psi, drift = i, 0.0, 0.0  # [rad] heading behind the lane, [m] drifted out
-        while i < n and (lane[i] > k_max or psi > 0.0):
-            step = (lane[i] - k_max) * ds[i]  # > 0: falls behind; < 0: catches up
-            step = max(step, -psi)
-            drift += (psi + 0.5 * step) * ds[i]
+        # [rad] the lane's heading less the car's, [m] the car's lateral offset from the lane,
+        # signed: a bend the other way right after counts with its own sign
+        start, psi, drift, worst = i, 0.0, 0.0, 0.0
+        while i < n and (abs(lane[i]) > k_max or psi != 0.0):
+            car = min(max(lane[i] + psi / ds[i], -k_max), k_max)  # catching up at the limit
+            step = (lane[i] - car) * ds[i]
+            drift -= (psi + 0.5 * step) * ds[i]
             psi += step
+            worst = max(worst, abs(drift))
+            if abs(psi) < 1e-12:
+                psi = 0.0
             i += 1
         room = float(path.lane_width_m[start]) - ego_width_m
-        if drift > room:
+        if worst > room:
             s0, s1 = float(path.s_m[start]), float(path.s_m[i])
             k, _ = info.ego_place(s0)
             return (f"edge {info.route[k].edge_id!r}: the ego lane's bend at stations "
-                    f"{s0:.0f}-{s1:.0f} m (radius down to {1.0 / lane[start:i].max():.1f} m) "
+                    f"{s0:.0f}-{s1:.0f} m (radius down to "
+                    f"{1.0 / np.abs(lane[start:i]).max():.1f} m) "
                     f"is tighter than the ego turns ({1.0 / k_max:.1f} m with "
                     f"planner.wheelbase_m = {wheelbase_m:g}, planner.delta_max_rad = "
-                    f"{delta_max_rad:.3g}): it would drift {drift:.1f} m outwards, the lane "
+                    f"{delta_max_rad:.3g}): it would drift {worst:.1f} m outwards, the lane "
                     f"has {room:.2f} m of room")
     return None
 
