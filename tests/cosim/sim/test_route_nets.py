@@ -1,6 +1,8 @@
-"""Nets of kinds the shipped ones do not cover (netgenerate-like junctions, OSM ways split in
-a bend, 3.75 m and diagonal lanes, loops, internal edges), built here in code: what is
-accepted is read right, what is refused gets one ``error:`` line naming the edge."""
+"""Nets of kinds the shipped ones do not cover (netgenerate-like crossroads, OSM ways split in
+a bend, 3.75 m and diagonal lanes, sidewalks, loops, internal edges, starts in junctions,
+hairpins, traffic lights), built here in code: what is accepted is read right, what is
+refused gets one ``error:`` line naming the edge or the key (docs/design.md, "Nets
+checked")."""
 
 from __future__ import annotations
 
