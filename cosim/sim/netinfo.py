@@ -29,11 +29,22 @@ import sumolib
 from sumolib import geomhelper
 
 from cosim.sim.geometry import Mirror
-from cosim.sim.route import RouteEdge, RouteError, centre_line, check_route, default_route
+from cosim.sim.route import (
+    RouteEdge,
+    RouteError,
+    centre_line,
+    check_route,
+    default_route,
+    edge_list,
+    internal_edge_message,
+)
 from overtake.refpath import RefPath
 from overtake.snapshot import Road
 
-_TOL_M = 0.01  # [m] geometric tolerance for "straight" and "adjacent"
+# [m] geometric tolerance for "straight" and "adjacent": netconvert writes coordinates rounded
+# to 0.01 m, so a straight road's two lanes lie up to 2 x 0.005 m off +-w/2 (on a diagonal
+# edge 2 x 0.007 m), and 3.75 m lanes already at 0.01 m exactly (0.01 refused them)
+_TOL_M = 0.02
 # [m] the same on a curved road, checked in the frame of the unrounded centre line (its
 # vertices as the lanes have them): at a corner of theta the lanes' mitred offset is
 # w/2 / cos(theta/2) there (0.25 m more at 60 degrees)
@@ -129,6 +140,56 @@ class NetInfo:
         raise KeyError(lane_id)
 
 
+def tight_bend(info: NetInfo, wheelbase_m: float, l_r_m: float, delta_max_rad: float,
+               ego_width_m: float) -> str | None:
+    """Why the ego cannot keep to its lane through a bend of the route, else None.
+
+    The kinematic bicycle's centre turns no tighter than R = l_r / sin(atan(l_r / L tan
+    delta_max)) (6.9 m with the authors' 3.705 m wheelbase and 30 deg). Where the ego lane's
+    centre (the frame's curvature at d = -w/2) is tighter, a car at that limit falls behind
+    the bend's heading and drifts outwards; integrated over each such stretch (and back out
+    of it at what the limit leaves over), a drift beyond the lane's room (its width less the
+    ego's) leaves the lane whatever the plan: the inner lane of an 8 m hairpin, 3.6 m. An OSM
+    node corner is tighter over a few metres only (Bergstrasse's 2960#14: 5.4 m, 0.20 m)."""
+    path = info.road.path
+    if path is None:
+        return None
+    k_max = math.sin(math.atan(l_r_m / wheelbase_m * math.tan(delta_max_rad))) / l_r_m
+    n = len(path.s_m) - 1
+    ds = np.diff(path.s_m)
+    kappa = path.curvature_1pm[:n]
+    lane = kappa / (1.0 + kappa * 0.5 * path.lane_width_m[:n])  # [1/m] at d = -w/2
+    i = 0
+    while i < n:
+        if abs(lane[i]) <= k_max:
+            i += 1
+            continue
+        # [rad] the lane's heading less the car's, [m] the car's lateral offset from the lane,
+        # signed: a bend the other way right after counts with its own sign
+        start, psi, drift, worst = i, 0.0, 0.0, 0.0
+        while i < n and (abs(lane[i]) > k_max or psi != 0.0):
+            car = min(max(lane[i] + psi / ds[i], -k_max), k_max)  # catching up at the limit
+            step = (lane[i] - car) * ds[i]
+            drift -= (psi + 0.5 * step) * ds[i]
+            psi += step
+            worst = max(worst, abs(drift))
+            if abs(psi) < 1e-12:
+                psi = 0.0
+            i += 1
+        room = float(path.lane_width_m[start]) - ego_width_m
+        if worst > room:
+            s0, s1 = float(path.s_m[start]), float(path.s_m[i])
+            k, _ = info.ego_place(s0)
+            return (f"edge {info.route[k].edge_id!r}: the ego lane's bend at stations "
+                    f"{s0:.0f}-{s1:.0f} m (radius down to "
+                    f"{1.0 / np.abs(lane[start:i]).max():.1f} m) "
+                    f"is tighter than the ego turns ({1.0 / k_max:.1f} m with "
+                    f"planner.wheelbase_m = {wheelbase_m:g}, planner.delta_max_rad = "
+                    f"{delta_max_rad:.3g}): it would drift {worst:.1f} m outwards, the lane "
+                    f"has {room:.2f} m of room")
+    return None
+
+
 def _place(point: tuple[float, float], s_m: float, spans: tuple[tuple[float, float], ...],
            lanes: list[tuple[tuple[tuple[float, float], ...], float]]) -> tuple[int, float]:
     """The lane (index) whose station span holds ``s_m`` (else the nearest lane) and the
@@ -185,15 +246,17 @@ def _curved_road(xs: list[float], ys: list[float], widths: list[float], limits: 
 def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str, ...]
           ) -> NetInfo:
     try:
-        net = sumolib.net.readNet(str(net_file), withInternal=False)
+        # with the internal lanes: through a junction the centre line runs between them
+        net = sumolib.net.readNet(str(net_file), withInternal=True)
     except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
     if not ego_route:
         if not net.hasEdge(ego_edge_id):
-            edges = sorted(e.getID() for e in net.getEdges())
-            shown = ", ".join(edges[:12]) + (", ..." if len(edges) > 12 else "")
-            raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {shown})",
+            raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {edge_list(net)})",
+                           key="scenario.ego_edge")
+        if net.getEdge(ego_edge_id).getFunction() == "internal":
+            raise NetError(f"{net_file}: {internal_edge_message(net.getEdge(ego_edge_id))}",
                            key="scenario.ego_edge")
         names = default_route(net, ego_edge_id)
         key = "scenario.net_file"
@@ -206,7 +269,9 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
     lefthand = _lefthand(net_file)
     if lefthand:  # from here on the net's mirror image, a right-hand road
         route = tuple(replace(e, lane_shape=_MIRROR.shape(e.lane_shape),
-                              opposite_shape=_MIRROR.shape(e.opposite_shape)) for e in route)
+                              opposite_shape=_MIRROR.shape(e.opposite_shape),
+                              junction_centre=_MIRROR.shape(e.junction_centre))
+                      for e in route)
     side = -1.0 if lefthand else 1.0  # d in the net's own frame (messages)
 
     xs, ys, widths, limits = centre_line(route)
