@@ -34,6 +34,7 @@ and ``[planner]``; the traffic sections are refused (the traffic is the simulati
 from __future__ import annotations
 
 import contextlib
+import gzip
 import logging
 import math
 import os
@@ -82,6 +83,7 @@ from cosim.sim.schema import ConfigError, build, check_name, check_range, sugges
 from cosim.sim.sight import perception_for
 from cosim.sim.step import FaultInjector, PlannerStep
 from cosim.sim.world import EGO_ID, SumoCollision, WorldState
+from overtake.config import NmpcParams
 from overtake.plant import PLANTS, DynamicPlant, KinematicPlant, Plant
 from overtake.snapshot import Direction, PerceivedVehicle
 
@@ -504,7 +506,7 @@ class OvertakeController:
             raise ScenarioError(
                 f"the simulation steps {step_s:g} s and the planner {config.nmpc.step_s:g} s: "
                 f"set <step-length value=\"{config.nmpc.step_s:g}\"/> in the configuration's "
-                "<time> (or --step-length)", file=source)
+                "<time> (or start SUMO with --step-length)", file=source)
         v = config.vehicle
         why = tight_bend(net, v.wheelbase_m, v.l_r_m, v.delta_max_rad, width)
         if why is not None:
@@ -625,45 +627,82 @@ def _stderr_to(buffer: list[str]) -> Iterator[None]:
             buffer.append(tmp.read().decode("utf-8", "replace"))
 
 
-def _sumo_errors(text: str) -> str:
+def _sumo_errors(text: str, raised: str = "") -> str:
+    """SUMO's error lines on fd 2, else the message it raised (all of it: its lines name the
+    file and the line), else the first line on fd 2."""
     lines = [" ".join(line.split()) for line in text.splitlines() if line.strip()]
     errors = [line.removeprefix("Error: ") for line in lines if line.startswith("Error")]
-    return "; ".join(errors or lines[:1]) or "no reason given"
+    message = " ".join(" ".join(line.split()) for line in raised.splitlines() if line.strip())
+    return "; ".join(errors) or message or "; ".join(lines[:1]) or "no reason given"
 
 
-def declared_ids(sim: Any) -> tuple[set[str], set[str]] | None:
-    """(vehicle and trip ids, flow ids) of the simulation's route and additional files;
-    None if a file cannot be read here (then only the run shows whether the id departs)."""
-    vehicles: set[str] = set()
+def _declared(sim: Any) -> tuple[dict[str, str], set[str]] | None:
+    """({vehicle or trip id: its depart attribute}, flow ids) of the route and additional
+    files (gzipped ones too, as SUMO reads them); None if a file cannot be read here."""
+    vehicles: dict[str, str] = {}
     flows: set[str] = set()
     for option in ("route-files", "additional-files"):
         for name in str(sim.simulation.getOption(option)).split(","):
             if not name.strip():
                 continue
             try:
-                for _, el in ET.iterparse(name.strip()):
-                    if el.tag in ("vehicle", "trip"):
-                        vehicles.add(el.get("id", ""))
-                    elif el.tag == "flow":
-                        flows.add(el.get("id", ""))
-                    el.clear()
-            except (ET.ParseError, OSError, UnicodeDecodeError):
+                with (gzip.open if name.strip().endswith(".gz") else open)(
+                        name.strip(), "rb") as f:
+                    for _, el in ET.iterparse(f):
+                        if el.tag in ("vehicle", "trip"):
+                            vehicles[el.get("id", "")] = el.get("depart", "")
+                        elif el.tag == "flow":
+                            flows.add(el.get("id", ""))
+                        el.clear()
+            except (ET.ParseError, OSError, UnicodeDecodeError, EOFError):
                 return None
     return vehicles, flows
 
 
 def _check_declared(sim: Any, vehicle_id: str, cfg: Path) -> None:
-    ids = declared_ids(sim)
+    ids = _declared(sim)
     if ids is None:
         return
     vehicles, flows = ids
     flow = vehicle_id.rsplit(".", 1)[0] if "." in vehicle_id else None
-    if vehicle_id in vehicles or (flow in flows and vehicle_id.rsplit(".", 1)[1].isdigit()):
+    if vehicle_id in vehicles:
+        _check_depart(sim, vehicle_id, vehicles[vehicle_id], cfg)
+        return
+    if flow in flows and vehicle_id.rsplit(".", 1)[1].isdigit():
         return
     shown = sorted(vehicles)[:8] + [f"{f}.N" for f in sorted(flows)[:4]]
     raise ScenarioError(f"--ego {vehicle_id!r}: no such vehicle in its route files"
                         f"{suggest(vehicle_id, vehicles)} (vehicles: {', '.join(shown)})",
                         file=cfg)
+
+
+def _check_depart(sim: Any, vehicle_id: str, depart: str, cfg: Path) -> None:
+    """A depart time outside the simulated span: SUMO drops a vehicle due before the begin
+    time, and one due at or after the end time never comes (said now, not after the run)."""
+    try:
+        depart_s = float(depart)
+    except ValueError:  # "triggered", "now", "begin", ...: only SUMO knows
+        return
+    begin_s = float(sim.simulation.getOption("begin"))
+    end_s = float(sim.simulation.getEndTime())
+    if depart_s < begin_s - 1e-9:
+        raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, before "
+                            f"the simulation's begin (t = {begin_s:g} s): SUMO drops it",
+                            file=cfg)
+    if end_s >= 0 and depart_s >= end_s - 1e-9:
+        raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, not "
+                            f"before the simulation's end (t = {end_s:g} s)", file=cfg)
+
+
+def _check_step(sim: Any, settings: AttachSettings, cfg: Path) -> None:
+    """The simulation's step must be the planner's: said before running to the departure."""
+    step_s = float(sim.simulation.getDeltaT())
+    nmpc_step_s = next((float(v) for sub, key, v in settings.planner.fields
+                        if (sub, key) == ("nmpc", "step_s")), NmpcParams.step_s)
+    if not math.isclose(step_s, nmpc_step_s):
+        raise ScenarioError(
+            f"the simulation steps {step_s:g} s and the planner {nmpc_step_s:g} s: set "
+            f"<step-length value=\"{nmpc_step_s:g}\"/> in its <time>", file=cfg)
 
 
 def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, Any] | None = None,
@@ -678,7 +717,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     if not cfg.is_file():
         raise ScenarioError("no such file", file=cfg)
     settings_where = "--set"
-    attach_settings(config, overrides, settings_where)  # bad settings before SUMO starts
+    settings = attach_settings(config, overrides, settings_where)  # before SUMO starts
     import libsumo
 
     if libsumo.simulation.isLoaded():
@@ -691,12 +730,20 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     try:
         with _stderr_to(messages):
             libsumo.start(cmd)
-    except libsumo.TraCIException:
-        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages))}",
+    except libsumo.TraCIException as exc:
+        # a start refused over a file it loads leaves libsumo loaded: the next start in this
+        # process was refused ("one simulation per process") until it is closed
+        if libsumo.simulation.isLoaded():
+            with contextlib.suppress(libsumo.TraCIException):
+                libsumo.close()
+        # libsumo raises with SUMO's message about a file it loads (a routes file's bad XML,
+        # an unknown vType) and writes nothing to fd 2 then
+        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages), str(exc))}",
                             file=cfg) from None
     if "".join(messages).strip():  # SUMO's warnings about the user's files stay visible
         sys.stderr.write("".join(messages))
     try:
+        _check_step(libsumo, settings, cfg)
         _check_declared(libsumo, vehicle_id, cfg)
         ctl = OvertakeController(libsumo, vehicle_id, config, overrides=overrides,
                                  name=cfg.name.removesuffix(".sumocfg"),

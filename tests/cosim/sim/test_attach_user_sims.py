@@ -1,0 +1,107 @@
+"""``overtake attach`` on user simulations written the ways SUMO allows (gzipped routes, a
+begin time, a trip or a flow as the ego, routes that leave the two-lane road): each either
+runs with the planner driving, or is one ``error:`` line naming the file, exit 2, nothing
+written."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import pytest
+
+from cosim.cli import main
+
+pytestmark = pytest.mark.sumo
+
+_ROUTES = """<routes>
+    <vType id="car" length="4.5" width="1.8" maxSpeed="20" speedDev="0" lcOpposite="0"/>
+    <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
+    <route id="east" edges="eastbound"/><route id="west" edges="westbound"/>
+    <flow id="west" type="car" route="west" begin="0" end="3600" vehsPerHour="200"
+          departSpeed="max"/>
+    {ego}
+</routes>"""
+_EGO = '<vehicle id="ego" type="mine" route="east" depart="{depart}" departSpeed="max"/>'
+
+
+def _sim(tmp_path: Path, shipped_dir: Path, *, ego: str | None = None, depart_s: float = 2.0,
+         begin_s: float = 0.0, end_s: float = 30.0, step_s: float = 0.1,
+         routes_name: str = "r.rou.xml") -> Path:
+    """A sumocfg on the shipped straight road: oncoming cars and the vehicle "ego"."""
+    text = _ROUTES.format(ego=ego if ego is not None else _EGO.format(depart=f"{depart_s:g}"))
+    routes = tmp_path / routes_name
+    if routes_name.endswith(".gz"):
+        routes.write_bytes(gzip.compress(text.encode()))
+    else:
+        routes.write_text(text)
+    cfg = tmp_path / "s.sumocfg"
+    cfg.write_text(f"""<configuration><input>
+        <net-file value="{shipped_dir / 'road.net.xml'}"/>
+        <route-files value="{routes_name}"/></input>
+        <time><begin value="{begin_s:g}"/><end value="{end_s:g}"/>
+        <step-length value="{step_s:g}"/></time></configuration>""")
+    return cfg
+
+
+def _refused(cfg: Path, ego: str, out: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    assert main(["attach", str(cfg), "--ego", ego, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert not out.exists()
+    return err
+
+
+def test_sumo_refusing_a_routes_file_names_the_file_and_the_reason(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """libsumo raises SUMO's message about a routes file and writes nothing to fd 2: the
+    error line said "SUMO refused it: no reason given"."""
+    cfg = _sim(tmp_path, shipped_dir)
+    (tmp_path / "r.rou.xml").write_text("<routes><vehicle id='ego'")
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "SUMO refused it" in err and "r.rou.xml" in err and "line/column" in err
+    import libsumo
+
+    # and libsumo is closed again: the next simulation of this process starts (it was
+    # refused: "libsumo runs one simulation per process")
+    assert not libsumo.simulation.isLoaded()
+    _sim(tmp_path, shipped_dir, ego='<vehicle id="ego" type="nope" route="east" depart="1"/>')
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "vehicle type 'nope' for vehicle 'ego' is not known" in err
+
+
+def test_a_step_other_than_the_planners_is_refused_before_the_run(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """It was found out at the departure, after running the simulation up to it (and a
+    vehicle that never departed was "never departed" instead); the hint named an option
+    `overtake attach` does not have (--step-length)."""
+    cfg = _sim(tmp_path, shipped_dir, step_s=1.0, depart_s=25.0, end_s=20.0)
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "the simulation steps 1 s and the planner 0.1 s" in err
+    assert '<step-length value="0.1"/>' in err and "--step-length" not in err
+    # the planner's own step set to the simulation's: accepted up to the departure check
+    assert main(["attach", str(cfg), "--ego", "ego", "--set", "planner.nmpc.step_s=1.0",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "not before the simulation's end" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("depart_s, begin_s, end_s, expected", [
+    (5.0, 20.0, 40.0, "it departs at t = 5 s, before the simulation's begin (t = 20 s)"),
+    (50.0, 0.0, 30.0, "it departs at t = 50 s, not before the simulation's end (t = 30 s)"),
+])
+def test_an_ego_due_outside_the_simulated_time_is_said_before_the_run(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str],
+        depart_s: float, begin_s: float, end_s: float, expected: str) -> None:
+    """SUMO drops a vehicle due before its begin time; both were "never departed" after
+    the whole simulation had run."""
+    cfg = _sim(tmp_path, shipped_dir, depart_s=depart_s, begin_s=begin_s, end_s=end_s)
+    assert expected in _refused(cfg, "ego", tmp_path / "o", capsys)
+
+
+def test_gzipped_routes_are_read_for_the_vehicle_ids(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """SUMO reads .rou.xml.gz; the ids were not looked up in it, and a misspelt --ego ran the
+    whole simulation to say "never departed"."""
+    cfg = _sim(tmp_path, shipped_dir, routes_name="r.rou.xml.gz")
+    err = _refused(cfg, "eg", tmp_path / "o", capsys)
+    assert "no such vehicle in its route files (did you mean 'ego'?)" in err
