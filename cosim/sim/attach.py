@@ -480,12 +480,26 @@ class OvertakeController:
         desired = (st.desired_speed_mps if st.desired_speed_mps is not None
                    else min(float(v_api.getMaxSpeed(vid)), lane_limit))
         lane_width = min(e.lane_width_m for e in net.route)
-        if width > lane_width:
+        if width > lane_width and st.width_m is not None:
             raise ScenarioError(f"{width:g} m (vehicle {vid!r}) is wider than its lane "
                                 f"({lane_width:g} m): the planner keeps it inside the lane",
                                 file=where, key="ego.width_m")
+        if width > lane_width:  # the vType's width: the simulation's file, not --set
+            raise ScenarioError(
+                f"vehicle {vid!r}: its vType {v_api.getTypeID(vid)!r} is {width:g} m wide, "
+                f"wider than its lane ({lane_width:g} m): the planner keeps it inside the "
+                "lane (ego.width_m sets another footprint)",
+                file=str(sim.simulation.getOption("configuration-file")) or None)
         step_s = float(sim.simulation.getDeltaT())
         s0, _ = net.road.to_road_point(me.x_m, me.y_m)
+        if s0 >= net.road.length_m - st.road_end_margin_m:
+            # control would end before its first step: an empty run that looked like one
+            source = str(sim.simulation.getOption("configuration-file")) or None
+            raise ScenarioError(
+                f"vehicle {vid!r} departed {net.road.length_m - s0:.0f} m before the end of "
+                f"the road the planner drives ({list(route)}), within "
+                f"scenario.road_end_margin_m = {st.road_end_margin_m:g} m of it: nothing "
+                "to drive", file=source)
         seed = _seed(sim)
         scenario = Scenario(
             scenario=ScenarioSection(

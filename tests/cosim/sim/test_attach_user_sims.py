@@ -105,3 +105,25 @@ def test_gzipped_routes_are_read_for_the_vehicle_ids(
     cfg = _sim(tmp_path, shipped_dir, routes_name="r.rou.xml.gz")
     err = _refused(cfg, "eg", tmp_path / "o", capsys)
     assert "no such vehicle in its route files (did you mean 'ego'?)" in err
+
+
+def test_a_vtype_wider_than_the_lane_is_blamed_on_the_simulation(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The width came from the user's vType, but the error line blamed "--set: ego.width_m",
+    which the user had not set."""
+    cfg = _sim(tmp_path, shipped_dir, ego='<vType id="wide" length="5" width="3.9"/>'
+               '<vehicle id="ego" type="wide" route="east" depart="2"/>')
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert err.startswith(f"error: {cfg}: vehicle 'ego': its vType 'wide' is 3.9 m wide, "
+                          "wider than its lane (3.5 m)"), err
+    assert "--set" not in err
+
+
+def test_an_ego_departing_within_the_end_margin_is_refused_not_an_empty_run(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Control ended before its first step: exit 0 and a run directory with no rows."""
+    cfg = _sim(tmp_path, shipped_dir, ego='<vehicle id="ego" type="mine" route="east" '
+               'depart="2" departSpeed="max" departPos="2950"/>')
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "vehicle 'ego' departed 52 m before the end of the road" in err
+    assert "scenario.road_end_margin_m = 100 m" in err
