@@ -214,8 +214,11 @@ class Departure:
     vehicle_id: str
     sumo_time_s: float  # [s] SUMO time of its first step (outputs' time_s 0)
     vtype: str
-    route: tuple[str, ...]  # its edges from the one it departed on
+    route: tuple[str, ...]  # the edges the planner drives, from the one it departed on
     net_file: Path
+    # the rest of its route, beyond the two-lane road (SUMO drives it there), and why
+    route_beyond: tuple[str, ...] = ()
+    beyond_reason: str = ""
 
 
 class _UserWorld:
@@ -230,6 +233,11 @@ class _UserWorld:
         self._mirror = net.mirror  # a left-hand net: SUMO's positions are reflected
         self._pushed_front: tuple[float, float] | None = None  # [m] SUMO's coordinates
         self.move_mismatches = 0
+        # its whole route from the departure (to the end of the road and beyond): moveToXY
+        # (keepRoute=2) makes the edge it is put on its route, the rest goes (in the
+        # opposite lane that was the opposite edge alone): given back at the hand-back
+        self.sumo_route: tuple[str, ...] = tuple(e.edge_id for e in net.route)
+        self.route_restored = False
         road = net.road
         pts = [p for e in net.route for p in (*e.lane_shape, *e.opposite_shape)]
         pad = _CORRIDOR_LANES * max(e.lane_width_m for e in net.route)
@@ -335,6 +343,19 @@ class _UserWorld:
                 v_api.setSpeedMode(self.vehicle_id, _SUMO_SPEED_MODE)
                 v_api.setLaneChangeMode(self.vehicle_id, _SUMO_LANE_CHANGE_MODE)
                 v_api.setSpeed(self.vehicle_id, -1.0)  # back to SUMO's car-following
+        self.restore_route()
+
+    def restore_route(self) -> None:
+        """Its route back from the edge it is on, once it is on one of it (not on a junction's
+        internal lane or the opposite lane): else it ended with that edge."""
+        v_api = self.sim.vehicle
+        with contextlib.suppress(Exception):  # it may have left already
+            edge = str(v_api.getRoadID(self.vehicle_id))
+            if edge in self.sumo_route:
+                rest = self.sumo_route[self.sumo_route.index(edge):]
+                if tuple(v_api.getRoute(self.vehicle_id)) != rest:
+                    v_api.setRoute(self.vehicle_id, list(rest))
+                self.route_restored = True
 
 
 def _run_id(vid: str, attached: str) -> str:
@@ -405,6 +426,9 @@ class OvertakeController:
         """One control step, after the simulation's step: the state SUMO shows now finishes
         the last step, and the next one is planned and pushed."""
         if self.done:
+            world = self._world
+            if world is not None and not world.route_restored and world.present():
+                world.restore_route()  # handed back off its route's edges: once on one
             return
         t_begin = time.perf_counter()
         if self._world is None:
@@ -459,15 +483,27 @@ class OvertakeController:
         route = tuple(v_api.getRoute(vid))[int(v_api.getRouteIndex(vid)):]
         net_file = self._net_file or _option_path(sim, "net-file")
         where = self.where
+        beyond: tuple[str, ...] = ()
+        reason = ""
         try:
             net = load_net_info(net_file, route[0], route)
         except NetError as exc:  # the simulation's input, not the settings: name its file
-            source = str(sim.simulation.getOption("configuration-file")) or None
-            raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
-                                file=source) from None
+            found = _two_lane_start(net_file, route)
+            if found is None:
+                source = str(sim.simulation.getOption("configuration-file")) or None
+                raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
+                                    file=source) from None
+            # a user's route leaves the two-lane road (a junction, a one-way or multi-lane
+            # street, traffic lights): the planner drives it to there, SUMO on from there
+            net, beyond, reason = found, route[len(found.route):], str(exc)
+            route = route[:len(found.route)]
+            logger.warning("vehicle %r: the planner drives it over %s, SUMO from %r on (%s)",
+                           vid, list(route), beyond[0], reason)
         t0 = float(sim.simulation.getTime())
-        self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file))
+        self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file),
+                                   beyond, reason)
         world = _UserWorld(sim, vid, net, t0)
+        world.sumo_route = (*route, *beyond)
         ws = world.read()
         me = ws.ego_sumo
         assert me is not None  # present, and on its route
@@ -596,7 +632,9 @@ class OvertakeController:
         record = {
             "attach": {"vehicle_id": dep.vehicle_id, "vtype": dep.vtype,
                        "depart_sumo_time_s": dep.sumo_time_s, "route": list(dep.route),
-                       "net_file": str(dep.net_file.resolve())},
+                       "net_file": str(dep.net_file.resolve()),
+                       "route_beyond": list(dep.route_beyond),
+                       "route_beyond_reason": dep.beyond_reason},
             "scenario": {k: full["scenario"][k] for k in (
                 "name", "duration_s", "step_s", "seed", "net_file", "ego_route",
                 "road_end_margin_m")},
@@ -607,6 +645,23 @@ class OvertakeController:
             "planner": full["planner"],
         }
         return write_run(path, recorder.run_record(summary.to_dict(), json_safe(record)))
+
+
+def _two_lane_start(net_file: Path, route: tuple[str, ...]) -> NetInfo | None:
+    """The road of the longest start of ``route`` the planner can drive (shorter than the
+    route: the whole was refused), None if not even its first edge. Bisected: each try
+    reads the net (the refusals are of edges and of the turns between them, so a start
+    of a drivable start is drivable)."""
+    best: NetInfo | None = None
+    lo, hi = 1, len(route) - 1
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        try:
+            best = load_net_info(net_file, route[0], route[:mid])
+            lo = mid + 1
+        except NetError:
+            hi = mid - 1
+    return best
 
 
 def _option_path(sim: Any, option: str) -> Path:

@@ -127,3 +127,91 @@ def test_an_ego_departing_within_the_end_margin_is_refused_not_an_empty_run(
     err = _refused(cfg, "ego", tmp_path / "o", capsys)
     assert "vehicle 'ego' departed 52 m before the end of the road" in err
     assert "scenario.road_end_margin_m = 100 m" in err
+
+
+# --- a route that leaves the two-lane road -----------------------------------------------------
+
+
+def _edges(*pairs: tuple[str, str], two_way: bool = True) -> str:
+    rows = []
+    for a, b in pairs:
+        rows.append(f'  <edge id="{a}{b}" from="{a}" to="{b}" numLanes="1" speed="20"/>')
+        if two_way:
+            rows.append(f'  <edge id="{b}{a}" from="{b}" to="{a}" numLanes="1" speed="20"/>')
+    return "\n".join(rows)
+
+
+def _leaving_sim(directory: Path, kind: str) -> Path:
+    """A 500 m two-lane road a-b, then "bc" on from b: one-way, or past traffic lights at b
+    (side roads b-d, b-e); the vehicle "mine" routed over both, a slow truck ahead of it."""
+    from tests.helpers.nets import plain_net
+
+    light = ' type="traffic_light"' if kind == "lights" else ""
+    nodes = (f'  <node id="a" x="0" y="0"/>\n  <node id="b" x="500" y="0"{light}/>\n'
+             '  <node id="c" x="900" y="0"/>\n  <node id="d" x="500" y="300"/>\n'
+             '  <node id="e" x="500" y="-300"/>')
+    edges = _edges(("a", "b"), ("b", "d"), ("b", "e")) + "\n" + _edges(
+        ("b", "c"), two_way=kind != "one-way")
+    net = plain_net(directory, "n", nodes, edges)
+    (directory / "r.rou.xml").write_text("""<routes>
+        <vType id="truck" length="10" width="2.4" maxSpeed="6" sigma="0" lcOpposite="0"/>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="14"/>
+        <vehicle id="truck" type="truck" depart="0" departPos="80" departSpeed="max">
+            <route edges="ab bc"/></vehicle>
+        <vehicle id="mine" type="mine" depart="1" departPos="10" departSpeed="10">
+            <route edges="ab bc"/></vehicle>
+    </routes>""")
+    cfg = directory / "s.sumocfg"
+    cfg.write_text(f"""<configuration><input><net-file value="{net.name}"/>
+        <route-files value="r.rou.xml"/></input>
+        <time><end value="90"/><step-length value="0.1"/></time></configuration>""")
+    return cfg
+
+
+def test_the_planner_drives_to_where_the_route_leaves_the_road_and_sumo_on(
+        tmp_path: Path) -> None:
+    """A route on past the two-lane road (here one-way on from b) was refused whole, the
+    planner driving nothing of it: now it drives the two-lane start and hands the vehicle
+    back there, and SUMO drives it on along the rest of its route."""
+    import libsumo
+    import sumolib
+
+    from cosim.sim.attach import OvertakeController
+
+    cfg = _leaving_sim(tmp_path, "one-way")
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"])
+    edges = set()
+    try:
+        ctl = OvertakeController(libsumo, "mine", {"perception": {"range_m": 200.0}})
+        while libsumo.simulation.getMinExpectedNumber() > 0:
+            libsumo.simulationStep()
+            ctl.step()
+            if ctl.done and "mine" in libsumo.vehicle.getIDList():
+                edges.add(libsumo.vehicle.getRoadID("mine"))
+        summary = ctl.summary().to_dict()
+    finally:
+        libsumo.close()
+    assert ctl.departure is not None
+    assert ctl.departure.route == ("ab",) and ctl.departure.route_beyond == ("bc",)
+    assert "edge 'bc' has no opposite lane" in ctl.departure.beyond_reason
+    assert summary["end_reason"] == "road_end" and summary["collisions"] == 0
+    assert "bc" in edges  # SUMO drove it on along its own route after the hand-back
+
+
+def test_attach_records_the_route_beyond_the_road(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from cosim.sim.rundir import read_run
+
+    cfg = _leaving_sim(tmp_path, "lights")
+    out = tmp_path / "out"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+    assert "the planner drives it over ['ab'], SUMO from 'bc' on" in caplog.text
+    run = read_run(out)
+    meta = run.scenario["attach"]
+    assert meta["route"] == ["ab"] and meta["route_beyond"] == ["bc"]
+    assert "traffic light 'b'" in meta["route_beyond_reason"]
+    s = run.summary
+    assert s["end_reason"] == "road_end" and s["collisions"] == 0
+    assert s["max_off_road_m"] <= 0.0
+    ego = run.tracks["ego"]
+    assert max(ego.x_m) < 500.0  # handed back before the lights
