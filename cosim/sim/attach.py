@@ -105,6 +105,10 @@ _MOVE_TOL_M = 1e-3  # [m] SUMO must put the vehicle's front bumper where it was 
 # road's either way: a through lane turns by at most route.MAX_TURN_DEG over the junction,
 # half of it against the centre line's rounded heading; a turn into a side road more
 _ALONG_ROAD_DEG = 30.0
+# [m] the largest offset from its lane's centre at a hand-back by scenario.duration_s: a car
+# 1.9 m wide 1.5 m off centre (just back from the opposite lane) stayed 0.85 m across the
+# centre line under SUMO's driver; the planner's lane keeping centres it within a few seconds
+_HAND_BACK_OFFSET_M = 0.3
 OTHER_EGO_ID = "ego.sim"  # a simulation vehicle named "ego" that is not the attached one
 
 
@@ -238,6 +242,7 @@ class _UserWorld:
         # opposite lane that was the opposite edge alone): given back at the hand-back
         self.sumo_route: tuple[str, ...] = tuple(e.edge_id for e in net.route)
         self.route_restored = False
+        self._opposite_edges = frozenset(e.opposite_edge_id for e in net.route)
         road = net.road
         pts = [p for e in net.route for p in (*e.lane_shape, *e.opposite_shape)]
         pad = _CORRIDOR_LANES * max(e.lane_width_m for e in net.route)
@@ -343,7 +348,19 @@ class _UserWorld:
                 v_api.setSpeedMode(self.vehicle_id, _SUMO_SPEED_MODE)
                 v_api.setLaneChangeMode(self.vehicle_id, _SUMO_LANE_CHANGE_MODE)
                 v_api.setSpeed(self.vehicle_id, -1.0)  # back to SUMO's car-following
+                edge = str(v_api.getRoadID(self.vehicle_id))
+                if edge in self._opposite_edges:
+                    logger.warning("%s handed back in the opposite lane (edge %r): SUMO's "
+                                   "driver turns it round there", self.vehicle_id, edge)
         self.restore_route()
+
+    def on_route(self) -> bool:
+        """Whether SUMO has it on one of its route's edges, near its lane's centre (SUMO's
+        driver keeps the lateral offset it is handed back with)."""
+        v_api = self.sim.vehicle
+        return (str(v_api.getRoadID(self.vehicle_id)) in self.sumo_route
+                and abs(float(v_api.getLateralLanePosition(self.vehicle_id)))
+                <= _HAND_BACK_OFFSET_M)
 
     def restore_route(self) -> None:
         """Its route back from the edge it is on, once it is on one of it (not on a junction's
@@ -458,7 +475,9 @@ class OvertakeController:
         step.finish(ws, stages, t_resumed - p.own_s, t_read)
         self._pending = None
         duration = self.settings.duration_s
-        if duration is not None and ws.time_s >= duration - 1e-9:
+        if duration is not None and ws.time_s >= duration - 1e-9 and world.on_route():
+            # not while it is in the opposite lane (mid-overtake) or on a junction's lane:
+            # handed back there, SUMO's driver turned it round on the opposite edge
             self._end("duration")
             return False
         return True

@@ -215,3 +215,48 @@ def test_attach_records_the_route_beyond_the_road(
     assert s["max_off_road_m"] <= 0.0
     ego = run.tracks["ego"]
     assert max(ego.x_m) < 500.0  # handed back before the lights
+
+
+def test_a_hand_back_by_duration_waits_until_it_is_back_in_its_lane(tmp_path: Path) -> None:
+    """scenario.duration_s running out mid-overtake handed the vehicle back in the opposite
+    lane: SUMO's driver, its route then the opposite edge alone, turned it round there (it
+    drove back west at 14 m/s); just back on its edge 1.5 m off its lane's centre, SUMO kept
+    it 0.85 m across the centre line."""
+    import libsumo
+    import sumolib
+
+    from cosim.sim.attach import OvertakeController
+
+    cfg = _leaving_sim(tmp_path, "two-lane")
+
+    def drive(duration_s: float | None) -> tuple[dict, list[tuple[float, float, str, float]]]:
+        """The summary, and (x [m], angle [deg], edge, lateral offset [m]) after the end."""
+        settings: dict = {"perception": {"range_m": 200.0}}
+        if duration_s is not None:
+            settings["scenario"] = {"duration_s": duration_s}
+        libsumo.start([sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"])
+        after = []
+        try:
+            ctl = OvertakeController(libsumo, "mine", settings)
+            while libsumo.simulation.getMinExpectedNumber() > 0:
+                libsumo.simulationStep()
+                ctl.step()
+                v = libsumo.vehicle
+                if ctl.done and "mine" in v.getIDList():
+                    after.append((v.getPosition("mine")[0], v.getAngle("mine"),
+                                  v.getRoadID("mine"), v.getLateralLanePosition("mine")))
+            return ctl.summary().to_dict(), after
+        finally:
+            libsumo.close()
+
+    whole, _ = drive(None)
+    o = next(m for m in whole["maneuvers"] if m["state"] == "O")
+    summary, after = drive(0.5 * (o["t_start"] + o["t_end"]))  # ends mid-overtake
+    assert summary["end_reason"] == "duration" and summary["collisions"] == 0
+    assert summary["sim_time_s"] >= o["t_end"]  # control went on until back in its lane
+    xs = [x for x, *_ in after]
+    assert all(b > a for a, b in zip(xs, xs[1:]))  # never turned round
+    # eastwards (SUMO recentring it in its first step turns it by ~11 deg; round: 270)
+    assert all(abs(angle - 90.0) < 15.0 for _, angle, _, _ in after)
+    assert all(abs(offset) <= 0.3 + 1e-6 for *_, offset in after)
+    assert after[-1][2] == "bc"  # on along its route
