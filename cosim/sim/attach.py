@@ -8,20 +8,26 @@ libsumo or traci module, or a TraCI connection)::
         traci.simulationStep()
         ctl.step()
     summary = ctl.summary()  # the RunSummary of ``overtake run``; ctl.write(dir) its files
+    if ctl.move_pending:  # libsumo: the last push carried out before close (else the next
+        traci.simulationStep()  # simulation of the process may crash or lose vehicles)
 
-Until the vehicle departs ``step`` only looks for it. When it appears the controller reads
-its route, builds the road model from it (``cosim.sim.netinfo``: every edge one lane each way
-with an opposite lane, else ``ScenarioError`` naming the edge), takes its footprint from its
-vType and its desired speed as the lower of its maximum speed and the highest lane limit
-along the route (unless ``ego.*`` is set), and from then on drives it with the loop step of
-``overtake run`` (``cosim.sim.step``): speed mode 0, lane changes off, each step the
-perception of ``[perception]`` ("range", or "geometric": sight lines past the roadside and
-the other vehicles' footprints), the planner's plan integrated by the plant and the pose
-pushed with ``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in
-the outputs is 0 at the departure (the SUMO time of it is in scenario.json). Control ends
-at the route's end (``road_end``), after ``scenario.duration_s`` (``duration``), when SUMO
-removes the vehicle (``arrived``) or when the caller finishes it (``finish``; the CLI at the
-sumocfg's end: ``duration``); the vehicle is then handed back to SUMO's driver.
+``step`` once after each simulation step: a second call for the same step does nothing, a
+step missed ends control with a ``ScenarioError``. Until the vehicle departs it only looks
+for it. When it appears the controller reads its route, builds the road model from it
+(``cosim.sim.netinfo``: every edge one lane each way with an opposite lane; a route that
+leaves such a road is driven to there and SUMO drives the rest; its first edge refused is a
+``ScenarioError`` naming the edge), takes its footprint from its vType and its desired speed
+as the lower of its maximum speed and the highest lane limit along the route (unless
+``ego.*`` is set), and from then on drives it with the loop step of ``overtake run``
+(``cosim.sim.step``): speed mode 0, lane changes off, each step the perception of
+``[perception]`` ("range", or "geometric": sight lines past the roadside and the other
+vehicles' footprints), the planner's plan integrated by the plant and the pose pushed with
+``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in the outputs
+is 0 at the departure (the SUMO time of it is in scenario.json). Control ends at the road's
+end (``road_end``), after ``scenario.duration_s`` once back on its route's edge near its
+lane's centre (``duration``), when SUMO removes the vehicle (``arrived``) or when the caller
+finishes it (``finish``; the CLI at the sumocfg's end: ``duration``); the vehicle is then
+handed back to SUMO's driver, with the rest of its route.
 
 The world is read with plain getters, not subscriptions, so the user's own subscriptions
 stay as they are; only vehicles on the road (within two lane widths of the centre line) are
@@ -421,6 +427,8 @@ class OvertakeController:
         self._loop_start = 0.0
         self._wall_s = 0.0
         self._summary: RunSummary | None = None
+        self._sumo_time_s = math.nan  # [s] SUMO's time at the last step (from the departure)
+        self._unapplied_move = False
 
     @property
     def departed(self) -> bool:
@@ -433,9 +441,10 @@ class OvertakeController:
     @property
     def move_pending(self) -> bool:
         """A move was pushed that SUMO has not carried out yet (no ``simulationStep()``
-        since): step once more before closing libsumo, or a later simulation in the same
-        process may crash."""
-        return self._pending is not None
+        since; after ``finish()``/``summary()`` too, until a ``step()`` after SUMO's step):
+        step once more before closing libsumo, or a later simulation in the same process
+        may crash or miss vehicles."""
+        return self._pending is not None or self._unapplied_move
 
     # --- stepping ----------------------------------------------------------------------------
 
@@ -444,6 +453,9 @@ class OvertakeController:
         the last step, and the next one is planned and pushed."""
         if self.done:
             world = self._world
+            if self._unapplied_move and (float(self.sim.simulation.getTime())
+                                         > self._sumo_time_s + 1e-9):
+                self._unapplied_move = False  # SUMO has stepped since the last push
             if world is not None and not world.route_restored and world.present():
                 world.restore_route()  # handed back off its route's edges: once on one
             return
@@ -452,12 +464,36 @@ class OvertakeController:
             if self.vehicle_id not in self.sim.vehicle.getIDList():
                 return
             self._depart()
+            self._sumo_time_s = float(self.sim.simulation.getTime())
             t_begin = time.perf_counter()  # the set-up (planner, road model) is not a step
             self._loop_start = t_begin
         else:
+            if not self._one_step_on():
+                return
             if not self._finish_pending(t_begin):
                 return
         self._plan(t_begin)
+
+    def _one_step_on(self) -> bool:
+        """Whether SUMO made one step since the last call; False (nothing to do) for none. Two
+        calls per step integrated the plan twice and recorded each time twice; a call every
+        other step held each 0.1 s plan for 0.2 s: both drove, with a warning only."""
+        now_s = float(self.sim.simulation.getTime())
+        assert self.scenario is not None
+        step_s = self.scenario.scenario.step_s
+        if now_s - self._sumo_time_s < 0.5 * step_s:
+            return False
+        if now_s - self._sumo_time_s > 1.5 * step_s:
+            last_s = self._sumo_time_s
+            self._pending = None  # SUMO has stepped since the push
+            self._end("stopped")
+            raise ScenarioError(
+                f"vehicle {self.vehicle_id!r}: the simulation went from t = {last_s:g} s to "
+                f"{now_s:g} s since the last step() (one call after each simulationStep() "
+                f"of {step_s:g} s): control ended, the vehicle handed back to SUMO",
+                file=self.where)
+        self._sumo_time_s = now_s
+        return True
 
     def _finish_pending(self, t_resumed: float) -> bool:
         """Record the step planned last time; False when control has ended."""
@@ -465,6 +501,7 @@ class OvertakeController:
         assert world is not None and step is not None and p is not None
         if not world.present():  # SUMO removed it (arrived, or the user did)
             step.record_unfinished()
+            self._pending = None  # SUMO has stepped since the push
             self._end("arrived")
             return False
         ws = world.read()
@@ -612,6 +649,9 @@ class OvertakeController:
 
     def _end(self, reason: str) -> None:
         self.end_reason = reason
+        # finished by the caller after a push: SUMO carries it out at its next step (and
+        # must before libsumo closes, see move_pending)
+        self._unapplied_move = self._pending is not None
         self._pending = None
         if self._world is not None:
             self._wall_s = time.perf_counter() - self._loop_start

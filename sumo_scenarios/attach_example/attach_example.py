@@ -41,6 +41,8 @@ def main() -> None:
         summary = ctl.summary()
         ctl.write(args.out)  # summary.json, trajectory.csv, vehicles.csv, ... as overtake run
     finally:
+        if ctl.move_pending:  # libsumo: SUMO must carry out the last push before it closes
+            sim.simulationStep()
         sim.close()
     d = summary.to_dict()
     print(json.dumps({k: d[k] for k in ("maneuvers", "collisions", "min_ttc_oncoming_s",

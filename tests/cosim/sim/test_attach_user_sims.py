@@ -260,3 +260,90 @@ def test_a_hand_back_by_duration_waits_until_it_is_back_in_its_lane(tmp_path: Pa
     assert all(abs(angle - 90.0) < 15.0 for _, angle, _, _ in after)
     assert all(abs(offset) <= 0.3 + 1e-6 for *_, offset in after)
     assert after[-1][2] == "bc"  # on along its route
+
+
+# --- the controller in a loop that does not step it once per simulation step ------------------
+
+
+def _loop(cfg: Path, out: Path, calls_per_step: int, every: int = 1) -> None:
+    """libsumo to t = 12 s, ``ctl.step()`` ``calls_per_step`` times after every ``every``-th
+    simulation step; the run written to ``out``."""
+    import libsumo
+    import sumolib
+
+    from cosim.sim.attach import OvertakeController
+
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"])
+    ctl = OvertakeController(libsumo, "ego")
+    try:
+        n = 0
+        while libsumo.simulation.getTime() < 12.0:
+            libsumo.simulationStep()
+            n += 1
+            if n % every == 0:
+                for _ in range(calls_per_step):
+                    ctl.step()
+        ctl.write(out)
+    finally:
+        if ctl.move_pending:  # SUMO carries out the last push before libsumo closes
+            libsumo.simulationStep()
+        libsumo.close()
+
+
+def test_two_calls_per_simulation_step_drive_as_one(tmp_path: Path, shipped_dir: Path
+                                                    ) -> None:
+    """The second call integrated the plan again: the vehicle went twice as far as SUMO's
+    time, each time recorded twice (the only sign a "did not put it where pushed" warning)."""
+    cfg = _sim(tmp_path, shipped_dir)
+    _loop(cfg, tmp_path / "once", 1)
+    _loop(cfg, tmp_path / "twice", 2)
+    once = (tmp_path / "once" / "trajectory.csv").read_bytes()
+    assert (tmp_path / "twice" / "trajectory.csv").read_bytes() == once
+    assert once.count(b"\n") > 90  # 2.1 s to 12 s
+
+
+def test_a_call_after_two_simulation_steps_ends_control_with_an_error(
+        tmp_path: Path, shipped_dir: Path) -> None:
+    """Each 0.1 s plan was held for 0.2 s: the vehicle drove on, wrongly, with a warning."""
+    import libsumo
+
+    cfg = _sim(tmp_path, shipped_dir)
+    with pytest.raises(Exception, match=r"went from t = 2\.\d s to 2\.\d s since the last "
+                                        r"step\(\) \(one call after each simulationStep"):
+        _loop(cfg, tmp_path / "o", 1, every=2)
+    assert not (tmp_path / "o").exists()
+    assert not libsumo.simulation.isLoaded()
+
+
+def test_a_push_left_at_the_callers_finish_stays_pending_until_sumo_steps(
+        tmp_path: Path, shipped_dir: Path) -> None:
+    """finish() and summary() cleared move_pending though SUMO had not carried out the last
+    moveToXY: a loop stepping once more while it is set closed libsumo with it pending, and
+    the next simulation of the process lost vehicles (here the oncoming car "west.0" was
+    missing from the second of two identical runs)."""
+    import libsumo
+    import sumolib
+
+    from cosim.sim.attach import OvertakeController
+
+    cfg = _sim(tmp_path, shipped_dir)
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"])
+    try:
+        ctl = OvertakeController(libsumo, "ego")
+        while libsumo.simulation.getTime() < 5.0:
+            libsumo.simulationStep()
+            ctl.step()
+        ctl.summary()  # the caller's end: the last push not carried out yet
+        assert ctl.done and ctl.move_pending
+        ctl.step()  # no simulation step since: still pending
+        assert ctl.move_pending
+        libsumo.simulationStep()
+        ctl.step()
+        assert not ctl.move_pending
+    finally:
+        libsumo.close()
+    for run in ("a", "b"):  # two runs in this process: the same vehicles
+        _loop(cfg, tmp_path / run, 1)
+    seen = [{row.split(",")[1] for row in (tmp_path / r / "vehicles.csv").read_text()
+             .splitlines()[1:]} for r in ("a", "b")]
+    assert seen[0] == seen[1] == {"ego", "west.0"}
