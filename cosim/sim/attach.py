@@ -890,8 +890,11 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                                         file=cfg) from None
                 ctl.step()
         if not ctl.departed:
+            waiting = vehicle_id in sim.getPendingVehicles()
+            why = (": SUMO could not insert it, its departure place was taken (departPos, "
+                   "departLane, departSpeed)" if waiting else "")
             raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
-                                f"to t = {sim.getTime():g} s)", file=cfg)
+                                f"to t = {sim.getTime():g} s){why}", file=cfg)
         move_pending = ctl.move_pending
         ctl.finish("duration")
         out = Path(out_dir) if out_dir is not None else None

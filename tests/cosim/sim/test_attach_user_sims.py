@@ -347,3 +347,16 @@ def test_a_push_left_at_the_callers_finish_stays_pending_until_sumo_steps(
     seen = [{row.split(",")[1] for row in (tmp_path / r / "vehicles.csv").read_text()
              .splitlines()[1:]} for r in ("a", "b")]
     assert seen[0] == seen[1] == {"ego", "west.0"}
+
+
+def test_an_ego_sumo_cannot_insert_says_so(tmp_path: Path, shipped_dir: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A car stopped where the ego is to depart: it waited for insertion all along, and the
+    error line read as if the id were wrong ("never departed")."""
+    cfg = _sim(tmp_path, shipped_dir, ego='<vehicle id="parked" type="car" route="east" '
+               'depart="0" departPos="30"><stop lane="eastbound_0" endPos="30" '
+               'duration="1000"/></vehicle><vehicle id="ego" type="mine" route="east" '
+               'depart="2" departPos="25"/>', end_s=10.0)
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "vehicle 'ego' never departed (the simulation ran to t = 10 s): SUMO could not " \
+           "insert it" in err
