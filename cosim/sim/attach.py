@@ -807,11 +807,10 @@ def _check_declared(sim: Any, vehicle_id: str, cfg: Path) -> None:
 def _check_depart(sim: Any, vehicle_id: str, depart: str, cfg: Path) -> None:
     """A depart time outside the simulated span: SUMO drops a vehicle due before the begin
     time, and one due at or after the end time never comes (said now, not after the run)."""
-    try:
-        depart_s = float(depart)
-    except ValueError:  # "triggered", "now", "begin", ...: only SUMO knows
+    depart_s = _sumo_time_s(depart)
+    begin_s = _sumo_time_s(str(sim.simulation.getOption("begin")))
+    if depart_s is None or begin_s is None:  # "triggered", "now", ...: only SUMO knows
         return
-    begin_s = float(sim.simulation.getOption("begin"))
     end_s = float(sim.simulation.getEndTime())
     if depart_s < begin_s - 1e-9:
         raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, before "
@@ -820,6 +819,18 @@ def _check_depart(sim: Any, vehicle_id: str, depart: str, cfg: Path) -> None:
     if end_s >= 0 and depart_s >= end_s - 1e-9:
         raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, not "
                             f"before the simulation's end (t = {end_s:g} s)", file=cfg)
+
+
+def _sumo_time_s(text: str) -> float | None:
+    """A SUMO time value in seconds: "25.5" or "[[D:]H:]M:S" ("0:00:25"); None otherwise."""
+    parts = text.strip().split(":")
+    if len(parts) > 4:
+        return None
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        return None
+    return sum(v * f for v, f in zip(reversed(values), (1.0, 60.0, 3600.0, 86400.0)))
 
 
 def _check_step(sim: Any, settings: AttachSettings, cfg: Path) -> None:

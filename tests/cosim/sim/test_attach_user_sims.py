@@ -98,6 +98,14 @@ def test_an_ego_due_outside_the_simulated_time_is_said_before_the_run(
     assert expected in _refused(cfg, "ego", tmp_path / "o", capsys)
 
 
+def test_a_depart_in_hours_minutes_seconds_is_read_as_sumo_reads_it(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _sim(tmp_path, shipped_dir, begin_s=20.0, ego='<vehicle id="ego" type="mine" '
+               'route="east" depart="0:00:05"/>')
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "it departs at t = 5 s, before the simulation's begin (t = 20 s)" in err
+
+
 def test_gzipped_routes_are_read_for_the_vehicle_ids(
         tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """SUMO reads .rou.xml.gz; the ids were not looked up in it, and a misspelt --ego ran the
