@@ -864,7 +864,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     cmd = [sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"]
     if seed is not None:
         cmd += ["--seed", str(seed)]
-    move_pending = False
+    ctl: OvertakeController | None = None
     messages: list[str] = []
     try:
         with _stderr_to(messages):
@@ -894,10 +894,13 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                 if (end_s >= 0 and sim.getTime() >= end_s - 1e-9) or (
                         sim.getMinExpectedNumber() <= 0):
                     break
+                t_s = sim.getTime()
                 try:
                     libsumo.simulationStep()
-                except libsumo.TraCIException as exc:
-                    raise ScenarioError(f"SUMO stopped at t = {sim.getTime():g} s: {exc}",
+                except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+                    # fatal: SUMO's own error in the user's input at run time (a departLane
+                    # the edge does not have, found when the vehicle is to be inserted)
+                    raise ScenarioError(f"SUMO stopped at t = {t_s:g} s: {exc}",
                                         file=cfg) from None
                 ctl.step()
         if not ctl.departed:
@@ -906,7 +909,6 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                    "departLane, departSpeed)" if waiting else "")
             raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
                                 f"to t = {sim.getTime():g} s){why}", file=cfg)
-        move_pending = ctl.move_pending
         ctl.finish("duration")
         out = Path(out_dir) if out_dir is not None else None
         summary = ctl.summary(out)
@@ -917,7 +919,8 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
         # A moveToXY that SUMO has not carried out stays in libsumo's process-wide list of
         # remote-controlled vehicles past close(), and the next simulation in this process
         # crashed (segfault) in its first step: let SUMO carry it out before closing.
-        if move_pending:
-            with contextlib.suppress(libsumo.TraCIException):
+        if ctl is not None and ctl.move_pending:  # also when the run failed part-way
+            with contextlib.suppress(libsumo.TraCIException, libsumo.FatalTraCIError):
                 libsumo.simulationStep()
-        libsumo.close()
+        with contextlib.suppress(libsumo.FatalTraCIError):  # SUMO has already given up
+            libsumo.close()

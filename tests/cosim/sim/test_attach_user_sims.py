@@ -368,3 +368,19 @@ def test_an_ego_sumo_cannot_insert_says_so(tmp_path: Path, shipped_dir: Path,
     err = _refused(cfg, "ego", tmp_path / "o", capsys)
     assert "vehicle 'ego' never departed (the simulation ran to t = 10 s): SUMO could not " \
            "insert it" in err
+
+
+def test_an_error_sumo_finds_at_insertion_is_an_error_line(
+        tmp_path: Path, shipped_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """departLane="1" on a one-lane edge: SUMO raises FatalTraCIError when the vehicle is
+    due, which was not caught (a traceback, exit 1)."""
+    import libsumo
+
+    cfg = _sim(tmp_path, shipped_dir, ego='<vehicle id="ego" type="mine" route="east" '
+               'depart="2" departLane="1"/>')
+    err = _refused(cfg, "ego", tmp_path / "o", capsys)
+    assert "SUMO stopped at t = 2 s: Invalid departLane definition for vehicle 'ego'" in err
+    assert not libsumo.simulation.isLoaded()  # the next run of the process starts
+    (tmp_path / "ok").mkdir()
+    ok = _sim(tmp_path / "ok", shipped_dir, end_s=6.0)
+    assert main(["attach", str(ok), "--ego", "ego", "--out", str(tmp_path / "o2")]) == 0
