@@ -8,20 +8,26 @@ libsumo or traci module, or a TraCI connection)::
         traci.simulationStep()
         ctl.step()
     summary = ctl.summary()  # the RunSummary of ``overtake run``; ctl.write(dir) its files
+    if ctl.move_pending:  # libsumo: the last push carried out before close (else the next
+        traci.simulationStep()  # simulation of the process may crash or lose vehicles)
 
-Until the vehicle departs ``step`` only looks for it. When it appears the controller reads
-its route, builds the road model from it (``cosim.sim.netinfo``: every edge one lane each way
-with an opposite lane, else ``ScenarioError`` naming the edge), takes its footprint from its
-vType and its desired speed as the lower of its maximum speed and the highest lane limit
-along the route (unless ``ego.*`` is set), and from then on drives it with the loop step of
-``overtake run`` (``cosim.sim.step``): speed mode 0, lane changes off, each step the
-perception of ``[perception]`` ("range", or "geometric": sight lines past the roadside and
-the other vehicles' footprints), the planner's plan integrated by the plant and the pose
-pushed with ``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in
-the outputs is 0 at the departure (the SUMO time of it is in scenario.json). Control ends
-at the route's end (``road_end``), after ``scenario.duration_s`` (``duration``), when SUMO
-removes the vehicle (``arrived``) or when the caller finishes it (``finish``; the CLI at the
-sumocfg's end: ``duration``); the vehicle is then handed back to SUMO's driver.
+``step`` once after each simulation step: a second call for the same step does nothing, a
+step missed ends control with a ``ScenarioError``. Until the vehicle departs it only looks
+for it. When it appears the controller reads its route, builds the road model from it
+(``cosim.sim.netinfo``: every edge one lane each way with an opposite lane; a route that
+leaves such a road is driven to there and SUMO drives the rest; its first edge refused is a
+``ScenarioError`` naming the edge), takes its footprint from its vType and its desired speed
+as the lower of its maximum speed and the highest lane limit along the route (unless
+``ego.*`` is set), and from then on drives it with the loop step of ``overtake run``
+(``cosim.sim.step``): speed mode 0, lane changes off, each step the perception of
+``[perception]`` ("range", or "geometric": sight lines past the roadside and the other
+vehicles' footprints), the planner's plan integrated by the plant and the pose pushed with
+``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in the outputs
+is 0 at the departure (the SUMO time of it is in scenario.json). Control ends at the road's
+end (``road_end``), after ``scenario.duration_s`` once back on its route's edge near its
+lane's centre (``duration``), when SUMO removes the vehicle (``arrived``) or when the caller
+finishes it (``finish``; the CLI at the sumocfg's end: ``duration``); the vehicle is then
+handed back to SUMO's driver, with the rest of its route.
 
 The world is read with plain getters, not subscriptions, so the user's own subscriptions
 stay as they are; only vehicles on the road (within two lane widths of the centre line) are
@@ -34,6 +40,7 @@ and ``[planner]``; the traffic sections are refused (the traffic is the simulati
 from __future__ import annotations
 
 import contextlib
+import gzip
 import logging
 import math
 import os
@@ -82,6 +89,7 @@ from cosim.sim.schema import ConfigError, build, check_name, check_range, sugges
 from cosim.sim.sight import perception_for
 from cosim.sim.step import FaultInjector, PlannerStep
 from cosim.sim.world import EGO_ID, SumoCollision, WorldState
+from overtake.config import NmpcParams
 from overtake.plant import PLANTS, DynamicPlant, KinematicPlant, Plant
 from overtake.snapshot import Direction, PerceivedVehicle
 
@@ -103,6 +111,10 @@ _MOVE_TOL_M = 1e-3  # [m] SUMO must put the vehicle's front bumper where it was 
 # road's either way: a through lane turns by at most route.MAX_TURN_DEG over the junction,
 # half of it against the centre line's rounded heading; a turn into a side road more
 _ALONG_ROAD_DEG = 30.0
+# [m] the largest offset from its lane's centre at a hand-back by scenario.duration_s: a car
+# 1.9 m wide 1.5 m off centre (just back from the opposite lane) stayed 0.85 m across the
+# centre line under SUMO's driver; the planner's lane keeping centres it within a few seconds
+_HAND_BACK_OFFSET_M = 0.3
 OTHER_EGO_ID = "ego.sim"  # a simulation vehicle named "ego" that is not the attached one
 
 
@@ -212,8 +224,11 @@ class Departure:
     vehicle_id: str
     sumo_time_s: float  # [s] SUMO time of its first step (outputs' time_s 0)
     vtype: str
-    route: tuple[str, ...]  # its edges from the one it departed on
+    route: tuple[str, ...]  # the edges the planner drives, from the one it departed on
     net_file: Path
+    # the rest of its route, beyond the two-lane road (SUMO drives it there), and why
+    route_beyond: tuple[str, ...] = ()
+    beyond_reason: str = ""
 
 
 class _UserWorld:
@@ -228,6 +243,12 @@ class _UserWorld:
         self._mirror = net.mirror  # a left-hand net: SUMO's positions are reflected
         self._pushed_front: tuple[float, float] | None = None  # [m] SUMO's coordinates
         self.move_mismatches = 0
+        # its whole route from the departure (to the end of the road and beyond): moveToXY
+        # (keepRoute=2) makes the edge it is put on its route, the rest goes (in the
+        # opposite lane that was the opposite edge alone): given back at the hand-back
+        self.sumo_route: tuple[str, ...] = tuple(e.edge_id for e in net.route)
+        self.route_restored = False
+        self._opposite_edges = frozenset(e.opposite_edge_id for e in net.route)
         road = net.road
         pts = [p for e in net.route for p in (*e.lane_shape, *e.opposite_shape)]
         pad = _CORRIDOR_LANES * max(e.lane_width_m for e in net.route)
@@ -333,6 +354,31 @@ class _UserWorld:
                 v_api.setSpeedMode(self.vehicle_id, _SUMO_SPEED_MODE)
                 v_api.setLaneChangeMode(self.vehicle_id, _SUMO_LANE_CHANGE_MODE)
                 v_api.setSpeed(self.vehicle_id, -1.0)  # back to SUMO's car-following
+                edge = str(v_api.getRoadID(self.vehicle_id))
+                if edge in self._opposite_edges:
+                    logger.warning("%s handed back in the opposite lane (edge %r): SUMO's "
+                                   "driver turns it round there", self.vehicle_id, edge)
+        self.restore_route()
+
+    def on_route(self) -> bool:
+        """Whether SUMO has it on one of its route's edges, near its lane's centre (SUMO's
+        driver keeps the lateral offset it is handed back with)."""
+        v_api = self.sim.vehicle
+        return (str(v_api.getRoadID(self.vehicle_id)) in self.sumo_route
+                and abs(float(v_api.getLateralLanePosition(self.vehicle_id)))
+                <= _HAND_BACK_OFFSET_M)
+
+    def restore_route(self) -> None:
+        """Its route back from the edge it is on, once it is on one of it (not on a junction's
+        internal lane or the opposite lane): else it ended with that edge."""
+        v_api = self.sim.vehicle
+        with contextlib.suppress(Exception):  # it may have left already
+            edge = str(v_api.getRoadID(self.vehicle_id))
+            if edge in self.sumo_route:
+                rest = self.sumo_route[self.sumo_route.index(edge):]
+                if tuple(v_api.getRoute(self.vehicle_id)) != rest:
+                    v_api.setRoute(self.vehicle_id, list(rest))
+                self.route_restored = True
 
 
 def _run_id(vid: str, attached: str) -> str:
@@ -381,6 +427,8 @@ class OvertakeController:
         self._loop_start = 0.0
         self._wall_s = 0.0
         self._summary: RunSummary | None = None
+        self._sumo_time_s = math.nan  # [s] SUMO's time at the last step (from the departure)
+        self._unapplied_move = False
 
     @property
     def departed(self) -> bool:
@@ -393,9 +441,10 @@ class OvertakeController:
     @property
     def move_pending(self) -> bool:
         """A move was pushed that SUMO has not carried out yet (no ``simulationStep()``
-        since): step once more before closing libsumo, or a later simulation in the same
-        process may crash."""
-        return self._pending is not None
+        since; after ``finish()``/``summary()`` too, until a ``step()`` after SUMO's step):
+        step once more before closing libsumo, or a later simulation in the same process
+        may crash or miss vehicles."""
+        return self._pending is not None or self._unapplied_move
 
     # --- stepping ----------------------------------------------------------------------------
 
@@ -403,18 +452,48 @@ class OvertakeController:
         """One control step, after the simulation's step: the state SUMO shows now finishes
         the last step, and the next one is planned and pushed."""
         if self.done:
+            world = self._world
+            if self._unapplied_move and (float(self.sim.simulation.getTime())
+                                         > self._sumo_time_s + 1e-9):
+                self._unapplied_move = False  # SUMO has stepped since the last push
+            if world is not None and not world.route_restored and world.present():
+                world.restore_route()  # handed back off its route's edges: once on one
             return
         t_begin = time.perf_counter()
         if self._world is None:
             if self.vehicle_id not in self.sim.vehicle.getIDList():
                 return
             self._depart()
+            self._sumo_time_s = float(self.sim.simulation.getTime())
             t_begin = time.perf_counter()  # the set-up (planner, road model) is not a step
             self._loop_start = t_begin
         else:
+            if not self._one_step_on():
+                return
             if not self._finish_pending(t_begin):
                 return
         self._plan(t_begin)
+
+    def _one_step_on(self) -> bool:
+        """Whether SUMO made one step since the last call; False (nothing to do) for none. Two
+        calls per step integrated the plan twice and recorded each time twice; a call every
+        other step held each 0.1 s plan for 0.2 s: both drove, with a warning only."""
+        now_s = float(self.sim.simulation.getTime())
+        assert self.scenario is not None
+        step_s = self.scenario.scenario.step_s
+        if now_s - self._sumo_time_s < 0.5 * step_s:
+            return False
+        if now_s - self._sumo_time_s > 1.5 * step_s:
+            last_s = self._sumo_time_s
+            self._pending = None  # SUMO has stepped since the push
+            self._end("stopped")
+            raise ScenarioError(
+                f"vehicle {self.vehicle_id!r}: the simulation went from t = {last_s:g} s to "
+                f"{now_s:g} s since the last step() (one call after each simulationStep() "
+                f"of {step_s:g} s): control ended, the vehicle handed back to SUMO",
+                file=self.where)
+        self._sumo_time_s = now_s
+        return True
 
     def _finish_pending(self, t_resumed: float) -> bool:
         """Record the step planned last time; False when control has ended."""
@@ -422,6 +501,7 @@ class OvertakeController:
         assert world is not None and step is not None and p is not None
         if not world.present():  # SUMO removed it (arrived, or the user did)
             step.record_unfinished()
+            self._pending = None  # SUMO has stepped since the push
             self._end("arrived")
             return False
         ws = world.read()
@@ -432,7 +512,9 @@ class OvertakeController:
         step.finish(ws, stages, t_resumed - p.own_s, t_read)
         self._pending = None
         duration = self.settings.duration_s
-        if duration is not None and ws.time_s >= duration - 1e-9:
+        if duration is not None and ws.time_s >= duration - 1e-9 and world.on_route():
+            # not while it is in the opposite lane (mid-overtake) or on a junction's lane:
+            # handed back there, SUMO's driver turned it round on the opposite edge
             self._end("duration")
             return False
         return True
@@ -457,15 +539,27 @@ class OvertakeController:
         route = tuple(v_api.getRoute(vid))[int(v_api.getRouteIndex(vid)):]
         net_file = self._net_file or _option_path(sim, "net-file")
         where = self.where
+        beyond: tuple[str, ...] = ()
+        reason = ""
         try:
             net = load_net_info(net_file, route[0], route)
         except NetError as exc:  # the simulation's input, not the settings: name its file
-            source = str(sim.simulation.getOption("configuration-file")) or None
-            raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
-                                file=source) from None
+            found = _two_lane_start(net_file, route)
+            if found is None:
+                source = str(sim.simulation.getOption("configuration-file")) or None
+                raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
+                                    file=source) from None
+            # a user's route leaves the two-lane road (a junction, a one-way or multi-lane
+            # street, traffic lights): the planner drives it to there, SUMO on from there
+            net, beyond, reason = found, route[len(found.route):], str(exc)
+            route = route[:len(found.route)]
+            logger.warning("vehicle %r: the planner drives it over %s, SUMO from %r on (%s)",
+                           vid, list(route), beyond[0], reason)
         t0 = float(sim.simulation.getTime())
-        self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file))
+        self.departure = Departure(vid, t0, str(v_api.getTypeID(vid)), route, Path(net_file),
+                                   beyond, reason)
         world = _UserWorld(sim, vid, net, t0)
+        world.sumo_route = (*route, *beyond)
         ws = world.read()
         me = ws.ego_sumo
         assert me is not None  # present, and on its route
@@ -478,12 +572,26 @@ class OvertakeController:
         desired = (st.desired_speed_mps if st.desired_speed_mps is not None
                    else min(float(v_api.getMaxSpeed(vid)), lane_limit))
         lane_width = min(e.lane_width_m for e in net.route)
-        if width > lane_width:
+        if width > lane_width and st.width_m is not None:
             raise ScenarioError(f"{width:g} m (vehicle {vid!r}) is wider than its lane "
                                 f"({lane_width:g} m): the planner keeps it inside the lane",
                                 file=where, key="ego.width_m")
+        if width > lane_width:  # the vType's width: the simulation's file, not --set
+            raise ScenarioError(
+                f"vehicle {vid!r}: its vType {v_api.getTypeID(vid)!r} is {width:g} m wide, "
+                f"wider than its lane ({lane_width:g} m): the planner keeps it inside the "
+                "lane (ego.width_m sets another footprint)",
+                file=str(sim.simulation.getOption("configuration-file")) or None)
         step_s = float(sim.simulation.getDeltaT())
         s0, _ = net.road.to_road_point(me.x_m, me.y_m)
+        if s0 >= net.road.length_m - st.road_end_margin_m:
+            # control would end before its first step: an empty run that looked like one
+            source = str(sim.simulation.getOption("configuration-file")) or None
+            raise ScenarioError(
+                f"vehicle {vid!r} departed {net.road.length_m - s0:.0f} m before the end of "
+                f"the road the planner drives ({list(route)}), within "
+                f"scenario.road_end_margin_m = {st.road_end_margin_m:g} m of it: nothing "
+                "to drive", file=source)
         seed = _seed(sim)
         scenario = Scenario(
             scenario=ScenarioSection(
@@ -504,7 +612,7 @@ class OvertakeController:
             raise ScenarioError(
                 f"the simulation steps {step_s:g} s and the planner {config.nmpc.step_s:g} s: "
                 f"set <step-length value=\"{config.nmpc.step_s:g}\"/> in the configuration's "
-                "<time> (or --step-length)", file=source)
+                "<time> (or start SUMO with --step-length)", file=source)
         v = config.vehicle
         why = tight_bend(net, v.wheelbase_m, v.l_r_m, v.delta_max_rad, width)
         if why is not None:
@@ -541,6 +649,9 @@ class OvertakeController:
 
     def _end(self, reason: str) -> None:
         self.end_reason = reason
+        # finished by the caller after a push: SUMO carries it out at its next step (and
+        # must before libsumo closes, see move_pending)
+        self._unapplied_move = self._pending is not None
         self._pending = None
         if self._world is not None:
             self._wall_s = time.perf_counter() - self._loop_start
@@ -580,7 +691,9 @@ class OvertakeController:
         record = {
             "attach": {"vehicle_id": dep.vehicle_id, "vtype": dep.vtype,
                        "depart_sumo_time_s": dep.sumo_time_s, "route": list(dep.route),
-                       "net_file": str(dep.net_file.resolve())},
+                       "net_file": str(dep.net_file.resolve()),
+                       "route_beyond": list(dep.route_beyond),
+                       "route_beyond_reason": dep.beyond_reason},
             "scenario": {k: full["scenario"][k] for k in (
                 "name", "duration_s", "step_s", "seed", "net_file", "ego_route",
                 "road_end_margin_m")},
@@ -591,6 +704,23 @@ class OvertakeController:
             "planner": full["planner"],
         }
         return write_run(path, recorder.run_record(summary.to_dict(), json_safe(record)))
+
+
+def _two_lane_start(net_file: Path, route: tuple[str, ...]) -> NetInfo | None:
+    """The road of the longest start of ``route`` the planner can drive (shorter than the
+    route: the whole was refused), None if not even its first edge. Bisected: each try
+    reads the net (the refusals are of edges and of the turns between them, so a start
+    of a drivable start is drivable)."""
+    best: NetInfo | None = None
+    lo, hi = 1, len(route) - 1
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        try:
+            best = load_net_info(net_file, route[0], route[:mid])
+            lo = mid + 1
+        except NetError:
+            hi = mid - 1
+    return best
 
 
 def _option_path(sim: Any, option: str) -> Path:
@@ -625,45 +755,93 @@ def _stderr_to(buffer: list[str]) -> Iterator[None]:
             buffer.append(tmp.read().decode("utf-8", "replace"))
 
 
-def _sumo_errors(text: str) -> str:
+def _sumo_errors(text: str, raised: str = "") -> str:
+    """SUMO's error lines on fd 2, else the message it raised (all of it: its lines name the
+    file and the line), else the first line on fd 2."""
     lines = [" ".join(line.split()) for line in text.splitlines() if line.strip()]
     errors = [line.removeprefix("Error: ") for line in lines if line.startswith("Error")]
-    return "; ".join(errors or lines[:1]) or "no reason given"
+    message = " ".join(" ".join(line.split()) for line in raised.splitlines() if line.strip())
+    return "; ".join(errors) or message or "; ".join(lines[:1]) or "no reason given"
 
 
-def declared_ids(sim: Any) -> tuple[set[str], set[str]] | None:
-    """(vehicle and trip ids, flow ids) of the simulation's route and additional files;
-    None if a file cannot be read here (then only the run shows whether the id departs)."""
-    vehicles: set[str] = set()
+def _declared(sim: Any) -> tuple[dict[str, str], set[str]] | None:
+    """({vehicle or trip id: its depart attribute}, flow ids) of the route and additional
+    files (gzipped ones too, as SUMO reads them); None if a file cannot be read here."""
+    vehicles: dict[str, str] = {}
     flows: set[str] = set()
     for option in ("route-files", "additional-files"):
         for name in str(sim.simulation.getOption(option)).split(","):
             if not name.strip():
                 continue
             try:
-                for _, el in ET.iterparse(name.strip()):
-                    if el.tag in ("vehicle", "trip"):
-                        vehicles.add(el.get("id", ""))
-                    elif el.tag == "flow":
-                        flows.add(el.get("id", ""))
-                    el.clear()
-            except (ET.ParseError, OSError, UnicodeDecodeError):
+                with (gzip.open if name.strip().endswith(".gz") else open)(
+                        name.strip(), "rb") as f:
+                    for _, el in ET.iterparse(f):
+                        if el.tag in ("vehicle", "trip"):
+                            vehicles[el.get("id", "")] = el.get("depart", "")
+                        elif el.tag == "flow":
+                            flows.add(el.get("id", ""))
+                        el.clear()
+            except (ET.ParseError, OSError, UnicodeDecodeError, EOFError):
                 return None
     return vehicles, flows
 
 
 def _check_declared(sim: Any, vehicle_id: str, cfg: Path) -> None:
-    ids = declared_ids(sim)
+    ids = _declared(sim)
     if ids is None:
         return
     vehicles, flows = ids
     flow = vehicle_id.rsplit(".", 1)[0] if "." in vehicle_id else None
-    if vehicle_id in vehicles or (flow in flows and vehicle_id.rsplit(".", 1)[1].isdigit()):
+    if vehicle_id in vehicles:
+        _check_depart(sim, vehicle_id, vehicles[vehicle_id], cfg)
+        return
+    if flow in flows and vehicle_id.rsplit(".", 1)[1].isdigit():
         return
     shown = sorted(vehicles)[:8] + [f"{f}.N" for f in sorted(flows)[:4]]
     raise ScenarioError(f"--ego {vehicle_id!r}: no such vehicle in its route files"
                         f"{suggest(vehicle_id, vehicles)} (vehicles: {', '.join(shown)})",
                         file=cfg)
+
+
+def _check_depart(sim: Any, vehicle_id: str, depart: str, cfg: Path) -> None:
+    """A depart time outside the simulated span: SUMO drops a vehicle due before the begin
+    time, and one due at or after the end time never comes (said now, not after the run)."""
+    depart_s = _sumo_time_s(depart)
+    begin_s = _sumo_time_s(str(sim.simulation.getOption("begin")))
+    if depart_s is None or begin_s is None:  # "triggered", "now", ...: only SUMO knows
+        return
+    end_s = float(sim.simulation.getEndTime())
+    if depart_s < begin_s - 1e-9:
+        raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, before "
+                            f"the simulation's begin (t = {begin_s:g} s): SUMO drops it",
+                            file=cfg)
+    if end_s >= 0 and depart_s >= end_s - 1e-9:
+        raise ScenarioError(f"--ego {vehicle_id!r}: it departs at t = {depart_s:g} s, not "
+                            f"before the simulation's end (t = {end_s:g} s)", file=cfg)
+
+
+def _sumo_time_s(text: str) -> float | None:
+    """A SUMO time value in seconds: "25.5" or "[[D:]H:]M:S" ("0:00:25"); None otherwise."""
+    parts = text.strip().split(":")
+    if len(parts) > 4:
+        return None
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        return None
+    return sum(v * f for v, f in zip(reversed(values), (1.0, 60.0, 3600.0, 86400.0)))
+
+
+def _check_step(sim: Any, settings: AttachSettings, cfg: Path) -> None:
+    """The simulation's step must be the planner's: said before running to the departure."""
+    step_s = float(sim.simulation.getDeltaT())
+    nmpc_step_s = next((float(v) for sub, key, v in settings.planner.fields
+                        if (sub, key) == ("nmpc", "step_s")), NmpcParams.step_s)
+    if not math.isclose(step_s, nmpc_step_s):
+        raise ScenarioError(
+            f"the simulation steps {step_s:g} s and the planner {nmpc_step_s:g} s: set "
+            f"<step-length value=\"{nmpc_step_s:g}\"/> in its <time>", file=cfg)
 
 
 def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, Any] | None = None,
@@ -678,7 +856,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     if not cfg.is_file():
         raise ScenarioError("no such file", file=cfg)
     settings_where = "--set"
-    attach_settings(config, overrides, settings_where)  # bad settings before SUMO starts
+    settings = attach_settings(config, overrides, settings_where)  # before SUMO starts
     import libsumo
 
     if libsumo.simulation.isLoaded():
@@ -686,17 +864,25 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     cmd = [sumolib.checkBinary("sumo"), "-c", str(cfg), "--no-step-log", "true"]
     if seed is not None:
         cmd += ["--seed", str(seed)]
-    move_pending = False
+    ctl: OvertakeController | None = None
     messages: list[str] = []
     try:
         with _stderr_to(messages):
             libsumo.start(cmd)
-    except libsumo.TraCIException:
-        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages))}",
+    except libsumo.TraCIException as exc:
+        # a start refused over a file it loads leaves libsumo loaded: the next start in this
+        # process was refused ("one simulation per process") until it is closed
+        if libsumo.simulation.isLoaded():
+            with contextlib.suppress(libsumo.TraCIException):
+                libsumo.close()
+        # libsumo raises with SUMO's message about a file it loads (a routes file's bad XML,
+        # an unknown vType) and writes nothing to fd 2 then
+        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages), str(exc))}",
                             file=cfg) from None
     if "".join(messages).strip():  # SUMO's warnings about the user's files stay visible
         sys.stderr.write("".join(messages))
     try:
+        _check_step(libsumo, settings, cfg)
         _check_declared(libsumo, vehicle_id, cfg)
         ctl = OvertakeController(libsumo, vehicle_id, config, overrides=overrides,
                                  name=cfg.name.removesuffix(".sumocfg"),
@@ -708,16 +894,21 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                 if (end_s >= 0 and sim.getTime() >= end_s - 1e-9) or (
                         sim.getMinExpectedNumber() <= 0):
                     break
+                t_s = sim.getTime()
                 try:
                     libsumo.simulationStep()
-                except libsumo.TraCIException as exc:
-                    raise ScenarioError(f"SUMO stopped at t = {sim.getTime():g} s: {exc}",
+                except (libsumo.TraCIException, libsumo.FatalTraCIError) as exc:
+                    # fatal: SUMO's own error in the user's input at run time (a departLane
+                    # the edge does not have, found when the vehicle is to be inserted)
+                    raise ScenarioError(f"SUMO stopped at t = {t_s:g} s: {exc}",
                                         file=cfg) from None
                 ctl.step()
         if not ctl.departed:
+            waiting = vehicle_id in sim.getPendingVehicles()
+            why = (": SUMO could not insert it, its departure place was taken (departPos, "
+                   "departLane, departSpeed)" if waiting else "")
             raise ScenarioError(f"vehicle {vehicle_id!r} never departed (the simulation ran "
-                                f"to t = {sim.getTime():g} s)", file=cfg)
-        move_pending = ctl.move_pending
+                                f"to t = {sim.getTime():g} s){why}", file=cfg)
         ctl.finish("duration")
         out = Path(out_dir) if out_dir is not None else None
         summary = ctl.summary(out)
@@ -728,7 +919,8 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
         # A moveToXY that SUMO has not carried out stays in libsumo's process-wide list of
         # remote-controlled vehicles past close(), and the next simulation in this process
         # crashed (segfault) in its first step: let SUMO carry it out before closing.
-        if move_pending:
-            with contextlib.suppress(libsumo.TraCIException):
+        if ctl is not None and ctl.move_pending:  # also when the run failed part-way
+            with contextlib.suppress(libsumo.TraCIException, libsumo.FatalTraCIError):
                 libsumo.simulationStep()
-        libsumo.close()
+        with contextlib.suppress(libsumo.FatalTraCIError):  # SUMO has already given up
+            libsumo.close()
