@@ -611,6 +611,12 @@ def _validate(sc: Scenario) -> None:
     vtypes = frozenset(limits)
     _require("ego" in vtypes, "scenario.vtypes_file", f"{s.vtypes_file} has no vType 'ego'")
     net = load_net_info(s.net_file, s.ego_edge, s.ego_route)  # NetError if unusable
+    if s.ego_route and s.ego_edge not in (s.ego_route[0], ScenarioSection.ego_edge):
+        # ego_edge only picks the default route: a base scenario's edge left beside a route
+        # set on top of it is harmless, but a user who set both may have meant the edge
+        logger.warning("%sscenario.ego_edge %r is not used: scenario.ego_route starts at "
+                       "edge %r (ego_edge only picks the default route)",
+                       f"{sc.source}: " if sc.source else "", s.ego_edge, s.ego_route[0])
     road = net.road
     _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
              f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")

@@ -100,6 +100,36 @@ def test_an_explicit_route_may_stop_early(curved_net: Path) -> None:
     assert info.road.length_m < load_net_info(curved_net, "fwd0").road.length_m - 100.0
 
 
+def test_an_ego_edge_beside_a_route_that_starts_elsewhere_is_named_in_a_warning(
+        curved_net: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """ego_edge only picks the default route: set beside an ego_route that starts on another
+    edge it is unused, and the scenario's load says so; the route's own first edge, or the
+    default ego_edge a base scenario leaves, draws no warning."""
+    from cosim.sim.scenario import load_scenario
+
+    def load(edge: str | None, route: tuple[str, ...]) -> None:
+        toml = tmp_path / "s.toml"
+        lines = [f'net_file = "{curved_net}"', "ego_route = ["
+                 + ", ".join(f'"{e}"' for e in route) + "]"]
+        if edge is not None:
+            lines.append(f'ego_edge = "{edge}"')
+        toml.write_text("[scenario]\n" + "\n".join(lines) + "\n[ego]\nstart_s_m = 20.0\n"
+                        "[lead]\nenabled = false\n")
+        caplog.clear()
+        load_scenario(toml)
+
+    with caplog.at_level("WARNING", logger="cosim.sim.scenario"):
+        load("fwd0", ("fwd1", "fwd2"))
+        assert len(caplog.records) == 1
+        msg = caplog.records[0].getMessage()
+        assert "scenario.ego_edge 'fwd0' is not used" in msg and "starts at edge 'fwd1'" in msg
+        assert "s.toml" in msg
+        load("fwd1", ("fwd1", "fwd2"))
+        assert not caplog.records
+        load(None, ("fwd1", "fwd2"))
+        assert not caplog.records
+
+
 def _refused(tmp_path: Path, net: Path, route: tuple[str, ...] | None, capsys) -> str:
     lines = [f'net_file = "{net}"', 'ego_edge = "fwd0"']
     if route is not None:
