@@ -1,11 +1,13 @@
 """The randomized safety campaign: reproducible samples, validation, a tiny real campaign."""
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from cosim.cli import main
+from cosim.sim.scenario import load_scenario
 from cosim.studies.campaign import (
     NEAR_MISS_GAP_M,
     NEAR_MISS_TTC_S,
@@ -13,6 +15,7 @@ from cosim.studies.campaign import (
     load_campaign_spec,
     report,
     run_campaign,
+    write_samples,
 )
 
 SHIPPED = Path(__file__).resolve().parents[3] / "sumo_scenarios"
@@ -93,3 +96,27 @@ def test_the_dynamic_plant_campaign_draws_the_same_samples_as_the_safety_campaig
     assert draw_samples(kinematic) == draw_samples(dynamic)
     for _, overrides in dynamic.variants:
         assert "ego.plant=dynamic" in overrides
+
+
+def test_the_curved_road_campaign_samples_scenarios_on_the_winding_road(tmp_path: Path):
+    """curvy_campaign.toml: every sample is a scenario on the shipped winding road, the same
+    sample under every variant (only the variant's keys differ), and its geometric variant
+    plans by sight lines past a roadside 4 m out."""
+    spec = load_campaign_spec(SHIPPED / "curvy_campaign.toml")
+    assert spec.samples == 150 and [v for v, _ in spec.variants] == [
+        "planner", "no_abort", "geometric"]
+    spec = replace(spec, samples=2)
+    paths = write_samples(spec, tmp_path)
+    scenarios = {p.stem: load_scenario(p) for p in paths}
+    assert len(scenarios) == 6
+    for i in ("0000", "0001"):
+        planner, no_abort, geometric = (scenarios[f"{v}__{i}"]
+                                        for v in ("planner", "no_abort", "geometric"))
+        assert planner.scenario.net_file.name == "curvy_road.net.xml"
+        assert not planner.net_info().road.straight
+        assert (planner.lead.speed_mps, planner.oncoming.flow_veh_per_hour) == (
+            no_abort.lead.speed_mps, no_abort.oncoming.flow_veh_per_hour)
+        assert planner.planner.abort and not no_abort.planner.abort
+        assert (planner.perception.model, geometric.perception.model) == ("range", "geometric")
+        assert geometric.perception.roadside_offset_m == 4.0
+        assert 3.0 <= planner.ego.desired_speed_mps - planner.lead.speed_mps <= 7.0
