@@ -20,6 +20,7 @@ from cosim.sim.attach import OvertakeController, attach_settings
 from cosim.sim.rundir import read_run
 from cosim.sim.runner import run_scenario
 from cosim.sim.scenario import ScenarioError, from_dict
+from tests.helpers.cli import refused
 from tests.helpers.loop_probe import frozen_counts_per_step
 from tests.helpers.nets import user_routes
 
@@ -179,32 +180,24 @@ def test_settings_refuse_what_does_not_apply() -> None:
 # --- bad input: one error line, exit 2, nothing written ----------------------------------------
 
 
-def _refused(argv: list[str], out: Path, capsys: pytest.CaptureFixture[str]) -> str:
-    assert main([*argv, "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1, err
-    assert not out.exists()
-    return err
-
-
 def test_unknown_vehicle(example: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
                          ) -> None:
-    err = _refused(["attach", str(example), "--ego", "egg"], tmp_path / "o", capsys)
+    err = refused(["attach", str(example), "--ego", "egg"], tmp_path / "o", capsys)
     assert "'egg'" in err and "did you mean 'ego'" in err
     # a flow's vehicle that would only depart after the end time: found out by running
-    err = _refused(["attach", str(example), "--ego", "west.5000"], tmp_path / "o", capsys)
+    err = refused(["attach", str(example), "--ego", "west.5000"], tmp_path / "o", capsys)
     assert "'west.5000' never departed" in err
 
 
 def test_missing_and_refused_sumocfg(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                      ) -> None:
-    err = _refused(["attach", str(tmp_path / "none.sumocfg"), "--ego", "ego"], tmp_path / "o",
+    err = refused(["attach", str(tmp_path / "none.sumocfg"), "--ego", "ego"], tmp_path / "o",
                    capsys)
     assert "none.sumocfg: no such file" in err
     bad = tmp_path / "bad.sumocfg"
     bad.write_text('<configuration><input><net-file value="gone.net.xml"/></input>'
                    '</configuration>')
-    err = _refused(["attach", str(bad), "--ego", "ego"], tmp_path / "o", capsys)
+    err = refused(["attach", str(bad), "--ego", "ego"], tmp_path / "o", capsys)
     assert "bad.sumocfg: SUMO refused it" in err and "gone.net.xml" in err
 
 
@@ -225,7 +218,7 @@ def test_route_edge_without_an_opposite_lane(tmp_path: Path,
     cfg.write_text('<configuration><input><net-file value="n.net.xml"/>'
                    '<route-files value="r.rou.xml"/></input><time><end value="20"/>'
                    '<step-length value="0.1"/></time></configuration>')
-    err = _refused(["attach", str(cfg), "--ego", "car"], tmp_path / "o", capsys)
+    err = refused(["attach", str(cfg), "--ego", "car"], tmp_path / "o", capsys)
     assert "edge 'ab' has no opposite lane" in err
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from cosim.cli import main
+from tests.helpers.cli import refused
 
 pytestmark = pytest.mark.sumo
 
@@ -45,11 +46,7 @@ def _sim(tmp_path: Path, shipped_dir: Path, *, ego: str | None = None, depart_s:
 
 
 def _refused(cfg: Path, ego: str, out: Path, capsys: pytest.CaptureFixture[str]) -> str:
-    assert main(["attach", str(cfg), "--ego", ego, "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1, err
-    assert not out.exists()
-    return err
+    return refused(["attach", str(cfg), "--ego", ego], out, capsys)
 
 
 def test_sumo_refusing_a_routes_file_names_the_file_and_the_reason(

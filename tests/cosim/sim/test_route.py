@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import sumolib
 
-from cosim.cli import main
 from cosim.sim.netinfo import load_net_info
 from overtake.refpath import SMOOTH_REACH_M
+from tests.helpers.cli import route_refused
 from tests.helpers.nets import osm_net, plain_net
 
 # A curved road of three edges per direction: a left bend, a right bend, a straight.
@@ -130,24 +130,9 @@ def test_an_ego_edge_beside_a_route_that_starts_elsewhere_is_named_in_a_warning(
         assert not caplog.records
 
 
-def _refused(tmp_path: Path, net: Path, route: tuple[str, ...] | None, capsys) -> str:
-    lines = [f'net_file = "{net}"', 'ego_edge = "fwd0"']
-    if route is not None:
-        lines.append("ego_route = [" + ", ".join(f'"{e}"' for e in route) + "]")
-    toml = tmp_path / "s.toml"
-    toml.write_text("[scenario]\n" + "\n".join(lines) + "\n[lead]\nenabled = false\n")
-    out = tmp_path / "out"
-    code = main(["run", str(toml), "--out", str(out)])
-    err = capsys.readouterr().err
-    assert code == 2
-    assert err.startswith("error:") and err.count("\n") == 1, err
-    assert not out.exists()
-    return err
-
-
 def test_a_route_edge_without_opposite_lane_is_refused(tmp_path: Path, capsys) -> None:
     bad = _write_net(tmp_path, one_way_1=True)  # the middle edge is one-way
-    err = _refused(tmp_path, bad, ("fwd0", "fwd1", "fwd2"), capsys)
+    err = route_refused(tmp_path, bad, "fwd0", ("fwd0", "fwd1", "fwd2"), capsys)
     assert "edge 'fwd1' has no opposite lane" in err and "scenario.ego_route" in err
 
 
@@ -164,18 +149,18 @@ def test_without_neigh_the_edge_running_back_beside_is_the_opposite(curved_net: 
 
 def test_a_route_that_is_not_connected_is_refused(curved_net: Path, tmp_path: Path,
                                                   capsys) -> None:
-    err = _refused(tmp_path, curved_net, ("fwd0", "fwd2"), capsys)
+    err = route_refused(tmp_path, curved_net, "fwd0", ("fwd0", "fwd2"), capsys)
     assert "edge 'fwd2' does not follow edge 'fwd0'" in err and "not connected" in err
 
 
 def test_an_edge_with_two_lanes_in_one_direction_is_refused(tmp_path: Path, capsys) -> None:
     net = _write_net(tmp_path, lanes_fwd1=2)
-    err = _refused(tmp_path, net, ("fwd0", "fwd1", "fwd2"), capsys)
+    err = route_refused(tmp_path, net, "fwd0", ("fwd0", "fwd1", "fwd2"), capsys)
     assert "edge 'fwd1' has 2 lanes in the ego's direction" in err
 
 
 def test_an_unknown_route_edge_is_refused(curved_net: Path, tmp_path: Path, capsys) -> None:
-    err = _refused(tmp_path, curved_net, ("fwd0", "fwd9"), capsys)
+    err = route_refused(tmp_path, curved_net, "fwd0", ("fwd0", "fwd9"), capsys)
     assert "no edge 'fwd9'" in err and "scenario.ego_route" in err
 
 
@@ -287,15 +272,9 @@ def test_the_default_route_stops_before_a_corner(tmp_path: Path) -> None:
 
 
 def test_a_route_round_a_corner_is_refused(tmp_path: Path, capsys) -> None:
-    net = _corner_net(tmp_path)
-    toml = tmp_path / "s.toml"
-    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "ab"\n'
-                    'ego_route = ["ab", "bc"]\n[lead]\nenabled = false\n')
-    out = tmp_path / "out"
-    assert main(["run", str(toml), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "scenario.ego_route" in err
-    assert "turns by 90 deg from edge 'ab' to edge 'bc'" in err and not out.exists()
+    err = route_refused(tmp_path, _corner_net(tmp_path), "ab", ("ab", "bc"), capsys)
+    assert "scenario.ego_route" in err
+    assert "turns by 90 deg from edge 'ab' to edge 'bc'" in err
 
 
 def test_the_default_route_follows_the_main_road_through_its_junctions(

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import sumolib
 
-from cosim.cli import main
 from cosim.sim.netinfo import NetError, load_net_info
+from tests.helpers.cli import refused, route_refused, run_ok, run_refused
 from tests.helpers.nets import osm_net, plain_net
 
 
@@ -22,21 +22,6 @@ def _two_way(edges: list[tuple[str, str]], **attrs: str) -> str:
     extra = "".join(f' {k}="{v}"' for k, v in attrs.items())
     return "\n".join(f'  <edge id="{a}{b}" from="{a}" to="{b}" numLanes="1" speed="20"{extra}/>'
                      for x, y in edges for a, b in ((x, y), (y, x)))
-
-
-def _refused(tmp_path: Path, net: Path, ego_edge: str, route: tuple[str, ...] | None,
-             capsys: pytest.CaptureFixture[str]) -> str:
-    lines = [f'net_file = "{net}"', f'ego_edge = "{ego_edge}"']
-    if route is not None:
-        lines.append("ego_route = [" + ", ".join(f'"{e}"' for e in route) + "]")
-    toml = tmp_path / "s.toml"
-    toml.write_text("[scenario]\n" + "\n".join(lines) + "\n[lead]\nenabled = false\n")
-    out = tmp_path / "out"
-    assert main(["run", str(toml), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error:") and err.count("\n") == 1, err
-    assert "Traceback" not in err and not out.exists()
-    return err
 
 
 @pytest.mark.parametrize("heading_deg, width_m", [(90.0, 3.75), (45.0, 3.75), (35.0, 3.5)])
@@ -128,16 +113,10 @@ def test_the_centre_line_follows_the_lanes_through_a_junction(tmp_path: Path) ->
 def test_the_lead_keeps_its_lane_through_a_junction(tmp_path: Path) -> None:
     """Closed loop: the lead (SUMO-driven) crosses the junction where the ego follows it, and
     the frame sees it in its lane throughout (it was up to 1.2 m towards the centre line)."""
-    from cosim.sim.rundir import read_run
-
     net = _junction_net(tmp_path)
-    toml = tmp_path / "j.toml"
-    toml.write_text(f'[scenario]\nname = "junction"\nduration_s = 20.0\nnet_file = "{net}"\n'
-                    'ego_edge = "ab"\n[ego]\ndesired_speed_mps = 7.0\nstart_s_m = 150.0\n'
-                    'start_speed_mps = 7.0\n[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n')
-    out = tmp_path / "out"
-    assert main(["run", str(toml), "--out", str(out)]) == 0
-    run = read_run(out)
+    run = run_ok(tmp_path, f'[scenario]\nname = "junction"\nduration_s = 20.0\nnet_file = "{net}"\n'
+                 'ego_edge = "ab"\n[ego]\ndesired_speed_mps = 7.0\nstart_s_m = 150.0\n'
+                 'start_speed_mps = 7.0\n[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n', "j")
     road = load_net_info(net, "ab").road
     lead = run.tracks["lead"]
     s, d = np.array([road.to_road_point(x, y) for x, y in zip(lead.x_m, lead.y_m)]).T
@@ -150,10 +129,10 @@ def test_an_internal_edge_is_refused_as_such(tmp_path: Path, capsys) -> None:
     net = _junction_net(tmp_path)
     internal = next(e.getID() for e in sumolib.net.readNet(str(net), withInternal=True)
                     .getEdges() if e.getFunction() == "internal")
-    err = _refused(tmp_path, net, internal, None, capsys)
+    err = route_refused(tmp_path, net, internal, None, capsys)
     assert f"edge {internal!r} is an internal edge of junction 'b'" in err
     assert "scenario.ego_edge" in err
-    err = _refused(tmp_path, net, "ab", ("ab", internal), capsys)
+    err = route_refused(tmp_path, net, "ab", ("ab", internal), capsys)
     assert f"edge {internal!r} is an internal edge" in err and "scenario.ego_route" in err
 
 
@@ -180,7 +159,7 @@ def test_a_route_over_an_edge_twice_is_refused(tmp_path: Path, capsys) -> None:
     plans)."""
     net = _ring_net(tmp_path)
     assert load_net_info(net, "f0").ego_edges == ("f0", "f1", "f2", "f3")  # once round
-    err = _refused(tmp_path, net, "f0", ("f0", "f1", "f2", "f3", "f0"), capsys)
+    err = route_refused(tmp_path, net, "f0", ("f0", "f1", "f2", "f3", "f0"), capsys)
     assert "edge 'f0' is on the route twice" in err and "scenario.ego_route" in err
 
 
@@ -228,15 +207,10 @@ def test_an_ego_sumo_will_not_insert_is_an_error_line(tmp_path: Path, capsys) ->
     10 m/s (it could not brake for it): one error line naming ego.start_s_m, not a
     traceback."""
     net = _junction_net(tmp_path)
-    toml = tmp_path / "s.toml"
-    toml.write_text(f'[scenario]\nnet_file = "{net}"\nego_edge = "ab"\nduration_s = 3.0\n'
-                    '[ego]\nstart_s_m = 228.0\nstart_speed_mps = 10.0\n')
-    out = tmp_path / "out"
-    assert main(["run", str(toml), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error:") and err.count("\n") == 1, err
+    err = run_refused(tmp_path, f'[scenario]\nnet_file = "{net}"\nego_edge = "ab"\n'
+                      'duration_s = 3.0\n[ego]\nstart_s_m = 228.0\nstart_speed_mps = 10.0\n',
+                      capsys)
     assert "ego.start_s_m: SUMO did not insert the ego at station 228 m" in err
-    assert not out.exists()
 
 
 @pytest.mark.sumo
@@ -245,8 +219,6 @@ def test_a_road_with_sidewalks_and_cycle_lanes_drives_on_its_car_lanes(tmp_path:
     lane index 0 of each edge: the road has two lanes for cars all the same (it was refused,
     "2 lanes in the ego's direction"). The ego, the lead and an oncoming car go on the car
     lanes (SUMO's vehicles were all added on lane 0)."""
-    from cosim.sim.rundir import read_run
-
     osm = _rural_osm(tmp_path / "r.osm")
     for name, option in (("bikes", "--bikelanes.guess"), ("sidewalks", "--sidewalks.guess")):
         net = osm_net(osm, tmp_path / f"{name}.net.xml", option, "true",
@@ -256,14 +228,11 @@ def test_a_road_with_sidewalks_and_cycle_lanes_drives_on_its_car_lanes(tmp_path:
         info = load_net_info(net, "1")
         assert info.ego_edges == ("1", "2") and info.ego_lane_id == "1_1"
         assert [e.opposite_lane_id for e in info.route] == ["-1_1", "-2_1"]
-    toml = tmp_path / "s.toml"
-    toml.write_text(f'[scenario]\nname = "sidewalks"\nduration_s = 12.0\nnet_file = "{net}"\n'
-                    'ego_edge = "1"\n[ego]\nstart_s_m = 30.0\nstart_speed_mps = 10.0\n'
-                    '[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n[[vehicles]]\nid = "onc"\n'
-                    'direction = "oncoming"\nstart_s_m = 300.0\nspeed_mps = 10.0\n')
-    out = tmp_path / "out"
-    assert main(["run", str(toml), "--out", str(out)]) == 0
-    run = read_run(out)
+    run = run_ok(tmp_path, f'[scenario]\nname = "sidewalks"\nduration_s = 12.0\n'
+                 f'net_file = "{net}"\nego_edge = "1"\n[ego]\nstart_s_m = 30.0\n'
+                 'start_speed_mps = 10.0\n[lead]\nspeed_mps = 7.0\nstart_gap_m = 20.0\n'
+                 '[[vehicles]]\nid = "onc"\ndirection = "oncoming"\nstart_s_m = 300.0\n'
+                 'speed_mps = 10.0\n')
     road = load_net_info(net, "1").road
     for vid, sign in (("lead", -1.0), ("onc", 1.0)):
         track = run.tracks[vid]
@@ -321,12 +290,8 @@ def test_attach_refuses_a_vehicle_routed_round_a_hairpin_too_tight(tmp_path: Pat
     cfg.write_text('<configuration>\n  <input><net-file value="h8.net.xml"/><route-files '
                    'value="r.rou.xml"/></input>\n  <time><step-length value="0.1"/></time>\n'
                    '</configuration>\n')
-    out = tmp_path / "att"
-    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error:") and err.count("\n") == 1, err
+    err = refused(["attach", str(cfg), "--ego", "mine"], tmp_path / "att", capsys)
     assert "vehicle 'mine'" in err and "tighter than the ego turns" in err
-    assert not out.exists()
 
 
 def test_the_route_ends_before_traffic_lights(tmp_path: Path) -> None:
