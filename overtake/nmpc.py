@@ -512,25 +512,28 @@ class Nmpc:
         q = [np.diag(p.q_diag[min(k, len(p.q_diag) - 1)]) for k in range(n + 1)]
         r = np.diag(p.r_diag)
 
+        def weighed(k: int) -> tuple[Any, Any, Any, Any]:
+            """Stage k's state and input as the cost weighs them, and the steady angles
+            (None without the steady-cornering cost: both against 0)."""
+            x, u = xs[k][:N_STATES], us[k] if k < n else None
+            if not self._steady(curved):
+                return x, u, None, None
+            delta_ss, beta_ss = self._steady_angles(steady[0], kappa[min(k, n - 1)],
+                                                    xs[k][AugIndex.Y])
+            x = ca.vertcat(xs[k][:AugIndex.PSI], xs[k][AugIndex.PSI] + beta_ss,
+                           xs[k][AugIndex.V])
+            if u is not None:
+                u = ca.vertcat(us[k][InputIndex.A], us[k][InputIndex.DELTA] - delta_ss)
+            return x, u, delta_ss, beta_ss
+
         cost: Any = 0  # a CasADi expression once the first term is added
-        if self._steady(curved):
-            for k in range(n):
-                delta_ss, beta_ss = self._steady_angles(steady[0], kappa[k], xs[k][AugIndex.Y])
-                x_k = ca.vertcat(xs[k][:AugIndex.PSI], xs[k][AugIndex.PSI] + beta_ss,
-                                 xs[k][AugIndex.V])
-                e = x_ref - x_k
-                u_k = ca.vertcat(us[k][InputIndex.A], us[k][InputIndex.DELTA] - delta_ss)
-                cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([u_k.T, r, u_k])
-            delta_ss, beta_ss = self._steady_angles(steady[0], kappa[n - 1], xs[n][AugIndex.Y])
-            e = x_ref - (self._settled(xs[n], delta_ss=delta_ss, beta_ss=beta_ss)
-                         if p.settled_terminal_cost else
-                         ca.vertcat(xs[n][:AugIndex.PSI], xs[n][AugIndex.PSI] + beta_ss,
-                                    xs[n][AugIndex.V]))
-        else:
-            for k in range(n):
-                e = x_ref - xs[k][:N_STATES]
-                cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([us[k].T, r, us[k]])
-            e = x_ref - (self._settled(xs[n]) if p.settled_terminal_cost else xs[n][:N_STATES])
+        for k in range(n):
+            x_k, u_k, _, _ = weighed(k)
+            e = x_ref - x_k
+            cost += ca.mtimes([e.T, q[k], e]) + ca.mtimes([u_k.T, r, u_k])
+        x_n, _, delta_ss, beta_ss = weighed(n)
+        e = x_ref - (self._settled(xs[n], delta_ss=delta_ss, beta_ss=beta_ss)
+                     if p.settled_terminal_cost else x_n)
         cost += ca.mtimes([e.T, q[n], e])
 
         g: list[ca.SX] = []  # in the order of constraint_layout
