@@ -546,9 +546,8 @@ class OvertakeController:
         except NetError as exc:  # the simulation's input, not the settings: name its file
             found = _two_lane_start(net_file, route)
             if found is None:
-                source = str(sim.simulation.getOption("configuration-file")) or None
                 raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {exc}",
-                                    file=source) from None
+                                    file=_sim_file(sim)) from None
             # a user's route leaves the two-lane road (a junction, a one-way or multi-lane
             # street, traffic lights): the planner drives it to there, SUMO on from there
             net, beyond, reason = found, route[len(found.route):], str(exc)
@@ -581,17 +580,16 @@ class OvertakeController:
                 f"vehicle {vid!r}: its vType {v_api.getTypeID(vid)!r} is {width:g} m wide, "
                 f"wider than its lane ({lane_width:g} m): the planner keeps it inside the "
                 "lane (ego.width_m sets another footprint)",
-                file=str(sim.simulation.getOption("configuration-file")) or None)
+                file=_sim_file(sim))
         step_s = float(sim.simulation.getDeltaT())
         s0, _ = net.road.to_road_point(me.x_m, me.y_m)
         if s0 >= net.road.length_m - st.road_end_margin_m:
             # control would end before its first step: an empty run that looked like one
-            source = str(sim.simulation.getOption("configuration-file")) or None
             raise ScenarioError(
                 f"vehicle {vid!r} departed {net.road.length_m - s0:.0f} m before the end of "
                 f"the road the planner drives ({list(route)}), within "
                 f"scenario.road_end_margin_m = {st.road_end_margin_m:g} m of it: nothing "
-                "to drive", file=source)
+                "to drive", file=_sim_file(sim))
         seed = _seed(sim)
         scenario = Scenario(
             scenario=ScenarioSection(
@@ -608,17 +606,15 @@ class OvertakeController:
             # the plans are for the NMPC's step: each input held a whole simulation step of
             # another length drives somewhere else (SUMO's default 1 s: 34 m/s from 10 in 20 s
             # with a 30 m/s vehicle)
-            source = str(sim.simulation.getOption("configuration-file")) or None
             raise ScenarioError(
                 f"the simulation steps {step_s:g} s and the planner {config.nmpc.step_s:g} s: "
                 f"set <step-length value=\"{config.nmpc.step_s:g}\"/> in the configuration's "
-                "<time> (or start SUMO with --step-length)", file=source)
+                "<time> (or start SUMO with --step-length)", file=_sim_file(sim))
         v = config.vehicle
         why = tight_bend(net, v.wheelbase_m, v.l_r_m, v.delta_max_rad, width)
         if why is not None:
-            source = str(sim.simulation.getOption("configuration-file")) or None
             raise ScenarioError(f"vehicle {vid!r}: its route {list(route)}: {net_file}: {why}",
-                                file=source)
+                                file=_sim_file(sim))
         self.scenario = replace(scenario, source=None)
         self._planner = self._factory(config)
         self._plant = (DynamicPlant(config.vehicle) if st.plant == "dynamic"
@@ -704,6 +700,12 @@ class OvertakeController:
             "planner": full["planner"],
         }
         return write_run(path, recorder.run_record(summary.to_dict(), json_safe(record)))
+
+
+def _sim_file(sim: Any) -> str | None:
+    """The simulation's configuration file, for an error about its input (None if SUMO was
+    started without one)."""
+    return str(sim.simulation.getOption("configuration-file")) or None
 
 
 def _two_lane_start(net_file: Path, route: tuple[str, ...]) -> NetInfo | None:
