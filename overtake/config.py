@@ -472,9 +472,12 @@ class NmpcParams:
     # 1e-4 cut the p99 iterations on the paper scenario's problems from 20 to 15, the mean
     # from 5.4 to 5.1 (replayed with the interpreted FATROP)
     fatrop_bound_push: float = 1e-4
-    # [-] IPOPT's and FATROP's convergence tolerance (assumed: 100x looser than their 1e-8
-    # default; the feasibility check below still guards every accepted solution)
-    solver_tol: float = 1e-6
+    # [-] IPOPT's and FATROP's convergence tolerance (their default 1e-8). 1e-6 took one
+    # iteration more a solve than 1e-4 (FATROP's mean on the paper scenario's problems 5.81
+    # against 4.63, density base 3.90 against 2.85) to move the applied input by at most
+    # 6.5e-4 (m/s^2, rad); the feasibility check below still guards every accepted solution
+    # (docs/performance.md, "The solver's tolerance")
+    solver_tol: float = 1e-4
     # The warm start after a jump (Nmpc.solve): when the reference moves across by more
     # than guess_jump_d_m or in speed by more than guess_jump_v_mps since the last solve, or
     # the motion limits or the obstacle count change, the shifted last plan is compared

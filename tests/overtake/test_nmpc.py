@@ -371,8 +371,8 @@ def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries
     multipliers itself, so the warm start's lam_x0 / lam_g0 change nothing: a closed loop
     solved with them passed as IPOPT gets them and one with them zeroed before every solve
     take the same iterations and plans. If this fails, FATROP has learnt a dual warm start
-    (the solve's 3-iteration floor may go), and Nmpc must pass it the multipliers again
-    (nmpc._DUAL_WARM_START)."""
+    (the solve's 2-iteration floor at the default solver_tol may go), and Nmpc must pass it
+    the multipliers again (nmpc._DUAL_WARM_START)."""
     params = replace(PAR, backend="fatrop")
 
     def loop(zero_duals: bool) -> tuple[list[int], list[np.ndarray]]:
@@ -402,7 +402,7 @@ def test_fatrop_starts_from_its_own_multipliers_so_only_the_primal_guess_carries
         assert res.iterations == warm_iterations[k]
         assert np.array_equal(res.inputs[0], warm_inputs[k])
         x = step(x, res.inputs[0], VEH, PAR.step_s, substeps=4)
-    assert min(warm_iterations) >= 3 and warm_iterations == cold_iterations
+    assert min(warm_iterations) >= 2 and warm_iterations == cold_iterations
     assert all(np.array_equal(a, b) for a, b in zip(warm_inputs, cold_inputs))
 
 

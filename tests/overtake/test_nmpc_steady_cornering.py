@@ -70,12 +70,13 @@ def closed_loop_iterations(steady: bool, steps: int = 12) -> list[int]:
     return iterations
 
 
-def test_in_steady_cornering_the_warm_started_free_solves_take_fatrops_minimum_of_3() -> None:
+def test_in_steady_cornering_the_warm_started_free_solves_take_fatrops_minimum() -> None:
     # the first solve starts cold (coasting straight); every later one from the shifted plan,
-    # which is then the optimum: FATROP's 3 iterations, as on a straight road
-    assert set(closed_loop_iterations(steady=True)[1:]) == {3}
+    # which is then the optimum: FATROP's fewest iterations, as on a straight road (2 at the
+    # default solver_tol of 1e-4; 3 at 1e-6)
+    assert set(closed_loop_iterations(steady=True)[1:]) == {2}
     # weighed against 0 instead, the optimum is not the last plan shifted
-    assert min(closed_loop_iterations(steady=False)[1:]) > 3
+    assert min(closed_loop_iterations(steady=False)[1:]) > 2
 
 
 @pytest.mark.parametrize("backend", ["fatrop", "ipopt"])
