@@ -118,7 +118,9 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
     # tolist: the same Python floats as float() of each element, in one call
     x, y, psi, v = map(float, state.tolist() if isinstance(state, np.ndarray) else state)
     a_in, delta_in = float(control[0]), float(control[1])
-    cos, sin = np.cos, np.sin
+    # numpy's float64 cos and sin are libm's (pinned against ``step`` by the test), at a
+    # twentieth of the cost of a ufunc call on a Python float; tan and arctan are not
+    cos, sin = math.cos, math.sin
     wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m
     v_min, v_max = p.v_min_mps, p.v_max_mps
     h = dt_s / substeps
@@ -138,16 +140,16 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
         # continuous's four rates at each RK4 stage, written out (the steering terms made
         # above): x' = v cos(psi + beta), y' = v sin(psi + beta), psi' = v / L cos(beta)
         # tan(delta), v' = a + 0 v
-        x1, y1 = v * float(cos(psi + beta)), v * float(sin(psi + beta))
+        x1, y1 = v * cos(psi + beta), v * sin(psi + beta)
         p1, q1 = v / wheelbase * cos_b * tan_d, a + 0.0 * v
         psi2, v2 = psi + half * p1, v + half * q1
-        x2, y2 = v2 * float(cos(psi2 + beta)), v2 * float(sin(psi2 + beta))
+        x2, y2 = v2 * cos(psi2 + beta), v2 * sin(psi2 + beta)
         p2, q2 = v2 / wheelbase * cos_b * tan_d, a + 0.0 * v2
         psi3, v3 = psi + half * p2, v + half * q2
-        x3, y3 = v3 * float(cos(psi3 + beta)), v3 * float(sin(psi3 + beta))
+        x3, y3 = v3 * cos(psi3 + beta), v3 * sin(psi3 + beta)
         p3, q3 = v3 / wheelbase * cos_b * tan_d, a + 0.0 * v3
         psi4, v4 = psi + h * p3, v + h * q3
-        x4, y4 = v4 * float(cos(psi4 + beta)), v4 * float(sin(psi4 + beta))
+        x4, y4 = v4 * cos(psi4 + beta), v4 * sin(psi4 + beta)
         p4, q4 = v4 / wheelbase * cos_b * tan_d, a + 0.0 * v4
         x = x + sixth * (((x1 + 2.0 * x2) + 2.0 * x3) + x4)
         y = y + sixth * (((y1 + 2.0 * y2) + 2.0 * y3) + y4)
