@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 import shapely
 import shapely.affinity
 
+from overtake.dynamics import StateIndex
 from overtake.fsm import Maneuver
 from overtake.geometry import ObstacleShape
 from overtake.risk.search import SafeSetQuery
@@ -55,9 +57,10 @@ class Plan:
     accel_mps2: float  # [m/s^2] u_0 acceleration to apply
     steer_rad: float  # [rad] u_0 steering angle to apply
     control_source: ControlSource
-    predicted_xy: np.ndarray  # (N+1, 2) world-frame predicted CoM positions
-    predicted_psi_rad: np.ndarray  # (N+1,) world-frame predicted headings
-    predicted_v_mps: np.ndarray  # (N+1,)
+    # (N+1, 4) the plan's predicted states in the road frame (s, d, heading relative to the
+    # road, v; the applied plan's: this solve's, the shifted last one or braking); its world
+    # frame is ``predicted_xy`` and ``predicted_psi_rad``
+    predicted_road_states: np.ndarray
     p_ref_xy: tuple[float, float]  # [m] world-frame manoeuvre target
     p_interim_xy: tuple[float, float]  # [m] world-frame intermediate reference
     v_ref_mps: float  # [m/s]
@@ -71,6 +74,27 @@ class Plan:
     # the lead's configuration-space hexagon with its velocity triangles (road frame), as
     # the behaviour layer used it this step; None without a lead
     lead_shape: ObstacleShape | None = None
+
+    # The world frame of the prediction only when asked for (the run's files, the live
+    # view): a run that writes neither, such as a sweep's, never transforms it.
+    @cached_property
+    def predicted_xy(self) -> np.ndarray:
+        """(N+1, 2) world-frame predicted CoM positions [m]."""
+        states = self.predicted_road_states
+        return self.safe_set_query.road.to_world_xy(states[:, StateIndex.X],
+                                                    states[:, StateIndex.Y])
+
+    @cached_property
+    def predicted_psi_rad(self) -> np.ndarray:
+        """(N+1,) world-frame predicted headings [rad]."""
+        states = self.predicted_road_states
+        return states[:, StateIndex.PSI] + self.safe_set_query.road.heading_at(
+            states[:, StateIndex.X])
+
+    @cached_property
+    def predicted_v_mps(self) -> np.ndarray:
+        """(N+1,) predicted speeds [m/s]."""
+        return self.predicted_road_states[:, StateIndex.V].copy()
 
     @property
     def safe_reachable(self) -> shapely.MultiPoint:

@@ -17,7 +17,6 @@ import numpy as np
 from overtake import behaviour, fsm, reachability, roadahead
 from overtake.behaviour import EgoRoadState
 from overtake.config import BehaviourParams, PlannerConfig
-from overtake.dynamics import StateIndex
 from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for, motion_limits
 from overtake.passes import PassRecord, PassTracker
@@ -217,7 +216,6 @@ class Planner:
         self._u_applied = inputs[0].copy()
         timings["total"] = _ms(t_start)
 
-        predicted_xy = road.to_world_xy(states[:, StateIndex.X], states[:, StateIndex.Y])
         ref_xy = road.to_world_point(ref.s_m, ref.d_m)
         int_xy = road.to_world_point(interim[0], interim[1])
         return Plan(
@@ -227,9 +225,7 @@ class Planner:
             accel_mps2=float(inputs[0, 0]),
             steer_rad=float(inputs[0, 1]),
             control_source=source,
-            predicted_xy=predicted_xy,
-            predicted_psi_rad=states[:, StateIndex.PSI] + road.heading_at(states[:, StateIndex.X]),
-            predicted_v_mps=states[:, StateIndex.V].copy(),
+            predicted_road_states=states,
             p_ref_xy=ref_xy,
             p_interim_xy=int_xy,
             v_ref_mps=float(v_ref),

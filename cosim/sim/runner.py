@@ -303,7 +303,8 @@ def run_scenario(
     plant: Plant = (DynamicPlant(config.vehicle) if scenario.ego.plant == "dynamic"
                     else KinematicPlant(config.vehicle))
     faults = FaultInjector(scenario.faults, seed)
-    recorder = Recorder(config.vehicle, record_sets and not sumo_driven)
+    recorder = Recorder(config.vehicle, record_sets and not sumo_driven,
+                        keep_rows=out_path is not None)
 
     sc = scenario.scenario
     step_s = sc.step_s
@@ -506,10 +507,15 @@ class _LanePassCounter:
 
 
 class Recorder:
-    """Collects the per-step rows, plans, vehicles, sets and timings of one run."""
+    """Collects the per-step rows, plans, vehicles, sets and timings of one run.
+    ``keep_rows=False`` (a run with no files to write, e.g. a sweep's): only what the
+    summary reads, the applied input and the heading and speed of every step."""
 
-    def __init__(self, vehicle: VehicleParams, record_sets: bool = False) -> None:
+    def __init__(self, vehicle: VehicleParams, record_sets: bool = False,
+                 keep_rows: bool = True) -> None:
         self.vehicle = vehicle
+        self.keep_rows = keep_rows
+        self.ride_values: list[tuple[float, float, float, float]] = []  # a, delta, psi, v
         self.road: Road | None = None
         # a left-hand net's: everything is recorded in the planner's mirrored frame and
         # written in the net's coordinates (``run_record``)
@@ -563,6 +569,9 @@ class Recorder:
         source = getattr(plan, "control_source", "")
         name = str(getattr(source, "value", source))
         self.sources[name] = self.sources.get(name, 0) + 1
+        if not self.keep_rows:
+            self.ride_values.append((applied[0], applied[1], state[2], state[3]))
+            return
         self.rows.append({
             "time_s": time_s,
             "x_m": state[0], "y_m": state[1], "psi_rad": state[2], "v_mps": state[3],
@@ -620,14 +629,13 @@ class Recorder:
     def ride(self, step_s: float) -> tuple[float | None, float | None, float | None]:
         """(max |jerk|, max |lateral acceleration|, max |steering rate|) of the recorded
         steps."""
-        if len(self.rows) < 2:
+        values = self.ride_values if not self.keep_rows else [
+            (r["accel_mps2"], r["steer_rad"], r["psi_rad"], r["v_mps"]) for r in self.rows]
+        if len(values) < 2:
             return None, None, None
-        a = np.array([r["accel_mps2"] for r in self.rows], dtype=float)
+        a, delta, psi, v = np.array(values, dtype=float).T
         jerk = float(np.max(np.abs(np.diff(a)))) / step_s
-        delta = np.array([r["steer_rad"] for r in self.rows], dtype=float)
         steer_rate = float(np.max(np.abs(np.diff(delta)))) / step_s
-        psi = np.array([r["psi_rad"] for r in self.rows], dtype=float)
-        v = np.array([r["v_mps"] for r in self.rows], dtype=float)
         dpsi = (np.diff(psi) + math.pi) % (2.0 * math.pi) - math.pi
         lat = float(np.max(np.abs(0.5 * (v[1:] + v[:-1]) * dpsi / step_s)))
         return jerk, lat, steer_rate
@@ -733,6 +741,8 @@ class Recorder:
     def run_record(self, summary: dict[str, Any], scenario: dict[str, Any]) -> RunRecord:
         """The run directory's content, in the net's coordinates."""
         assert self.road is not None  # set before the first step
+        if not self.keep_rows:
+            raise RuntimeError("this recorder kept no rows to write (keep_rows=False)")
         record = RunRecord(
             summary=summary,
             scenario=scenario,

@@ -201,6 +201,32 @@ def test_runs_are_deterministic_for_a_seed(tmp_path: Path) -> None:
 
 
 @pytest.mark.sumo
+def test_a_run_with_no_files_to_write_gives_the_summary_of_one_that_writes_them(
+        tmp_path: Path) -> None:
+    """A sweep's runs keep no rows they never write; their jerk, steering-rate and lateral
+    acceleration figures still come from every step."""
+    sc = _scenario(
+        scenario={"name": "flows", "duration_s": 8.0},
+        ego={"start_s_m": 300.0, "start_speed_mps": 10.0},
+        oncoming={"flow_veh_per_hour": 1800.0, "speed_mean_mps": 20.0},
+    )
+    schedule = ((0.0, "L", "ego"), (2.0, "O", "opposite"), (5.0, "L", "ego"))
+
+    def factory(config: PlannerConfig) -> LaneSpeedPlanner:
+        return LaneSpeedPlanner(config, schedule=schedule)
+
+    def summary(out_dir: Path | None) -> dict[str, Any]:
+        d = run_scenario(sc, out_dir=out_dir, planner_factory=factory).to_dict()
+        for key in ("wall_time_s", "realtime_factor", "step_ms", "nmpc"):
+            d.pop(key)
+        return d
+
+    written, unwritten = summary(tmp_path / "out"), summary(None)
+    assert unwritten == written
+    assert written["max_lat_accel_mps2"] > 0.5 and written["max_steer_rate_radps"] > 0.0
+
+
+@pytest.mark.sumo
 def test_the_loop_runs_with_the_set_up_frozen_and_hands_it_back(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The objects alive when the loop starts are out of its garbage collections (a full
