@@ -118,8 +118,9 @@ def step_floats(state: np.ndarray, control: tuple[float, float], p: VehicleParam
     # tolist: the same Python floats as float() of each element, in one call
     x, y, psi, v = map(float, state.tolist() if isinstance(state, np.ndarray) else state)
     a_in, delta_in = float(control[0]), float(control[1])
-    # numpy's float64 cos and sin are libm's (pinned against ``step`` by the test), at a
-    # twentieth of the cost of a ufunc call on a Python float; tan and arctan are not
+    # numpy's float64 cos and sin are libm's (pinned against ``step`` by the test); math's
+    # take ~22 ns a call against ~80 ns for numpy's on a Python float. tan and arctan differ
+    # from libm's, so they stay numpy's
     cos, sin = math.cos, math.sin
     wheelbase, lr_wb = p.wheelbase_m, p.l_r_m / p.wheelbase_m
     v_min, v_max = p.v_min_mps, p.v_max_mps

@@ -509,13 +509,14 @@ class _LanePassCounter:
 class Recorder:
     """Collects the per-step rows, plans, vehicles, sets and timings of one run.
     ``keep_rows=False`` (a run with no files to write, e.g. a sweep's): only what the
-    summary reads, the applied input and the heading and speed of every step."""
+    summary reads (``ride_values``: the applied input, heading and speed of every step)."""
 
     def __init__(self, vehicle: VehicleParams, record_sets: bool = False,
                  keep_rows: bool = True) -> None:
         self.vehicle = vehicle
         self.keep_rows = keep_rows
-        self.ride_values: list[tuple[float, float, float, float]] = []  # a, delta, psi, v
+        # every step's (a, delta, psi, v), kept with or without the rows: ``ride`` reads it
+        self.ride_values: list[tuple[float, float, float, float]] = []
         self.road: Road | None = None
         # a left-hand net's: everything is recorded in the planner's mirrored frame and
         # written in the net's coordinates (``run_record``)
@@ -569,8 +570,8 @@ class Recorder:
         source = getattr(plan, "control_source", "")
         name = str(getattr(source, "value", source))
         self.sources[name] = self.sources.get(name, 0) + 1
+        self.ride_values.append((applied[0], applied[1], state[2], state[3]))
         if not self.keep_rows:
-            self.ride_values.append((applied[0], applied[1], state[2], state[3]))
             return
         self.rows.append({
             "time_s": time_s,
@@ -629,11 +630,9 @@ class Recorder:
     def ride(self, step_s: float) -> tuple[float | None, float | None, float | None]:
         """(max |jerk|, max |lateral acceleration|, max |steering rate|) of the recorded
         steps."""
-        values = self.ride_values if not self.keep_rows else [
-            (r["accel_mps2"], r["steer_rad"], r["psi_rad"], r["v_mps"]) for r in self.rows]
-        if len(values) < 2:
+        if len(self.ride_values) < 2:
             return None, None, None
-        a, delta, psi, v = np.array(values, dtype=float).T
+        a, delta, psi, v = np.array(self.ride_values, dtype=float).T
         jerk = float(np.max(np.abs(np.diff(a)))) / step_s
         steer_rate = float(np.max(np.abs(np.diff(delta)))) / step_s
         dpsi = (np.diff(psi) + math.pi) % (2.0 * math.pi) - math.pi
