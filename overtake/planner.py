@@ -173,8 +173,9 @@ class Planner:
         limits = self._limits[new_state is fsm.Maneuver.ABORT]
         # the path's curvature where each stage is predicted to be (at the current speed)
         n_stages = cfg.nmpc.horizon_steps
+        v_dt = ego.v_mps * cfg.nmpc.step_s
         kappa = None if road.straight else stage_curvature(
-            road, ego.s_m + ego.v_mps * cfg.nmpc.step_s * np.arange(n_stages + 1))
+            road, [ego.s_m + v_dt * k for k in range(n_stages + 1)])
         result = self.nmpc.solve(x0, x_ref, obstacles, d_bounds, u_prev=self._u_applied,
                                  limits=limits, curvature=kappa)
         emergency = False
@@ -295,18 +296,22 @@ def _unseen_centre_m(snap: Snapshot, b: BehaviourParams) -> float:
 
 
 
-def stage_curvature(road: Road, edges_m: np.ndarray) -> np.ndarray:
+def stage_curvature(road: Road, edges_m: np.ndarray | list[float]) -> np.ndarray:
     """[1/m] the path's mean curvature over each stage's stretch (stage k from edges_m[k] to
     edges_m[k + 1]): the heading change over the stretch divided by its length, which is
     what the curvilinear model turns the frame by over the stage. Sampling one point per
     stage instead picked the net polyline's rounded corners or the straights between them,
     a different profile at every step (OSM nodes are ~10-30 m apart); the mean cut the
-    solver's iterations on a curved run's free-driving problems from 5.1 to 4.9."""
-    ds = np.diff(edges_m)
-    moving = ds > 1e-3
-    mid = 0.5 * (edges_m[:-1] + edges_m[1:])
-    if moving.all():
-        return np.diff(np.asarray(road.heading_at(edges_m))) / ds
-    # a stage that stands still: the curvature where it stands
-    mean = np.diff(np.asarray(road.heading_at(edges_m))) / np.where(moving, ds, 1.0)
-    return np.where(moving, mean, road.curvature_at(mid))
+    solver's iterations on a curved run's free-driving problems from 5.1 to 4.9. On floats:
+    the numpy form (np.diff, np.interp) cost 47 us of the loop's step, this a third of it."""
+    edges = edges_m.tolist() if isinstance(edges_m, np.ndarray) else list(edges_m)
+    if road.path is None:
+        return np.zeros(len(edges) - 1)
+    heading = road.path.heading_at_stations(edges)
+    out = []
+    for k in range(len(edges) - 1):
+        ds = edges[k + 1] - edges[k]
+        # a stage that stands still: the curvature where it stands
+        out.append((heading[k + 1] - heading[k]) / ds if ds > 1e-3
+                   else road.path.curvature_at_point(0.5 * (edges[k] + edges[k + 1])))
+    return np.array(out)

@@ -50,6 +50,8 @@ _SEARCH_SEGMENTS = 3  # segments checked on each side of the nearest vertex (arr
 # within a cell's size of the path (the road and far beyond it); others scan all vertices
 _CELL_M = 10.0
 _MEMO_POINTS = 64  # projections kept (a step has a few dozen at most)
+_WALK_SEGMENTS = 12  # steps ``to_road_points_near`` takes before it searches instead
+_TIE_LAMBDA = 1e-9  # below it a point may be on the normal line shared with the segment before
 _SMALL_POINTS = 16  # [points] up to which ``to_world_xy`` maps them one by one
 
 
@@ -199,6 +201,23 @@ class RefPath:
     def heading_at(self, s_m: np.ndarray | float) -> np.ndarray:
         return np.interp(s_m, self.s_m, self.heading_rad)
 
+    def heading_at_stations(self, s_m: list[float]) -> list[float]:
+        """``heading_at`` of a few stations on Python floats, in np.interp's arithmetic (the
+        same values to the bit, the ends held): a plan's 11 stage edges every step, where the
+        array calls cost several times the arithmetic."""
+        s, th = self._lists[7], self._lists[8]
+        last = len(s) - 1
+        out = []
+        for x in s_m:
+            j = bisect.bisect_right(s, x) - 1
+            if j < 0:
+                out.append(th[0])
+            elif j >= last:
+                out.append(th[last])
+            else:
+                out.append((th[j + 1] - th[j]) / (s[j + 1] - s[j]) * (x - s[j]) + th[j])
+        return out
+
     @property
     def uniform(self) -> bool:
         """One lane width and one speed limit all along."""
@@ -312,6 +331,65 @@ class RefPath:
             memo.clear()
         memo[(px, py)] = result = self._project_point(px, py)
         return result
+
+    def to_road_points_near(self, xy: list[float], s_hint_m: float
+                            ) -> tuple[list[float], list[float]]:
+        """``to_road_point`` of points (x0, y0, x1, y1, ...) a few metres from station
+        ``s_hint_m`` (a footprint's corners, its centre's station): the same values, found by
+        walking the segments from the hint's instead of searching for the nearest vertex
+        (a third of the cost; a step projects the ego's four corners)."""
+        memo = self._memo
+        start = self.segment_index(s_hint_m)
+        s_out, d_out = [], []
+        for k in range(0, len(xy), 2):
+            px, py = float(xy[k]), float(xy[k + 1])
+            hit = memo.get((px, py))
+            if hit is None:
+                hit = self._walk(px, py, start)
+                if hit is None:
+                    hit = self._project_point(px, py)
+                if len(memo) >= _MEMO_POINTS:
+                    memo.clear()
+                memo[(px, py)] = hit
+            s_out.append(hit[0])
+            d_out.append(hit[1])
+        return s_out, d_out
+
+    def _walk(self, px: float, py: float, i: int) -> tuple[float, float] | None:
+        """``_project_point``'s result by stepping from segment i to the one whose lambda is in
+        [0, 1] (the lowest such, as the nearest-vertex search returns at a shared vertex);
+        None after ``_WALK_SEGMENTS`` steps or where neither neighbour holds the point (a
+        rounding gap at a vertex), which the search then settles."""
+        x, y, ex, ey, length, nx, ny, s, _ = self._lists
+        last = len(length) - 1
+        came = 0  # the direction of the last step (+1, -1)
+        for _ in range(_WALK_SEGMENTS):
+            lam, d = _solve_point(px - x[i], py - y[i], ex[i], ey[i], nx[i], ny[i],
+                                  nx[i + 1] - nx[i], ny[i + 1] - ny[i])
+            if lam < 0.0:
+                if i == 0:
+                    return s[0] + lam * length[0], d  # extrapolated before the start
+                if came > 0:
+                    return None
+                i, came = i - 1, -1
+                continue
+            if lam > 1.0:
+                if i == last:
+                    return s[i] + lam * length[i], d  # and beyond the end
+                if came < 0:
+                    return None
+                i, came = i + 1, 1
+                continue
+            if lam < _TIE_LAMBDA and i > 0 and came <= 0:
+                # on the vertex's normal line: the segment before may hold it as well
+                # (not if the walk came from it: there lambda was above 1)
+                lam0, d0 = _solve_point(px - x[i - 1], py - y[i - 1], ex[i - 1], ey[i - 1],
+                                        nx[i - 1], ny[i - 1], nx[i] - nx[i - 1],
+                                        ny[i] - ny[i - 1])
+                if 0.0 <= lam0 <= 1.0:
+                    return s[i - 1] + lam0 * length[i - 1], d0
+            return s[i] + lam * length[i], d
+        return None
 
     def _project_point(self, px: float, py: float) -> tuple[float, float]:
         x, y, ex, ey, length, nx, ny, s, _ = self._lists

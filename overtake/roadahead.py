@@ -198,7 +198,7 @@ def speed_cap_mps(road: Road, s_front_m: float, b: BehaviourParams) -> float:
 # -- curve speed ---------------------------------------------------------------------------
 @functools.lru_cache(maxsize=8)
 def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_mps2: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  ) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """Per vertex of ``path``: the curve speed [m/s] sqrt(a_lat / |kappa|), kappa the mean
     curvature over ``window_m`` centred there (the heading change across the window over its
     length), and its braking envelope [m/s], the highest speed from which braking at
@@ -207,7 +207,9 @@ def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_m
     The window is what makes an imported polyline drivable: OpenStreetMap nodes are 10-45 m
     apart on a rural road, each a corner the path rounds over a few metres only (11 m radius
     at a 27 degree node of Malbunstrasse), while a car rounds it within its lane over a
-    longer stretch (a 20 m window: 39 m there)."""
+    longer stretch (a 20 m window: 39 m there). The envelope also as a list, for the min
+    over a few dozen vertices every step (numpy's min on a slice cost 14 us of the loop's
+    step there, the list's a few)."""
     s = path.s_m
     half = 0.5 * window_m
     lo, hi = np.maximum(s - half, s[0]), np.minimum(s + half, s[-1])
@@ -223,7 +225,7 @@ def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_m
         reach = math.sqrt(out[i + 1] * out[i + 1] + two_a * ds[i])
         if reach < out[i]:
             out[i] = reach
-    return v, np.array(out)
+    return v, np.array(out), out
 
 
 _NO_CURVE_MPS = 1.0e3  # [m/s] a straight stretch's curve speed: no bound
@@ -238,11 +240,11 @@ def curve_speed_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
     if road.path is None:
         return math.inf
     path = road.path
-    _, env = _curve_speeds(path, b.curve_lat_accel_mps2, b.curve_window_m,
-                           b.limit_decel_mps2)
+    env = _curve_speeds(path, b.curve_lat_accel_mps2, b.curve_window_m,
+                        b.limit_decel_mps2)[2]
     lo = path.segment_index(s_m - 0.5 * length_m)
     hi = path.segment_index(s_m + b.limit_margin_s * max(v_mps, 0.0)) + 1
-    return float(env[lo:hi + 1].min())
+    return min(env[lo:hi + 1])  # (no NaN: the speeds are sqrt of a positive over |kappa|)
 
 
 def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
@@ -255,8 +257,8 @@ def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
     (malbun_oncoming.toml with no oncoming flow, unseen car at the 22 m/s limit)."""
     if road.path is None:
         return math.inf
-    _, env = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
-                           b.limit_decel_mps2)
+    env = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
+                        b.limit_decel_mps2)[1]
     return float(env[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())
 
 

@@ -103,6 +103,7 @@ from cosim.sim.step import (  # FaultCounts and PlannerLike are runner's public 
 )
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld
 from cosim.sim.world import EGO_ID, WorldState
+from cosim.studies.stats import percentile
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.files import FILE_MODE
 from overtake.plant import DynamicPlant, KinematicPlant, Plant
@@ -794,7 +795,8 @@ def _array_or_none(value: Any) -> np.ndarray | None:
 
 
 def _percentile(values: list[float], q: float) -> float | None:
-    return float(np.percentile(values, q)) if values else None
+    # numpy's percentile imports numpy.ma on first use (16 ms of every run's start-up)
+    return percentile(values, q) if values else None
 
 
 def json_safe(value: Any) -> Any:

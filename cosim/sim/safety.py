@@ -223,7 +223,7 @@ class SafetyMonitor:
                 self._footprints.clear()
             footprints = self._footprints[key] = _Footprints(*key)
         corners = footprints.compute(rows)
-        ego_s, ego_d = self._to_road(corners[0])
+        ego_s, ego_d = self._to_road(corners[0], ego.x_m, ego.y_m)
         ego_d_max, ego_d_min = max(ego_d), min(ego_d)
         path = self.road.path
         if path is None or path.uniform_width:  # (the same value as the per-corner form)
@@ -269,7 +269,7 @@ class SafetyMonitor:
         if ttc_rows:
             ego_s_max = max(ego_s)
             for row, i in ttc_rows:
-                v_s, v_d = self._to_road(corners[row])
+                v_s, v_d = self._to_road(corners[row], vehicles[i].x_m, vehicles[i].y_m)
                 lateral_gap = max(min(v_d) - ego_d_max, ego_d_min - max(v_d))
                 if lateral_gap <= self.ttc_lateral_margin_m:
                     long_gap = max(0.0, min(v_s) - ego_s_max)
@@ -304,8 +304,14 @@ class SafetyMonitor:
             in_contact=tuple(sorted(touching)),
         )
 
-    def _to_road(self, corners: list[float]) -> tuple[list[float], list[float]]:
-        """Road frame (s, d) of four corners (x0, y0, ..., x3, y3)."""
+    def _to_road(self, corners: list[float], centre_x_m: float, centre_y_m: float
+                 ) -> tuple[list[float], list[float]]:
+        """Road frame (s, d) of four corners (x0, y0, ..., x3, y3) of a footprint centred
+        at (centre_x_m, centre_y_m)."""
+        path = self.road.path
+        if path is not None:  # found from the centre's station (projected in _scan already)
+            return path.to_road_points_near(
+                corners, self.road.to_road_point(centre_x_m, centre_y_m)[0])
         to_road = self.road.to_road_point
         a, b = to_road(corners[0], corners[1]), to_road(corners[2], corners[3])
         c, d = to_road(corners[4], corners[5]), to_road(corners[6], corners[7])

@@ -186,3 +186,30 @@ def test_to_world_xy_is_to_world_bit_for_bit() -> None:
         d = rng.uniform(-5.0, 5.0, n)
         x, y = path.to_world(s, d)
         assert np.array_equal(path.to_world_xy(s, d), np.column_stack([x, y]))
+
+
+def test_heading_at_stations_is_numpys_interp_bit_for_bit() -> None:
+    path = _winding()
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-20.0, path.length_m + 20.0, 3000)  # beyond the ends too: held
+    s[::7] = path.s_m[rng.integers(0, path.s_m.size, s[::7].size)]  # on vertices
+    assert path.heading_at_stations(s.tolist()) == path.heading_at(s).tolist()
+
+
+@pytest.mark.parametrize("path", [_winding(), _arc(12.0, 3.0)], ids=["winding", "hairpin"])
+def test_corners_found_from_their_centres_station_project_as_the_search_does(
+        path: RefPath) -> None:
+    # to_road_points_near walks from the hint's segment; its answers must be the nearest-
+    # vertex search's to the bit, on vertex normals (where two segments meet) as well
+    rng = np.random.default_rng(4)
+    for k in range(4000):
+        s = rng.uniform(-5.0, path.length_m + 5.0)
+        if k % 4 == 0:
+            s = float(path.s_m[rng.integers(0, path.s_m.size)])
+        d = rng.uniform(-5.5, 5.5)
+        x, y = path.to_world_point(s, d)
+        path._memo.clear()
+        expected = path._project_point(x, y)
+        path._memo.clear()
+        got = path.to_road_points_near([x, y], s + rng.uniform(-3.0, 3.0))
+        assert (got[0][0], got[1][0]) == expected
