@@ -262,7 +262,20 @@ def _add_plot_arguments(p: argparse.ArgumentParser) -> None:
                    help="animation file format (mp4 needs ffmpeg)")
 
 
-def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
+def _route_line(scenario: Any) -> str:
+    """The ego's route as the run drove it: its edges, length, and why a default one ends."""
+    info = scenario.net_info()
+    edges = info.ego_edges
+    names = " ".join(edges) if len(edges) <= 4 else f"{edges[0]} ... {edges[-1]}"
+    road = info.road
+    length = road.path.length_m if road.path is not None else road.length_m
+    line = f"road        {names} ({len(edges)} edge{'s' if len(edges) > 1 else ''}, {length:.0f} m)"
+    if info.route_end:
+        line += f"; the default route ends there: {info.route_end}"
+    return line
+
+
+def _format_summary(d: dict[str, Any], out_dir: Path, route: str | None = None) -> str:
     seq = " ".join(m["state"] for m in d["maneuvers"])
     timeline = ", ".join(f"{m['state']} {m['t_start']:.1f}s" for m in d["maneuvers"])
     sumo_driven = d.get("driver") == "sumo"
@@ -281,7 +294,8 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
         f"min gap {num(d['min_distance_m'], '.2f')} m, "
         f"min TTC oncoming {num(d['min_ttc_oncoming_s'], '.2f')} s",
         f"lane use    {d['time_in_opposite_lane_s']:.1f} s across the centre line, "
-        f"max intrusion {d['max_intrusion_m']:.2f} m",
+        f"max intrusion {d['max_intrusion_m']:.2f} m, "
+        f"off the road {max(0.0, d.get('max_off_road_m') or 0.0):.2f} m",
         f"inputs      max |a| {d['max_abs_accel_mps2']:.2f} m/s^2, "
         f"max |delta| {d['max_abs_steer_rad']:.3f} rad",
         f"ride        max |jerk| {num(d.get('max_abs_jerk_mps3'), '.1f')} m/s^3, "
@@ -297,6 +311,8 @@ def _format_summary(d: dict[str, Any], out_dir: Path) -> str:
     faults = d.get("faults") or {}
     if any(faults.values()):
         lines.insert(-2, "faults      " + ", ".join(f"{k} {v}" for k, v in faults.items()))
+    if route is not None:
+        lines.insert(1, route)
     return "\n".join(lines)
 
 
@@ -316,7 +332,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         with _output_dir(out_dir):
             summary = run_scenario(scenario, seed=args.seed, out_dir=out_dir,
                                    record_sets=args.plot, fcd=args.fcd, gui=gui or False)
-        print(_format_summary(summary.to_dict(), out_dir))
+        print(_format_summary(summary.to_dict(), out_dir, _route_line(scenario)))
         if args.fcd:
             print(f"fcd         {out_dir / 'fcd.xml'}; replay: overtake replay {out_dir} "
                   f"--gui")

@@ -216,7 +216,8 @@ def pass_speed_cap_mps(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -
         low = limit_range_mps(road, rear, s_to_m)[0] if limits else math.inf
         # the cap the ego drives by looks limit_margin_s ahead (roadahead)
         ahead = s_to_m + b.limit_margin_s * v_free
-        return min(low, curve_speed_min_mps(road, rear, ahead, b)) if curves else low
+        return min(low, curve_speed_min_mps(road, rear, ahead, b, veh_p.wheelbase_m)) \
+            if curves else low
 
     v_free = pass_speed_mps(scene.pass_vehicle, b)
     lowest = lowest_mps(math.inf)
@@ -573,6 +574,24 @@ def _holds(event: Event, scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
         ego.s_m + 0.5 * veh_p.length_m < lead.rear_s_m)  # MERGED_BEHIND
 
 
+def pass_end_limit_m(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> float:
+    """[m] the station a pass starting now must end before: ``pass_end_clearance_m`` ahead
+    of the route's end and, with ``pass_clear_of_junctions``, of the next junction with a
+    side road the ego has not left behind (-inf while any of it is in one: no pass starts
+    inside a junction)."""
+    road = scene.road
+    end = road.length_m
+    if b.pass_clear_of_junctions and road.junctions_m:
+        rear = scene.ego.s_m - 0.5 * veh_p.length_m
+        for entry, exit_ in road.junctions_m:
+            if exit_ > rear:  # the first one not left behind
+                if entry <= scene.ego.s_m + 0.5 * veh_p.length_m:
+                    return -math.inf
+                end = min(end, entry)
+                break
+    return end - b.pass_end_clearance_m
+
+
 def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
     lead, target, shape = scene.lead, scene.pass_vehicle, scene.pass_shape
     assert lead is not None and target is not None and shape is not None
@@ -582,9 +601,10 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
     # The pass ends well before the road does: a route ends at a junction or the net's edge
-    # (netgenerate nets: 230 m edges between crossroads, where every pass ran into the end)
+    # (netgenerate nets: 230 m edges between crossroads, where every pass ran into the end);
+    # and before the next junction with a side road
     v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
-    if scene.ego.s_m + v_pass * horizon > scene.road.length_m - b.pass_end_clearance_m:
+    if scene.ego.s_m + v_pass * horizon > pass_end_limit_m(scene, veh_p, b):
         return False
     # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
     # slower car ahead closes the gap meanwhile (campaign sample 306: the ego, having passed,

@@ -314,11 +314,27 @@ class BehaviourParams:
     # within its lane (a 27 degree node 45 m from its neighbours: 39 m radius over 20 m,
     # 11 m as the path's 6 m rounding has it)
     curve_window_m: float = 20.0
+    # [rad/s] assumed: two thirds of the NMPC's comfort steering rate (VehicleParams), the
+    # share curve_lat_accel_mps2 takes of its lateral acceleration. A bend is also met no
+    # faster than this rate turns the wheel through the steady steering angle's change
+    # atan(L kappa) along the lane: an S-bend whose curvature reverses within a few metres
+    # is driven slowly (at 9 m radii, 3.4 m/s; without it the car ran 0.74 m off the road)
+    curve_steer_rate_radps: float = 0.2
+    # [m] assumed: the stretch over which that change is measured (the steady angle of the
+    # mean curvature over it, and its change across it); shorter windows slow the car at
+    # imported polylines' node corners, which it rounds within its lane (6 m: up to 3.6 m/s
+    # lower on Malbunstrasse; 10 m changes no shipped road's speeds)
+    curve_steer_window_m: float = 10.0
     # [m] a pass is finished (sigma_2's prediction plus overtake_margin_s) at least this far
     # before the ego's route ends, at a junction or the net's edge. Assumed: the Highway Code
     # (UK, rule 167) says not to overtake approaching a junction, without a distance; 100 m is
     # 4 s at 90 km/h, and the co-simulation's scenario.road_end_margin_m
     pass_end_clearance_m: float = 100.0
+    # The same clearance before a junction where another road meets the route
+    # (Road.junctions_m): the Highway Code's rule 167 (UK) says not to overtake approaching a
+    # road junction on either side; most rural codes say the same (a car may turn out of
+    # or into the side road across the opposite lane). False: only the route's end counts.
+    pass_clear_of_junctions: bool = True
 
     def __post_init__(self) -> None:
         self.validate()
@@ -338,6 +354,8 @@ class BehaviourParams:
             "limit_decel_mps2",
             "curve_lat_accel_mps2",
             "curve_window_m",
+            "curve_steer_rate_radps",
+            "curve_steer_window_m",
         )
         if not isinstance(self.max_column_vehicles, int) or isinstance(
                 self.max_column_vehicles, bool) or not 1 <= self.max_column_vehicles <= 20:
@@ -390,7 +408,8 @@ class BehaviourParams:
         for name in ("d_lanekeep_min_m", "follow_trigger_gap_m", "follow_gap_m",
                      "d_safe_overtake_zone_m",
                      "fallback_gap_m", "unseen_oncoming_length_m", "merge_clear_gap_m",
-                     "retry_visibility_change_m", "curve_window_m", "pass_end_clearance_m"):
+                     "retry_visibility_change_m", "curve_window_m", "curve_steer_window_m",
+                     "pass_end_clearance_m"):
             _within(self, name, 0.0, 1000.0)  # [m]
         for name in ("lane_tolerance_m", "lane_band_m", "peek_offset_m"):
             _within(self, name, 0.0, 5.0)  # [m] a lane's width
@@ -398,6 +417,7 @@ class BehaviourParams:
                      "limit_decel_mps2", "curve_lat_accel_mps2"):
             _within(self, name, 0.0, 50.0)  # [m/s^2] 5 g
         _within(self, "follow_gap_gain_per_s", 0.0, 100.0)  # [1/s]
+        _within(self, "curve_steer_rate_radps", 0.0, 10.0)  # [rad/s] as the NMPC's limit
         # [s] sigma_2 steps along the whole pass at this: a tiny step would loop for hours
         _within(self, "pass_prediction_step_s", 0.001, 10.0)
 

@@ -114,7 +114,8 @@ class Planner:
         if peek is not None:
             scene = replace(scene, peek_offset_m=peek)
         ref = behaviour.reference(new_state, scene, b, self._clearance_m, veh.length_m)
-        cap = roadahead.v_ref_cap_mps(road, ego.s_m, ego.v_mps, veh.length_m, b)
+        cap = roadahead.v_ref_cap_mps(road, ego.s_m, ego.v_mps, veh.length_m, b,
+                                      veh.wheelbase_m)
         if ref.v_mps > cap:
             ref = replace(ref, v_mps=cap)
         timings["fsm"] = _ms(t)
@@ -147,6 +148,24 @@ class Planner:
             interim = (ref.s_m, ref.d_m)
         else:
             found = query.nearest(ref.s_m, ref.d_m)
+            if (found is None and ref.in_lane_only and new_state is not fsm.Maneuver.FOLLOW
+                    and not reach.is_empty):
+                # The lane band is where L would rather be, not a safety bound: a car that
+                # has drifted towards its lane's edge (a bend tighter than it turns) can reach
+                # only points beside the band. Braking to a stop there (the fallback below)
+                # left it standing for good, its reachable set never meeting the band again;
+                # the nearest safe point it can reach is taken instead. (F's fallback keeps
+                # the gap law's speed in the lane, which gets out of it: left as it is.)
+                wide = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk, None,
+                                           ref.d_m if peek else None)
+                if not wide.is_empty:
+                    wide_bounds = wide.bounds
+                    query = SafeSetQuery(wide, road, tuple(
+                        scene.lead_shape if v is scene.lead and scene.lead_shape is not None
+                        else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
+                        if may_be_near(v, ego.v_mps, veh, cfg.risk, wide_bounds)),
+                        veh, cfg.risk, wide_bounds)
+                    found = query.nearest(ref.s_m, ref.d_m)
             if found is None:
                 # Nothing safe and reachable: stay in lane; in F keep the gap law's speed
                 # (it is already below v_LV when too close), otherwise brake to a stop.

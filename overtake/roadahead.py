@@ -197,7 +197,8 @@ def speed_cap_mps(road: Road, s_front_m: float, b: BehaviourParams) -> float:
 
 # -- curve speed ---------------------------------------------------------------------------
 @functools.lru_cache(maxsize=8)
-def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_mps2: float
+def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_mps2: float,
+                  wheelbase_m: float, steer_rate_radps: float, steer_window_m: float
                   ) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """Per vertex of ``path``: the curve speed [m/s] sqrt(a_lat / |kappa|), kappa the mean
     curvature over ``window_m`` centred there (the heading change across the window over its
@@ -207,16 +208,26 @@ def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_m
     The window is what makes an imported polyline drivable: OpenStreetMap nodes are 10-45 m
     apart on a rural road, each a corner the path rounds over a few metres only (11 m radius
     at a 27 degree node of Malbunstrasse), while a car rounds it within its lane over a
-    longer stretch (a 20 m window: 39 m there). The envelope also as a list, for the min
-    over a few dozen vertices every step (numpy's min on a slice cost 14 us of the loop's
-    step there, the list's a few)."""
+    longer stretch (a 20 m window: 39 m there). And no faster than ``steer_rate_radps``
+    turns the wheel through the steady angle atan(L kappa_lane) of the lane's curvature
+    (kappa / (1 + kappa w / 2), the lane centre's; kappa the mean over ``steer_window_m``)
+    as it changes across that window: rate / (|change| / window). The envelope also as a
+    list, for the min over a few dozen vertices every step (numpy's min on a slice cost 14 us
+    of the loop's step there, the list's a few)."""
     s = path.s_m
     half = 0.5 * window_m
     lo, hi = np.maximum(s - half, s[0]), np.minimum(s + half, s[-1])
     span = np.maximum(hi - lo, 1e-9)
     kappa = np.abs(path.heading_at(hi) - path.heading_at(lo)) / span
+    half_st = 0.5 * steer_window_m
+    lo_st, hi_st = np.maximum(s - half_st, s[0]), np.minimum(s + half_st, s[-1])
+    span_st = np.maximum(hi_st - lo_st, 1e-9)
+    mean = (path.heading_at(hi_st) - path.heading_at(lo_st)) / span_st  # signed
+    steady = np.arctan(wheelbase_m * mean / (1.0 + mean * 0.5 * path.lane_width_m))
+    turn = np.abs(np.interp(hi_st, s, steady) - np.interp(lo_st, s, steady)) / span_st
     with np.errstate(divide="ignore"):
-        v = np.minimum(np.sqrt(lat_accel_mps2 / kappa), _NO_CURVE_MPS)
+        v = np.minimum(np.minimum(np.sqrt(lat_accel_mps2 / kappa), steer_rate_radps / turn),
+                       _NO_CURVE_MPS)
     env = v.copy()
     two_a = 2.0 * decel_mps2
     ds = np.diff(s).tolist()
@@ -232,7 +243,7 @@ _NO_CURVE_MPS = 1.0e3  # [m/s] a straight stretch's curve speed: no bound
 
 
 def curve_speed_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
-                        b: BehaviourParams) -> float:
+                        b: BehaviourParams, wheelbase_m: float) -> float:
     """[m/s] the highest v_ref the road's bends allow with the ego's centre at ``s_m``: each
     bend's curve speed (``curve_lat_accel_mps2`` over the ``curve_window_m`` mean curvature)
     met ``limit_margin_s`` early along a ``limit_decel_mps2`` braking curve, and not left
@@ -240,15 +251,15 @@ def curve_speed_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
     if road.path is None:
         return math.inf
     path = road.path
-    env = _curve_speeds(path, b.curve_lat_accel_mps2, b.curve_window_m,
-                        b.limit_decel_mps2)[2]
+    env = _curve_speeds(path, b.curve_lat_accel_mps2, b.curve_window_m, b.limit_decel_mps2,
+                        wheelbase_m, b.curve_steer_rate_radps, b.curve_steer_window_m)[2]
     lo = path.segment_index(s_m - 0.5 * length_m)
     hi = path.segment_index(s_m + b.limit_margin_s * max(v_mps, 0.0)) + 1
     return min(env[lo:hi + 1])  # (no NaN: the speeds are sqrt of a positive over |kappa|)
 
 
 def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
-                        b: BehaviourParams) -> float:
+                        b: BehaviourParams, wheelbase_m: float) -> float:
     """[m/s] the lowest speed the bends allow over the stations [s_from_m, s_to_m], braking
     for those beyond included (the envelope ``curve_speed_cap_mps`` drives by; inf on a
     straight road): what a pass over them can drive at most. The curve speeds alone missed a
@@ -258,16 +269,17 @@ def curve_speed_min_mps(road: Road, s_from_m: float, s_to_m: float,
     if road.path is None:
         return math.inf
     env = _curve_speeds(road.path, b.curve_lat_accel_mps2, b.curve_window_m,
-                        b.limit_decel_mps2)[1]
+                        b.limit_decel_mps2, wheelbase_m, b.curve_steer_rate_radps,
+                        b.curve_steer_window_m)[1]
     return float(env[_segments(road.path, s_from_m, min(s_to_m, road.path.length_m))].min())
 
 
 def v_ref_cap_mps(road: Road, s_m: float, v_mps: float, length_m: float,
-                  b: BehaviourParams) -> float:
+                  b: BehaviourParams, wheelbase_m: float) -> float:
     """[m/s] the cap on every v_ref with the ego's centre at ``s_m``: the limits'
     (``speed_cap_mps``, at its front) if ``keep_speed_limit``, the bends' (``curve_speed_cap_mps``)
     if ``keep_curve_speed``; inf with neither."""
     cap = speed_cap_mps(road, s_m + 0.5 * length_m, b) if b.keep_speed_limit else math.inf
     if b.keep_curve_speed:
-        cap = min(cap, curve_speed_cap_mps(road, s_m, v_mps, length_m, b))
+        cap = min(cap, curve_speed_cap_mps(road, s_m, v_mps, length_m, b, wheelbase_m))
     return cap

@@ -77,6 +77,10 @@ class Road:
     # planner.unseen_oncoming_speed_mps says otherwise (cosim reads it from the net)
     speed_limit_mps: float = 25.0
     path: RefPath | None = None  # the centre line of a curved road
+    # [m] (entry, exit) stations of the junctions where another road meets the route (the
+    # ego lane's end before it, its start after it), in order: no pass is to be under way
+    # there (BehaviourParams.pass_clear_of_junctions)
+    junctions_m: tuple[tuple[float, float], ...] = ()
 
     @property
     def straight(self) -> bool:

@@ -34,9 +34,10 @@ from cosim.sim.route import (
     RouteError,
     centre_line,
     check_route,
-    default_route,
+    default_route_and_end,
     edge_list,
     internal_edge_message,
+    side_road_junctions,
 )
 from overtake.refpath import RefPath
 from overtake.snapshot import Road
@@ -80,6 +81,8 @@ class NetInfo:
     opposite_spans: tuple[tuple[float, float], ...] = ()
     # a left-hand-traffic net: everything above is its mirror image (module docstring)
     lefthand: bool = False
+    # why the default route (no scenario.ego_route) ends where it does; "" for a given one
+    route_end: str = ""
 
     @property
     def mirror(self) -> Mirror | None:
@@ -258,10 +261,10 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         if net.getEdge(ego_edge_id).getFunction() == "internal":
             raise NetError(f"{net_file}: {internal_edge_message(net.getEdge(ego_edge_id))}",
                            key="scenario.ego_edge")
-        names = default_route(net, ego_edge_id)
+        names, route_end = default_route_and_end(net, ego_edge_id)
         key = "scenario.net_file"
     else:
-        names, key = ego_route, "scenario.ego_route"
+        names, key, route_end = ego_route, "scenario.ego_route", ""
     try:
         route = check_route(net, names, _TOL_M)
     except RouteError as exc:
@@ -309,6 +312,10 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
     opp_spans = tuple((road.to_road_point(*e.opposite_shape[0])[0],
                        road.to_road_point(*e.opposite_shape[-1])[0]) for e in reversed(route))
     opp_start_s, _ = road.to_road(*first.opposite_shape[0])
+    junctions = tuple((float(ego_spans[k][1]), float(ego_spans[k + 1][0]))
+                      for k in side_road_junctions(net, route))
+    if junctions:
+        road = replace(road, junctions_m=junctions)
     return NetInfo(
         net_file=net_file,
         road=road,
@@ -323,6 +330,7 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         ego_spans=ego_spans,
         opposite_spans=opp_spans,
         lefthand=lefthand,
+        route_end=route_end,
     )
 
 

@@ -81,19 +81,43 @@ def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
     the only one of the highest priority (netconvert's, from the OSM road class: a secondary
     road's 11 against a side street's 3); it stops where that is not clear, and before a
     junction with traffic lights (``signal``)."""
+    return default_route_and_end(net, ego_edge)[0]
+
+
+def default_route_and_end(net: Any, ego_edge: str) -> tuple[tuple[str, ...], str]:
+    """``default_route`` and why it ends where it does ("" where the net does; for the run's
+    summary: a route that stops short of the road the user meant is otherwise only a short
+    run)."""
     route = [ego_edge]
     seen = {ego_edge}
     edge = net.getEdge(ego_edge)
     while True:
         opposite = _opposite_edge_id(edge)
-        nexts = [e for e in edge.getOutgoing()
-                 if e.getID() != opposite and abs(turn_deg(edge, e)) <= MAX_TURN_DEG
-                 and _opposite_edge_id(e) is not None]
+        ahead = [e for e in edge.getOutgoing()
+                 if e.getID() != opposite and abs(turn_deg(edge, e)) <= MAX_TURN_DEG]
+        nexts = [e for e in ahead if _opposite_edge_id(e) is not None]
         if len(nexts) > 1:
             top = max(e.getPriority() for e in nexts)
             nexts = [e for e in nexts if e.getPriority() == top]
-        if len(nexts) != 1 or nexts[0].getID() in seen or signal(edge, nexts[0]):
-            return tuple(route)
+        last = edge.getID()
+        if not nexts:
+            if not ahead:
+                turns = [e.getID() for e in edge.getOutgoing() if e.getID() != opposite]
+                return tuple(route), "" if not turns else (
+                    f"the edges on from {last!r} turn by more than {MAX_TURN_DEG:g} deg "
+                    f"({', '.join(map(repr, turns))})")
+            lanes = len(car_lanes(ahead[0]))
+            why = (f"{ahead[0].getID()!r} has {lanes} lanes in the ego's direction" if lanes != 1
+                   else f"{ahead[0].getID()!r} has no opposite lane")
+            return tuple(route), why
+        if len(nexts) > 1:
+            ids = ", ".join(repr(e.getID()) for e in nexts)
+            return tuple(route), f"the road forks after {last!r} ({ids}, the same priority)"
+        if nexts[0].getID() in seen:
+            return tuple(route), f"it would come back onto {nexts[0].getID()!r}"
+        light = signal(edge, nexts[0])
+        if light:
+            return tuple(route), f"a traffic light ({light!r}) after {last!r}"
         edge = nexts[0]
         route.append(edge.getID())
         seen.add(edge.getID())
@@ -161,6 +185,20 @@ def check_route(net: Any, route: tuple[str, ...], width_tol_m: float) -> tuple[R
             float(opp.getSpeed()), tuple(map(tuple, lane.getShape())),
             tuple(map(tuple, opp.getShape())), float(lane.getLength()),
             float(opp.getLength())))
+    return tuple(out)
+
+
+def side_road_junctions(net: Any, route: tuple[RouteEdge, ...]) -> tuple[int, ...]:
+    """Indices k of the route edges whose end junction another road for cars meets (an edge
+    in or out of it that is neither the route's nor its opposite's): a crossroads or a
+    T-junction, not a node where the road merely changes its edge."""
+    ours = {e.edge_id for e in route} | {e.opposite_edge_id for e in route}
+    out = []
+    for k, e in enumerate(route[:-1]):
+        node = net.getEdge(e.edge_id).getToNode()
+        if any(x.getFunction() != "internal" and x.getID() not in ours
+               and x.allows("passenger") for x in node.getIncoming() + node.getOutgoing()):
+            out.append(k)
     return tuple(out)
 
 

@@ -80,6 +80,7 @@ import numpy as np
 
 from cosim.sim.geometry import Mirror
 from cosim.sim.gui import GuiOptions, LiveView, StepLayers, run_options
+from cosim.sim.quantile import percentile
 from cosim.sim.replay import REPLAY_FILES, write_fcd_replay
 from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
     TRAJECTORY_COLUMNS,  # noqa: F401
@@ -103,12 +104,14 @@ from cosim.sim.step import (  # FaultCounts and PlannerLike are runner's public 
 )
 from cosim.sim.sumo_world import FCD_FILE, SumoWorld
 from cosim.sim.world import EGO_ID, WorldState
-from cosim.studies.stats import percentile
 from overtake.config import PlannerConfig, VehicleParams
 from overtake.files import FILE_MODE
 from overtake.plant import DynamicPlant, KinematicPlant, Plant
 from overtake.snapshot import Direction, PerceivedVehicle, Road
 
+_OFF_ROAD_WARN_M = 0.05  # [m] a corner this far past the road's edge is worth a warning
+_STALL_SPEED_MPS = 0.05  # [m/s] standing
+_STALL_WARN_S = 5.0  # [s] so long without a plan to move on is worth a warning
 logger = logging.getLogger(__name__)
 
 PASS_INTRUSION_M = 0.5  # [m] a lane pass starts beyond this intrusion (lane-keeping wobble)
@@ -381,6 +384,7 @@ def run_scenario(
                                monitor.summary(), faults.counts(), out_path,
                                None if sumo_driven else plant)
     summary = with_pass_records(summary, planner)
+    _warn_of_trouble(summary, recorder, config, sumo_driven)
     logger.info("%s seed %d: %s after %.1f s, %d collisions, %d overtakes, %d aborts",
                 sc.name, seed, end_reason, sim_time_s, summary.collisions,
                 summary.overtakes_completed, summary.aborts)
@@ -393,6 +397,24 @@ def run_scenario(
                 fcd_file.unlink(missing_ok=True)  # moved into place, or the write failed
     return summary
 
+
+
+def _warn_of_trouble(summary: RunSummary, recorder: Recorder, config: PlannerConfig,
+                     sumo_driven: bool) -> None:
+    """Warnings for what a run's summary holds but its exit status does not show: a footprint
+    that left the road, and a planner-driven ego that stood still with no plan to move on."""
+    off = summary.safety.max_off_road_m
+    if off is not None and off > _OFF_ROAD_WARN_M:
+        hint = "" if config.nmpc.footprint_rows or sumo_driven else (
+            "; planner.nmpc.footprint_rows = true keeps the body's corners on it in bends")
+        logger.warning("the ego's footprint left the road by up to %.2f m%s", off, hint)
+    stall_s, t0, x, y = recorder.stall
+    if stall_s >= _STALL_WARN_S:
+        road = recorder.road
+        s_m = road.to_road_point(x, y)[0] if road is not None else math.nan
+        logger.warning("the ego stood still for %.1f s from t = %.1f s (station %.0f m) with no "
+                       "plan to move on (nothing safe and reachable, or no NMPC solution): a "
+                       "bend tighter than it can follow?", stall_s, t0, s_m)
 
 
 @contextmanager
@@ -533,6 +555,9 @@ class Recorder:
         self.nmpc_failures = 0
         self.nmpc_ms: list[float] = []
         self.sources: dict[str, int] = {}  # control_source value -> steps
+        # the longest standstill without a plan: [s] duration, its start time [s] and x, y
+        self.stall: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self._stall_from: tuple[float, float, float] | None = None
         self.lane = _LanePassCounter()
         self.want_sets = record_sets
         self.sets_time_s: list[float] = []
@@ -572,6 +597,16 @@ class Recorder:
         name = str(getattr(source, "value", source))
         self.sources[name] = self.sources.get(name, 0) + 1
         self.ride_values.append((applied[0], applied[1], state[2], state[3]))
+        # standing with no plan that moves it on (nothing safe and reachable, or the NMPC
+        # failing): a bend it cannot follow, reported at the end (``stall``)
+        if state[3] < _STALL_SPEED_MPS and (name == "brake" or getattr(plan, "interim_fallback",
+                                                                        False)):
+            if self._stall_from is None:
+                self._stall_from = (time_s, state[0], state[1])
+            if time_s - self._stall_from[0] > self.stall[0]:
+                self.stall = (time_s - self._stall_from[0], *self._stall_from)
+        else:
+            self._stall_from = None
         if not self.keep_rows:
             return
         self.rows.append({

@@ -332,7 +332,7 @@ def _from_dict(
     base = base_dir if base_dir is not None else Path.cwd()
     try:
         scenario = _build(raw, base, source)
-        _validate(scenario)
+        _validate(scenario, where)
     except ConfigError as exc:
         raise exc.located(where, ScenarioError) from None
     except NetError as exc:
@@ -593,7 +593,8 @@ def check_seed(seed: int, key: str = "scenario.seed") -> None:
         raise ScenarioError(f"must be in [0, {SEED_MAX}] (SUMO's --seed), got {seed!r}", key=key)
 
 
-def _validate(sc: Scenario) -> None:
+def _validate(sc: Scenario, where: str = "") -> None:
+    """``where``: what the values came from, for warnings ("override" after ``--set``)."""
     s = sc.scenario
     check_name(s.name, "scenario.name")  # names runs/<name> and the printed summary
     check_range(s.duration_s, "scenario.duration_s", 0.0, DURATION_MAX_S)
@@ -616,7 +617,7 @@ def _validate(sc: Scenario) -> None:
         # set on top of it is harmless, but a user who set both may have meant the edge
         logger.warning("%sscenario.ego_edge %r is not used: scenario.ego_route starts at "
                        "edge %r (ego_edge only picks the default route)",
-                       f"{sc.source}: " if sc.source else "", s.ego_edge, s.ego_route[0])
+                       f"{where}: " if where else "", s.ego_edge, s.ego_route[0])
     road = net.road
     _require(s.road_end_margin_m < road.length_m, "scenario.road_end_margin_m",
              f"must be below the road's length {road.length_m:g} m, got {s.road_end_margin_m!r}")

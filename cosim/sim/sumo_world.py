@@ -607,15 +607,19 @@ class SumoWorld:
             self.move_mismatches += 1
             logger.warning("SUMO put the ego %.3f m from where it was pushed", error)
         # Expected mapping: the edge whose lane the front bumper is on.
-        _, d = self.net.road.to_road_point(px, py)
-        # near the centre line either edge is fine (on a curved road the centre line is the
-        # lanes' rounded one, up to a few cm off theirs); ":" is a junction's internal lane
-        near_m = 0.05 if self.net.road.straight else 0.25
+        s, d = self.net.road.to_road_point(px, py)
+        # Within half a lane of the centre line either edge is fine: SUMO maps a point between
+        # the lanes by distance and by the route (a front just back over the line stays on the
+        # opposite edge; 5 cm, as before, warned on ordinary returns); ":" is a junction's
+        # internal lane
+        near_m = 0.5 * self.net.road.at(s).lane_width_m
         if abs(d) > near_m and not edge_id.startswith(":"):
             expected = self.net.opposite_edges if d > 0 else self.net.ego_edges
             if edge_id not in expected:
                 self.edge_mismatches += 1
-                logger.warning("ego mapped to edge %r, expected %r", edge_id, expected)
+                logger.warning("t = %.1f s: SUMO mapped the ego's front (station %.0f m, "
+                               "d = %+.2f m) to edge %r, expected one of %r", self.time_s, s,
+                               d, edge_id, expected)
 
 
 def _route_id(base: str, k: int) -> str:

@@ -24,6 +24,8 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from cosim.sim.quantile import percentile as percentile  # re-exported: stats' API
+
 Z_95 = 1.959963984540054  # two-sided 95 % standard normal quantile
 
 RATE_NAMES = ("success_rate", "abort_rate", "collision_rate")
@@ -43,23 +45,6 @@ def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float
     lo = 0.0 if successes == 0 else max(0.0, centre - half)
     hi = 1.0 if successes == trials else min(1.0, centre + half)
     return (lo, hi)
-
-
-def percentile(values: Iterable[float], q: float) -> float:
-    """Linear-interpolation percentile (numpy's default method); nan for no values.
-
-    Written out because numpy returns nan when interpolating between two infinities
-    (an infinite TTC is a legitimate "never closing" value).
-    """
-    xs = sorted(float(v) for v in values)
-    if not xs:
-        return math.nan
-    pos = (len(xs) - 1) * q / 100.0
-    lo_i, hi_i = math.floor(pos), math.ceil(pos)
-    lo, hi = xs[lo_i], xs[hi_i]
-    if lo == hi or lo_i == hi_i:
-        return lo
-    return lo + (hi - lo) * (pos - lo_i)
 
 
 def _mean(values: Sequence[float]) -> float:

@@ -196,3 +196,32 @@ def test_no_pass_starts_that_would_end_near_the_end_of_the_road() -> None:
     just_enough = ego.s_m + reach + b.pass_end_clearance_m + 1.0
     assert Event.OVERTAKE_FAVOURABLE in events(scene(just_enough), veh, b)
     assert Event.OVERTAKE_FAVOURABLE not in events(scene(just_enough - 2.0), veh, b)
+
+
+def test_no_pass_starts_that_would_end_near_a_junction_with_a_side_road() -> None:
+    """The same scene on a long road with a side road meeting it (Road.junctions_m): the
+    pass must end pass_end_clearance_m before the first junction the ego's front has not
+    reached, as before the road's end; one behind the front, or a pass that ends in time, is
+    no reason to wait, and with pass_clear_of_junctions off only the road's end counts."""
+    veh, b = VehicleParams(), replace(BehaviourParams(), desired_speed_mps=20.0)
+    ego = EgoRoadState(100.0, -1.75, 0.0, 12.0)
+    lead = RoadVehicle("lead", 125.0, -1.75, 0.0, 12.0, 4.5, 1.8, Direction.SAME)
+
+    def favourable(entries: tuple[float, ...], params: BehaviourParams = b) -> bool:
+        junctions = tuple((s, s + 15.0) for s in entries)  # 15 m across each
+        road = Road(0.0, 0.0, 0.0, 3.5, 3000.0, 25.0, junctions_m=junctions)
+        scene = build_scene(Maneuver.FOLLOW, "lead", ego, road, (lead,), veh, RiskMapParams(),
+                            b=params)
+        return Event.OVERTAKE_FAVOURABLE in events(scene, veh, params)
+
+    reach = pass_speed_mps(lead, b) * (remaining_pass_time_s(
+        build_scene(Maneuver.FOLLOW, "lead", ego, Road(0.0, 0.0, 0.0, 3.5, 3000.0, 25.0),
+                    (lead,), veh, RiskMapParams(), b=b), veh, b) + b.overtake_margin_s)
+    just_enough = ego.s_m + reach + b.pass_end_clearance_m + 1.0
+    assert favourable(())
+    assert favourable((just_enough,))
+    assert not favourable((just_enough - 2.0,))
+    assert not favourable((just_enough - 2.0, 2500.0))  # the first one ahead counts
+    assert favourable((ego.s_m - 30.0, just_enough))  # left behind
+    assert not favourable((ego.s_m - 10.0, just_enough))  # the ego's rear still inside one
+    assert favourable((just_enough - 2.0,), replace(b, pass_clear_of_junctions=False))

@@ -159,6 +159,37 @@ def test_an_edge_with_two_lanes_in_one_direction_is_refused(tmp_path: Path, caps
     assert "edge 'fwd1' has 2 lanes in the ego's direction" in err
 
 
+def test_a_default_route_that_stops_short_says_why(curved_net: Path, tmp_path: Path) -> None:
+    # the run's summary names the reason: a short run is otherwise all a user sees
+    two_lanes = load_net_info(_write_net(tmp_path, lanes_fwd1=2), "fwd0")
+    assert two_lanes.ego_edges == ("fwd0",)
+    assert two_lanes.route_end == "'fwd1' has 2 lanes in the ego's direction"
+    corner = load_net_info(_corner_net(tmp_path), "ab")
+    assert corner.route_end.startswith("the edges on from 'ab' turn by more than 45 deg")
+    # where the net ends, or the route is given, there is nothing to say
+    assert load_net_info(curved_net, "fwd0").route_end == ""
+    assert load_net_info(curved_net, "fwd0", ("fwd0",)).route_end == ""
+
+
+def test_a_side_road_meeting_the_route_is_a_junction_of_its_road(tmp_path: Path) -> None:
+    # a straight road a -> b -> c with a side road from b to the north: the road's one
+    # junction is where the ego lane of ab ends (b, less the junction's half size)
+    net = plain_net(
+        tmp_path, "t",
+        '  <node id="a" x="0" y="0"/>\n  <node id="b" x="400" y="0"/>\n'
+        '  <node id="c" x="800" y="0"/>\n  <node id="n" x="400" y="300"/>',
+        "\n".join(f'  <edge id="{i}" from="{f}" to="{t}" numLanes="1" speed="20"/>'
+                  for i, f, t in (("ab", "a", "b"), ("ba", "b", "a"), ("bc", "b", "c"),
+                                  ("cb", "c", "b"), ("bn", "b", "n"), ("nb", "n", "b"))))
+    info = load_net_info(net, "ab", ("ab", "bc"))
+    assert len(info.road.junctions_m) == 1
+    entry, exit_ = info.road.junctions_m[0]
+    assert (entry, exit_) == (info.ego_spans[0][1], info.ego_spans[1][0])
+    assert 380.0 < entry < 400.0 < exit_ < 420.0
+    # a road that merely changes its edge has none
+    assert load_net_info(_write_net(tmp_path), "fwd0").road.junctions_m == ()
+
+
 def test_an_unknown_route_edge_is_refused(curved_net: Path, tmp_path: Path, capsys) -> None:
     err = route_refused(tmp_path, curved_net, "fwd0", ("fwd0", "fwd9"), capsys)
     assert "no edge 'fwd9'" in err and "scenario.ego_route" in err
