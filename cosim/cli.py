@@ -21,7 +21,9 @@ import argparse
 import logging
 import os
 import shutil
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import replace
@@ -44,6 +46,14 @@ Command = Callable[[argparse.Namespace], int]
 # --- output checks ---------------------------------------------------------------------------
 
 _PROBE_BYTES = 4096  # one block: a full disk refuses it
+
+
+def _path_arg(text: str) -> Path:
+    """A path option's value; an empty one is refused (Path("") is the working directory,
+    where --out "" wrote a run's files)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path")
+    return Path(text)
 
 
 @contextmanager
@@ -154,7 +164,7 @@ def _parser() -> argparse.ArgumentParser:
 def _add_run_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("scenario", nargs="?", type=Path, default=None,
                      help="scenario TOML file (default: the embedded paper scenario)")
-    run.add_argument("--out", type=Path, default=None,
+    run.add_argument("--out", type=_path_arg, default=None,
                      help="output directory (default: runs/<scenario name>)")
     run.add_argument("--seed", type=int, default=None, help="random seed (default: the file's)")
     run.add_argument("--set", dest="overrides", action="append", default=[],
@@ -172,7 +182,7 @@ def _add_attach_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sumocfg", type=Path, metavar="SIM.sumocfg", help="your SUMO configuration")
     p.add_argument("--ego", required=True, metavar="VEHICLE_ID",
                    help="the vehicle the planner drives from its departure on")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=_path_arg, default=None,
                    help="output directory (default: runs/<sumocfg name>)")
     p.add_argument("--seed", type=int, default=None, help="SUMO's seed (default: the file's)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -397,7 +407,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 def _add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, metavar="SPEC.toml",
                    help="sweep spec: base scenario(s), [grid] of --set keys, seeds")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+    p.add_argument("--out", type=_path_arg, required=True, metavar="DIR",
                    help="output directory (runs.jsonl, runs.csv, stats.csv, plots)")
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="local worker processes (default: the CPUs available); with "
@@ -426,7 +436,7 @@ def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, metavar="SPEC.toml",
                    help="a sweep spec (base scenario(s), [grid], seeds), e.g. "
                         "sumo_scenarios/compare_density.toml")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+    p.add_argument("--out", type=_path_arg, required=True, metavar="DIR",
                    help="output directory (compare.csv, compare.md, compare_*.png, "
                         "variants/)")
     variants = p.add_argument("--variants", default=None, metavar="A,B,...",
@@ -443,9 +453,9 @@ def _add_compare_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _add_report_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("docs"), metavar="DIR",
+    p.add_argument("--out", type=_path_arg, default=Path("docs"), metavar="DIR",
                    help="where results.md and figures/ go (default: docs)")
-    p.add_argument("--work", type=Path, default=None, metavar="DIR",
+    p.add_argument("--work", type=_path_arg, default=None, metavar="DIR",
                    help="keep the run directories here (default: a temporary directory)")
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="worker processes for the comparison (default: the CPUs available)")
@@ -459,7 +469,7 @@ def _add_report_arguments(p: argparse.ArgumentParser) -> None:
 def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", type=Path, default=None,
                    help="scenario TOML whose NMPC problems are replayed (default: the paper's)")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
+    p.add_argument("--out", type=_path_arg, default=None, metavar="FILE.json",
                    help="also write the figures as JSON")
     p.add_argument("--backends", default=",".join(NMPC_BACKENDS),
                    help=f"comma-separated, from {', '.join(NMPC_BACKENDS)}")
@@ -473,7 +483,7 @@ def _add_bench_arguments(p: argparse.ArgumentParser) -> None:
 def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, metavar="CAMPAIGN.toml",
                    help="campaign spec: base scenario, samples, seed, [variants], [sample]")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--out", type=_path_arg, required=True, metavar="DIR")
     p.add_argument("--workers", type=int, default=None, metavar="K")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run on a Dask cluster, e.g. tcp://host:8786")
@@ -484,7 +494,7 @@ def _add_campaign_arguments(p: argparse.ArgumentParser) -> None:
 def _add_psd_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", type=Path, metavar="SPEC.toml",
                    help="study spec, e.g. sumo_scenarios/passing_sight_distance.toml")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+    p.add_argument("--out", type=_path_arg, required=True, metavar="DIR",
                    help="output directory (psd.md, psd.csv, runs.csv, psd.png, rounds/)")
     p.add_argument("--workers", type=int, default=None, metavar="K",
                    help="local worker processes (default: the CPUs available)")
@@ -557,6 +567,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from cosim.figures.report import FIGURES, build_report
 
+    if args.workers is not None and args.workers < 1:  # before any part of it runs
+        raise ScenarioError(f"--workers: must be >= 1, got {args.workers}")
     work = nullcontext() if args.work is None else _output_dir(args.work, "--work")
     with _output_dir(args.out), work:
         path = build_report(args.out, args.work, args.workers, args.progress, args.psd)
@@ -660,13 +672,34 @@ def _cmd_psd(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (kill, a batch system's stop) ends any command as Ctrl-C does: its --out
+    removed if it made it, exit 130 (a sweep's run phase has its own, which keeps the
+    journal); the default left an empty --out behind."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the clean-up run
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     command: Command = args.func
     try:
-        return command(args)
+        with _sigterm_as_interrupt():
+            return command(args)
     except ScenarioError as exc:  # bad input, from any layer: one line, nothing written
         print(f"error: {exc}", file=sys.stderr)
         return 2

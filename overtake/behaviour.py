@@ -597,7 +597,11 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     assert lead is not None and target is not None and shape is not None
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
-    if pass_speed_mps(target, b, scene.pass_speed_cap_mps) > b.max_pass_speed_mps:
+    v_capped = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
+    if v_capped > b.max_pass_speed_mps:
+        return False
+    # a pass barely faster than the car passed takes an age beside it (the caps' doing)
+    if v_capped - target.vs_mps < b.min_pass_speed_gain_mps:
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
     # The pass ends well before the road does: a route ends at a junction or the net's edge

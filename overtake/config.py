@@ -222,6 +222,12 @@ class BehaviourParams:
     peek_headway_s: float = 2.0  # [s]
     d_safe_overtake_zone_m: float = 5.0  # [m] O reference beyond the LV's front vertex (assumed)
     overtake_speed_gain_mps: float = 3.0  # [m/s] O: v_ref >= v_LV + this (paper: v_ref > v_LV)
+    # [m/s] sigma_2 holds while the pass speed, capped by the limits and bends along the pass,
+    # is less than this above the passed vehicle's. Assumed: half the pass's own gain above; the
+    # design standard's passing model has a 12 mph (5.4 m/s) difference (AASHTO Green Book,
+    # Glennon). Without it a bend speed 0.7 m/s above a 7 m/s lead made a 60 s pass, 42 s of it
+    # in the opposite lane (a reviewer's 30 m S-bend net). 0: the paper's v_ref > v_LV only
+    min_pass_speed_gain_mps: float = 1.5
     abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
     overtake_margin_s: float = 2.0  # [s] sigma_2 margin on the predicted pass time (assumed)
     abort_margin_s: float = 1.0  # [s] sigma_4 margin on the remaining pass time (assumed)
@@ -395,7 +401,8 @@ class BehaviourParams:
         # Speeds up to 100 m/s (360 km/h), times up to a minute, distances up to a kilometre:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
         # experiments); rates and gains bounded likewise.
-        for name in ("desired_speed_mps", "overtake_speed_gain_mps", "abort_speed_drop_mps",
+        for name in ("desired_speed_mps", "overtake_speed_gain_mps", "min_pass_speed_gain_mps",
+                     "abort_speed_drop_mps",
                      "fallback_speed_drop_mps", "max_pass_speed_mps", "retry_speed_change_mps",
                      "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
             _within(self, name, 0.0, 100.0)  # [m/s]

@@ -37,7 +37,14 @@ from cosim.figures.style import (
     new_figure,
     rectangle,
 )
-from cosim.sim.rundir import RunDirError, RunRecord, VehicleTrack, read_run, step_s
+from cosim.sim.rundir import (
+    FIGURE_FILES,
+    RunDirError,
+    RunRecord,
+    VehicleTrack,
+    read_run,
+    step_s,
+)
 from overtake.files import atomic_write
 from overtake.snapshot import Road
 
@@ -46,7 +53,6 @@ __all__ = ["FIGURE_FILES", "RunDirError", "new_figure", "plot_commands", "plot_p
 
 logger = logging.getLogger(__name__)
 
-FIGURE_FILES = ("topview.png", "commands.png", "predictions.png")
 _DPI = 120
 
 

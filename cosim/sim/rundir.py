@@ -49,6 +49,9 @@ TRAJECTORY_FILE = "trajectory.csv"
 VEHICLES_FILE = "vehicles.csv"
 PLANS_FILE = "plans.npz"
 SETS_FILE = "sets.npz"
+# what `overtake plot` (and `run --plot`) draws from a run: stale once the run is rewritten
+FIGURE_FILES = ("topview.png", "commands.png", "predictions.png")
+DRAWN_FILES = (*FIGURE_FILES, "animation.gif", "animation.mp4")
 REQUIRED_FILES = (SUMMARY_FILE, SCENARIO_FILE, TRAJECTORY_FILE, VEHICLES_FILE, PLANS_FILE)
 
 
@@ -272,12 +275,13 @@ def write_run(out_dir: str | Path, record: RunRecord,
 
     ``extra(path)`` writes further files of this run (SUMO's FCD output) after the data
     files and before the manifest, and returns their names for the manifest. Files of the
-    previous run that this one does not write (an old sets.npz, fcd.xml) are removed, so
-    the directory never mixes two runs. An OSError names the file it happened on.
+    previous run that this one does not write (an old sets.npz, fcd.xml, the figures drawn
+    from it) are removed, so the directory never mixes two runs. An OSError names the file
+    it happened on.
     """
     path = Path(out_dir)
     path.mkdir(parents=True, exist_ok=True)
-    stale = {SETS_FILE, *_listed_files(path)}
+    stale = {SETS_FILE, *DRAWN_FILES, *_listed_files(path)}
     # Until the new manifest is written the directory must not pass for the old run.
     _named(path / MANIFEST_FILE, lambda p: p.unlink(missing_ok=True))
     write_file(path / SUMMARY_FILE, lambda f: f.write(

@@ -67,7 +67,9 @@ import gc
 import logging
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -337,7 +339,9 @@ def run_scenario(
                            faults, monitor, recorder, road, step_s,
                            scenario.perception.range_m, sc.road_end_margin_m)
         step.start(world.read(), state)
-        with heap_frozen():  # the set-up's objects out of the loop's collections
+        # the set-up's objects out of the loop's collections; a Ctrl-C that a solver swallows
+        # (CasADi turns one during IPOPT's callbacks into a failed solve) still ends the run
+        with heap_frozen(), interrupts_kept() as interrupted:
             loop_start = time.perf_counter()
             for _ in range(n_steps):
                 t_begin = time.perf_counter()
@@ -359,6 +363,8 @@ def run_scenario(
                     stages = {"sumo_step": t_stepped - t_begin}
                 else:
                     plan = step.plan()  # range, or sight lines (cosim.sim.sight); faults
+                    if interrupted.is_set():
+                        raise KeyboardInterrupt
                     t_planned = time.perf_counter()
                     if view is not None:  # drawn before the step that shows it
                         view.update(step.ws.time_s, plan, (step.state[0], step.state[1]))
@@ -415,6 +421,33 @@ def _warn_of_trouble(summary: RunSummary, recorder: Recorder, config: PlannerCon
         logger.warning("the ego stood still for %.1f s from t = %.1f s (station %.0f m) with no "
                        "plan to move on (nothing safe and reachable, or no NMPC solution): a "
                        "bend tighter than it can follow?", stall_s, t0, s_m)
+
+
+@contextmanager
+def interrupts_kept() -> Iterator[threading.Event]:
+    """An event set by every SIGINT while the block runs (the handler before it still runs
+    too). CasADi's IPOPT interface catches the KeyboardInterrupt raised inside its callbacks
+    and returns a failed solve ("NonIpopt_Exception_Thrown"): the run went on to exit 0 with
+    its trajectory changed from that step. Off the main thread (a Dask worker's) signals
+    cannot be caught: the event stays clear."""
+    event = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield event
+        return
+    before = signal.getsignal(signal.SIGINT)
+
+    def handler(signum: int, frame: Any) -> None:
+        event.set()
+        if callable(before):
+            before(signum, frame)
+        elif before != signal.SIG_IGN:
+            signal.default_int_handler(signum, frame)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield event
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 @contextmanager

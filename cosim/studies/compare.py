@@ -57,6 +57,7 @@ from cosim.studies.sweep import (
     SweepPlot,
     SweepResult,
     SweepSpec,
+    check_resumable,
     load_sweep_spec,
     plan_runs,
     read_journal,
@@ -186,12 +187,13 @@ def _prepare(spec_path: Path, out_dir: Path, variants: tuple[Variant, ...], resu
     if out_dir.exists() and not out_dir.is_dir():
         raise CompareError(f"--out {out_dir}: exists and is not a directory")
     texts = {v.name: derived_spec_text(spec, v) for v in variants}
+    derived: dict[str, SweepSpec] = {}
     with tempfile.TemporaryDirectory(prefix="overtake-compare-") as tmp:
         for name, text in texts.items():
             path = Path(tmp) / f"{name}.toml"
             atomic_write_text(path, text)
             try:
-                load_sweep_spec(path)
+                derived[name] = load_sweep_spec(path)
             except ScenarioError as exc:
                 message = str(exc).replace(str(path), f"{spec.path} (variant {name})")
                 raise CompareError(message) from None
@@ -200,6 +202,8 @@ def _prepare(spec_path: Path, out_dir: Path, variants: tuple[Variant, ...], resu
         if journal.exists() and not resume:
             raise CompareError(f"--out {out_dir}: already holds a comparison ({journal}); "
                                f"use --resume to continue it or choose another directory")
+        if resume:  # another spec's comparison: its runs would be mixed in (as run_sweep's)
+            check_resumable(spec.path, plan_runs(derived[name]), journal.parent)
     return spec, texts
 
 

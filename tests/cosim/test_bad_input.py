@@ -263,3 +263,30 @@ def test_resume_over_a_journal_that_is_no_journal_is_one_error_line(tmp_path, ca
     assert (path.read_bytes() if path.is_file() else None) == before
     assert not any((out / name).exists() for name in ("runs.csv", "stats.csv",
                                                         "sweep_spec.toml", "sweep.json"))
+
+
+def test_report_refuses_workers_below_one_before_any_part_of_it_runs(tmp_path, capsys):
+    out = tmp_path / "report"
+    assert main(["report", "--out", str(out), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --workers") and err.count("\n") == 1
+    assert not out.exists()
+
+
+@pytest.mark.sumo
+def test_sigterm_ends_a_run_as_ctrl_c_does_leaving_nothing(tmp_path):
+    # the default SIGTERM left an empty --out and exit 143; now: removed, exit 130
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "run", "--out", str(out),
+                             "--set", "scenario.duration_s=600"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60.0
+    while not out.exists() and time.monotonic() < deadline:  # the run has started
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip().endswith("error: interrupted")
+    assert not out.exists()

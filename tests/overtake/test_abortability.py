@@ -225,3 +225,23 @@ def test_no_pass_starts_that_would_end_near_a_junction_with_a_side_road() -> Non
     assert favourable((ego.s_m - 30.0, just_enough))  # left behind
     assert not favourable((ego.s_m - 10.0, just_enough))  # the ego's rear still inside one
     assert favourable((just_enough - 2.0,), replace(b, pass_clear_of_junctions=False))
+
+
+def test_no_pass_starts_that_the_caps_would_make_barely_faster_than_the_lead() -> None:
+    """A bend or limit along the pass that holds the pass speed within
+    min_pass_speed_gain_mps of the lead's makes sigma_2 wait (such a pass took 60 s); a cap
+    that leaves more, or the gain set to 0 (the paper's v_ref > v_LV), does not."""
+    veh, b = VehicleParams(), replace(BehaviourParams(), desired_speed_mps=20.0)
+    ego = EgoRoadState(100.0, -1.75, 0.0, 12.0)
+    lead = RoadVehicle("lead", 125.0, -1.75, 0.0, 12.0, 4.5, 1.8, Direction.SAME)
+    road = Road(0.0, 0.0, 0.0, 3.5, 3000.0, 25.0)
+
+    def favourable(cap_mps: float, params: BehaviourParams = b) -> bool:
+        scene = replace(build_scene(Maneuver.FOLLOW, "lead", ego, road, (lead,), veh,
+                                    RiskMapParams(), b=params), pass_speed_cap_mps=cap_mps)
+        return Event.OVERTAKE_FAVOURABLE in events(scene, veh, params)
+
+    assert favourable(math.inf)
+    assert favourable(lead.vs_mps + b.min_pass_speed_gain_mps + 0.1)
+    assert not favourable(lead.vs_mps + b.min_pass_speed_gain_mps - 0.1)
+    assert favourable(lead.vs_mps + 0.5, replace(b, min_pass_speed_gain_mps=0.0))

@@ -83,6 +83,7 @@ from cosim.studies.sweep.run import (
     SWEEP_JSON,
     SweepPlot,
     SweepResult,
+    check_resumable,
     run_sweep,
 )
 from cosim.studies.sweep.spec import (
@@ -102,7 +103,7 @@ from cosim.studies.sweep.spec import (
 
 __all__ = [
     "DENSITY_KEY", "ISOLATION_MODES", "JOURNAL", "RUNS_CSV", "SPEC_COPY", "SPEC_KEYS",
-    "STATS_CSV", "SWEEP_JSON", "Isolation",
+    "STATS_CSV", "SWEEP_JSON", "Isolation", "check_resumable",
     "GridPoint", "RunFunction", "RunOutcome", "RunTask", "SweepError", "SweepPlot",
     "SweepResult", "SweepSpec", "_child_main", "config_hash",
     "default_workers", "execute_in_worker", "execute_inline", "execute_run", "first_abort_t_s",

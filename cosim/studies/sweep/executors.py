@@ -541,6 +541,22 @@ class _LocalBackend:
                         proc.join(1.0)
 
 
+def _check_scheduler_address(address: str) -> None:
+    """[scheme://]host:port with a host that resolves, refused before Dask sees it: a Client
+    half-made from a bad address hung for 40 s at exit and printed a traceback."""
+    scheme, sep, rest = address.rpartition("://")
+    if sep and scheme not in ("tcp", "tls"):
+        raise SweepError(f"--scheduler {address}: expected tcp://host:port or tls://host:port")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SweepError(f"--scheduler {address}: expected host:port, e.g. tcp://host:8786")
+    try:
+        socket.getaddrinfo(host.strip("[]"), int(port))
+    except (OSError, UnicodeError) as exc:
+        raise SweepError(f"--scheduler {address}: cannot resolve host {host!r} "
+                         f"({_one_line(str(exc))})") from None
+
+
 class _DaskBackend:
     def __init__(self, address: str, max_in_flight: int | None) -> None:
         try:
@@ -549,6 +565,7 @@ class _DaskBackend:
             raise SweepError(
                 "--scheduler needs Dask distributed: pip install 'overtake[distributed]'"
             ) from exc
+        _check_scheduler_address(address)
         try:
             self._client = Client(address, timeout=_DASK_CONNECT_TIMEOUT_S,
                                   set_as_default=False)

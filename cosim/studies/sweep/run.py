@@ -134,6 +134,8 @@ def run_sweep(
         raise SweepError(f"--out {out_dir}: exists and is not a directory")
     _check_fresh(out_dir, resume)  # refused before anything is written; again under the lock
     tasks = plan_runs(spec, out_dir, run_fn)
+    if resume:  # again under the lock, with the journal as it is then
+        check_resumable(spec.path, tasks, out_dir)
     dask = _DaskBackend(scheduler, workers) if scheduler else None  # before creating anything
     try:
         lock = _lock_out_dir(out_dir)
@@ -159,6 +161,13 @@ def _run_locked(
             dask.close()
         raise
     records = read_journal(journal_path) if resume else {}
+    if resume:
+        try:
+            check_resumable(spec.path, tasks, out_dir, records)
+        except SweepError:
+            if dask is not None:
+                dask.close()
+            raise
     todo = [t for t in tasks if records.get(t.run_id, {}).get("status") != "ok"]
     n_skipped = len(tasks) - len(todo)
     if resume:
@@ -259,6 +268,26 @@ def _run_locked(
                 grid={k: list(v) for k, v in spec.grid}, python=sys.version.split()[0])
     atomic_write_text(out_dir / SWEEP_JSON, json.dumps(info, indent=2) + "\n")
     return result
+
+
+def check_resumable(spec_path: Path, tasks: Sequence[RunTask], out_dir: Path,
+                    records: Mapping[str, Any] | None = None) -> None:
+    """--resume adds this spec's runs to those journaled in ``out_dir``: it may extend the
+    sweep (more seeds, more grid values), but a journaled run this spec does not plan is
+    another sweep's, whose outputs it would replace and whose runs it would mix in: refused."""
+    if records is None:
+        journal = out_dir / JOURNAL
+        if not journal.exists():
+            return
+        records = read_journal(journal)
+    planned = {t.run_id for t in tasks}
+    foreign = [run_id for run_id in records if run_id not in planned]
+    if foreign:
+        raise SweepError(f"differs from the sweep {out_dir} was started with: {len(foreign)} "
+                         f"of its {len(records)} journaled runs are not among this spec's "
+                         f"(e.g. {foreign[0]}); use another --out, or the spec it was "
+                         "started with (extended by seeds or grid values if need be)",
+                         file=spec_path)
 
 
 def _check_fresh(out_dir: Path, resume: bool) -> None:

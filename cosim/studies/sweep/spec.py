@@ -6,6 +6,7 @@ import functools
 import hashlib
 import itertools
 import json
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,8 @@ from cosim.sim.schema import ConfigError, build, check_range, join_key, parse, r
 SPEC_KEYS = ("base", "seeds", "grid", "timeout_s", "save_runs", "seed_from_scenario")
 DENSITY_KEY = "oncoming.flow_veh_per_hour"  # the preferred x axis of the plots
 SEEDS_MAX = 100_000
+POINTS_MAX = 10_000  # grid points x base scenarios (each validated up front)
+RUNS_MAX = 1_000_000  # runs in one sweep (four days at the density sweep's pace, 2 cores)
 
 RunFunction = Callable[..., Any]  # run_scenario(scenario, seed=..., out_dir=...) -> RunSummary
 
@@ -221,6 +224,12 @@ def load_sweep_spec(path: str | Path) -> SweepSpec:
     else:  # clashing names: the path as written in the spec tells them apart
         labels = [str(b) for b in base_list]
 
+    n_points = len(scenarios) * math.prod(len(vals) for _, vals in grid)
+    if n_points > POINTS_MAX or n_points * seeds > RUNS_MAX:
+        # refused before each point is built (10 million runs took minutes to plan)
+        raise SweepError(f"plans {n_points} grid point(s) x {seeds} seed(s) = "
+                         f"{n_points * seeds} runs; at most {POINTS_MAX} points and "
+                         f"{RUNS_MAX} runs", file=path, key="grid")
     points: list[GridPoint] = []
     for label, sc in zip(labels, scenarios):
         combos = itertools.product(*(vals for _, vals in grid)) if grid else [()]

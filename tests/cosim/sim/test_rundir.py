@@ -117,11 +117,18 @@ def test_a_rewrite_reads_back_as_the_new_run_only(tmp_path: Path) -> None:
         return ["fcd.xml"]
 
     write_run(tmp_path, _record(), extra=fcd)
+    for name in ("topview.png", "animation.gif"):  # `overtake plot` drew the first run
+        (tmp_path / name).write_bytes(b"figure of the first run")
+    (tmp_path / "notes.txt").write_text("the user's own")
     new = _record(k=3, with_sets=False)
     new.summary["seed"] = 4
     write_run(tmp_path, new)
-    # the first run's sets.npz and fcd.xml are gone, not just left out of the manifest
+    # the first run's sets.npz, fcd.xml and figures are gone, not just left out of the
+    # manifest; a file that is no run's is left alone
     assert not (tmp_path / "sets.npz").exists() and not (tmp_path / "fcd.xml").exists()
+    assert not (tmp_path / "topview.png").exists() and not (tmp_path / "animation.gif").exists()
+    assert (tmp_path / "notes.txt").read_text() == "the user's own"
+    (tmp_path / "notes.txt").unlink()
     manifest = json.loads((tmp_path / MANIFEST_FILE).read_text())
     assert sorted(manifest["files"]) == sorted(p.name for p in tmp_path.iterdir()
                                                if p.name != MANIFEST_FILE)

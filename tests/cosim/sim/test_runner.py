@@ -251,3 +251,30 @@ def test_the_loop_runs_with_the_set_up_frozen_and_hands_it_back(
         assert mine - 100 < gc.get_freeze_count() <= mine
     finally:
         gc.unfreeze()
+
+
+@pytest.mark.sumo
+def test_a_ctrl_c_that_the_solver_swallows_still_ends_the_run() -> None:
+    """CasADi's IPOPT interface catches a KeyboardInterrupt raised in its callbacks and
+    returns a failed solve; the run went on to exit 0 with its trajectory changed. A planner
+    standing in for it takes the SIGINT (the handler runs: the KeyboardInterrupt is raised)
+    and swallows it, as IPOPT does: the run stops at that step all the same."""
+    import signal
+
+    steps = []
+
+    class Swallowing(LaneSpeedPlanner):
+        def step(self, snap: Any) -> Any:
+            steps.append(snap.time_s)
+            if len(steps) == 5:
+                try:
+                    signal.raise_signal(signal.SIGINT)
+                except KeyboardInterrupt:
+                    pass  # swallowed
+            return super().step(snap)
+
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(_scenario(), planner_factory=lambda c: Swallowing(c))
+    assert len(steps) == 5
+    assert signal.getsignal(signal.SIGINT) is before  # handed back

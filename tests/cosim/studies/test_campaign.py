@@ -53,8 +53,13 @@ def test_an_unknown_sample_key_is_rejected_before_anything_is_written(tmp_path, 
 
 
 @pytest.mark.sumo
-def test_a_tiny_campaign_runs_every_sample_under_every_variant_with_the_same_seed(tmp_path):
-    out = tmp_path / "out"
+def test_a_tiny_campaign_runs_every_sample_under_every_variant_with_the_same_seed(
+        tmp_path, monkeypatch):
+    # --out relative to the working directory, as the README's example has it (the generated
+    # sweep spec once named its samples relative to that, and the sweep read them relative
+    # to itself: out/out/samples)
+    monkeypatch.chdir(tmp_path)
+    out = Path("out")
     reports, result = run_campaign(_spec(tmp_path), out, workers=2, progress=False)
     assert result.n_errors == 0
     assert [r.variant for r in reports] == ["planner", "no_abort"]

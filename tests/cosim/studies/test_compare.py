@@ -17,7 +17,7 @@ from cosim.studies.compare import (
     run_compare,
     select_variants,
 )
-from cosim.studies.sweep import load_sweep_spec
+from cosim.studies.sweep import SweepError, load_sweep_spec
 from tests.helpers import compare_hooks as hooks
 
 DENSITY_BASE = Path(__file__).resolve().parents[3] / "sumo_scenarios" / "density_base.toml"
@@ -98,6 +98,15 @@ def test_compare_table_with_a_variant_column(tmp_path: Path) -> None:
                         progress=False, resume=True, run_fn=hooks.fake_variant_run,
                         isolate=False)
     assert sum(r.n_executed for _, r in again.sweeps) == 0
+    # another grid's comparison is not resumed into this one: nothing of it is touched
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    other = tmp_path / "other"
+    other.mkdir()
+    with pytest.raises(SweepError, match="differs from the sweep"):
+        run_compare(_spec(other, '"oncoming.flow_veh_per_hour" = [50, 600]'), out,
+                    variants=["sumo_driver"], workers=1, progress=False, resume=True,
+                    run_fn=hooks.fake_variant_run, isolate=False)
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
 
 def test_bad_input_is_exit_2_and_writes_nothing(tmp_path: Path, capsys) -> None:

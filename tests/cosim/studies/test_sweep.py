@@ -8,6 +8,7 @@ import csv
 import json
 import logging
 import math
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -163,6 +164,25 @@ def test_bad_scheduler_is_a_clean_error(tmp_path: Path,
     assert not out.exists()
 
 
+@pytest.mark.parametrize("address", ["foo", "tcp://", "udp://host:8786", "tcp://host:99999",
+                                     "tcp://no-such-host.invalid:8786"])
+def test_a_malformed_scheduler_address_is_refused_before_dask_sees_it(
+        tmp_path: Path, address: str) -> None:
+    # a Client half-made from "foo" hung for 40 s at exit and printed a traceback
+    out = tmp_path / "out"
+    with pytest.raises(SweepError, match=f"--scheduler {re.escape(address)}: "
+                                         "(expected|cannot resolve)"):
+        run_sweep(basic_spec(tmp_path), out, scheduler=address, progress=False)
+    assert not out.exists()
+
+
+def test_a_grid_of_too_many_runs_is_refused_before_it_is_planned(tmp_path: Path) -> None:
+    flows = "[" + ", ".join(str(10 * i) for i in range(20)) + "]"
+    with pytest.raises(SweepError) as err:
+        load_sweep_spec(basic_spec(tmp_path, seeds=100_000, flows=flows))
+    assert err.value.key == "grid" and "2000000 runs" in err.value.message
+
+
 def test_missing_distributed_is_a_clean_error(tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # makes the import fail
@@ -179,6 +199,25 @@ def test_existing_sweep_needs_resume(tmp_path: Path) -> None:
     with pytest.raises(SweepError, match="--resume"):
         run_sweep(basic_spec(tmp_path), out, workers=1, progress=False, run_fn=hooks.fake_run)
     assert sorted(p.name for p in out.iterdir()) == [JOURNAL]
+
+
+def test_resuming_a_sweep_with_a_spec_that_does_not_hold_its_runs_is_refused(
+        tmp_path: Path) -> None:
+    spec, out = basic_spec(tmp_path), tmp_path / "out"
+    run_sweep(spec, out, workers=1, progress=False, run_fn=hooks.fake_run)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    other = write_spec(tmp_path, f'base = "{PAPER}"\nseeds = 3\n[grid]\n'
+                                 '"oncoming.flow_veh_per_hour" = [0, 200]\n', "other.toml")
+    with pytest.raises(SweepError, match="differs from the sweep") as err:
+        run_sweep(other, out, workers=1, progress=False, run_fn=hooks.fake_run, resume=True)
+    assert err.value.file == str(other)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert "2 of its 4 journaled runs" in err.value.message  # flow 100's
+    # the same spec with a comment added is the same spec
+    spec.write_text("# resumed\n" + spec.read_text())
+    result = run_sweep(spec, out, workers=1, progress=False, run_fn=hooks.fake_run,
+                       resume=True)
+    assert result.n_skipped == result.n_planned
 
 
 def test_toml_literals_round_trip() -> None:
