@@ -71,6 +71,9 @@ def _output_dir(path: Path, option: str = "--out") -> Iterator[Path]:
     except OSError as exc:
         _remove_empty(made)
         raise ScenarioError(f"{option} {path}: cannot write there ({_reason(exc)})") from None
+    except BaseException:  # an interrupt while probing
+        _remove_empty(made)
+        raise
     try:
         yield path
     except BaseException:
@@ -582,8 +585,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
     unknown = [b for b in backends if b not in NMPC_BACKENDS]
     if unknown or not backends:
-        raise ScenarioError(f"--backends: unknown backend {unknown[0] if unknown else '(none)'!r}"
-                            f"; choose from {', '.join(NMPC_BACKENDS)}")
+        what = f"unknown backend {unknown[0]!r}" if unknown else "no backend given"
+        raise ScenarioError(f"--backends: {what}; choose from {', '.join(NMPC_BACKENDS)}")
     if args.repeats < 1:
         raise ScenarioError(f"--repeats: must be >= 1, got {args.repeats}")
     if args.out is not None:

@@ -254,6 +254,9 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
     except (xml.sax.SAXException, OSError, ValueError, KeyError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise NetError(f"{net_file}: not a readable SUMO network ({reason})") from exc
+    if not net.getEdges(withInternal=False):  # e.g. a vtypes or route file as the net
+        raise NetError(f"{net_file}: not a SUMO network (no edges in it)",
+                       key="scenario.net_file")
     if not ego_route:
         if not net.hasEdge(ego_edge_id):
             raise NetError(f"{net_file}: no edge {ego_edge_id!r} (edges: {edge_list(net)})",

@@ -481,6 +481,10 @@ def _read_table(path: Path, columns: Sequence[str]) -> list[list[str]]:
         rows = list(csv.reader(f))
     if not rows or tuple(rows[0]) != tuple(columns):
         raise ValueError(f"{path.name} has other columns than {', '.join(columns)}")
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != len(columns):
+            raise ValueError(f"line {line} has {len(row)} of its {len(columns)} fields "
+                             "(a file cut short?)")
     return rows[1:]
 
 

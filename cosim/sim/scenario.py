@@ -357,7 +357,10 @@ def apply_overrides(scenario: Scenario, overrides: Iterable[str]) -> Scenario:
         keys = dotted.split(".")
         if len(keys) < 2 or not all(keys):
             raise ScenarioError(f"override {item!r}: expected section.key=value")
-        value = parse_literal(text)
+        try:
+            value = parse_literal(text)
+        except ScenarioError as exc:
+            raise ScenarioError(f"override {item!r}: {exc}") from None
         section = keys[0]
         if section == "vehicles":
             if len(keys) != 3:
@@ -494,10 +497,14 @@ def _planner_value(sub: str, name: str, value: Any, where: str) -> Any:
 
 
 def parse_literal(text: str) -> Any:
-    """An override's value: a TOML literal, else (a bare word) the text as a string."""
+    """An override's value: a TOML literal, else (a bare word) the text as a string. Text
+    that opens an array, a table or a quoted string must be a whole literal: '[1,' taken as
+    a string was then refused as "expected an array, got '[1,'"."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except tomllib.TOMLDecodeError as exc:
+        if text.lstrip()[:1] in ("[", "{", '"', "'"):
+            raise ScenarioError(f"value {text!r} is not a TOML literal ({exc})") from None
         return text  # a bare word: take it as a string
 
 
@@ -582,6 +589,7 @@ def _speed(value: float, key: str, vtype: str, limits: Mapping[str, float]) -> N
 def _sumo_path(path: Path, key: str) -> None:
     # SUMO splits --net-file / --additional-files lists at commas
     _require("," not in str(path), key, f"SUMO cannot load a path with a comma: {path}")
+    _require(not path.is_dir(), key, f"is a directory, not a file: {path}")
     _require(path.is_file(), key, f"no such file: {path}")
 
 
@@ -597,8 +605,8 @@ def _validate(sc: Scenario, where: str = "") -> None:
     """``where``: what the values came from, for warnings ("override" after ``--set``)."""
     s = sc.scenario
     check_name(s.name, "scenario.name")  # names runs/<name> and the printed summary
-    check_range(s.duration_s, "scenario.duration_s", 0.0, DURATION_MAX_S)
     _positive(s.duration_s, "scenario.duration_s")
+    check_range(s.duration_s, "scenario.duration_s", 0.0, DURATION_MAX_S)
     _positive(s.step_s, "scenario.step_s")
     check_range(s.step_s, "scenario.step_s", STEP_MIN_S, STEP_MAX_S)
     _require(s.step_s <= s.duration_s, "scenario.step_s",
@@ -728,7 +736,7 @@ def _validate(sc: Scenario, where: str = "") -> None:
 
 def _station(value: float, key: str, upper_m: float) -> None:
     _require(0.0 <= value <= upper_m, key,
-             f"station {value!r} m is outside the road [0, {upper_m:g}] m")
+             f"station {round(value, 3)!r} m is outside the road [0, {upper_m:g}] m")
 
 
 def _on_an_edge(net: NetInfo, s_m: float, direction: Direction, key: str, what: str) -> None:

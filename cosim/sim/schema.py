@@ -121,6 +121,8 @@ def read_toml(path: Path, what: str, error: type[ConfigError]) -> dict[str, Any]
                     file=path) from exc
     except ValueError as exc:  # e.g. a NUL byte in the path
         raise error(f"cannot read {what} ({exc})", file=path) from exc
+    if text.startswith("\ufeff"):  # a byte-order mark (Windows editors): TOML has none
+        text = text[1:]
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

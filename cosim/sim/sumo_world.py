@@ -241,6 +241,7 @@ class SumoWorld:
         refused: tuple[type[BaseException], ...] = (
             self._sim.TraCIException, *([self._sim.FatalTraCIError]
                                         if hasattr(self._sim, "FatalTraCIError") else []))
+        told = ""  # what libsumo wrote to stderr while loading
         try:
             if self.gui:  # its process may outlive the connection (the window stays open)
                 self._process = start_sumo(self._sim, self.sumo_command())
@@ -248,11 +249,22 @@ class SumoWorld:
                 # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
                 self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
             else:
-                self._sim.start(self.sumo_command())
-        except refused as exc:  # SUMO printed its reason ("Error: ...") on stderr already
+                with _stderr_kept() as said:
+                    try:
+                        self._sim.start(self.sumo_command())
+                    finally:
+                        told = said()
+                if told:  # SUMO's warnings on loading: passed on as they came
+                    sys.stderr.write(told)
+        except refused as exc:
+            # libsumo prints its reason ("Error: ...") on the process's stderr, which a
+            # batch's run worker does not show: it goes into the message (traci's SUMO
+            # process prints it itself)
             s = self.scenario.scenario
-            raise ScenarioError(f"SUMO refused to load the net or the vehicle types ({exc}; "
-                                f"its message is above)", file=s.vtypes_file,
+            reason = " ".join(line.strip() for line in told.splitlines()
+                              if line.startswith("Error")) or "its message is above"
+            raise ScenarioError(f"SUMO refused to load the net or the vehicle types ({exc}: "
+                                f"{reason})", file=s.vtypes_file,
                                 key="scenario.vtypes_file") from None
         _active = True
         self._started = True
@@ -620,6 +632,34 @@ class SumoWorld:
                 logger.warning("t = %.1f s: SUMO mapped the ego's front (station %.0f m, "
                                "d = %+.2f m) to edge %r, expected one of %r", self.time_s, s,
                                d, edge_id, expected)
+
+
+@contextlib.contextmanager
+def _stderr_kept() -> Any:
+    """File descriptor 2 into a temporary file while the block runs; yields a function that
+    returns what was written (C++ writes to it directly, past sys.stderr)."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        restored = False
+
+        def said() -> str:
+            nonlocal restored
+            if not restored:
+                os.dup2(saved, 2)
+                restored = True
+            tmp.seek(0)
+            return tmp.read().decode("utf-8", "replace")
+
+        try:
+            yield said
+        finally:
+            if not restored:
+                os.dup2(saved, 2)
+            os.close(saved)
 
 
 def _route_id(base: str, k: int) -> str:

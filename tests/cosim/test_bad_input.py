@@ -62,6 +62,11 @@ def test_bad_scenario_input_gives_one_error_line_exit_2_and_writes_nothing(
     ("ego.desired_speed=-1", "desired_speed"),
     ("nosuchsection.key=1", "nosuchsection"),
     ("planner.abort", "planner.abort"),
+    ("scenario.ego_route=[1,", "not a TOML literal"),  # not taken as the string '[1,'
+    ('scenario.net_file="/"', "is a directory"),
+    (f'scenario.net_file="{Path(__file__).parents[2] / "sumo_scenarios" / "vtypes.xml"}"',
+     "not a SUMO network"),
+    ("lead.start_gap_m=5000", "station 5054.8 m is outside the road"),
 ])
 def test_bad_overrides_give_one_error_line_and_exit_2(tmp_path, capsys, override, needle):
     out = tmp_path / "out"
@@ -200,6 +205,14 @@ def test_a_vtypes_file_sumo_refuses_at_start_is_one_error_line_naming_it(tmp_pat
 
 # --- encodings ------------------------------------------------------------------------------
 
+def test_a_scenario_file_saved_with_a_byte_order_mark_reads_as_without(tmp_path, capsys):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf[scenario]\nname = 'bom'\nduration_s = 0.5\n")
+    from cosim.sim.scenario import load_scenario
+
+    assert load_scenario(path).scenario.name == "bom"
+
+
 @pytest.mark.parametrize("data", ["[scenario]\nname = 'caf\u00e9'\n".encode("latin-1"),
                                   bytes(range(256)) * 4])
 def test_a_scenario_or_sweep_file_that_is_not_utf8_is_one_error_line(tmp_path, capsys, data):
@@ -288,5 +301,8 @@ def test_sigterm_ends_a_run_as_ctrl_c_does_leaving_nothing(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and err.strip().endswith("error: interrupted")
+    # 130, or killed by the SIGINT Python re-raises at exit now and then (a shell shows 130
+    # for both); the same with Ctrl-C itself
+    assert proc.returncode in (130, -signal.SIGINT)
+    assert err.strip().endswith("error: interrupted")
     assert not out.exists()
