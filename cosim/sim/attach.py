@@ -25,7 +25,8 @@ vehicles' footprints), the planner's plan integrated by the plant and the pose p
 ``moveToXY``. Its state is the integrated one, never read back. ``time_s`` in the outputs
 is 0 at the departure (the SUMO time of it is in scenario.json). Control ends at the road's
 end (``road_end``), after ``scenario.duration_s`` once back on its route's edge near its
-lane's centre (``duration``), when SUMO removes the vehicle (``arrived``) or when the caller
+lane's centre (``duration``), when SUMO removes the vehicle (``arrived``; ``teleported`` when
+it was stuck for --time-to-teleport) or when the caller
 finishes it (``finish``; the CLI at the sumocfg's end: ``duration``); the vehicle is then
 handed back to SUMO's driver, with the rest of its route.
 
@@ -47,6 +48,7 @@ import os
 import sys
 import tempfile
 import time
+import weakref
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
@@ -231,6 +233,8 @@ class Departure:
     beyond_reason: str = ""
 
 
+_PERSON_MIN_M = 0.5  # [m] a person's footprint at least this long and wide (SUMO's: 0.21 x 0.48)
+
 class _UserWorld:
     """Reads a user's simulation (plain getters) and places the attached vehicle."""
 
@@ -312,12 +316,49 @@ class _UserWorld:
                 ego_sumo = vehicle
             else:
                 vehicles.append(vehicle)
+        vehicles.extend(self._persons())
         collisions = tuple(
             SumoCollision(_run_id(c.collider, self.vehicle_id), _run_id(c.victim,
                           self.vehicle_id), c.type, c.lane, c.pos)
             for c in self.sim.simulation.getCollisions())
         return WorldState(time_s=self.time_s(), road=road, vehicles=tuple(vehicles),
                           ego_sumo=ego_sumo, ego_edge_id="", collisions=collisions)
+
+    def _persons(self) -> list[PerceivedVehicle]:
+        """The persons on the road (a rural road without a sidewalk, a crossing): perceived
+        and measured like vehicles, so the planner follows or passes one walking along its
+        lane and the safety figures count a contact with one. Named "person:<id>" (a
+        person and a vehicle may share an id). Their position is SUMO's, taken as the
+        centre (a person is ~0.2 m long)."""
+        p_api = self.sim.person
+        ids = p_api.getIDList()
+        if not ids:
+            return []
+        road, mirror = self._road, self._mirror
+        x0, y0, x1, y1 = self._bbox
+        out = []
+        for pid in sorted(ids):
+            px, py = p_api.getPosition(pid)
+            if mirror is not None:
+                px, py = mirror.point(px, py)
+            if not (x0 <= px <= x1 and y0 <= py <= y1):
+                continue
+            s, d = road.to_road_point(px, py)
+            if abs(d) > road.at(s).lane_width_m or s < 0.0 or s > road.length_m:
+                continue  # beside the road (a sidewalk beyond its lanes), not on it
+            angle = p_api.getAngle(pid)
+            if mirror is not None:
+                _, _, angle = mirror.sumo(0.0, 0.0, angle)
+            psi = math.radians(90.0 - angle)
+            heading = road.heading_rad if road.path is None else road.heading_at_point(s)
+            out.append(PerceivedVehicle(
+                vehicle_id=f"person:{pid}", x_m=px, y_m=py, psi_rad=psi,
+                v_mps=float(p_api.getSpeed(pid)), length_m=max(float(p_api.getLength(pid)),
+                                                               _PERSON_MIN_M),
+                width_m=max(float(p_api.getWidth(pid)), _PERSON_MIN_M),
+                direction=Direction.SAME if math.cos(psi - heading) >= 0.0
+                else Direction.ONCOMING))
+        return out
 
     def take_over(self, length_m: float, width_m: float) -> None:
         v_api = self.sim.vehicle
@@ -397,6 +438,10 @@ class _Pending:
     own_s: float  # [s] wall time spent in the controller for this step so far
 
 
+# the live controller of each (simulation module, vehicle): a second one is refused
+_CONTROLLERS: weakref.WeakValueDictionary[tuple[int, str], OvertakeController] = (
+    weakref.WeakValueDictionary())
+
 class OvertakeController:
     """The planner driving ``vehicle_id`` of a user's simulation; ``step()`` after each
     ``simulationStep()`` (see the module docstring)."""
@@ -406,6 +451,12 @@ class OvertakeController:
                  net_file: str | Path | None = None,
                  planner_factory: PlannerFactory | None = None,
                  where: str = "config") -> None:
+        key = (id(sim), vehicle_id)
+        other = _CONTROLLERS.get(key)
+        if other is not None and not other.done:
+            # both would push it every step, each summary a run of its own
+            raise ScenarioError(f"vehicle {vehicle_id!r} is driven by another "
+                                "OvertakeController of this simulation already")
         self.sim = sim
         self.vehicle_id = vehicle_id
         self.settings = attach_settings(config, overrides, where)
@@ -429,6 +480,7 @@ class OvertakeController:
         self._summary: RunSummary | None = None
         self._sumo_time_s = math.nan  # [s] SUMO's time at the last step (from the departure)
         self._unapplied_move = False
+        _CONTROLLERS[key] = self
 
     @property
     def departed(self) -> bool:
@@ -499,10 +551,13 @@ class OvertakeController:
         """Record the step planned last time; False when control has ended."""
         world, step, p = self._world, self._step, self._pending
         assert world is not None and step is not None and p is not None
-        if not world.present():  # SUMO removed it (arrived, or the user did)
+        if not world.present():  # SUMO removed it (arrived, teleported, or the user did)
             step.record_unfinished()
             self._pending = None  # SUMO has stepped since the push
-            self._end("arrived")
+            # a vehicle SUMO found stuck (--time-to-teleport) is teleported, here beyond its
+            # route's end: it did not arrive
+            self._end("teleported" if self.vehicle_id in
+                      self.sim.simulation.getStartingTeleportIDList() else "arrived")
             return False
         ws = world.read()
         t_read = time.perf_counter()

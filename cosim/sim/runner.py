@@ -169,7 +169,7 @@ class RunSummary:
     sim_time_s: float
     wall_time_s: float
     realtime_factor: float | None
-    end_reason: str  # "duration" | "road_end"; attached: also "arrived", "stopped"
+    end_reason: str  # "duration" | "road_end"; attached: also "arrived", "teleported", "stopped"
     driver: str  # "planner" | "sumo"
     collisions: int
     sumo_collisions_ego: int

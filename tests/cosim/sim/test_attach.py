@@ -165,6 +165,23 @@ def test_a_controller_whose_vehicle_never_departs_says_so(example: Path) -> None
         libsumo.close()
 
 
+def test_a_second_controller_of_the_same_vehicle_is_refused(example: Path) -> None:
+    # both pushed it every step, each summary a clean run of its own
+    import libsumo
+
+    libsumo.start([sumolib.checkBinary("sumo"), "-c", str(example), "--no-step-log", "true",
+                   "--end", "5"])
+    try:
+        first = OvertakeController(libsumo, "ego")
+        with pytest.raises(ScenarioError, match="driven by another OvertakeController"):
+            OvertakeController(libsumo, "ego")
+        OvertakeController(libsumo, "other")  # another vehicle is fine
+        first.finish()
+        OvertakeController(libsumo, "ego")  # and so is the same one once the first ended
+    finally:
+        libsumo.close()
+
+
 def test_settings_refuse_what_does_not_apply() -> None:
     with pytest.raises(ScenarioError, match="lead: does not apply"):
         attach_settings({"lead": {"speed_mps": 3.0}})
@@ -366,3 +383,53 @@ def test_the_attached_loop_runs_with_the_set_up_frozen_and_hands_it_back(
     run_attached(example, "ego", overrides=["perception.range_m=300", "scenario.duration_s=1"])
     assert frozen_in_loop and min(frozen_in_loop) > 1000
     assert gc.get_freeze_count() == 0
+
+
+def test_a_person_walking_in_the_lane_is_followed_passed_and_measured(
+        shipped_dir: Path, tmp_path: Path) -> None:
+    # a rural road without a sidewalk: a person walks east in the ego's lane. Unseen, the
+    # planner drove through them at 25 m/s with "collisions 0" (SUMO alone saw it)
+    (tmp_path / "p.rou.xml").write_text("""<routes>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
+        <route id="east" edges="eastbound"/>
+        <person id="walker" depart="0" departPos="300">
+            <walk edges="eastbound" arrivalPos="900"/></person>
+        <vehicle id="mine" type="mine" route="east" depart="1" departSpeed="max"/>
+    </routes>""")
+    cfg = tmp_path / "p.sumocfg"
+    cfg.write_text(f"""<configuration><input>
+        <net-file value="{shipped_dir / 'road.net.xml'}"/>
+        <route-files value="p.rou.xml"/></input>
+        <time><end value="60"/><step-length value="0.1"/></time>
+        <processing><collision.action value="warn"/></processing></configuration>""")
+    out = tmp_path / "out"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+    run = read_run(out)
+    s = run.summary
+    assert s["collisions"] == 0 and s["sumo_collisions"]["ego"] == 0
+    assert s["min_distance_m"] is not None and s["min_distance_m"] > 0.3  # measured, kept
+    assert "person:walker" in run.tracks
+    assert [m["state"] for m in s["maneuvers"]][:3] == list("LFO")  # followed, then passed
+
+
+def test_a_vehicle_sumo_teleports_away_has_not_arrived(shipped_dir: Path, tmp_path: Path) -> None:
+    # stopped for good behind a parked car (stopped cars are not passed); SUMO, after the
+    # user's --time-to-teleport, takes it off the road: that is no arrival
+    (tmp_path / "t.rou.xml").write_text("""<routes>
+        <vType id="parked" length="4.5" width="1.8" sigma="0" lcOpposite="0"/>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
+        <route id="east" edges="eastbound"/>
+        <vehicle id="lead" type="parked" route="east" depart="0" departPos="250">
+            <stop lane="eastbound_0" endPos="300" duration="1000"/></vehicle>
+        <vehicle id="mine" type="mine" route="east" depart="1" departSpeed="max"/>
+    </routes>""")
+    cfg = tmp_path / "t.sumocfg"
+    cfg.write_text(f"""<configuration><input>
+        <net-file value="{shipped_dir / 'road.net.xml'}"/>
+        <route-files value="t.rou.xml"/></input>
+        <time><end value="60"/><step-length value="0.1"/></time>
+        <processing><collision.action value="warn"/><time-to-teleport value="5"/>
+        </processing></configuration>""")
+    out = tmp_path / "out"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+    assert read_run(out).summary["end_reason"] == "teleported"
