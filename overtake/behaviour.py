@@ -193,6 +193,10 @@ def _clearance_m(risk_p: RiskMapParams) -> float:
     return obstacle_clearance_m(risk_p)
 
 
+# [m] sideways beyond the lead's side before the ego's front reaches its rear (assumed)
+PULL_OUT_MARGIN_M = 0.2
+
+
 def pass_speed_mps(lead: RoadVehicle, b: BehaviourParams, cap_mps: float = math.inf
                    ) -> float:
     """O's v_ref: the set speed, but always above the lead's (paper: v_ref > v_LV); at most
@@ -603,6 +607,8 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     # a pass barely faster than the car passed takes an age beside it (the caps' doing)
     if v_capped - target.vs_mps < b.min_pass_speed_gain_mps:
         return False
+    if not room_to_pull_out(scene, veh_p, b, v_capped):
+        return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
     # The pass ends well before the road does: a route ends at a junction or the net's edge
     # (netgenerate nets: 230 m edges between crossroads, where every pass ran into the end);
@@ -625,6 +631,35 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     if not all(gap > 0.0 for gap in oncoming_conflicts(scene, horizon, veh_p)):
         return False
     return _abortable_throughout(scene, veh_p, b)
+
+
+def room_to_pull_out(scene: Scene, veh_p: VehicleParams, b: BehaviourParams,
+                     v_pass_mps: float) -> bool:
+    """The ego's footprint can be beside the lead's before its front reaches the lead's
+    rear: the gap to it exceeds what the ego closes, accelerating at ``pass_accel_mps2``
+    towards the pass speed, while it moves sideways until clear of the lead (the limited
+    lane change's progress at the ego's speed now). Behind a lead at walking pace, F's
+    gap (2 m + 1.5 s) leaves no room: at 2.6 m/s, 5.5 m behind a 1.5 m/s lead, the pass
+    swerved to a 33 degree heading, stopped across the opposite lane with a corner off the
+    road and stood there (nothing safe and reachable; a reviewer's probe). Such a lead is
+    followed (stopped leads are not passed either)."""
+    ego, lead = scene.ego, scene.lead
+    assert lead is not None
+    gap = lead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
+    clear_d = lead.d_m + 0.5 * (lead.width_m + veh_p.width_m) + PULL_OUT_MARGIN_M - ego.d_m
+    width = scene.road.lane_width_m
+    # at the ego's speed now, not the speed it gains meanwhile: at the mean speed the
+    # estimate let a pass of a stopped lead start from 9.5 m (9 emergency plans, 0.31 m
+    # off the road); this one holds back two passes of the 258 in the safety campaign
+    # (behind leads at 2.8 m/s)
+    t_out = lane_change_progress_time_s(width, min(clear_d, width), ego.v_mps,
+                                        veh_p.lat_accel_max_mps2, veh_p)
+    if math.isinf(t_out):
+        return False
+    a = b.pass_accel_mps2
+    t_acc = min(t_out, max(v_pass_mps - ego.v_mps, 0.0) / a) if a > 0.0 else 0.0
+    closing = (ego.v_mps - lead.vs_mps) * t_out + a * t_acc * (t_out - 0.5 * t_acc)
+    return gap > closing
 
 
 def _abortable_throughout(scene: Scene, veh_p: VehicleParams, b: BehaviourParams) -> bool:
@@ -721,6 +756,12 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     lane. When finishing is quicker, aborting would only keep the ego there longer."""
     assert scene.lead is not None
     t_c = remaining_pass_time_s(scene, veh_p, b)
+    if _pass_stalled(scene, b):
+        # the passed car has sped up to within sigma_2's gain of the pass speed: the pass
+        # would go on beside it for as long as it keeps that up, with nothing in view to end
+        # it (a lead 18 -> 24 m/s mid-pass: 37 s in the opposite lane, a reviewer's probe);
+        # fall back if that is the quicker way out
+        return _fallback_times_s(scene, veh_p, b)[0] <= t_c
     t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
     seen_conflict = t_seen < t_c + b.abort_margin_s
@@ -733,6 +774,16 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     if not (seen_conflict or unseen_conflict):
         return False
     return t_f <= t_c
+
+
+def _pass_stalled(scene: Scene, b: BehaviourParams) -> bool:
+    """The pass speed (capped by the limits and bends along the pass) is less than
+    ``min_pass_speed_gain_mps`` above the passed car's: sigma_2's start condition, no longer
+    met."""
+    target = scene.pass_vehicle if scene.pass_vehicle is not None else scene.lead
+    assert target is not None
+    return (pass_speed_mps(target, b, scene.pass_speed_cap_mps) - target.vs_mps
+            < b.min_pass_speed_gain_mps)
 
 
 def _unseen_terms(scene: Scene, veh_p: VehicleParams, b: BehaviourParams
@@ -837,6 +888,10 @@ def reference(state: Maneuver, scene: Scene, b: BehaviourParams, clearance_m: fl
         gap = follow_gap_m(lead, b, peeking)
         target_s = min(behind_s, lead.rear_s_m - 0.5 * ego_length_m - gap)
         v = lead.vs_mps + b.follow_gap_gain_per_s * (target_s - ego.s_m)
+        if lead.rear_s_m - (ego.s_m + 0.5 * ego_length_m) >= b.follow_gap_m:
+            # a short gap is opened by easing off, not by braking to a stop behind a lead
+            # that keeps going (nearer than the standstill gap, the law alone)
+            v = max(v, lead.vs_mps - b.follow_speed_drop_max_mps)
         v = min(max(v, 0.0), b.desired_speed_mps)
         target_d = lane_d + scene.peek_offset_m if scene.peek_offset_m else lane_d
         return Reference(target_s, target_d, 0.0, v, True)

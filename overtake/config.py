@@ -201,6 +201,11 @@ class BehaviourParams:
     follow_trigger_gap_m: float = 20.0  # [m] sigma_1: ego centre to LV rear vertex (paper: fixed)
     follow_trigger_headway_s: float = 2.0  # [s] sigma_1 gap grows by this times the closing speed
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
+    # [m/s] F opens a short gap (after an abort, a lead cutting in) no slower than v_LV less
+    # this while the bumpers are follow_gap_m apart or more: the gap law alone asked for 0
+    # behind a 15 m/s truck after an abort and braked at 10 m/s^2 to 0.2 m/s (a reviewer's
+    # probe of truck_hides_oncoming). Assumed: the abort's own fall back (fallback_speed_drop)
+    follow_speed_drop_max_mps: float = 5.0
     # F holds at least follow_gap_m + follow_headway_s * v_LV bumper to bumper behind the
     # lead (and never nearer than the rear triangle allows); 0 and 0: the rear vertex alone,
     # the paper's target. Assumed: 1.5 s, the low end of the 1.5-2 s a careful driver keeps
@@ -402,6 +407,7 @@ class BehaviourParams:
         # beyond these the FSM's predictions are meaningless on any road (typos, not
         # experiments); rates and gains bounded likewise.
         for name in ("desired_speed_mps", "overtake_speed_gain_mps", "min_pass_speed_gain_mps",
+                     "follow_speed_drop_max_mps",
                      "abort_speed_drop_mps",
                      "fallback_speed_drop_mps", "max_pass_speed_mps", "retry_speed_change_mps",
                      "follow_settled_speed_mps", "unseen_oncoming_speed_mps"):
@@ -474,6 +480,12 @@ class NmpcParams:
     # corners on the road (0.027 -> 0 m) but the tighter lane and an oncoming car made 21 of
     # the meeting's problems infeasible (IPOPT too): 3 emergency plans instead of 0
     footprint_rows: bool = False
+    # [steps] the actuator's delay: the input planned now is applied this many steps later
+    # (as faults.actuation_delay_steps makes it). The planner then plans from the state it
+    # predicts for that step (its own model driven by the inputs still in the pipe), with the
+    # other vehicles moved on as far, and keeps those inputs; 0: none (the paper). Unknown to
+    # the planner, 2-3 steps made it weave off the road into oncoming cars (a reviewer's probe)
+    delay_compensation_steps: int = 0
     # on a curved road with no obstacle in range, weigh the steering against the steady
     # cornering angle of each stage's curvature and the relative heading against the slip
     # angle there (Nmpc._nlp, docs/design.md): a bend's steady state then costs nothing, and
@@ -559,6 +571,11 @@ class NmpcParams:
         # [-] the NLP (and its generated C) grows with N: 1e6 stages never finished building
         _within(self, "horizon_steps", 1, 200)
         _within(self, "step_s", 0.001, 10.0)  # [s] SUMO's minimum step .. a 10 s stage
+        if (not isinstance(self.delay_compensation_steps, int)
+                or isinstance(self.delay_compensation_steps, bool)
+                or not 0 <= self.delay_compensation_steps <= 50):
+            raise ParamError("delay_compensation_steps", "delay_compensation_steps must be an "
+                             f"integer in [0, 50], got {self.delay_compensation_steps!r}")
         for i, row in enumerate(self.q_diag):
             for w in row:
                 if not (math.isfinite(w) and 0.0 <= w <= 1e6):

@@ -302,6 +302,7 @@ def _release_rate(v0: float, a_prev: float, jerk: float, veh: VehicleParams, n: 
         lo, hi = (lo, mid) if keeps_bounds(mid) else (mid, hi)
     return hi
 _RUNTIME_NMPC = frozenset({"ellipse_inflation", "tracking_margin_m", "max_obstacles",
+                           "delay_compensation_steps",
                            "obstacle_range_m", "backend",
                            "feasibility_tol", "parked_obstacle_m", "brake_steer_gain_per_m",
                            "brake_steer_gain", "guess_jump_d_m", "guess_jump_v_mps",

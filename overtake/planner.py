@@ -10,14 +10,15 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
 
-from overtake import behaviour, fsm, reachability, roadahead
+from overtake import behaviour, dynamics, fsm, reachability, roadahead
 from overtake.behaviour import EgoRoadState
 from overtake.config import BehaviourParams, PlannerConfig
-from overtake.geometry import obstacle_shape, to_road_vehicle, wrap_angle
+from overtake.geometry import RoadVehicle, obstacle_shape, to_road_vehicle, wrap_angle
 from overtake.nmpc import Nmpc, brake_in_lane, ellipse_for, motion_limits
 from overtake.passes import PassRecord, PassTracker
 from overtake.plan import ControlSource, NmpcResult, Plan, SolveStatus
@@ -50,9 +51,31 @@ class Planner:
         # [m/s^2, rad] the input this planner commanded last step: the NMPC's rate limits
         # start from it (after a reset: at rest, straight)
         self._u_applied = np.zeros(2)
+        # the inputs planned but not yet applied (delay_compensation_steps; at rest, straight
+        # before the first plans, as the delayed actuator holds)
+        self._in_pipe: deque[tuple[float, float]] = self._empty_pipe()
         self.passes = PassTracker(self.config.vehicle, self.config.behaviour)
         self._scene: behaviour.Scene | None = None  # the last step's, for pass_records
         self._time_s = 0.0
+
+    def _empty_pipe(self) -> deque[tuple[float, float]]:
+        return deque([(0.0, 0.0)] * self.config.nmpc.delay_compensation_steps)
+
+    def _ahead_of_the_delay(self, ego: EgoRoadState, vehicles: tuple[RoadVehicle, ...],
+                            road: Road) -> tuple[EgoRoadState, tuple[RoadVehicle, ...]]:
+        """The ego where the inputs still in the pipe take it (its own model, the path's
+        curvature where it is), the others moved on at their velocity as long: the scene the
+        input planned now meets when it is applied."""
+        cfg = self.config
+        dt = cfg.nmpc.step_s
+        x = [ego.s_m, ego.d_m, ego.psi_rad, ego.v_mps]
+        for u in self._in_pipe:
+            kappa = 0.0 if road.straight else road.curvature_at_point(x[0])
+            x = dynamics.curvilinear_step_floats(np.array(x), u, kappa, cfg.vehicle, dt)
+        t = dt * len(self._in_pipe)
+        moved = tuple(replace(v, s_m=v.s_m + v.vs_mps * t, d_m=v.d_m + v.vd_mps * t)
+                      for v in vehicles)
+        return EgoRoadState(x[0], x[1], x[2], max(x[3], 0.0), self._in_pipe[-1][0]), moved
 
     def pass_records(self) -> list[PassRecord]:
         """Every pass started so far, predicted and as driven (one still open: unfinished)."""
@@ -66,6 +89,7 @@ class Planner:
         self._last = None
         self._steps_since_solve = 0
         self._u_applied = np.zeros(2)
+        self._in_pipe = self._empty_pipe()
         self.passes.reset()
         self._scene, self._time_s = None, 0.0
         self.nmpc.reset()
@@ -84,6 +108,8 @@ class Planner:
         ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_at_point(s)),
                            snap.ego.v_mps, float(self._u_applied[0]))
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
+        if self._in_pipe:
+            ego, vehicles = self._ahead_of_the_delay(ego, vehicles, road)
         timings["perception"] = _ms(t_start)
 
         # -- behaviour: events, FSM, reference ----------------------------------------
@@ -234,6 +260,9 @@ class Planner:
                     "t=%.1f s: NMPC failed (%s); applying %s control", snap.time_s,
                     result.solver_message, source.value)
         self._u_applied = inputs[0].copy()
+        if self._in_pipe:
+            self._in_pipe.append((float(inputs[0, 0]), float(inputs[0, 1])))
+            self._in_pipe.popleft()
         timings["total"] = _ms(t_start)
 
         ref_xy = road.to_world_point(ref.s_m, ref.d_m)

@@ -14,6 +14,7 @@ from overtake.behaviour import (
     pass_speed_mps,
     phantom_arrival_s,
     remaining_pass_time_s,
+    room_to_pull_out,
 )
 from overtake.config import BehaviourParams, RiskMapParams, VehicleParams
 from overtake.fsm import Event, Maneuver
@@ -245,3 +246,40 @@ def test_no_pass_starts_that_the_caps_would_make_barely_faster_than_the_lead() -
     assert favourable(lead.vs_mps + b.min_pass_speed_gain_mps + 0.1)
     assert not favourable(lead.vs_mps + b.min_pass_speed_gain_mps - 0.1)
     assert favourable(lead.vs_mps + 0.5, replace(b, min_pass_speed_gain_mps=0.0))
+
+
+def test_no_pass_starts_without_room_to_pull_out_behind_a_lead_at_walking_pace():
+    """F's gap behind a 1.5 m/s lead (2 m + 1.5 s) is closed before the ego, accelerating
+    into the pass, has moved sideways clear of it: the pass swerved to a 33 degree heading
+    and stopped across the opposite lane. Such a lead is followed; one at 4 m/s with its
+    follow gap is passed, and so is the slow lead from further back."""
+    params = replace(B, desired_speed_mps=22.0)
+    slow = _lead(0.0, v=1.5)
+    close = EgoRoadState(slow.rear_s_m - 4.25 - 0.5 * VEH.length_m, -1.75, 0.0, 1.5)
+    assert not room_to_pull_out(_scene(F, close, [slow]), VEH, params, 22.0)
+    assert Event.OVERTAKE_FAVOURABLE not in _events(F, close, [slow], params)
+    back = EgoRoadState(slow.rear_s_m - 40.0 - 0.5 * VEH.length_m, -1.75, 0.0, 1.5)
+    assert room_to_pull_out(_scene(F, back, [slow]), VEH, params, 22.0)
+    walking_pace = _lead(0.0, v=4.0)
+    behind = EgoRoadState(walking_pace.rear_s_m - 8.0 - 0.5 * VEH.length_m, -1.75, 0.0, 4.0)
+    assert Event.OVERTAKE_FAVOURABLE in _events(F, behind, [walking_pace], params)
+
+
+def test_sigma_4_falls_back_when_the_lead_speeds_up_to_the_pass_speed():
+    """Beside a lead that has sped up to within min_pass_speed_gain_mps of the pass speed,
+    with nothing in view, the pass would go on as long as it keeps that up (37 s in the
+    opposite lane); falling back is the quicker way out, so sigma_4 fires. At its old speed
+    the pass goes on."""
+    road = Road(0.0, 0.0, 0.0, 3.5, 3000.0, 25.0)
+    params = replace(B, desired_speed_mps=25.0)
+    beside = EgoRoadState(100.0, 0.6, 0.0, 24.0)
+
+    def predicted(lead_speed: float) -> bool:
+        lead = RoadVehicle("lead", 102.0, -1.75, 0.0, lead_speed, 4.5, 1.8, Direction.SAME)
+        scene = build_scene(O, "lead", beside, road, (lead,), VEH, RISK, b=params,
+                            target_id="lead")
+        scene = replace(scene, pass_speed_cap_mps=road.speed_limit_mps)
+        return Event.COLLISION_PREDICTED in events(scene, VEH, params)
+
+    assert predicted(24.0)
+    assert not predicted(18.0)
