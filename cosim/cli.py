@@ -21,15 +21,14 @@ import argparse
 import logging
 import os
 import shutil
-import signal
 import sys
-import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from cosim.sim.interrupts import sigterm_as_interrupt
 from cosim.sim.scenario import ScenarioError, apply_overrides, default_scenario_path, load_scenario
 from overtake import files
 from overtake.config import NMPC_BACKENDS
@@ -675,33 +674,15 @@ def _cmd_psd(args: argparse.Namespace) -> int:
     return 0
 
 
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM (kill, a batch system's stop) ends any command as Ctrl-C does: its --out
-    removed if it made it, exit 130 (a sweep's run phase has its own, which keeps the
-    journal); the default left an empty --out behind."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the clean-up run
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     command: Command = args.func
     try:
-        with _sigterm_as_interrupt():
+        # a sweep's run phase has its own, which keeps the journal; the default left an
+        # empty --out behind
+        with sigterm_as_interrupt():
             return command(args)
     except ScenarioError as exc:  # bad input, from any layer: one line, nothing written
         print(f"error: {exc}", file=sys.stderr)

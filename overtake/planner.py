@@ -29,6 +29,8 @@ from overtake.snapshot import Road, Snapshot
 
 log = logging.getLogger(__name__)
 
+HOLD_UNSEEN_S = 0.5  # [s] how long a vehicle perception has lost is held (assumed)
+
 
 class Planner:
     def __init__(self, config: PlannerConfig | None = None) -> None:
@@ -45,6 +47,9 @@ class Planner:
         self.state = fsm.INITIAL_STATE
         self._lead_id: str | None = None
         self._target_id: str | None = None  # the last vehicle of the pass in O and A
+        # each vehicle's last sighting (time [s], road vehicle): held, moved on, through a
+        # short gap in perception (``_held``)
+        self._last_seen: dict[str, tuple[float, RoadVehicle]] = {}
         self._peek_lead_id: str | None = None  # F peeks past this lead (``_peek``)
         self._last: NmpcResult | None = None  # last successful solve
         self._steps_since_solve = 0
@@ -57,6 +62,31 @@ class Planner:
         self.passes = PassTracker(self.config.vehicle, self.config.behaviour)
         self._scene: behaviour.Scene | None = None  # the last step's, for pass_records
         self._time_s = 0.0
+
+    def _held(self, time_s: float, vehicles: tuple[RoadVehicle, ...]
+              ) -> tuple[RoadVehicle, ...]:
+        """The vehicles, with each one perception has missed for at most ``HOLD_UNSEEN_S``
+        (a dropout, a step's occlusion) added, moved on at its last velocity: a car does not
+        leave the road because a sensor missed it. Without it one missed step of the target in
+        O read as "nothing left to pass" (sigma_3), and of an oncoming car as a clear road
+        (sigma_2): with faults.dropout_rate = 0.2, 20 passes started in 60 s, 11 of them
+        "completed" after 0.1-0.4 s with nothing passed (a reviewer's probe)."""
+        last_seen = self._last_seen
+        for v in vehicles:
+            last_seen[v.vehicle_id] = (time_s, v)
+        if len(last_seen) == len(vehicles):  # (all seen now: nothing to hold)
+            return vehicles
+        seen = {v.vehicle_id for v in vehicles}
+        added = []
+        for vid, (t_last, v) in list(last_seen.items()):
+            if vid in seen:
+                continue
+            dt = time_s - t_last
+            if dt > HOLD_UNSEEN_S + 1e-9 or dt < 0.0:
+                del last_seen[vid]
+                continue
+            added.append(replace(v, s_m=v.s_m + v.vs_mps * dt, d_m=v.d_m + v.vd_mps * dt))
+        return vehicles + tuple(added) if added else vehicles
 
     def _empty_pipe(self) -> deque[tuple[float, float]]:
         return deque([(0.0, 0.0)] * self.config.nmpc.delay_compensation_steps)
@@ -85,6 +115,7 @@ class Planner:
         self.state = fsm.INITIAL_STATE
         self._lead_id = None
         self._target_id = None
+        self._last_seen = {}
         self._peek_lead_id = None
         self._last = None
         self._steps_since_solve = 0
@@ -108,6 +139,7 @@ class Planner:
         ego = EgoRoadState(s, d, wrap_angle(snap.ego.psi_rad - road.heading_at_point(s)),
                            snap.ego.v_mps, float(self._u_applied[0]))
         vehicles = tuple(to_road_vehicle(v, road) for v in snap.vehicles)
+        vehicles = self._held(snap.time_s, vehicles)
         if self._in_pipe:
             ego, vehicles = self._ahead_of_the_delay(ego, vehicles, road)
         timings["perception"] = _ms(t_start)

@@ -8,15 +8,14 @@ import json
 import logging
 import math
 import os
-import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cosim.sim.interrupts import sigterm_as_interrupt
 from cosim.studies import stats as sweep_stats
 from cosim.studies.sweep.executors import (
     Isolation,
@@ -143,7 +142,9 @@ def run_sweep(
         if dask is not None:
             dask.close()
         raise
-    with lock, _sigterm_as_interrupt():
+    # SIGTERM ends the sweep as Ctrl-C does: the runs in flight are stopped, the finished
+    # ones kept, runs.csv and stats.csv written
+    with lock, sigterm_as_interrupt():
         return _run_locked(spec, tasks, out_dir, workers, dask, resume, progress, mode, plot)
 
 
@@ -328,25 +329,6 @@ def _lock_out_dir(out_dir: Path) -> contextlib.AbstractContextManager[None]:
             os.close(fd)  # releases the lock
 
     return held()
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM (kill, a batch system's stop) ends the sweep as Ctrl-C does: the runs in
-    flight are stopped, the finished ones kept, runs.csv and stats.csv written."""
-    if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be set from the main thread
-        return
-
-    def interrupt(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the clean-up finish
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _draw(plot: SweepPlot | None, spec: SweepSpec, stat_rows: Sequence[Mapping[str, Any]],

@@ -385,25 +385,35 @@ def test_the_attached_loop_runs_with_the_set_up_frozen_and_hands_it_back(
     assert gc.get_freeze_count() == 0
 
 
+def _on_the_shipped_road(shipped_dir: Path, tmp_path: Path, vehicles_xml: str,
+                         processing_xml: str = "") -> Path:
+    """A user's simulation of the shipped straight road, the vehicle "mine" (4.8 x 1.9 m,
+    25 m/s) departing at 1 s among ``vehicles_xml``, 60 s: attached; its run directory."""
+    (tmp_path / "u.rou.xml").write_text(f"""<routes>
+        <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
+        <route id="east" edges="eastbound"/>
+        {vehicles_xml}
+        <vehicle id="mine" type="mine" route="east" depart="1" departSpeed="max"/>
+    </routes>""")
+    cfg = tmp_path / "u.sumocfg"
+    cfg.write_text(f"""<configuration><input>
+        <net-file value="{shipped_dir / 'road.net.xml'}"/>
+        <route-files value="u.rou.xml"/></input>
+        <time><end value="60"/><step-length value="0.1"/></time>
+        <processing><collision.action value="warn"/>{processing_xml}</processing>
+        </configuration>""")
+    out = tmp_path / "out"
+    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+    return out
+
+
 def test_a_person_walking_in_the_lane_is_followed_passed_and_measured(
         shipped_dir: Path, tmp_path: Path) -> None:
     # a rural road without a sidewalk: a person walks east in the ego's lane. Unseen, the
     # planner drove through them at 25 m/s with "collisions 0" (SUMO alone saw it)
-    (tmp_path / "p.rou.xml").write_text("""<routes>
-        <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
-        <route id="east" edges="eastbound"/>
+    out = _on_the_shipped_road(shipped_dir, tmp_path, """
         <person id="walker" depart="0" departPos="300">
-            <walk edges="eastbound" arrivalPos="900"/></person>
-        <vehicle id="mine" type="mine" route="east" depart="1" departSpeed="max"/>
-    </routes>""")
-    cfg = tmp_path / "p.sumocfg"
-    cfg.write_text(f"""<configuration><input>
-        <net-file value="{shipped_dir / 'road.net.xml'}"/>
-        <route-files value="p.rou.xml"/></input>
-        <time><end value="60"/><step-length value="0.1"/></time>
-        <processing><collision.action value="warn"/></processing></configuration>""")
-    out = tmp_path / "out"
-    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+            <walk edges="eastbound" arrivalPos="900"/></person>""")
     run = read_run(out)
     s = run.summary
     assert s["collisions"] == 0 and s["sumo_collisions"]["ego"] == 0
@@ -415,21 +425,9 @@ def test_a_person_walking_in_the_lane_is_followed_passed_and_measured(
 def test_a_vehicle_sumo_teleports_away_has_not_arrived(shipped_dir: Path, tmp_path: Path) -> None:
     # stopped for good behind a parked car (stopped cars are not passed); SUMO, after the
     # user's --time-to-teleport, takes it off the road: that is no arrival
-    (tmp_path / "t.rou.xml").write_text("""<routes>
+    out = _on_the_shipped_road(shipped_dir, tmp_path, """
         <vType id="parked" length="4.5" width="1.8" sigma="0" lcOpposite="0"/>
-        <vType id="mine" length="4.8" width="1.9" maxSpeed="25"/>
-        <route id="east" edges="eastbound"/>
         <vehicle id="lead" type="parked" route="east" depart="0" departPos="250">
-            <stop lane="eastbound_0" endPos="300" duration="1000"/></vehicle>
-        <vehicle id="mine" type="mine" route="east" depart="1" departSpeed="max"/>
-    </routes>""")
-    cfg = tmp_path / "t.sumocfg"
-    cfg.write_text(f"""<configuration><input>
-        <net-file value="{shipped_dir / 'road.net.xml'}"/>
-        <route-files value="t.rou.xml"/></input>
-        <time><end value="60"/><step-length value="0.1"/></time>
-        <processing><collision.action value="warn"/><time-to-teleport value="5"/>
-        </processing></configuration>""")
-    out = tmp_path / "out"
-    assert main(["attach", str(cfg), "--ego", "mine", "--out", str(out)]) == 0
+            <stop lane="eastbound_0" endPos="300" duration="1000"/></vehicle>""",
+                               '<time-to-teleport value="5"/>')
     assert read_run(out).summary["end_reason"] == "teleported"

@@ -143,6 +143,22 @@ def test_the_real_planner_keeps_running_under_every_fault(paper_scenario: Scenar
     assert "F" in [m["state"] for m in d["maneuvers"]]
 
 
+@pytest.mark.sumo
+def test_a_vehicle_missed_for_a_step_or_two_is_not_taken_for_gone(
+        paper_scenario: Scenario) -> None:
+    """A fifth of the perceived vehicle-steps dropped at random: the planner holds a vehicle
+    it has lost for up to half a second (Planner._held), so the paper scenario keeps its
+    timeline. Before, a missed step of the lead in O ended the pass as "nothing left to pass"
+    and a missed oncoming car opened the road: 12 passes started, 11 "completed"."""
+    clean = run_scenario(paper_scenario).to_dict()
+    lossy = run_scenario(apply_overrides(paper_scenario, ["faults.dropout_rate=0.2"])).to_dict()
+    assert lossy["faults"]["dropouts"] > 100
+    assert [m["state"] for m in lossy["maneuvers"]] == [m["state"] for m in clean["maneuvers"]]
+    assert (lossy["overtakes_started"], lossy["overtakes_completed"], lossy["aborts"]) == (
+        clean["overtakes_started"], clean["overtakes_completed"], clean["aborts"])
+    assert lossy["collisions"] == 0
+
+
 @pytest.mark.parametrize(("override", "key"), [
     ("faults.nmpc_failure_rate=1.5", "faults.nmpc_failure_rate"),
     ("faults.dropout_rate=-0.1", "faults.dropout_rate"),
