@@ -279,9 +279,8 @@ def _route_line(scenario: Any) -> str:
     info = scenario.net_info()
     edges = info.ego_edges
     names = " ".join(edges) if len(edges) <= 4 else f"{edges[0]} ... {edges[-1]}"
-    road = info.road
-    length = road.path.length_m if road.path is not None else road.length_m
-    line = f"road        {names} ({len(edges)} edge{'s' if len(edges) > 1 else ''}, {length:.0f} m)"
+    line = (f"road        {names} ({len(edges)} edge{'s' if len(edges) > 1 else ''}, "
+            f"{info.road.length_m:.0f} m)")
     if info.route_end:
         line += f"; the default route ends there: {info.route_end}"
     return line

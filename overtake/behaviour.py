@@ -601,19 +601,18 @@ def _overtake_favourable(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     assert lead is not None and target is not None and shape is not None
     if abs(scene.ego.v_mps - lead.vs_mps) > b.follow_settled_speed_mps:
         return False
-    v_capped = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
-    if v_capped > b.max_pass_speed_mps:
+    v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
+    if v_pass > b.max_pass_speed_mps:
         return False
     # a pass barely faster than the car passed takes an age beside it (the caps' doing)
-    if v_capped - target.vs_mps < b.min_pass_speed_gain_mps:
+    if _pass_stalled(scene, b):
         return False
-    if not room_to_pull_out(scene, veh_p, b, v_capped):
+    if not room_to_pull_out(scene, veh_p, b, v_pass):
         return False
     horizon = remaining_pass_time_s(scene, veh_p, b) + b.overtake_margin_s
     # The pass ends well before the road does: a route ends at a junction or the net's edge
     # (netgenerate nets: 230 m edges between crossroads, where every pass ran into the end);
     # and before the next junction with a side road
-    v_pass = pass_speed_mps(target, b, scene.pass_speed_cap_mps)
     if scene.ego.s_m + v_pass * horizon > pass_end_limit_m(scene, veh_p, b):
         return False
     # Room to merge back in front of the (last) passed vehicle, now and when the pass ends: a
@@ -639,19 +638,19 @@ def room_to_pull_out(scene: Scene, veh_p: VehicleParams, b: BehaviourParams,
     rear: the gap to it exceeds what the ego closes, accelerating at ``pass_accel_mps2``
     towards the pass speed, while it moves sideways until clear of the lead (the limited
     lane change's progress at the ego's speed now). Behind a lead at walking pace, F's
-    gap (2 m + 1.5 s) leaves no room: at 2.6 m/s, 5.5 m behind a 1.5 m/s lead, the pass
-    swerved to a 33 degree heading, stopped across the opposite lane with a corner off the
-    road and stood there (nothing safe and reachable; a reviewer's probe). Such a lead is
+    gap (2 m + 1.5 s) leaves no room: behind a 1.5 m/s lead the pass stopped across the
+    opposite lane with a corner 0.96 m off the road and stood there, nothing safe and
+    reachable (docs/design.md, "Room to pull out", gives the command). Such a lead is
     followed (stopped leads are not passed either)."""
     ego, lead = scene.ego, scene.lead
     assert lead is not None
     gap = lead.rear_s_m - (ego.s_m + 0.5 * veh_p.length_m)
     clear_d = lead.d_m + 0.5 * (lead.width_m + veh_p.width_m) + PULL_OUT_MARGIN_M - ego.d_m
     width = scene.road.lane_width_m
-    # at the ego's speed now, not the speed it gains meanwhile: at the mean speed the
-    # estimate let a pass of a stopped lead start from 9.5 m (9 emergency plans, 0.31 m
-    # off the road); this one holds back two passes of the 258 in the safety campaign
-    # (behind leads at 2.8 m/s)
+    # at the ego's speed now, not the speed it gains meanwhile: taken at the mean speed
+    # over the move the estimate let the stopped lead of "Room to pull out" be passed again
+    # (9 emergency plans, 0.31 m off the road); this one holds back two passes of the 258 in
+    # the safety campaign (behind leads at 2.8 m/s)
     t_out = lane_change_progress_time_s(width, min(clear_d, width), ego.v_mps,
                                         veh_p.lat_accel_max_mps2, veh_p)
     if math.isinf(t_out):
@@ -759,8 +758,8 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
     if _pass_stalled(scene, b):
         # the passed car has sped up to within sigma_2's gain of the pass speed: the pass
         # would go on beside it for as long as it keeps that up, with nothing in view to end
-        # it (a lead 18 -> 24 m/s mid-pass: 37 s in the opposite lane, a reviewer's probe);
-        # fall back if that is the quicker way out
+        # it (a lead 18 -> 24 m/s mid-pass: 49 s in the opposite lane, docs/design.md); fall
+        # back if that is the quicker way out
         return _fallback_times_s(scene, veh_p, b)[0] <= t_c
     t_unseen = phantom_arrival_s(scene, scene.ego.v_mps, veh_p, b)
     t_seen = meeting_time_s(scene, veh_p)
@@ -778,8 +777,8 @@ def _collision_predicted(scene: Scene, veh_p: VehicleParams, b: BehaviourParams)
 
 def _pass_stalled(scene: Scene, b: BehaviourParams) -> bool:
     """The pass speed (capped by the limits and bends along the pass) is less than
-    ``min_pass_speed_gain_mps`` above the passed car's: sigma_2's start condition, no longer
-    met."""
+    ``min_pass_speed_gain_mps`` above the passed car's: sigma_2 does not start such a pass,
+    sigma_4 gives one up."""
     target = scene.pass_vehicle if scene.pass_vehicle is not None else scene.lead
     assert target is not None
     return (pass_speed_mps(target, b, scene.pass_speed_cap_mps) - target.vs_mps

@@ -203,8 +203,8 @@ class BehaviourParams:
     follow_gap_gain_per_s: float = 0.5  # [1/s] F: v_ref = v_LV + gain * (target_s - s_ego)
     # [m/s] F opens a short gap (after an abort, a lead cutting in) no slower than v_LV less
     # this while the bumpers are follow_gap_m apart or more: the gap law alone asked for 0
-    # behind a 15 m/s truck after an abort and braked at 10 m/s^2 to 0.2 m/s (a reviewer's
-    # probe of truck_hides_oncoming). Assumed: the abort's own fall back (fallback_speed_drop)
+    # behind a 15 m/s truck after an abort and braked at 10 m/s^2 to 0.2 m/s
+    # (truck_hides_oncoming.toml). Assumed: the abort's own fall back (fallback_speed_drop)
     follow_speed_drop_max_mps: float = 5.0
     # F holds at least follow_gap_m + follow_headway_s * v_LV bumper to bumper behind the
     # lead (and never nearer than the rear triangle allows); 0 and 0: the rear vertex alone,
@@ -230,8 +230,9 @@ class BehaviourParams:
     # [m/s] sigma_2 holds while the pass speed, capped by the limits and bends along the pass,
     # is less than this above the passed vehicle's. Assumed: half the pass's own gain above; the
     # design standard's passing model has a 12 mph (5.4 m/s) difference (AASHTO Green Book,
-    # Glennon). Without it a bend speed 0.7 m/s above a 7 m/s lead made a 60 s pass, 42 s of it
-    # in the opposite lane (a reviewer's 30 m S-bend net). 0: the paper's v_ref > v_LV only
+    # Glennon). Without it the ego, held to a 25 m/s limit, started a pass of a 24 m/s lead
+    # and was still beside it 52 s later (docs/design.md, "No pass barely faster than the
+    # lead"). 0: the paper's v_ref > v_LV only
     min_pass_speed_gain_mps: float = 1.5
     abort_speed_drop_mps: float = 2.0  # [m/s] A: v_ref = v_LV - this (paper: v_ref < v_LV)
     overtake_margin_s: float = 2.0  # [s] sigma_2 margin on the predicted pass time (assumed)
@@ -329,12 +330,13 @@ class BehaviourParams:
     # share curve_lat_accel_mps2 takes of its lateral acceleration. A bend is also met no
     # faster than this rate turns the wheel through the steady steering angle's change
     # atan(L kappa) along the lane: an S-bend whose curvature reverses within a few metres
-    # is driven slowly (at 9 m radii, 3.4 m/s; without it the car ran 0.74 m off the road)
+    # is driven slowly (at 9 m radii built in code the centre keeps within 0.3 m of its lane's,
+    # 1.3 m without it: tests/overtake/test_curve_speed.py)
     curve_steer_rate_radps: float = 0.2
     # [m] assumed: the stretch over which that change is measured (the steady angle of the
     # mean curvature over it, and its change across it); shorter windows slow the car at
-    # imported polylines' node corners, which it rounds within its lane (6 m: up to 3.6 m/s
-    # lower on Malbunstrasse; 10 m changes no shipped road's speeds)
+    # imported polylines' node corners, which it rounds within its lane (10 m changes no
+    # shipped scenario's run: their trajectories are byte-identical)
     curve_steer_window_m: float = 10.0
     # [m] a pass is finished (sigma_2's prediction plus overtake_margin_s) at least this far
     # before the ego's route ends, at a junction or the net's edge. Assumed: the Highway Code
@@ -484,7 +486,7 @@ class NmpcParams:
     # (as faults.actuation_delay_steps makes it). The planner then plans from the state it
     # predicts for that step (its own model driven by the inputs still in the pipe), with the
     # other vehicles moved on as far, and keeps those inputs; 0: none (the paper). Unknown to
-    # the planner, 2-3 steps made it weave off the road into oncoming cars (a reviewer's probe)
+    # the planner, 2 steps made it hit an oncoming car on malbun_oncoming.toml (docs/design.md)
     delay_compensation_steps: int = 0
     # on a curved road with no obstacle in range, weigh the steering against the steady
     # cornering angle of each stage's curvature and the relative heading against the slip

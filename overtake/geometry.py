@@ -9,7 +9,7 @@ distance from many grid points to it is a few vectorised numpy operations.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
@@ -39,6 +39,11 @@ class RoadVehicle:
     @property
     def vd_mps(self) -> float:
         return self.v_mps * math.sin(self.psi_rad)
+
+    def moved_on(self, dt_s: float) -> RoadVehicle:
+        """Where it is ``dt_s`` later at its velocity now (the constant-velocity prediction)."""
+        return replace(self, s_m=self.s_m + self.vs_mps * dt_s,
+                       d_m=self.d_m + self.vd_mps * dt_s)
 
     @property
     def front_s_m(self) -> float:

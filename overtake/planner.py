@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import replace
 
 import numpy as np
+import shapely
 
 from overtake import behaviour, dynamics, fsm, reachability, roadahead
 from overtake.behaviour import EgoRoadState
@@ -69,8 +70,9 @@ class Planner:
         (a dropout, a step's occlusion) added, moved on at its last velocity: a car does not
         leave the road because a sensor missed it. Without it one missed step of the target in
         O read as "nothing left to pass" (sigma_3), and of an oncoming car as a clear road
-        (sigma_2): with faults.dropout_rate = 0.2, 20 passes started in 60 s, 11 of them
-        "completed" after 0.1-0.4 s with nothing passed (a reviewer's probe)."""
+        (sigma_2): the paper scenario with faults.dropout_rate = 0.2 started 12 passes and
+        "completed" 11 of them with nothing passed (tests/cosim/sim/test_faults.py holds it to
+        the clean run's timeline)."""
         last_seen = self._last_seen
         for v in vehicles:
             last_seen[v.vehicle_id] = (time_s, v)
@@ -85,7 +87,7 @@ class Planner:
             if dt > HOLD_UNSEEN_S + 1e-9 or dt < 0.0:
                 del last_seen[vid]
                 continue
-            added.append(replace(v, s_m=v.s_m + v.vs_mps * dt, d_m=v.d_m + v.vd_mps * dt))
+            added.append(v.moved_on(dt))
         return vehicles + tuple(added) if added else vehicles
 
     def _empty_pipe(self) -> deque[tuple[float, float]]:
@@ -103,8 +105,7 @@ class Planner:
             kappa = 0.0 if road.straight else road.curvature_at_point(x[0])
             x = dynamics.curvilinear_step_floats(np.array(x), u, kappa, cfg.vehicle, dt)
         t = dt * len(self._in_pipe)
-        moved = tuple(replace(v, s_m=v.s_m + v.vs_mps * t, d_m=v.d_m + v.vd_mps * t)
-                      for v in vehicles)
+        moved = tuple(v.moved_on(t) for v in vehicles)
         return EgoRoadState(x[0], x[1], x[2], max(x[3], 0.0), self._in_pipe[-1][0]), moved
 
     def pass_records(self) -> list[PassRecord]:
@@ -194,12 +195,15 @@ class Planner:
                                    ref.d_m if peek else None)
         # shapes only for the vehicles the query would not cull anyway (~10 us each); the
         # lead's was made for the behaviour layer already (same vehicle, same ego speed)
-        bounds = area.bounds
-        shapes = () if area.is_empty else tuple(
-            scene.lead_shape if v is scene.lead and scene.lead_shape is not None
-            else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
-            if may_be_near(v, ego.v_mps, veh, cfg.risk, bounds))
-        query = SafeSetQuery(area, road, shapes, veh, cfg.risk, bounds)
+        def query_of(area: shapely.Geometry) -> SafeSetQuery:
+            bounds = area.bounds
+            shapes = () if area.is_empty else tuple(
+                scene.lead_shape if v is scene.lead and scene.lead_shape is not None
+                else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
+                if may_be_near(v, ego.v_mps, veh, cfg.risk, bounds))
+            return SafeSetQuery(area, road, shapes, veh, cfg.risk, bounds)
+
+        query = query_of(area)
         fallback = False
         v_ref = ref.v_mps
         if not cfg.intermediate_reference:
@@ -217,12 +221,7 @@ class Planner:
                 wide = safe_reachable_area(reach, ego.s_m, ego.d_m, road, cfg.risk, None,
                                            ref.d_m if peek else None)
                 if not wide.is_empty:
-                    wide_bounds = wide.bounds
-                    query = SafeSetQuery(wide, road, tuple(
-                        scene.lead_shape if v is scene.lead and scene.lead_shape is not None
-                        else obstacle_shape(v, ego.v_mps, veh, cfg.risk) for v in vehicles
-                        if may_be_near(v, ego.v_mps, veh, cfg.risk, wide_bounds)),
-                        veh, cfg.risk, wide_bounds)
+                    query = query_of(wide)
                     found = query.nearest(ref.s_m, ref.d_m)
             if found is None:
                 # Nothing safe and reachable: stay in lane; in F keep the gap law's speed
@@ -383,7 +382,8 @@ def stage_curvature(road: Road, edges_m: np.ndarray | list[float]) -> np.ndarray
     stage instead picked the net polyline's rounded corners or the straights between them,
     a different profile at every step (OSM nodes are ~10-30 m apart); the mean cut the
     solver's iterations on a curved run's free-driving problems from 5.1 to 4.9. On floats:
-    the numpy form (np.diff, np.interp) cost 47 us of the loop's step, this a third of it."""
+    the numpy form (np.diff, np.interp) cost several times this in the loop's step
+    (docs/performance.md, "The frame's share")."""
     edges = edges_m.tolist() if isinstance(edges_m, np.ndarray) else list(edges_m)
     if road.path is None:
         return np.zeros(len(edges) - 1)

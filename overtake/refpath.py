@@ -337,7 +337,8 @@ class RefPath:
         """``to_road_point`` of points (x0, y0, x1, y1, ...) a few metres from station
         ``s_hint_m`` (a footprint's corners, its centre's station): the same values, found by
         walking the segments from the hint's instead of searching for the nearest vertex
-        (a third of the cost; a step projects the ego's four corners)."""
+        (one or two segments' solves instead of the grid and its bisection; a step projects
+        the ego's four corners)."""
         memo = self._memo
         start = self.segment_index(s_hint_m)
         s_out, d_out = [], []

@@ -212,8 +212,8 @@ def _curve_speeds(path: RefPath, lat_accel_mps2: float, window_m: float, decel_m
     turns the wheel through the steady angle atan(L kappa_lane) of the lane's curvature
     (kappa / (1 + kappa w / 2), the lane centre's; kappa the mean over ``steer_window_m``)
     as it changes across that window: rate / (|change| / window). The envelope also as a
-    list, for the min over a few dozen vertices every step (numpy's min on a slice cost 14 us
-    of the loop's step there, the list's a few)."""
+    list, for the min over a few dozen vertices every step (numpy's min on a short slice
+    costs more than the list's; docs/performance.md, "The frame's share")."""
     s = path.s_m
     half = 0.5 * window_m
     lo, hi = np.maximum(s - half, s[0]), np.minimum(s + half, s[-1])

@@ -44,13 +44,11 @@ import contextlib
 import gzip
 import logging
 import math
-import os
 import sys
-import tempfile
 import time
 import weakref
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -90,10 +88,11 @@ from cosim.sim.scenario import (
 from cosim.sim.schema import ConfigError, build, check_name, check_range, suggest
 from cosim.sim.sight import perception_for
 from cosim.sim.step import FaultInjector, PlannerStep
+from cosim.sim.sumo_world import stderr_to, sumo_errors
 from cosim.sim.world import EGO_ID, SumoCollision, WorldState
 from overtake.config import NmpcParams
 from overtake.plant import PLANTS, DynamicPlant, KinematicPlant, Plant
-from overtake.snapshot import Direction, PerceivedVehicle
+from overtake.snapshot import Direction, PerceivedVehicle, Road
 
 logger = logging.getLogger(__name__)
 
@@ -235,6 +234,12 @@ class Departure:
 
 _PERSON_MIN_M = 0.5  # [m] a person's footprint at least this long and wide (SUMO's: 0.21 x 0.48)
 
+def _along(road: Road, s_m: float, psi_rad: float) -> float:
+    """cos of a heading against the road's at station ``s_m``: > 0 along the ego's way."""
+    heading = road.heading_rad if road.path is None else road.heading_at_point(s_m)
+    return math.cos(psi_rad - heading)
+
+
 class _UserWorld:
     """Reads a user's simulation (plain getters) and places the attached vehicle."""
 
@@ -296,8 +301,7 @@ class _UserWorld:
             if vid != self.vehicle_id and (abs(d) > self._corridor_m or s < 0.0
                                            or s > road.length_m):
                 continue  # near the road, not on it (a crossing road, a parking lot)
-            heading = road.heading_rad if road.path is None else road.heading_at_point(s)
-            along = math.cos(psi - heading)
+            along = _along(road, s, psi)
             direction = Direction.SAME if along >= 0.0 else Direction.ONCOMING
             lateral = None
             if road.path is not None and vid != self.vehicle_id:
@@ -350,13 +354,12 @@ class _UserWorld:
             if mirror is not None:
                 _, _, angle = mirror.sumo(0.0, 0.0, angle)
             psi = math.radians(90.0 - angle)
-            heading = road.heading_rad if road.path is None else road.heading_at_point(s)
             out.append(PerceivedVehicle(
                 vehicle_id=f"person:{pid}", x_m=px, y_m=py, psi_rad=psi,
                 v_mps=float(p_api.getSpeed(pid)), length_m=max(float(p_api.getLength(pid)),
                                                                _PERSON_MIN_M),
                 width_m=max(float(p_api.getWidth(pid)), _PERSON_MIN_M),
-                direction=Direction.SAME if math.cos(psi - heading) >= 0.0
+                direction=Direction.SAME if _along(road, s, psi) >= 0.0
                 else Direction.ONCOMING))
         return out
 
@@ -797,30 +800,6 @@ def _seed(sim: Any) -> int:
 # --- the CLI's loop ----------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _stderr_to(buffer: list[str]) -> Iterator[None]:
-    """SUMO's own messages on fd 2 (libsumo prints there) go into ``buffer`` instead."""
-    fd = os.dup(2)
-    with tempfile.TemporaryFile(mode="w+b") as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield
-        finally:
-            os.dup2(fd, 2)
-            os.close(fd)
-            tmp.seek(0)
-            buffer.append(tmp.read().decode("utf-8", "replace"))
-
-
-def _sumo_errors(text: str, raised: str = "") -> str:
-    """SUMO's error lines on fd 2, else the message it raised (all of it: its lines name the
-    file and the line), else the first line on fd 2."""
-    lines = [" ".join(line.split()) for line in text.splitlines() if line.strip()]
-    errors = [line.removeprefix("Error: ") for line in lines if line.startswith("Error")]
-    message = " ".join(" ".join(line.split()) for line in raised.splitlines() if line.strip())
-    return "; ".join(errors) or message or "; ".join(lines[:1]) or "no reason given"
-
-
 def _declared(sim: Any) -> tuple[dict[str, str], set[str]] | None:
     """({vehicle or trip id: its depart attribute}, flow ids) of the route and additional
     files (gzipped ones too, as SUMO reads them); None if a file cannot be read here."""
@@ -924,7 +903,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
     ctl: OvertakeController | None = None
     messages: list[str] = []
     try:
-        with _stderr_to(messages):
+        with stderr_to(messages):
             libsumo.start(cmd)
     except libsumo.TraCIException as exc:
         # a start refused over a file it loads leaves libsumo loaded: the next start in this
@@ -934,7 +913,7 @@ def run_attached(sumocfg: str | Path, vehicle_id: str, *, config: Mapping[str, A
                 libsumo.close()
         # libsumo raises with SUMO's message about a file it loads (a routes file's bad XML,
         # an unknown vType) and writes nothing to fd 2 then
-        raise ScenarioError(f"SUMO refused it: {_sumo_errors(''.join(messages), str(exc))}",
+        raise ScenarioError(f"SUMO refused it: {sumo_errors(''.join(messages), str(exc))}",
                             file=cfg) from None
     if "".join(messages).strip():  # SUMO's warnings about the user's files stay visible
         sys.stderr.write("".join(messages))

@@ -34,7 +34,7 @@ from cosim.sim.route import (
     RouteError,
     centre_line,
     check_route,
-    default_route_and_end,
+    default_route,
     edge_list,
     internal_edge_message,
     side_road_junctions,
@@ -264,7 +264,7 @@ def _load(net_file: Path, mtime_ns: int, ego_edge_id: str, ego_route: tuple[str,
         if net.getEdge(ego_edge_id).getFunction() == "internal":
             raise NetError(f"{net_file}: {internal_edge_message(net.getEdge(ego_edge_id))}",
                            key="scenario.ego_edge")
-        names, route_end = default_route_and_end(net, ego_edge_id)
+        names, route_end = default_route(net, ego_edge_id)
         key = "scenario.net_file"
     else:
         names, key, route_end = ego_route, "scenario.ego_route", ""

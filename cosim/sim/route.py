@@ -75,19 +75,14 @@ def turn_deg(edge: Any, successor: Any) -> float:
     return math.degrees((h2 - h1 + math.pi) % (2.0 * math.pi) - math.pi)
 
 
-def default_route(net: Any, ego_edge: str) -> tuple[str, ...]:
+def default_route(net: Any, ego_edge: str) -> tuple[tuple[str, ...], str]:
     """``ego_edge`` and the road on from it through the junctions: each time the successor
     with an opposite lane that turns by at most ``MAX_TURN_DEG``, if it is the only one or
     the only one of the highest priority (netconvert's, from the OSM road class: a secondary
     road's 11 against a side street's 3); it stops where that is not clear, and before a
-    junction with traffic lights (``signal``)."""
-    return default_route_and_end(net, ego_edge)[0]
-
-
-def default_route_and_end(net: Any, ego_edge: str) -> tuple[tuple[str, ...], str]:
-    """``default_route`` and why it ends where it does ("" where the net does; for the run's
-    summary: a route that stops short of the road the user meant is otherwise only a short
-    run)."""
+    junction with traffic lights (``signal``). With why it ends there ("" where the net does;
+    for the run's summary: a route that stops short of the road the user meant is otherwise
+    only a short run)."""
     route = [ego_edge]
     seen = {ego_edge}
     edge = net.getEdge(ego_edge)

@@ -67,9 +67,7 @@ import gc
 import logging
 import math
 import os
-import signal
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -82,6 +80,7 @@ import numpy as np
 
 from cosim.sim.geometry import Mirror
 from cosim.sim.gui import GuiOptions, LiveView, StepLayers, run_options
+from cosim.sim.interrupts import interrupts_kept
 from cosim.sim.quantile import percentile
 from cosim.sim.replay import REPLAY_FILES, write_fcd_replay
 from cosim.sim.rundir import (  # the file columns are re-exported: runner's public names
@@ -405,6 +404,16 @@ def run_scenario(
 
 
 
+@dataclass(frozen=True)
+class Stall:
+    """A standstill of the planner-driven ego with no plan to move on."""
+
+    duration_s: float  # [s]
+    start_s: float  # [s] its start time
+    x_m: float  # [m] where it stood
+    y_m: float  # [m]
+
+
 def _warn_of_trouble(summary: RunSummary, recorder: Recorder, config: PlannerConfig,
                      sumo_driven: bool) -> None:
     """Warnings for what a run's summary holds but its exit status does not show: a footprint
@@ -414,40 +423,13 @@ def _warn_of_trouble(summary: RunSummary, recorder: Recorder, config: PlannerCon
         hint = "" if config.nmpc.footprint_rows or sumo_driven else (
             "; planner.nmpc.footprint_rows = true keeps the body's corners on it in bends")
         logger.warning("the ego's footprint left the road by up to %.2f m%s", off, hint)
-    stall_s, t0, x, y = recorder.stall
-    if stall_s >= _STALL_WARN_S:
+    stall = recorder.stall
+    if stall is not None and stall.duration_s >= _STALL_WARN_S:
         road = recorder.road
-        s_m = road.to_road_point(x, y)[0] if road is not None else math.nan
+        s_m = road.to_road_point(stall.x_m, stall.y_m)[0] if road is not None else math.nan
         logger.warning("the ego stood still for %.1f s from t = %.1f s (station %.0f m) with no "
                        "plan to move on (nothing safe and reachable, or no NMPC solution): a "
-                       "bend tighter than it can follow?", stall_s, t0, s_m)
-
-
-@contextmanager
-def interrupts_kept() -> Iterator[threading.Event]:
-    """An event set by every SIGINT while the block runs (the handler before it still runs
-    too). CasADi's IPOPT interface catches the KeyboardInterrupt raised inside its callbacks
-    and returns a failed solve ("NonIpopt_Exception_Thrown"): the run went on to exit 0 with
-    its trajectory changed from that step. Off the main thread (a Dask worker's) signals
-    cannot be caught: the event stays clear."""
-    event = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield event
-        return
-    before = signal.getsignal(signal.SIGINT)
-
-    def handler(signum: int, frame: Any) -> None:
-        event.set()
-        if callable(before):
-            before(signum, frame)
-        elif before != signal.SIG_IGN:
-            signal.default_int_handler(signum, frame)
-
-    signal.signal(signal.SIGINT, handler)
-    try:
-        yield event
-    finally:
-        signal.signal(signal.SIGINT, before)
+                       "bend tighter than it can follow?", stall.duration_s, stall.start_s, s_m)
 
 
 @contextmanager
@@ -588,9 +570,8 @@ class Recorder:
         self.nmpc_failures = 0
         self.nmpc_ms: list[float] = []
         self.sources: dict[str, int] = {}  # control_source value -> steps
-        # the longest standstill without a plan: [s] duration, its start time [s] and x, y
-        self.stall: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-        self._stall_from: tuple[float, float, float] | None = None
+        self.stall: Stall | None = None  # the longest standstill without a plan so far
+        self._stall_from: Stall | None = None  # the one going on (its duration not yet set)
         self.lane = _LanePassCounter()
         self.want_sets = record_sets
         self.sets_time_s: list[float] = []
@@ -635,9 +616,10 @@ class Recorder:
         if state[3] < _STALL_SPEED_MPS and (name == "brake" or getattr(plan, "interim_fallback",
                                                                         False)):
             if self._stall_from is None:
-                self._stall_from = (time_s, state[0], state[1])
-            if time_s - self._stall_from[0] > self.stall[0]:
-                self.stall = (time_s - self._stall_from[0], *self._stall_from)
+                self._stall_from = Stall(0.0, time_s, float(state[0]), float(state[1]))
+            lasted = time_s - self._stall_from.start_s
+            if self.stall is None or lasted > self.stall.duration_s:
+                self.stall = replace(self._stall_from, duration_s=lasted)
         else:
             self._stall_from = None
         if not self.keep_rows:

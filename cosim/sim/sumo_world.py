@@ -33,6 +33,7 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType, TracebackType
@@ -241,7 +242,7 @@ class SumoWorld:
         refused: tuple[type[BaseException], ...] = (
             self._sim.TraCIException, *([self._sim.FatalTraCIError]
                                         if hasattr(self._sim, "FatalTraCIError") else []))
-        told = ""  # what libsumo wrote to stderr while loading
+        messages: list[str] = []  # what libsumo wrote to fd 2 while loading
         try:
             if self.gui:  # its process may outlive the connection (the window stays open)
                 self._process = start_sumo(self._sim, self.sumo_command())
@@ -249,23 +250,18 @@ class SumoWorld:
                 # SUMO's own start-up chatter would mix with the CLI's summary on stdout.
                 self._sim.start(self.sumo_command(), stdout=subprocess.DEVNULL)
             else:
-                with _stderr_kept() as said:
-                    try:
-                        self._sim.start(self.sumo_command())
-                    finally:
-                        told = said()
-                if told:  # SUMO's warnings on loading: passed on as they came
-                    sys.stderr.write(told)
+                with stderr_to(messages):
+                    self._sim.start(self.sumo_command())
         except refused as exc:
-            # libsumo prints its reason ("Error: ...") on the process's stderr, which a
-            # batch's run worker does not show: it goes into the message (traci's SUMO
-            # process prints it itself)
+            # libsumo prints its reason ("Error: ...") on the process's fd 2, which a batch's
+            # run worker does not show: it goes into the message (traci's SUMO process prints
+            # it itself)
             s = self.scenario.scenario
-            reason = " ".join(line.strip() for line in told.splitlines()
-                              if line.startswith("Error")) or "its message is above"
-            raise ScenarioError(f"SUMO refused to load the net or the vehicle types ({exc}: "
-                                f"{reason})", file=s.vtypes_file,
-                                key="scenario.vtypes_file") from None
+            raise ScenarioError("SUMO refused to load the net or the vehicle types ("
+                                f"{sumo_errors(''.join(messages), str(exc))})",
+                                file=s.vtypes_file, key="scenario.vtypes_file") from None
+        if "".join(messages).strip():  # SUMO's warnings on loading: passed on as they came
+            sys.stderr.write("".join(messages))
         _active = True
         self._started = True
         try:
@@ -635,31 +631,31 @@ class SumoWorld:
 
 
 @contextlib.contextmanager
-def _stderr_kept() -> Any:
-    """File descriptor 2 into a temporary file while the block runs; yields a function that
-    returns what was written (C++ writes to it directly, past sys.stderr)."""
+def stderr_to(buffer: list[str]) -> Iterator[None]:
+    """SUMO's own messages on fd 2 (libsumo prints there, past sys.stderr) go into
+    ``buffer`` instead while the block runs."""
     import tempfile
 
     sys.stderr.flush()
-    saved = os.dup(2)
+    fd = os.dup(2)
     with tempfile.TemporaryFile(mode="w+b") as tmp:
         os.dup2(tmp.fileno(), 2)
-        restored = False
-
-        def said() -> str:
-            nonlocal restored
-            if not restored:
-                os.dup2(saved, 2)
-                restored = True
-            tmp.seek(0)
-            return tmp.read().decode("utf-8", "replace")
-
         try:
-            yield said
+            yield
         finally:
-            if not restored:
-                os.dup2(saved, 2)
-            os.close(saved)
+            os.dup2(fd, 2)
+            os.close(fd)
+            tmp.seek(0)
+            buffer.append(tmp.read().decode("utf-8", "replace"))
+
+
+def sumo_errors(text: str, raised: str = "") -> str:
+    """SUMO's error lines on fd 2, else the message it raised (all of it: its lines name the
+    file and the line), else the first line on fd 2."""
+    lines = [" ".join(line.split()) for line in text.splitlines() if line.strip()]
+    errors = [line.removeprefix("Error: ") for line in lines if line.startswith("Error")]
+    message = " ".join(" ".join(line.split()) for line in raised.splitlines() if line.strip())
+    return "; ".join(errors) or message or "; ".join(lines[:1]) or "no reason given"
 
 
 def _route_id(base: str, k: int) -> str:

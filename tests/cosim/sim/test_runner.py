@@ -278,3 +278,28 @@ def test_a_ctrl_c_that_the_solver_swallows_still_ends_the_run() -> None:
         run_scenario(_scenario(), planner_factory=lambda c: Swallowing(c))
     assert len(steps) == 5
     assert signal.getsignal(signal.SIGINT) is before  # handed back
+
+
+@pytest.mark.sumo
+def test_a_standstill_without_a_plan_is_reported_and_a_planned_stop_is_not(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A run that ended "by duration" with the ego standing for most of it (nothing safe and
+    reachable, or the NMPC failing: the braking control) looked like a clean run; it is
+    warned of. A stop the planner means (its own plan) is not."""
+    from dataclasses import replace
+
+    class Stops(LaneSpeedPlanner):
+        source = "nmpc"
+
+        def step(self, snap: Any) -> Any:
+            return replace(super().step(snap), control_source=self.source)
+
+    class BrakesForGood(Stops):
+        source = "brake"
+
+    for planner, warned in ((Stops, False), (BrakesForGood, True)):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="cosim.sim.runner"):
+            run_scenario(_scenario(scenario={"name": "stops", "duration_s": 10.0}),
+                         planner_factory=lambda c, p=planner: p(c, speed_mps=0.0))
+        assert any("stood still" in r.getMessage() for r in caplog.records) is warned
